@@ -1,0 +1,232 @@
+"""Wire formats: JSON, BSON and msgpack.
+
+JSON carries arrays as nested lists and bytes as base64 strings; the declared types turn them
+back into numpy arrays and bytes. BSON and msgpack carry an array as a map
+``{"__ndarray__": dtype, "shape": [...], "data": <little-endian bytes>}``, decoded here straight
+into a numpy array. The internal queue messages use the msgpack form.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import urllib.parse
+from collections.abc import Callable
+from typing import Any
+
+import bson
+import msgpack
+import numpy as np
+from bson.codec_options import CodecOptions, TypeRegistry
+
+from brass.errors import MalformedBody, UnsupportedFormat
+
+__all__ = [
+    "BSON",
+    "FORMATS",
+    "JSON",
+    "MSGPACK",
+    "decode",
+    "encode",
+    "format_for_accept",
+    "format_for_content_type",
+]
+
+JSON = "application/json"
+BSON = "application/bson"
+MSGPACK = "application/msgpack"
+#: Accepted for requests only (``curl -d`` sends it): a JSON body, or ``name=value`` pairs.
+FORM = "application/x-www-form-urlencoded"
+FORMATS = (JSON, BSON, MSGPACK)
+_ALIASES = {
+    "application/json": JSON,
+    "text/json": JSON,
+    "application/bson": BSON,
+    "application/msgpack": MSGPACK,
+    "application/x-msgpack": MSGPACK,
+    "application/vnd.msgpack": MSGPACK,
+    FORM: FORM,
+}
+ARRAY_MARKER = "__ndarray__"
+# Only plain numeric dtypes cross the wire: never object arrays.
+_WIRE_DTYPES = {
+    "bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64",
+    "float16", "float32", "float64", "complex64", "complex128",
+}  # fmt: skip
+
+
+def format_for_content_type(header: str | None) -> str:
+    """The format of a request body; no header means JSON."""
+    if not header:
+        return JSON
+    mime = header.split(";", 1)[0].strip().lower()
+    if mime in _ALIASES:
+        return _ALIASES[mime]
+    raise UnsupportedFormat(
+        f"unsupported Content-Type {mime!r}; use one of {', '.join(FORMATS)}",
+        supported=list(FORMATS),
+    )
+
+
+def format_for_accept(header: str | None, default: str) -> str:
+    """The response format the client prefers (``Accept`` with q-values); else ``default``."""
+    if not header:
+        return default
+    choices: list[tuple[float, int, str]] = []
+    for position, part in enumerate(header.split(",")):
+        mime, *params = (p.strip().lower() for p in part.split(";"))
+        quality = 1.0
+        for param in params:
+            if param.startswith("q="):
+                try:
+                    quality = float(param[2:])
+                except ValueError:
+                    quality = 0.0
+        if quality <= 0:
+            continue
+        if mime in ("*/*", "application/*"):
+            choices.append((quality, position, default))
+        elif mime in _ALIASES and _ALIASES[mime] != FORM:
+            choices.append((quality, position, _ALIASES[mime]))
+    if not choices:
+        raise UnsupportedFormat(
+            f"cannot answer in any of the accepted formats ({header}); use one of "
+            + ", ".join(FORMATS),
+            supported=list(FORMATS),
+        )
+    choices.sort(key=lambda c: (-c[0], c[1]))
+    return choices[0][2]
+
+
+def _array_to_map(array: np.ndarray) -> dict[str, Any]:
+    if array.dtype.name not in _WIRE_DTYPES:
+        raise TypeError(f"cannot send an array of dtype {array.dtype}")
+    little = array.astype(array.dtype.newbyteorder("<"), copy=False)
+    return {
+        ARRAY_MARKER: array.dtype.name,
+        "shape": list(array.shape),
+        "data": np.ascontiguousarray(little).tobytes(),
+    }
+
+
+def _map_to_array(obj: dict[str, Any]) -> np.ndarray:
+    dtype_name, shape, data = obj.get(ARRAY_MARKER), obj.get("shape"), obj.get("data")
+    if dtype_name not in _WIRE_DTYPES or not isinstance(shape, list):
+        raise MalformedBody(f"bad array: dtype {dtype_name!r}, shape {shape!r}")
+    if not isinstance(data, (bytes, bytearray)):
+        raise MalformedBody("bad array: 'data' must be binary")
+    dtype = np.dtype(str(dtype_name)).newbyteorder("<")
+    try:
+        count = int(np.prod(shape, dtype=np.int64)) if shape else 1
+        if any(not isinstance(d, int) or d < 0 for d in shape) or count * dtype.itemsize != len(
+            data
+        ):
+            raise ValueError
+    except (ValueError, TypeError):
+        raise MalformedBody(
+            f"bad array: {len(data)} bytes do not fill shape {shape} of {dtype_name}"
+        ) from None
+    # A copy: services may write into their inputs, and frombuffer views are read-only.
+    return np.frombuffer(data, dtype=dtype).reshape(shape).astype(dtype.newbyteorder("="))
+
+
+def _plain(value: Any) -> Any:
+    """numpy scalars to Python numbers (shared by every encoder's fallback)."""
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"cannot encode a value of type {type(value).__name__}")
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        return base64.b64encode(bytes(value)).decode("ascii")
+    return _plain(value)
+
+
+def _binary_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return _array_to_map(value)
+    if isinstance(value, (bytearray, memoryview)):
+        return bytes(value)
+    if isinstance(value, tuple):
+        return list(value)
+    return _plain(value)
+
+
+def _msgpack_hook(obj: dict[Any, Any]) -> Any:
+    return _map_to_array(obj) if ARRAY_MARKER in obj else obj
+
+
+def _bson_arrays(value: Any) -> Any:
+    if isinstance(value, dict):
+        if ARRAY_MARKER in value:
+            return _map_to_array(value)
+        return {k: _bson_arrays(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_bson_arrays(v) for v in value]
+    return value
+
+
+_BSON_OPTIONS: CodecOptions[Any] = CodecOptions(
+    type_registry=TypeRegistry(fallback_encoder=_binary_default)
+)
+
+
+def _encode_json(obj: Any) -> bytes:
+    return json.dumps(obj, default=_json_default, separators=(",", ":"), allow_nan=False).encode()
+
+
+def _encode_bson(obj: Any) -> bytes:
+    if not isinstance(obj, dict):
+        raise TypeError("a BSON document must be an object")
+    return bson.encode(obj, codec_options=_BSON_OPTIONS)
+
+
+def _encode_msgpack(obj: Any) -> bytes:
+    packed: bytes = msgpack.packb(obj, default=_binary_default, use_bin_type=True)
+    return packed
+
+
+_ENCODERS: dict[str, Callable[[Any], bytes]] = {
+    JSON: _encode_json,
+    BSON: _encode_bson,
+    MSGPACK: _encode_msgpack,
+}
+
+
+def encode(obj: Any, fmt: str) -> bytes:
+    """Encode ``obj`` (dicts, lists, numbers, strings, bytes, numpy arrays) in ``fmt``."""
+    return _ENCODERS[fmt](obj)
+
+
+def decode(data: bytes, fmt: str) -> Any:
+    """Decode a body; anything undecodable raises ``MalformedBody`` saying why."""
+    try:
+        if fmt == JSON:
+            return json.loads(data)
+        if fmt == FORM:
+            return _decode_form(data)
+        if fmt == MSGPACK:
+            return msgpack.unpackb(data, object_hook=_msgpack_hook, raw=False, strict_map_key=False)
+        if fmt == BSON:
+            return _bson_arrays(bson.decode(data))
+    except MalformedBody:
+        raise
+    except Exception as exc:  # each library raises its own family of decode errors
+        name = {JSON: "JSON", BSON: "BSON", MSGPACK: "msgpack", FORM: "form"}[fmt]
+        raise MalformedBody(f"invalid {name}: {exc}") from None
+    raise UnsupportedFormat(f"unknown format {fmt!r}")
+
+
+def _decode_form(data: bytes) -> Any:
+    if data.lstrip().startswith((b"{", b"[")):
+        return json.loads(data)
+    decoded: dict[str, Any] = {}
+    for key, value in urllib.parse.parse_qsl(data.decode(), keep_blank_values=True, strict_parsing=True):
+        try:
+            decoded[key] = json.loads(value)
+        except json.JSONDecodeError:
+            decoded[key] = value
+    return decoded

@@ -1,0 +1,185 @@
+"""The one exception tree of Brass.
+
+Every error the gateway returns is one of these; its HTTP status lives on the class,
+and the client raises the same type back from the structured body
+``{"error": {"type": ..., "message": ..., ...}}``::
+
+    BrassError                      500
+    ├── RequestError                400   the request itself is wrong
+    │   ├── InputError              400   a field is missing, unknown or of the wrong type
+    │   ├── MalformedBody           400   the body cannot be decoded
+    │   ├── PayloadTooLarge         413
+    │   └── UnsupportedFormat       415   unknown Content-Type or Accept
+    ├── NotFound                    404   something named in the request does not exist
+    │   ├── ServiceNotFound, VersionNotFound, MethodNotFound
+    │   ├── DatasetNotFound, FileNotFound, CallNotFound
+    │   └── (each names what it looked for)
+    ├── CallFailed                  500   the call was accepted but did not produce a result
+    │   ├── ServiceError            500   the service's own code raised
+    │   ├── DeadlineExceeded        504
+    │   ├── CallCancelled           409
+    │   ├── NoWorkerAvailable       503   no worker took the call within the bounded wait
+    │   └── WorkerLost              502   every worker that took the call died (dead-lettered)
+    ├── Conflict                    409   e.g. a dataset version that already exists
+    └── TransportError              503   the client could not reach the server
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+__all__ = [
+    "BrassError",
+    "CallCancelled",
+    "CallFailed",
+    "CallNotFound",
+    "Conflict",
+    "DatasetNotFound",
+    "DeadlineExceeded",
+    "FileNotFound",
+    "InputError",
+    "MalformedBody",
+    "MethodNotFound",
+    "NoWorkerAvailable",
+    "NotFound",
+    "PayloadTooLarge",
+    "RequestError",
+    "ServiceError",
+    "ServiceNotFound",
+    "TransportError",
+    "UnsupportedFormat",
+    "VersionNotFound",
+    "WorkerLost",
+    "error_from_dict",
+]
+
+
+class BrassError(Exception):
+    """Base of every Brass error. ``details`` are extra structured fields of the body."""
+
+    status: ClassVar[int] = 500
+
+    def __init__(self, message: str, **details: Any) -> None:
+        super().__init__(message)
+        self.message = message
+        self.details = details
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"type": type(self).__name__, "message": self.message, **self.details}
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (_rebuild, (type(self).__name__, self.to_dict()))
+
+
+class RequestError(BrassError):
+    status = 400
+
+
+class InputError(RequestError):
+    """A named field is missing, unknown, or does not match its declared type."""
+
+    def __init__(self, field: str, reason: str, **details: Any) -> None:
+        super().__init__(f"{field}: {reason}" if field else reason, field=field, **details)
+        self.field = field
+        self.reason = reason
+
+
+class MalformedBody(RequestError):
+    pass
+
+
+class PayloadTooLarge(RequestError):
+    status = 413
+
+
+class UnsupportedFormat(RequestError):
+    status = 415
+
+
+class NotFound(BrassError):
+    status = 404
+
+
+class ServiceNotFound(NotFound):
+    pass
+
+
+class VersionNotFound(NotFound):
+    pass
+
+
+class MethodNotFound(NotFound):
+    pass
+
+
+class DatasetNotFound(NotFound):
+    pass
+
+
+class FileNotFound(NotFound):
+    pass
+
+
+class CallNotFound(NotFound):
+    pass
+
+
+class CallFailed(BrassError):
+    status = 500
+
+
+class ServiceError(CallFailed):
+    """The service's own code raised; ``exception`` is the type name it raised."""
+
+
+class DeadlineExceeded(CallFailed):
+    status = 504
+
+
+class CallCancelled(CallFailed):
+    status = 409
+
+
+class NoWorkerAvailable(CallFailed):
+    status = 503
+
+
+class WorkerLost(CallFailed):
+    status = 502
+
+
+class Conflict(BrassError):
+    status = 409
+
+
+class TransportError(BrassError):
+    status = 503
+
+
+def _all_subclasses(cls: type[BrassError]) -> dict[str, type[BrassError]]:
+    found = {cls.__name__: cls}
+    for sub in cls.__subclasses__():
+        found.update(_all_subclasses(sub))
+    return found
+
+
+def error_from_dict(body: dict[str, Any], status: int | None = None) -> BrassError:
+    """Rebuild the exception a server described; unknown types fall back by status."""
+    name = str(body.get("type", "BrassError"))
+    message = str(body.get("message", ""))
+    details = {k: v for k, v in body.items() if k not in ("type", "message")}
+    cls = _all_subclasses(BrassError).get(name)
+    if cls is None:
+        cls = {400: RequestError, 404: NotFound, 409: Conflict, 413: PayloadTooLarge}.get(
+            status or 500, BrassError
+        )
+    err = cls.__new__(cls)
+    BrassError.__init__(err, message, **details)
+    if isinstance(err, InputError):
+        err.field = str(details.get("field", ""))
+        err.reason = message
+    return err
+
+
+def _rebuild(name: str, body: dict[str, Any]) -> BrassError:
+    return error_from_dict(body)

@@ -1,0 +1,68 @@
+"""Finding a service class from a target such as ``services/echo/service.py:Echo``.
+
+A target is ``FILE.py[:Class]`` or ``package.module[:Class]``. Without ``:Class`` the module
+must define exactly one ``Service`` subclass. The registry stores the resolved form (a
+directory to put on ``sys.path``, a module name and a class name), which workers load.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import inspect
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from brass.service import Service
+
+__all__ = ["load_class", "resolve_target"]
+
+
+def resolve_target(target: str) -> dict[str, Any]:
+    """The start description of ``target``: kind, path, module, class and a code digest."""
+    spec, _, class_name = target.partition(":")
+    if spec.endswith(".py"):
+        file = Path(spec).resolve()
+        if not file.is_file():
+            raise FileNotFoundError(f"no such service file: {spec}")
+        start = {"kind": "module", "path": str(file.parent), "module": file.stem}
+    else:
+        start = {"kind": "module", "path": "", "module": spec}
+    cls = load_class({**start, "class": class_name})
+    start["class"] = cls.__name__
+    source = inspect.getsourcefile(cls)
+    start["digest"] = hashlib.sha256(Path(source).read_bytes()).hexdigest() if source else ""
+    return start
+
+
+def load_class(start: Mapping[str, Any]) -> type[Service]:
+    """Import the service class a start description names."""
+    if start.get("kind") != "module":
+        raise ValueError(f"cannot load a service of kind {start.get('kind')!r} in this process")
+    path = str(start.get("path") or "")
+    if path and path not in sys.path:
+        sys.path.insert(0, path)
+    module = importlib.import_module(str(start["module"]))
+    class_name = str(start.get("class") or "")
+    if class_name:
+        cls = getattr(module, class_name, None)
+        if not (isinstance(cls, type) and issubclass(cls, Service)):
+            raise ValueError(f"{start['module']} has no Service subclass {class_name!r}")
+        return cls
+    found = [
+        obj
+        for obj in vars(module).values()
+        if isinstance(obj, type)
+        and issubclass(obj, Service)
+        and obj is not Service
+        and obj.__module__ == module.__name__
+    ]
+    if len(found) != 1:
+        names = ", ".join(c.__name__ for c in found) or "none"
+        raise ValueError(
+            f"{start['module']} defines {len(found)} Service subclasses ({names}); "
+            "name one as FILE.py:Class"
+        )
+    return found[0]

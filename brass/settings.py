@@ -1,0 +1,119 @@
+"""Typed settings, read once at each entry point from ``BRASS_*`` environment variables.
+
+Every variable with the ``BRASS_`` prefix must name a field here: a misspelt setting is an
+error, not silently ignored. Nothing reads the environment at import.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+__all__ = ["PREFIX", "Settings", "SettingsError"]
+
+PREFIX = "BRASS_"
+
+
+class SettingsError(ValueError):
+    pass
+
+
+def _default_data_dir() -> Path:
+    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+    return Path(base) / "brass"
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Every knob of a Brass deployment. Units are in the names."""
+
+    #: Redis/Valkey URL; empty means ``brass up`` starts an embedded Valkey.
+    redis_url: str = ""
+    #: The gateway URL clients and command-line tools talk to.
+    url: str = "http://127.0.0.1:8888"
+    host: str = "127.0.0.1"
+    port: int = 8888
+    data_dir: Path = field(default_factory=_default_data_dir)
+    debug: bool = False
+    #: Largest call body the gateway accepts (413 above it).
+    max_body_bytes: int = 64 * 1024 * 1024
+    #: Largest single dataset file upload.
+    max_upload_bytes: int = 4 * 1024 * 1024 * 1024
+    #: Default deadline of a call when the caller gives no ``timeout_s``.
+    call_timeout_s: float = 300.0
+    #: How long a synchronous call waits for a worker to take it before answering 503.
+    queue_wait_s: float = 30.0
+    #: A worker's claim on a call; extended while it runs, reclaimed by others after it lapses.
+    lease_ms: int = 15_000
+    #: Deliveries of one call before it is dead-lettered (every worker that took it died).
+    max_deliveries: int = 3
+    #: How long results of asynchronous calls are kept.
+    result_ttl_s: int = 3600
+    #: How long results of synchronous calls are kept (for retried deliveries and late lookups).
+    sync_result_ttl_s: int = 120
+    #: Orchestrator: workers per queue, and how long an idle worker is kept.
+    min_workers: int = 1
+    max_workers: int = 4
+    idle_timeout_s: float = 300.0
+
+    @classmethod
+    def from_env(
+        cls, environ: Mapping[str, str] | None = None, **overrides: Any
+    ) -> Settings:
+        """Build settings from ``environ`` (default ``os.environ``), then ``overrides``."""
+        environ = os.environ if environ is None else environ
+        known = {f.name: f for f in fields(cls)}
+        values: dict[str, Any] = {}
+        for key, text in environ.items():
+            if not key.startswith(PREFIX):
+                continue
+            name = key[len(PREFIX) :].lower()
+            if name not in known:
+                raise SettingsError(
+                    f"unknown setting {key}; known settings are "
+                    + ", ".join(PREFIX + n.upper() for n in known)
+                )
+            values[name] = _parse(known[name], text, key)
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        unknown = set(values) - set(known)
+        if unknown:
+            raise SettingsError(f"unknown settings {sorted(unknown)}")
+        return cls(**values)
+
+    def to_env(self) -> dict[str, str]:
+        """These settings as ``BRASS_*`` variables, to hand to a child process."""
+        env = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool):
+                value = "1" if value else "0"
+            env[PREFIX + f.name.upper()] = str(value)
+        return env
+
+    def replace(self, **changes: Any) -> Settings:
+        return dataclasses.replace(self, **changes)
+
+
+def _parse(f: dataclasses.Field[Any], text: str, key: str) -> Any:
+    kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+    try:
+        if kind == "bool":
+            lowered = text.strip().lower()
+            if lowered in ("1", "true", "yes", "on"):
+                return True
+            if lowered in ("0", "false", "no", "off", ""):
+                return False
+            raise ValueError(text)
+        if kind == "int":
+            return int(text)
+        if kind == "float":
+            return float(text)
+        if kind == "Path":
+            return Path(text).expanduser()
+        return text
+    except ValueError:
+        raise SettingsError(f"{key}={text!r} is not a valid {kind}") from None

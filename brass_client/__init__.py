@@ -1,0 +1,93 @@
+"""The Brass client: proxies for remote services, and the dataset client.
+
+    service = brass.connect('http://HOST:8888/services/example/Kinematics', robot='robots/PR2')
+    pose = service.forwardKinematics('rightarm', joints)
+
+Inside a service method, ``brass.connect('example/Echo')`` (a name, no URL) calls through the
+cluster's Redis directly.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from typing import Any
+
+from brass.context import current_cluster
+from brass.names import parse_ref
+from brass_client.cluster import ClusterTransport
+from brass_client.datasets import DatasetClient
+from brass_client.proxy import AsyncServiceProxy, ServiceProxy
+from brass_client.transport import AsyncHTTPTransport, HTTPTransport
+
+__all__ = [
+    "AsyncServiceProxy",
+    "DatasetClient",
+    "ServiceProxy",
+    "connect",
+    "connect_async",
+    "connect_to_dataset",
+]
+
+DEFAULT_URL = "http://127.0.0.1:8888"
+_cluster: ClusterTransport | None = None
+_cluster_lock = threading.Lock()
+
+
+def _default_url(url: str | None) -> str:
+    return url or os.environ.get("BRASS_URL") or DEFAULT_URL
+
+
+def _split(target: str, url: str | None) -> tuple[str | None, str]:
+    """``http://h:p/services/ns/name[@v]`` -> (base URL, service); a bare name -> (None, name)."""
+    if target.startswith(("http://", "https://")):
+        base, sep, service = target.partition("/services/")
+        if not sep or not service:
+            raise ValueError(f"{target!r}: expected a URL like http://HOST:PORT/services/ns/Name")
+        return base, service.strip("/")
+    return url, target
+
+
+def _cluster_transport() -> ClusterTransport | None:
+    global _cluster
+    context = current_cluster()
+    if context is None:
+        return None
+    with _cluster_lock:
+        if _cluster is None:
+            _cluster = ClusterTransport(context.redis_url, context.call_timeout_s,
+                                        context.result_ttl_s)  # fmt: skip
+    return _cluster
+
+
+def connect(target: str, *, format: str = "msgpack", timeout_s: float | None = None,  # noqa: A002
+            url: str | None = None, **bindings: str) -> ServiceProxy:  # fmt: skip
+    """A proxy for the service at ``target`` (a URL, or a name such as ``example/Echo``).
+
+    ``bindings`` bind data resources to datasets (``robot='robots/PR2'``); ``format`` is
+    ``'msgpack'`` (default), ``'json'`` or ``'bson'``; ``timeout_s`` is the default deadline.
+    """
+    base, service = _split(target, url)
+    parse_ref(service, "service")
+    transport: Any = _cluster_transport() if base is None else None
+    if transport is None:
+        transport = HTTPTransport(_default_url(base), format)
+    return ServiceProxy(transport, transport.describe(service), bindings, timeout_s)
+
+
+async def connect_async(target: str, *, format: str = "msgpack",  # noqa: A002
+                        timeout_s: float | None = None, url: str | None = None,
+                        **bindings: str) -> AsyncServiceProxy:  # fmt: skip
+    """Like ``connect``, but the proxy's methods are coroutines (many calls in flight)."""
+    base, service = _split(target, url)
+    parse_ref(service, "service")
+    transport = AsyncHTTPTransport(_default_url(base), format)
+    return AsyncServiceProxy(transport, await transport.describe(service), bindings, timeout_s)
+
+
+def connect_to_dataset(name: str, *, url: str | None = None, create: bool = False) -> DatasetClient:
+    """A client for the dataset ``name`` (``'robots/PR2'``); ``create`` makes it if missing."""
+    client = DatasetClient(name, HTTPTransport(_default_url(url)))
+    if create:
+        client.create()
+    return client

@@ -1,0 +1,250 @@
+"""Command-line tools: ``brass`` (up, call, services, datasets, load), and the classic
+``brass_load_service`` and ``brass_create_dataset``. Errors print one line, never a traceback."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from brass import codecs
+from brass.errors import BrassError
+from brass.loading import resolve_target
+from brass.names import check_name
+from brass.service import spec_of
+from brass.loading import load_class
+from brass_client import connect, connect_to_dataset
+from brass_client.transport import HTTPTransport
+
+__all__ = ["create_dataset_main", "load_service_main", "main"]
+
+DEFAULT_URL = "http://127.0.0.1:8888"
+
+
+def _url(args: argparse.Namespace) -> str:
+    return str(args.url or os.environ.get("BRASS_URL") or DEFAULT_URL)
+
+
+def _print(obj: Any) -> None:
+    print(json.dumps(codecs.decode(codecs.encode(obj, codecs.JSON), codecs.JSON), indent=2))
+
+
+def _guarded(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    def run(args: argparse.Namespace) -> int:
+        try:
+            return fn(args)
+        except BrassError as exc:
+            print(f"error: {type(exc).__name__}: {exc.message}", file=sys.stderr)
+            return 1
+        except (OSError, ValueError, ImportError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
+
+    return run
+
+
+# --- load ---------------------------------------------------------------------------------
+
+
+def _default_target(name: str) -> str:
+    folder = Path("services") / name.split("/", 1)[1].lower()
+    if (folder / "service.py").exists():
+        return f"{folder / 'service.py'}:{name.split('/', 1)[1]}"
+    raise ValueError(f"no target given and {folder / 'service.py'} does not exist")
+
+
+def cmd_load(args: argparse.Namespace) -> int:
+    target = args.target or _default_target(args.name)
+    start = resolve_target(target)
+    cls = load_class(start)
+    name = args.name or f"{args.namespace}/{cls.__name__}"
+    check_name(name, "name")
+    body = {"spec": spec_of(cls), "start": start, "if_changed": args.if_changed}
+    http = HTTPTransport(_url(args), "json")
+    answer = http.request("POST", f"/services/{name}", json=body)
+    word = "loaded" if answer["created"] else "unchanged:"
+    print(f"{word} {answer['name']} version {answer['version']}")
+    return 0
+
+
+def _load_parser(parser: argparse.ArgumentParser, name_optional: bool) -> None:
+    if name_optional:
+        parser.add_argument("target", help="FILE.py[:Class] or package.module[:Class]")
+        parser.add_argument("--name", help="service name (default NAMESPACE/<Class>)")
+        parser.add_argument("--namespace", default="example")
+    else:
+        parser.add_argument("name", help="service name, as example/Kinematics")
+        parser.add_argument("target", nargs="?",
+                            help="FILE.py[:Class] or module:Class (default "
+                                 "services/<name>/service.py)")  # fmt: skip
+    parser.add_argument("--if-changed", action="store_true",
+                        help="make a new version only if the spec or code changed")  # fmt: skip
+    parser.add_argument("--url", help=f"gateway URL (default $BRASS_URL or {DEFAULT_URL})")
+
+
+def load_service_main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="brass_load_service", description="Load a service into Brass (a new version)."
+    )
+    _load_parser(parser, name_optional=False)
+    args = parser.parse_args(argv)
+    args.namespace = "example"
+    return _guarded(cmd_load)(args)
+
+
+# --- datasets -----------------------------------------------------------------------------
+
+
+def cmd_create_dataset(args: argparse.Namespace) -> int:
+    answer = connect_to_dataset(args.name, url=_url(args)).create(args.kind)
+    print(("created" if answer["created"] else "exists:") + f" dataset {args.name}")
+    return 0
+
+
+def create_dataset_main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="brass_create_dataset", description="Create a dataset.")
+    parser.add_argument("--binary", dest="kind", action="store_const", const="binary",
+                        default="binary", help="a dataset of files (the default)")  # fmt: skip
+    parser.add_argument("name", help="dataset name, as robots/PR2")
+    parser.add_argument("--url", help=f"gateway URL (default $BRASS_URL or {DEFAULT_URL})")
+    return _guarded(cmd_create_dataset)(parser.parse_args(argv))
+
+
+def cmd_datasets(args: argparse.Namespace) -> int:
+    http = HTTPTransport(_url(args), "json")
+    if args.action == "list":
+        for info in http.get("/datasets")["datasets"]:
+            print(f"{info['name']:32} latest {info['latest'] or '-':>4}  {len(info['versions'])} versions")
+    elif args.action == "show":
+        _print(http.get(f"/datasets/{args.name}"))
+        _print(connect_to_dataset(args.name, url=_url(args)).list(args.version))
+    elif args.action == "create":
+        return cmd_create_dataset(argparse.Namespace(name=args.name, kind="binary", url=args.url))
+    elif args.action == "put":
+        client = connect_to_dataset(args.name, url=_url(args))
+        for file in args.files:
+            local = Path(file)
+            if local.is_dir():
+                for item in sorted(p for p in local.rglob("*") if p.is_file()):
+                    client.put(f"{args.prefix}/{item.relative_to(local).as_posix()}", item)
+            else:
+                client.put(f"{args.prefix}/{local.name}" if args.prefix else local.name, local)
+        print(f"uploaded to the draft of {args.name}")
+    elif args.action == "version":
+        _print(connect_to_dataset(args.name, url=_url(args)).create_version())
+    return 0
+
+
+# --- calls and services -------------------------------------------------------------------
+
+
+def _parse_inputs(items: list[str]) -> dict[str, Any]:
+    """``name=value`` pairs (values parsed as JSON when they can be), or one JSON object."""
+    if len(items) == 1 and items[0].lstrip().startswith("{"):
+        parsed = json.loads(items[0])
+        if not isinstance(parsed, dict):
+            raise ValueError("the inputs must be a JSON object")
+        return parsed
+    inputs: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"{item!r}: give inputs as name=value or one JSON object")
+        try:
+            inputs[key] = json.loads(value)
+        except json.JSONDecodeError:
+            inputs[key] = value
+    return inputs
+
+
+def cmd_call(args: argparse.Namespace) -> int:
+    bindings = dict(b.split("=", 1) for b in args.bind)
+    service = connect(f"{_url(args)}/services/{args.service}", format="json",
+                      timeout_s=args.timeout_s, **bindings)  # fmt: skip
+    method = getattr(service, args.method, None)
+    if method is None:
+        service.spec.method(args.method)  # raises MethodNotFound naming the methods
+    result = method(**_parse_inputs(args.inputs))  # type: ignore[misc]
+    if hasattr(result, "_asdict"):
+        result = result._asdict()
+    _print(result)
+    return 0
+
+
+def cmd_services(args: argparse.Namespace) -> int:
+    http = HTTPTransport(_url(args), "json")
+    if args.name:
+        _print(http.get(f"/services/{args.name}"))
+        return 0
+    for info in http.get("/services")["services"]:
+        print(f"{info['name']:32} v{info['latest']:<4} {', '.join(info['methods'])}")
+    return 0
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    """Hand over to the orchestrator's ``up`` in this same process (signals reach it)."""
+    argv = [sys.executable, "-m", "orchestrator", "up"]
+    for flag in ("host", "port", "data_dir"):
+        value = getattr(args, flag)
+        if value is not None:
+            argv += [f"--{flag.replace('_', '-')}", str(value)]
+    if args.no_examples:
+        argv.append("--no-examples")
+    sys.stdout.flush()
+    if os.name == "posix":
+        os.execv(sys.executable, argv)
+    return subprocess.call(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="brass", description="Brass command-line tool")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    up = sub.add_parser("up", help="start everything on this machine")
+    up.add_argument("--host")
+    up.add_argument("--port", type=int)
+    up.add_argument("--data-dir", type=Path)
+    up.add_argument("--no-examples", action="store_true")
+    up.set_defaults(run=cmd_up)
+
+    call = sub.add_parser("call", help="call a method: brass call example/Echo echo value=3")
+    call.add_argument("service")
+    call.add_argument("method")
+    call.add_argument("inputs", nargs="*", help="name=value pairs, or one JSON object")
+    call.add_argument("--bind", action="append", default=[], metavar="RESOURCE=DATASET")
+    call.add_argument("--timeout-s", type=float)
+    call.add_argument("--url")
+    call.set_defaults(run=_guarded(cmd_call))
+
+    services = sub.add_parser("services", help="list services, or describe one")
+    services.add_argument("name", nargs="?")
+    services.add_argument("--url")
+    services.set_defaults(run=_guarded(cmd_services))
+
+    load = sub.add_parser("load", help="load a service from FILE.py[:Class]")
+    _load_parser(load, name_optional=True)
+    load.set_defaults(run=_guarded(cmd_load))
+
+    datasets = sub.add_parser("datasets", help="list, show, create, put, version")
+    datasets.add_argument("action", nargs="?", default="list",
+                          choices=["list", "show", "create", "put", "version"])  # fmt: skip
+    datasets.add_argument("name", nargs="?")
+    datasets.add_argument("files", nargs="*", help="for put: files or folders to upload")
+    datasets.add_argument("--prefix", default="", help="for put: folder inside the dataset")
+    datasets.add_argument("--version", type=int)
+    datasets.add_argument("--url")
+    datasets.set_defaults(run=_guarded(cmd_datasets))
+
+    args = parser.parse_args(argv)
+    if getattr(args, "action", "list") not in ("list",) and not getattr(args, "name", "x"):
+        parser.error(f"datasets {args.action} needs a dataset name")
+    return int(args.run(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,70 @@
+"""The dataset client: ``brass.connect_to_dataset('robots/PR2')``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import IO, Any
+
+import httpx
+
+from brass.errors import TransportError
+from brass.names import check_name
+from brass_client.transport import HTTPTransport, raise_for_body
+
+__all__ = ["DatasetClient"]
+
+
+class DatasetClient:
+    """Files of one dataset: upload into its draft, snapshot versions, download, list."""
+
+    def __init__(self, name: str, transport: HTTPTransport) -> None:
+        self.name = check_name(name, "dataset")
+        self._http = transport
+        self._base = f"/datasets/{self.name}"
+
+    def create(self, kind: str = "binary") -> dict[str, Any]:
+        """Create the dataset if it does not exist (idempotent)."""
+        return self._http.request("POST", self._base, json={"kind": kind})  # type: ignore[no-any-return]
+
+    def info(self) -> dict[str, Any]:
+        return self._http.get(self._base)  # type: ignore[no-any-return]
+
+    def put(self, path: str, data: bytes | str | Path | IO[bytes]) -> dict[str, Any]:
+        """Upload ``data`` (bytes, an open binary file, or a local file path) to ``path``."""
+        url = f"{self._base}/files/{path.lstrip('/')}"
+        if isinstance(data, (str, Path)):
+            with open(data, "rb") as f:
+                return self._http.request("PUT", url, content=f)  # type: ignore[no-any-return]
+        if isinstance(data, (bytes, bytearray)):
+            return self._http.request("PUT", url, content=bytes(data))  # type: ignore[no-any-return]
+        return self._http.request("PUT", url, content=data.read())  # type: ignore[no-any-return]
+
+    def get(self, path: str, version: int | None = None) -> bytes:
+        """The bytes of ``path`` in the draft, or in ``version``."""
+        params = {} if version is None else {"version": str(version)}
+        try:
+            response = self._http.client.get(
+                f"{self._http.base_url}{self._base}/files/{path.lstrip('/')}", params=params
+            )
+        except httpx.HTTPError as exc:
+            raise TransportError(f"cannot reach {self._http.base_url}: {exc}") from None
+        if response.is_success:
+            return response.content
+        raise_for_body(response)
+        return b""
+
+    def list(self, version: int | None = None) -> list[dict[str, Any]]:
+        """Files of the draft, or of ``version``: ``[{"path": "/model", "bytes": ...}]``."""
+        params = {} if version is None else {"version": version}
+        return self._http.get(f"{self._base}/files", **params)["files"]  # type: ignore[no-any-return]
+
+    def delete(self, path: str) -> None:
+        self._http.request("DELETE", f"{self._base}/files/{path.lstrip('/')}")
+
+    def create_version(self) -> dict[str, Any]:
+        """Snapshot the draft as a new immutable version (an unchanged draft returns the
+        newest version, with ``created: False``)."""
+        return self._http.request("POST", f"{self._base}/versions")  # type: ignore[no-any-return]
+
+    def __repr__(self) -> str:
+        return f"<brass dataset {self.name} at {self._http.base_url}>"

@@ -1,0 +1,166 @@
+"""Proxy objects whose methods mirror a remote service's, built from its description.
+
+Each method has the real signature and docstring of the remote one (``help(service)`` works).
+Inputs are checked locally before they are sent; one output comes back as the value, several
+as a named tuple. ``method.submit(...)`` returns a ``concurrent.futures.Future``.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections import namedtuple
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any
+
+from brass.spec import MethodSpec, ServiceSpec
+
+__all__ = ["AsyncServiceProxy", "ServiceProxy"]
+
+
+def _signature(method: MethodSpec) -> inspect.Signature:
+    params = [
+        inspect.Parameter(
+            spec.name,
+            inspect.Parameter.POSITIONAL_OR_KEYWORD,
+            default=inspect.Parameter.empty if spec.required else spec.default,
+        )
+        for spec in method.inputs
+    ]
+    params.append(inspect.Parameter("_timeout_s", inspect.Parameter.KEYWORD_ONLY, default=None))
+    return inspect.Signature(params)
+
+
+def _docstring(service: ServiceSpec, method: MethodSpec) -> str:
+    lines = [method.doc or f"{method.name} of {service.name}.", ""]
+    if method.inputs:
+        lines.append("Inputs:")
+        lines += [f"    {i.name}: {i.type.expected()}" + (f" -- {i.doc}" if i.doc else "")
+                  for i in method.inputs]  # fmt: skip
+    if method.outputs:
+        lines.append("Outputs:")
+        lines += [f"    {o.name}: {o.type.expected()}" for o in method.outputs]
+    lines.append("_timeout_s: deadline of this call in seconds (default: the server's)")
+    return "\n".join(lines)
+
+
+class _Base:
+    def __init__(self, transport: Any, description: dict[str, Any], bindings: dict[str, str],
+                 timeout_s: float | None) -> None:  # fmt: skip
+        self._transport = transport
+        self._description = description
+        self._name = str(description["name"])
+        self._version = int(description["version"])
+        self._spec = ServiceSpec.parse(description, self._name, self._version)
+        self._bindings = dict(bindings)
+        self._timeout_s = timeout_s
+        self._target = f"{self._name}@{self._version}"
+        self.__doc__ = self._spec.doc
+        for name, method in self._spec.methods.items():
+            setattr(self, name, self._make_method(method))
+
+    def _make_method(self, method: MethodSpec) -> Callable[..., Any]:
+        raise NotImplementedError
+
+    def _prepare(self, method: MethodSpec, args: tuple[Any, ...], kwargs: dict[str, Any]
+                 ) -> tuple[dict[str, Any], float | None]:  # fmt: skip
+        timeout_s = kwargs.pop("_timeout_s", None) or self._timeout_s
+        return method.validate_inputs(method.bind_arguments(args, kwargs)), timeout_s
+
+    def _unpack(self, method: MethodSpec, raw: dict[str, Any]) -> Any:
+        outputs = method.outputs_from_wire(raw)
+        if not method.outputs:
+            return None
+        if len(method.outputs) == 1:
+            return outputs[method.outputs[0].name]
+        return _tuple_type(method)(**outputs)
+
+    @property
+    def name(self) -> str:
+        return self._name
+
+    @property
+    def version(self) -> int:
+        return self._version
+
+    @property
+    def spec(self) -> ServiceSpec:
+        return self._spec
+
+    def __repr__(self) -> str:
+        bound = "".join(f" {k}={v}" for k, v in self._bindings.items())
+        return f"<brass service {self._target}{bound}: {', '.join(self._spec.methods)}>"
+
+    def __dir__(self) -> list[str]:
+        return sorted(set(super().__dir__()) | set(self._spec.methods))
+
+
+_TUPLES: dict[tuple[str, ...], type] = {}
+
+
+def _tuple_type(method: MethodSpec) -> type:
+    names = tuple(o.name for o in method.outputs)
+    if names not in _TUPLES:
+        _TUPLES[names] = namedtuple(f"{method.name}_result", names)  # type: ignore[misc]  # noqa: PYI024
+    return _TUPLES[names]
+
+
+class ServiceProxy(_Base):
+    """A remote service; each method call blocks until its result."""
+
+    _pool: ThreadPoolExecutor | None = None
+
+    def _make_method(self, method: MethodSpec) -> Callable[..., Any]:
+        def call(*args: Any, **kwargs: Any) -> Any:
+            inputs, timeout_s = self._prepare(method, args, kwargs)
+            raw = self._transport.call(self._target, method.name, inputs, self._bindings, timeout_s)
+            return self._unpack(method, raw)
+
+        def submit(*args: Any, **kwargs: Any) -> Future[Any]:
+            submit_native = getattr(self._transport, "submit", None)
+            if submit_native is not None:
+                inputs, timeout_s = self._prepare(method, args, kwargs)
+                future: Future[Any] = Future()
+                raw_future = submit_native(self._target, method.name, inputs, self._bindings,
+                                           timeout_s)  # fmt: skip
+                raw_future.add_done_callback(lambda f: _chain(f, future, method, self))
+                return future
+            if ServiceProxy._pool is None:
+                ServiceProxy._pool = ThreadPoolExecutor(32, thread_name_prefix="brass-call")
+            return ServiceProxy._pool.submit(call, *args, **kwargs)
+
+        call.__name__ = call.__qualname__ = method.name
+        call.__doc__ = _docstring(self._spec, method)
+        call.__signature__ = _signature(method)  # type: ignore[attr-defined]
+        call.submit = submit  # type: ignore[attr-defined]
+        return call
+
+
+def _chain(raw: Future[Any], future: Future[Any], method: MethodSpec, proxy: _Base) -> None:
+    error = raw.exception()
+    if error is not None:
+        future.set_exception(error)
+        return
+    try:
+        future.set_result(proxy._unpack(method, raw.result()))
+    except Exception as exc:
+        future.set_exception(exc)
+
+
+class AsyncServiceProxy(_Base):
+    """A remote service whose methods are coroutines: many calls can be in flight."""
+
+    def _make_method(self, method: MethodSpec) -> Callable[..., Any]:
+        async def call(*args: Any, **kwargs: Any) -> Any:
+            inputs, timeout_s = self._prepare(method, args, kwargs)
+            raw = await self._transport.call(self._target, method.name, inputs, self._bindings,
+                                             timeout_s)  # fmt: skip
+            return self._unpack(method, raw)
+
+        call.__name__ = call.__qualname__ = method.name
+        call.__doc__ = _docstring(self._spec, method)
+        call.__signature__ = _signature(method)  # type: ignore[attr-defined]
+        return call
+
+    async def aclose(self) -> None:
+        await self._transport.aclose()

@@ -1,0 +1,139 @@
+"""How the proxy reaches services: over HTTP (anywhere) or straight through Redis (inside a
+service process, see ``cluster``). A transport describes services and runs calls; the proxy
+above it is the same for both."""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import httpx
+
+from brass import codecs
+from brass.errors import BrassError, TransportError, error_from_dict
+
+__all__ = ["AsyncHTTPTransport", "HTTPTransport", "Transport", "raise_for_body"]
+
+FORMAT_NAMES = {"json": codecs.JSON, "msgpack": codecs.MSGPACK, "bson": codecs.BSON}
+
+
+class Transport(Protocol):
+    def describe(self, service: str) -> dict[str, Any]: ...
+
+    def call(self, service: str, method: str, inputs: dict[str, Any],
+             bindings: dict[str, str], timeout_s: float | None) -> dict[str, Any]: ...  # fmt: skip
+
+
+def raise_for_body(response: httpx.Response) -> Any:
+    """Decode a response; an error response raises the ``brass.errors`` type it names."""
+    mime = response.headers.get("Content-Type", "")
+    try:
+        fmt = codecs.format_for_content_type(mime)
+        body = codecs.decode(response.content, fmt) if response.content else {}
+    except BrassError:
+        body = None
+    if response.is_success and body is not None:
+        return body
+    if isinstance(body, dict) and isinstance(body.get("error"), dict):
+        raise error_from_dict(body["error"], response.status_code)
+    text = response.text[:200] if response.content else response.reason_phrase
+    error = error_from_dict({"type": "", "message": text}, response.status_code)
+    raise error
+
+
+def _format(name: str) -> str:
+    try:
+        return FORMAT_NAMES[name.lower()]
+    except KeyError:
+        raise ValueError(f"format must be one of {', '.join(FORMAT_NAMES)}, not {name!r}") from None
+
+
+def _call_params(bindings: dict[str, str], timeout_s: float | None) -> dict[str, str]:
+    params = dict(bindings)
+    if timeout_s is not None:
+        params["timeout_s"] = str(timeout_s)
+    return params
+
+
+def _http_timeout(timeout_s: float | None) -> httpx.Timeout:
+    # The server enforces the call's deadline; the socket waits a little longer for its answer.
+    return httpx.Timeout(None if timeout_s is None else timeout_s + 10, connect=10)
+
+
+class HTTPTransport:
+    """Calls through a Brass gateway, msgpack by default."""
+
+    def __init__(self, base_url: str, fmt: str = "msgpack", client: httpx.Client | None = None):
+        self.base_url = base_url.rstrip("/")
+        self.format = _format(fmt)
+        self.client = client or httpx.Client(timeout=None)
+
+    def describe(self, service: str) -> dict[str, Any]:
+        return self.get(f"/services/{service}")  # type: ignore[no-any-return]
+
+    def get(self, path: str, **params: Any) -> Any:
+        try:
+            response = self.client.get(self.base_url + path, params=params,
+                                       headers={"Accept": codecs.JSON})  # fmt: skip
+        except httpx.HTTPError as exc:
+            raise TransportError(f"cannot reach {self.base_url}: {exc}") from None
+        return raise_for_body(response)
+
+    def request(self, method: str, path: str, **kw: Any) -> Any:
+        try:
+            response = self.client.request(method, self.base_url + path, **kw)
+        except httpx.HTTPError as exc:
+            raise TransportError(f"cannot reach {self.base_url}: {exc}") from None
+        return raise_for_body(response)
+
+    def call(self, service: str, method: str, inputs: dict[str, Any],
+             bindings: dict[str, str], timeout_s: float | None) -> dict[str, Any]:  # fmt: skip
+        try:
+            response = self.client.post(
+                f"{self.base_url}/services/{service}/{method}",
+                content=codecs.encode(inputs, self.format),
+                params=_call_params(bindings, timeout_s),
+                headers={"Content-Type": self.format, "Accept": self.format},
+                timeout=_http_timeout(timeout_s),
+            )
+        except httpx.HTTPError as exc:
+            raise TransportError(f"cannot reach {self.base_url}: {exc}") from None
+        return raise_for_body(response)  # type: ignore[no-any-return]
+
+    def close(self) -> None:
+        self.client.close()
+
+
+class AsyncHTTPTransport:
+    """The asyncio twin of ``HTTPTransport``."""
+
+    def __init__(self, base_url: str, fmt: str = "msgpack",
+                 client: httpx.AsyncClient | None = None) -> None:  # fmt: skip
+        self.base_url = base_url.rstrip("/")
+        self.format = _format(fmt)
+        limits = httpx.Limits(max_connections=1000, max_keepalive_connections=100)
+        self.client = client or httpx.AsyncClient(timeout=None, limits=limits)
+
+    async def describe(self, service: str) -> dict[str, Any]:
+        try:
+            response = await self.client.get(f"{self.base_url}/services/{service}",
+                                             headers={"Accept": codecs.JSON})  # fmt: skip
+        except httpx.HTTPError as exc:
+            raise TransportError(f"cannot reach {self.base_url}: {exc}") from None
+        return raise_for_body(response)  # type: ignore[no-any-return]
+
+    async def call(self, service: str, method: str, inputs: dict[str, Any],
+                   bindings: dict[str, str], timeout_s: float | None) -> dict[str, Any]:  # fmt: skip
+        try:
+            response = await self.client.post(
+                f"{self.base_url}/services/{service}/{method}",
+                content=codecs.encode(inputs, self.format),
+                params=_call_params(bindings, timeout_s),
+                headers={"Content-Type": self.format, "Accept": self.format},
+                timeout=_http_timeout(timeout_s),
+            )
+        except httpx.HTTPError as exc:
+            raise TransportError(f"cannot reach {self.base_url}: {exc}") from None
+        return raise_for_body(response)  # type: ignore[no-any-return]
+
+    async def aclose(self) -> None:
+        await self.client.aclose()

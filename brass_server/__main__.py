@@ -1,0 +1,28 @@
+"""``python -m brass_server``: run one gateway process (settings from ``BRASS_*``)."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import sys
+
+from brass.settings import Settings, SettingsError
+from brass_server.app import serve
+
+
+def main() -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    try:
+        settings = Settings.from_env()
+    except SettingsError as exc:
+        print(f"brass_server: {exc}", file=sys.stderr)
+        return 2
+    if not settings.redis_url:
+        print("brass_server: set BRASS_REDIS_URL (or use `brass up`)", file=sys.stderr)
+        return 2
+    asyncio.run(serve(settings))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

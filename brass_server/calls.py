@@ -1,0 +1,167 @@
+"""Submitting calls to queues and waiting for their results.
+
+Each gateway process owns one reply stream. A single background task reads it and resolves
+the futures of the waiting calls by call id, so thousands of calls in flight share one Redis
+connection for their replies.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import time
+from typing import Any
+
+import redis.asyncio as aioredis
+
+from brass import protocol as p
+from brass.errors import BrassError, CallCancelled, CallNotFound, DeadlineExceeded, NoWorkerAvailable
+from brass.settings import Settings
+
+__all__ = ["CallBroker"]
+
+log = logging.getLogger("brass.gateway")
+
+_DEADLINE_GRACE_S = 2.0
+
+
+def _now_ms() -> int:
+    return int(time.time() * 1000)
+
+
+class CallBroker:
+    def __init__(self, redis: aioredis.Redis, settings: Settings) -> None:
+        self.redis = redis
+        self.settings = settings
+        self.owner = f"gw-{os.getpid()}-{os.urandom(4).hex()}"
+        self.reply_stream = p.reply_stream(self.owner)
+        self._waiters: dict[str, asyncio.Future[p.CallResult]] = {}
+        self._reader: asyncio.Task[None] | None = None
+        self._finish = redis.register_script(p.FINISH_SCRIPT)
+        self._withdraw = redis.register_script(p.WITHDRAW_SCRIPT)
+        self._cancel = redis.register_script(p.CANCEL_SCRIPT)
+
+    async def start(self) -> None:
+        # The reader gets a connection of its own: it blocks in XREAD most of the time.
+        self._reader_redis = aioredis.Redis(connection_pool=aioredis.ConnectionPool.from_url(
+            self.settings.redis_url, max_connections=2))  # fmt: skip
+        self._reader = asyncio.create_task(self._read_replies())
+
+    async def stop(self) -> None:
+        if self._reader is not None:
+            self._reader.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._reader
+            await self._reader_redis.aclose()
+
+    @property
+    def in_flight(self) -> int:
+        return len(self._waiters)
+
+    async def _read_replies(self) -> None:
+        last_id = "0-0"  # the stream is this process's own: read it all
+        last_expire = 0.0
+        while True:
+            try:
+                if time.monotonic() - last_expire > p.REPLY_STREAM_TTL_S / 4:
+                    # Refreshed while this gateway lives; the stream vanishes after it dies.
+                    await self._reader_redis.xadd(self.reply_stream, {b"hello": b"1"})
+                    await self._reader_redis.expire(self.reply_stream, p.REPLY_STREAM_TTL_S)
+                    last_expire = time.monotonic()
+                replies = await self._reader_redis.xread(
+                    {self.reply_stream: last_id}, count=1000, block=1000
+                )
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # Redis restarting: keep the waiting calls, retry
+                log.warning("reply reader: %s; retrying", exc)
+                await asyncio.sleep(0.5)
+                continue
+            if not replies:
+                continue
+            entries = replies[0][1]
+            for _, fields in entries:
+                raw = fields.get(p.REPLY_FIELD)
+                if raw is None:
+                    continue
+                result = p.CallResult.unpack(raw)
+                waiter = self._waiters.get(result.id)
+                if waiter is not None and not waiter.done():
+                    waiter.set_result(result)
+            last_id = entries[-1][0].decode()
+            # Read entries are trimmed at once: results can be large.
+            millis, _, seq = last_id.partition("-")
+            await self._reader_redis.xtrim(self.reply_stream, minid=f"{millis}-{int(seq) + 1}")
+
+    async def submit(self, envelope: p.CallEnvelope) -> None:
+        now = _now_ms()
+        s = self.settings
+        pipe = self.redis.pipeline(transaction=False)
+        p.stage_submit(pipe, envelope, p.record_ttl_s(envelope, s.result_ttl_s,
+                                                      s.sync_result_ttl_s, now), now)  # fmt: skip
+        await pipe.execute()
+
+    async def call(self, envelope: p.CallEnvelope) -> p.CallResult:
+        """Submit a call and wait for its result, withdrawing it if no worker takes it."""
+        loop = asyncio.get_running_loop()
+        waiter: asyncio.Future[p.CallResult] = loop.create_future()
+        self._waiters[envelope.id] = waiter
+        try:
+            await self.submit(envelope)
+            remaining_s = envelope.deadline_ms / 1000 - time.time()
+            with contextlib.suppress(TimeoutError):
+                wait_s = min(self.settings.queue_wait_s, remaining_s + _DEADLINE_GRACE_S)
+                return await asyncio.wait_for(asyncio.shield(waiter), max(wait_s, 0.001))
+            if await self._withdraw(keys=[p.call_key(envelope.id)]):
+                return await self._settle(envelope, NoWorkerAvailable(
+                    f"no worker took the call within {self.settings.queue_wait_s:g} s; the "
+                    f"queue {envelope.queue} has no free worker", queue=envelope.queue), notify=False)  # fmt: skip
+            remaining_s = envelope.deadline_ms / 1000 - time.time() + _DEADLINE_GRACE_S
+            with contextlib.suppress(TimeoutError):
+                return await asyncio.wait_for(asyncio.shield(waiter), max(remaining_s, 0.001))
+            return p.CallResult.failure(
+                envelope.id,
+                DeadlineExceeded(f"{envelope.method} did not finish before its deadline"),
+            )
+        finally:
+            self._waiters.pop(envelope.id, None)
+
+    async def _settle(
+        self, envelope: p.CallEnvelope, error: BrassError, notify: bool = True
+    ) -> p.CallResult:
+        """Give a withdrawn call its final result, and tell whoever waits for it."""
+        result = p.CallResult.failure(envelope.id, error)
+        packed = result.pack()
+        status = p.CANCELLED if isinstance(error, CallCancelled) else p.FAILED
+        await self._finish(
+            keys=[p.call_key(envelope.id), p.result_key(envelope.id)],
+            args=[status, packed, self.settings.result_ttl_s, _now_ms()],
+        )
+        if notify and envelope.reply:
+            await self.redis.xadd(envelope.reply, {p.REPLY_FIELD: packed})
+        return result
+
+    async def status(self, call_id: str) -> tuple[dict[str, str], p.CallResult | None]:
+        raw = await self.redis.hgetall(p.call_key(call_id))
+        if not raw:
+            raise CallNotFound(f"no call {call_id!r} (unknown, or its result expired)", call=call_id)
+        record = {k.decode(): v.decode() for k, v in raw.items()}
+        result = None
+        if record.get("status") in p.FINAL_STATUSES:
+            stored = await self.redis.get(p.result_key(call_id))
+            result = p.CallResult.unpack(stored) if stored else None
+        return record, result
+
+    async def cancel(self, call_id: str) -> str:
+        """Cancel a call: at once if still queued, else ask its worker. Returns the status."""
+        record, _ = await self.status(call_id)
+        if await self._withdraw(keys=[p.call_key(call_id)]):
+            envelope = p.CallEnvelope(
+                call_id, "", 0, record.get("method", ""), b"", {}, record.get("reply", ""), 0
+            )
+            await self._settle(envelope, CallCancelled("cancelled before it started"))
+            return p.CANCELLED
+        status = await self._cancel(keys=[p.call_key(call_id)])
+        return str(status.decode() if isinstance(status, bytes) else status)

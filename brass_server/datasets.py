@@ -1,0 +1,230 @@
+"""The dataset store: files on disk, metadata in Redis.
+
+Files are uploaded into a dataset's draft. ``create_version`` snapshots the draft: each file is
+stored once as a content-addressed, read-only blob, version N is a tree of hard links to the
+blobs with a manifest beside it, and Redis records the version. A snapshot identical to the
+newest version returns that version instead of making a new one. Versions never change.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import json
+import os
+import shutil
+import stat
+import tempfile
+import time
+from pathlib import Path, PurePosixPath
+from typing import IO, Any
+
+import redis.asyncio as aioredis
+
+from brass import protocol as p
+from brass.datasets import blob_dir, dataset_dir, draft_dir, version_dir, version_manifest
+from brass.errors import Conflict, DatasetNotFound, FileNotFound, InputError
+from brass.names import check_name, parse_ref
+from brass.service import RESOURCE_KINDS
+
+__all__ = ["DatasetStore", "clean_path"]
+
+_CHUNK = 1 << 20
+
+
+def clean_path(path: str) -> str:
+    """A dataset file path, normalised to ``a/b/c`` (no leading slash, no ``..``)."""
+    parts = [part for part in PurePosixPath("/" + path).parts[1:] if part not in ("", ".")]
+    if not parts or ".." in parts or any(part.startswith(".brass") for part in parts):
+        raise InputError("path", f"{path!r} is not a valid file path in a dataset")
+    return "/".join(parts)
+
+
+def _sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        while chunk := f.read(_CHUNK):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+class DatasetStore:
+    def __init__(self, data_dir: Path, redis: aioredis.Redis) -> None:
+        self.data_dir = Path(data_dir)
+        self.redis = redis
+        self._version_script = redis.register_script(p.DATASET_VERSION_SCRIPT)
+        self._locks: dict[str, asyncio.Lock] = {}
+
+    # --- metadata -----------------------------------------------------------------------
+
+    async def create(self, name: str, kind: str = "binary") -> tuple[dict[str, Any], bool]:
+        check_name(name, "name")
+        if kind not in RESOURCE_KINDS:
+            raise InputError("kind", f"must be one of {', '.join(RESOURCE_KINDS)}, not {kind!r}")
+        created = await self.redis.hsetnx(p.dataset_key(name), "kind", kind)
+        if created:
+            await self.redis.hset(p.dataset_key(name), "created_ms", int(time.time() * 1000))
+            await self.redis.sadd(p.DATASETS_KEY, name)
+            draft_dir(self.data_dir, name).mkdir(parents=True, exist_ok=True)
+        info = await self.info(name)
+        if info["kind"] != kind:
+            raise Conflict(f"dataset {name} exists with kind {info['kind']!r}", dataset=name)
+        return info, bool(created)
+
+    async def info(self, name: str) -> dict[str, Any]:
+        check_name(name, "dataset")
+        raw = await self.redis.hgetall(p.dataset_key(name))
+        if not raw:
+            raise DatasetNotFound(f"no dataset named {name!r}", dataset=name)
+        fields = {k.decode(): v.decode() for k, v in raw.items()}
+        versions = sorted(
+            ({"version": int(k[1:]), **json.loads(v)} for k, v in fields.items() if k[:1] == "v"),
+            key=lambda v: v["version"],
+        )
+        return {
+            "name": name,
+            "kind": fields.get("kind", "binary"),
+            "latest": int(fields.get("latest", 0)) or None,
+            "versions": versions,
+        }
+
+    async def names(self) -> list[str]:
+        return sorted(n.decode() for n in await self.redis.smembers(p.DATASETS_KEY))
+
+    async def resolve(self, ref: str, field: str) -> str:
+        """``robots/PR2`` or ``robots/PR2@3`` -> the ``name@version`` a call binds."""
+        name, version = parse_ref(ref, field)
+        info = await self.info(name)
+        if version is None:
+            if info["latest"] is None:
+                raise DatasetNotFound(
+                    f"dataset {name} has no version yet; create one with "
+                    f"POST /datasets/{name}/versions",
+                    dataset=name,
+                )
+            version = info["latest"]
+        elif version not in {v["version"] for v in info["versions"]}:
+            raise DatasetNotFound(f"dataset {name} has no version {version}", dataset=name)
+        return f"{name}@{version}"
+
+    # --- files ----------------------------------------------------------------------------
+
+    def _root(self, name: str, version: int | None) -> Path:
+        return (
+            draft_dir(self.data_dir, name)
+            if version is None
+            else version_dir(self.data_dir, name, version)
+        )
+
+    async def _require_version(self, name: str, version: int | None) -> None:
+        info = await self.info(name)
+        if version is not None and version not in {v["version"] for v in info["versions"]}:
+            raise DatasetNotFound(f"dataset {name} has no version {version}", dataset=name)
+
+    def new_upload(self, name: str) -> IO[bytes]:
+        """A temporary file in the draft's folder, to stream an upload into."""
+        folder = draft_dir(self.data_dir, name)
+        folder.mkdir(parents=True, exist_ok=True)
+        return tempfile.NamedTemporaryFile(dir=folder, prefix=".brass-upload-", delete=False)
+
+    async def commit_upload(self, name: str, path: str, upload: IO[bytes]) -> dict[str, Any]:
+        """Move a finished upload to ``path`` in the draft (atomically replacing any file)."""
+        await self.info(name)
+        target = draft_dir(self.data_dir, name) / clean_path(path)
+        upload.close()
+        if target.is_dir():
+            os.unlink(upload.name)
+            raise Conflict(f"{path!r} is a folder in dataset {name}", path=path)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(upload.name, target)
+        return {"path": "/" + clean_path(path), "bytes": target.stat().st_size}
+
+    async def file_path(self, name: str, path: str, version: int | None) -> Path:
+        await self._require_version(name, version)
+        full = self._root(name, version) / clean_path(path)
+        if not full.is_file():
+            where = "the draft" if version is None else f"version {version}"
+            raise FileNotFound(f"dataset {name} has no file {path!r} in {where}", path=path)
+        return full
+
+    async def delete_file(self, name: str, path: str) -> None:
+        full = await self.file_path(name, path, None)
+        full.unlink()
+
+    async def list_files(self, name: str, version: int | None) -> list[dict[str, Any]]:
+        await self._require_version(name, version)
+        if version is not None:
+            manifest = json.loads(version_manifest(self.data_dir, name, version).read_text())
+            return [{"path": "/" + k, **v} for k, v in sorted(manifest["files"].items())]
+        root = self._root(name, None)
+        return await asyncio.to_thread(_walk, root)
+
+    # --- versions -------------------------------------------------------------------------
+
+    async def create_version(self, name: str) -> dict[str, Any]:
+        """Snapshot the draft as the next immutable version (or return an identical one)."""
+        await self.info(name)
+        lock = self._locks.setdefault(name, asyncio.Lock())
+        async with lock:
+            staging, manifest = await asyncio.to_thread(self._snapshot, name)
+            summary = {
+                "files": len(manifest["files"]),
+                "bytes": sum(f["bytes"] for f in manifest["files"].values()),
+                "digest": manifest["digest"],
+                "created_ms": int(time.time() * 1000),
+            }
+            version, created = await self._version_script(
+                keys=[p.dataset_key(name)], args=[json.dumps(summary), manifest["digest"]]
+            )
+            version, created = int(version), bool(created)
+            if created:
+                await asyncio.to_thread(self._publish, name, version, staging, manifest)
+            else:
+                await asyncio.to_thread(shutil.rmtree, staging)
+        info = await self.info(name)
+        described = next(v for v in info["versions"] if v["version"] == version)
+        return {"name": name, **described, "created": created}
+
+    def _snapshot(self, name: str) -> tuple[Path, dict[str, Any]]:
+        blobs = blob_dir(self.data_dir)
+        blobs.mkdir(parents=True, exist_ok=True)
+        versions = dataset_dir(self.data_dir, name) / "versions"
+        versions.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(dir=versions, prefix=".staging-"))
+        files: dict[str, dict[str, Any]] = {}
+        draft = draft_dir(self.data_dir, name)
+        for source in sorted(draft.rglob("*")):
+            relative = source.relative_to(draft).as_posix()
+            if not source.is_file() or source.name.startswith(".brass-upload-"):
+                continue
+            digest = _sha256_file(source)
+            blob = blobs / digest[:2] / digest
+            if not blob.exists():
+                blob.parent.mkdir(exist_ok=True)
+                partial = blob.with_suffix(".partial")
+                shutil.copyfile(source, partial)
+                partial.chmod(stat.S_IRUSR | stat.S_IRGRP | stat.S_IROTH)
+                os.replace(partial, blob)
+            target = staging / relative
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.link(blob, target)
+            files[relative] = {"sha256": digest, "bytes": blob.stat().st_size}
+        listing = json.dumps(files, sort_keys=True).encode()
+        return staging, {"files": files, "digest": hashlib.sha256(listing).hexdigest()}
+
+    def _publish(self, name: str, version: int, staging: Path, manifest: dict[str, Any]) -> None:
+        final = version_dir(self.data_dir, name, version)
+        version_manifest(self.data_dir, name, version).write_text(json.dumps(manifest, indent=1))
+        for folder in [staging, *(d for d in staging.rglob("*") if d.is_dir())]:
+            folder.chmod(0o555)
+        os.replace(staging, final)
+
+
+def _walk(root: Path) -> list[dict[str, Any]]:
+    if not root.is_dir():
+        return []
+    return [
+        {"path": "/" + f.relative_to(root).as_posix(), "bytes": f.stat().st_size}
+        for f in sorted(root.rglob("*"))
+        if f.is_file() and not f.name.startswith(".brass-upload-")
+    ]

@@ -1,0 +1,303 @@
+"""HTTP handlers of the gateway. Every error body is ``{"error": {...}}`` in the request's
+format; the gateway never runs service code and never answers with HTML or a traceback."""
+
+from __future__ import annotations
+
+import logging
+import time
+import traceback
+from typing import Any
+
+import tornado.web
+
+from brass import codecs
+from brass import protocol as p
+from brass.errors import (
+    BrassError,
+    InputError,
+    MalformedBody,
+    NotFound,
+    PayloadTooLarge,
+    UnsupportedFormat,
+)
+from brass.names import parse_ref
+from brass_server.gateway import Gateway
+from brass_server.openapi import openapi_document
+
+log = logging.getLogger("brass.gateway")
+
+#: Query parameters of a call that are not data-resource bindings.
+CALL_OPTIONS = ("async", "timeout_s")
+
+
+class BaseHandler(tornado.web.RequestHandler):
+    gateway: Gateway
+
+    def initialize(self, gateway: Gateway) -> None:
+        self.gateway = gateway
+
+    def set_default_headers(self) -> None:
+        self.set_header("Server", "brass")
+
+    # --- formats ----------------------------------------------------------------------------
+
+    def request_format(self) -> str:
+        return codecs.format_for_content_type(self.request.headers.get("Content-Type"))
+
+    def response_format(self) -> str:
+        try:
+            default = self.request_format()
+        except UnsupportedFormat:
+            default = codecs.JSON
+        if default == codecs.FORM:
+            default = codecs.JSON
+        try:
+            return codecs.format_for_accept(self.request.headers.get("Accept"), default)
+        except UnsupportedFormat:
+            return codecs.JSON
+
+    def decode_body(self, body: bytes) -> Any:
+        if not body.strip():
+            return {}
+        return codecs.decode(body, self.request_format())
+
+    def send(self, obj: Any, status: int = 200, fmt: str | None = None) -> None:
+        fmt = fmt or self.response_format()
+        self.set_status(status)
+        self.set_header("Content-Type", fmt)
+        self.finish(codecs.encode(obj, fmt))
+
+    def send_encoded(self, body: bytes, fmt: str, status: int = 200) -> None:
+        self.set_status(status)
+        self.set_header("Content-Type", fmt)
+        self.finish(body)
+
+    # --- errors -----------------------------------------------------------------------------
+
+    def send_error_body(self, error: BrassError) -> None:
+        self.clear()
+        self.set_default_headers()
+        self.send({"error": error.to_dict()}, error.status, self.response_format())
+
+    def write_error(self, status_code: int, **kwargs: Any) -> None:
+        exc = kwargs.get("exc_info", (None, None, None))[1]
+        if isinstance(exc, BrassError):
+            error = exc
+        elif isinstance(exc, tornado.web.HTTPError):
+            error = _http_error(exc.status_code, exc.log_message or self._reason)
+        else:
+            error = BrassError("internal error in the gateway" + (f": {exc}" if exc else ""))
+            if self.gateway.settings.debug and exc is not None:
+                error.details["traceback"] = "".join(traceback.format_exception(exc))
+        self.send({"error": error.to_dict()}, error.status, self.response_format())
+
+    def log_exception(self, typ: Any, value: Any, tb: Any) -> None:
+        if isinstance(value, BrassError):
+            return  # a client's mistake, answered in the body; not a server fault
+        super().log_exception(typ, value, tb)
+
+
+def _http_error(status: int, message: str) -> BrassError:
+    if status == 404:
+        return NotFound(message or "no such resource")
+    if status == 405:
+        return _MethodNotAllowed(message or "method not allowed")
+    if status < 500:
+        return MalformedBody(message or "bad request")
+    return BrassError(message or "internal error")
+
+
+class _MethodNotAllowed(BrassError):
+    status = 405
+
+
+class NotFoundHandler(BaseHandler):
+    def prepare(self) -> None:
+        raise NotFound(f"no route for {self.request.method} {self.request.path}")
+
+
+class HealthHandler(BaseHandler):
+    async def get(self) -> None:
+        await self.gateway.redis.ping()
+        self.send({"status": "ok", "in_flight": self.gateway.broker.in_flight})
+
+
+class ServicesHandler(BaseHandler):
+    async def get(self) -> None:
+        self.send({"services": await self.gateway.registry.describe_all()})
+
+
+def _service_ref(ns: str, name: str) -> tuple[str, int | None]:
+    return parse_ref(f"{ns}/{name}", "service")
+
+
+class ServiceHandler(BaseHandler):
+    async def get(self, ns: str, name: str) -> None:
+        service_name, version = _service_ref(ns, name)
+        found = await self.gateway.registry.get(service_name, version)
+        latest = await self.gateway.registry.get(service_name)
+        self.send(
+            {
+                "name": service_name,
+                "version": found.version,
+                "latest": latest.version,
+                **found.record["spec"],
+            }
+        )
+
+    async def post(self, ns: str, name: str) -> None:
+        """Load a service: ``{"spec": ..., "start": ..., "if_changed": bool}``."""
+        body = self.decode_body(self.request.body)
+        if not isinstance(body, dict) or "spec" not in body or "start" not in body:
+            raise MalformedBody("the body must be an object with 'spec' and 'start'")
+        version, created = await self.gateway.registry.register(
+            f"{ns}/{name}", body["spec"], body["start"], if_changed=bool(body.get("if_changed"))
+        )
+        self.send({"name": f"{ns}/{name}", "version": version, "created": created},
+                  201 if created else 200)  # fmt: skip
+
+
+@tornado.web.stream_request_body
+class CallHandler(BaseHandler):
+    """``POST /services/{ns}/{name}[@{version}]/{method}``: one call."""
+
+    def prepare(self) -> None:
+        self._chunks: list[bytes] = []
+        self._size = 0
+        self._too_large = False
+        length = self.request.headers.get("Content-Length")
+        limit = self.gateway.settings.max_body_bytes
+        if length and length.isdigit() and int(length) > limit:
+            raise PayloadTooLarge(
+                f"the body is {int(length)} bytes; the limit is {limit}", limit_bytes=limit
+            )
+        self.request.connection.set_max_body_size(self.gateway.settings.max_body_bytes + 1)  # type: ignore[attr-defined]
+
+    def data_received(self, chunk: bytes) -> None:
+        self._size += len(chunk)
+        if self._size > self.gateway.settings.max_body_bytes:
+            self._too_large = True
+            self._chunks = []
+        elif not self._too_large:
+            self._chunks.append(chunk)
+
+    async def post(self, ns: str, name: str, method: str) -> None:
+        if self._too_large:
+            limit = self.gateway.settings.max_body_bytes
+            raise PayloadTooLarge(f"the body is over the limit of {limit} bytes", limit_bytes=limit)
+        fmt_out = self.response_format()
+        body = self.decode_body(b"".join(self._chunks))
+        if not isinstance(body, dict):
+            raise MalformedBody("the body must be an object of inputs by name")
+        service_name, version = _service_ref(ns, name)
+        found = await self.gateway.registry.get(service_name, version)
+        spec = found.spec
+        method_spec = spec.method(method)
+        bindings = await self._bindings(spec.resource_names, body.pop("_datasets", None))
+        inputs = method_spec.validate_inputs(body)
+        tracked = self.get_query_argument("async", "0") not in ("0", "false", "")
+        timeout_s = self._timeout_s()
+        envelope = p.CallEnvelope(
+            id=p.new_call_id(),
+            service=service_name,
+            version=found.version,
+            method=method,
+            inputs=codecs.encode(inputs, codecs.MSGPACK),
+            bindings=bindings,
+            reply="" if tracked else self.gateway.broker.reply_stream,
+            deadline_ms=int((time.time() + timeout_s) * 1000),
+            tracked=tracked,
+        )
+        self.set_header("X-Brass-Call-Id", envelope.id)
+        if tracked:
+            await self.gateway.broker.submit(envelope)
+            self.set_header("Location", f"/calls/{envelope.id}")
+            self.send({"call_id": envelope.id, "status": p.QUEUED}, 202, fmt_out)
+            return
+        result = await self.gateway.broker.call(envelope)
+        self.send_result(result, fmt_out)
+
+    def send_result(self, result: p.CallResult, fmt: str) -> None:
+        if not result.ok:
+            self.send({"error": result.error}, result.status, fmt)
+        elif fmt == codecs.MSGPACK:
+            self.send_encoded(result.outputs or codecs.encode({}, fmt), fmt)
+        else:
+            outputs = codecs.decode(result.outputs, codecs.MSGPACK) if result.outputs else {}
+            self.send(outputs, 200, fmt)
+
+    def _timeout_s(self) -> float:
+        text = self.get_query_argument("timeout_s", None)
+        if text is None:
+            return self.gateway.settings.call_timeout_s
+        try:
+            value = float(text)
+            if not 0 < value <= 86400:
+                raise ValueError
+        except ValueError:
+            raise InputError("timeout_s", f"must be a number of seconds in (0, 86400], not {text!r}") from None
+        return value
+
+    async def _bindings(self, resources: list[str], in_body: Any) -> dict[str, str]:
+        given: dict[str, str] = {}
+        for key in self.request.query_arguments:
+            if key not in CALL_OPTIONS:
+                given[key] = self.get_query_argument(key)
+        if in_body is not None:
+            if not isinstance(in_body, dict) or not all(isinstance(v, str) for v in in_body.values()):
+                raise InputError("_datasets", "must be an object of data resource -> dataset name")
+            given.update(in_body)
+        for key in given:
+            if key not in resources:
+                known = ", ".join(resources) or "no data resources"
+                raise InputError(key, f"unknown data resource or option; the service has {known}")
+        missing = [r for r in resources if r not in given]
+        if missing:
+            raise InputError(
+                missing[0],
+                f"data resource not bound: add ?{missing[0]}=namespace/dataset to the URL "
+                "or a '_datasets' object to the body",
+            )
+        return {
+            resource: await self.gateway.datasets.resolve(ref, resource)
+            for resource, ref in given.items()
+        }
+
+
+class CallStatusHandler(BaseHandler):
+    """``GET /calls/{id}``: status, progress and, when finished, the result."""
+
+    async def get(self, call_id: str) -> None:
+        record, result = await self.gateway.broker.status(call_id)
+        body: dict[str, Any] = {"call_id": call_id, "status": record.get("status")}
+        for key in ("service", "method", "worker", "message"):
+            if record.get(key):
+                body[key] = record[key]
+        for key in ("created_ms", "started_ms", "finished_ms", "attempt"):
+            if record.get(key):
+                body[key] = int(record[key])
+        body["progress"] = float(record["progress"]) if record.get("progress") else (
+            1.0 if record.get("status") == p.DONE else 0.0)  # fmt: skip
+        if result is not None:
+            if result.ok:
+                outputs = codecs.decode(result.outputs, codecs.MSGPACK) if result.outputs else {}
+                body["outputs"] = outputs
+            else:
+                body["error"] = result.error
+        self.send(body)
+
+    async def delete(self, call_id: str) -> None:
+        status = await self.gateway.broker.cancel(call_id)
+        if status == "running":
+            self.send({"call_id": call_id, "status": "cancelling"}, 202)
+        else:
+            self.send({"call_id": call_id, "status": status})
+
+
+class OpenAPIHandler(BaseHandler):
+    async def get(self) -> None:
+        services = []
+        for name in await self.gateway.registry.names():
+            services.append(await self.gateway.registry.get(name))
+        self.send(openapi_document(services), fmt=codecs.JSON)
+

@@ -1,0 +1,135 @@
+"""``brass up``: the whole system on one machine.
+
+Starts an embedded Valkey (unless ``BRASS_REDIS_URL`` names one), the gateway, and the
+orchestrator with the process backend; loads the example services under ``services/`` and
+creates the ``robots/*`` datasets if they are missing. Ctrl-C or SIGTERM stops everything:
+workers drain, then the gateway and Valkey stop. Every child also dies with this process.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from types import FrameType
+
+import httpx
+
+from brass.settings import Settings
+from orchestrator.control import Orchestrator
+from orchestrator.embedded import EmbeddedValkey
+from orchestrator.process import ProcessBackend, die_with_parent
+
+__all__ = ["find_content_dir", "up"]
+
+log = logging.getLogger("brass.up")
+EXAMPLE_NAMESPACE = "example"
+
+
+def find_content_dir(name: str) -> Path | None:
+    """``services/`` or ``datasets/`` of the source tree, else of the working directory."""
+    for base in (Path(__file__).resolve().parent.parent, Path.cwd()):
+        if (base / name).is_dir():
+            return base / name
+    return None
+
+
+def _wait_healthy(url: str, process: subprocess.Popen[bytes], timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            raise RuntimeError(f"the gateway exited with code {process.returncode}")
+        try:
+            if httpx.get(f"{url}/healthz", timeout=1).is_success:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.05)
+    raise RuntimeError(f"the gateway did not answer on {url} within {timeout_s:.0f} s")
+
+
+def load_examples(url: str, services_dir: Path, env: dict[str, str]) -> None:
+    """Load each ``services/<dir>/service.py`` as ``example/<Class>`` (new version only if it
+    changed). Each runs in its own process: service modules share the name ``service``."""
+    for file in sorted(services_dir.glob("*/service.py")):
+        result = subprocess.run(
+            [sys.executable, "-m", "brass_client.cli", "load", "--url", url, "--if-changed",
+             "--namespace", EXAMPLE_NAMESPACE, str(file)],
+            env=env, capture_output=True, text=True,
+        )  # fmt: skip
+        if result.returncode:
+            log.error("could not load %s: %s", file, result.stderr.strip())
+        else:
+            print(result.stdout.strip(), flush=True)
+
+
+def create_datasets(url: str, datasets_dir: Path, env: dict[str, str]) -> None:
+    recipe = datasets_dir / "robots" / "recipe.py"
+    if not recipe.exists():
+        return
+    result = subprocess.run(
+        [sys.executable, str(recipe), "--url", url, "--if-missing"], env=env,
+        capture_output=True, text=True,
+    )  # fmt: skip
+    if result.returncode:
+        log.error("could not create the robot datasets: %s", result.stderr.strip()[-2000:])
+    elif result.stdout.strip():
+        print(result.stdout.strip(), flush=True)
+
+
+def up(settings: Settings, examples: bool = True) -> int:
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, on_signal)
+    valkey = None
+    gateway = None
+    orchestrator = None
+    try:
+        if not settings.redis_url:
+            valkey = EmbeddedValkey(settings.data_dir / "valkey").start()
+            settings = settings.replace(redis_url=valkey.url)
+        url = f"http://{settings.host}:{settings.port}"
+        settings = settings.replace(url=url)
+        env = {**ProcessBackend(settings).env}
+        gateway = subprocess.Popen([sys.executable, "-m", "brass_server"], env=env,
+                                   preexec_fn=die_with_parent)  # fmt: skip
+        _wait_healthy(url, gateway)
+        orchestrator = Orchestrator(settings, ProcessBackend(settings))
+        runner = threading.Thread(target=orchestrator.run, args=(stop,), name="orchestrator")
+        runner.start()
+        if examples:
+            services_dir = find_content_dir("services")
+            datasets_dir = find_content_dir("datasets")
+            if services_dir is not None:
+                load_examples(url, services_dir, env)
+            if datasets_dir is not None:
+                create_datasets(url, datasets_dir, env)
+        print(f"Brass is up at {url}  (data in {settings.data_dir}; Ctrl-C stops)", flush=True)
+        while not stop.is_set() and gateway.poll() is None:
+            stop.wait(0.5)
+        if gateway.poll() is not None:
+            log.error("the gateway exited with code %s; stopping", gateway.returncode)
+        stop.set()
+        runner.join()
+        return 0
+    except RuntimeError as exc:
+        print(f"brass up: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        stop.set()
+        if orchestrator is not None:
+            orchestrator.shutdown()
+        if gateway is not None and gateway.poll() is None:
+            gateway.terminate()
+            gateway.wait(15)
+        if valkey is not None:
+            valkey.stop()

@@ -1,0 +1,188 @@
+"""Robot models for the kinematics service: a Pinocchio model plus named manipulators.
+
+Manipulators come from the SRDF's groups (a ``<chain>`` or a list of ``<joint>``s); the tip is
+the link an ``<end_effector>`` names for that group, else the chain's tip link. A robot with
+no groups gets ``arm``: the longest serial chain from the root. A dataset may add or rename
+manipulators in ``/manipulators`` (JSON: ``{"rightarm": {"group": "right_arm", "tip":
+"r_gripper_tool_frame"}}``), and any ``"root_link:tip_link"`` pair can be asked for by name.
+"""
+
+from __future__ import annotations
+
+import json
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+
+from brass.errors import InputError, NotFound
+
+__all__ = ["Manipulator", "Robot"]
+
+
+class ManipulatorNotFound(NotFound):
+    pass
+
+
+@dataclass(frozen=True)
+class Manipulator:
+    name: str
+    joints: tuple[str, ...]
+    joint_ids: tuple[int, ...]
+    tip: str
+    tip_frame: int
+
+
+class Robot:
+    def __init__(self, urdf: str, srdf: str | None = None, package_dirs: list[str] | None = None,
+                 manipulators: dict[str, Any] | None = None) -> None:  # fmt: skip
+        self.model = pin.buildModelFromUrdf(urdf)
+        self.data = self.model.createData()
+        self.name = self.model.name
+        self.package_dirs = package_dirs or []
+        groups, effectors = _read_srdf(srdf) if srdf else ({}, {})
+        self.manipulators: dict[str, Manipulator] = {}
+        for group, spec in groups.items():
+            found = self._from_group(group, spec, effectors.get(group))
+            if found is not None:
+                self.manipulators[group] = found
+        if not self.manipulators:
+            self.manipulators["arm"] = self._longest_chain("arm")
+        for alias, override in (manipulators or {}).items():
+            base = self.manipulators.get(override.get("group", alias))
+            if base is None:
+                raise ValueError(f"/manipulators: {alias!r} names unknown group {override!r}")
+            tip = override.get("tip", base.tip)
+            self.manipulators[alias] = Manipulator(alias, base.joints, base.joint_ids, tip,
+                                                   self._frame(tip))  # fmt: skip
+
+    # --- building manipulators ---------------------------------------------------------------
+
+    def _frame(self, name: str) -> int:
+        if not self.model.existFrame(name):
+            raise ValueError(f"robot {self.name} has no link or frame {name!r}")
+        return int(self.model.getFrameId(name))
+
+    def _chain(self, name: str, base: str, tip: str) -> Manipulator:
+        base_joint = self.model.frames[self._frame(base)].parentJoint
+        joint = self.model.frames[self._frame(tip)].parentJoint
+        path = []
+        while joint != base_joint:
+            if joint == 0:
+                raise ValueError(f"{tip!r} is not below {base!r} in robot {self.name}")
+            if self.model.joints[joint].nq > 0:
+                path.append(joint)
+            joint = self.model.parents[joint]
+        path.reverse()
+        names = tuple(self.model.names[j] for j in path)
+        return Manipulator(name, names, tuple(path), tip, self._frame(tip))
+
+    def _from_group(self, group: str, spec: dict[str, Any], effector: str | None
+                    ) -> Manipulator | None:  # fmt: skip
+        if "chain" in spec:
+            base, tip = spec["chain"]
+            chain = self._chain(group, base, tip)
+            tip = effector or tip
+            return Manipulator(group, chain.joints, chain.joint_ids, tip, self._frame(tip))
+        ids = [self.model.getJointId(j) for j in spec.get("joints", [])
+               if self.model.existJointName(j)]  # fmt: skip
+        ids = [j for j in ids if self.model.joints[j].nq > 0]
+        if not ids:
+            return None
+        if effector is None:
+            body = [f for f in self.model.frames if f.parentJoint == ids[-1]]
+            effector = body[-1].name if body else self.model.names[ids[-1]]
+        return Manipulator(group, tuple(self.model.names[j] for j in ids), tuple(ids), effector,
+                           self._frame(effector))  # fmt: skip
+
+    def _longest_chain(self, name: str) -> Manipulator:
+        def depth(joint: int) -> int:
+            return 0 if joint == 0 else 1 + depth(self.model.parents[joint])
+
+        frames = [f for f in self.model.frames if f.type == pin.FrameType.BODY]
+        deepest = max(depth(f.parentJoint) for f in frames)
+        tip = [f for f in frames if depth(f.parentJoint) == deepest][-1].name
+        root = self.model.frames[0].name if self.model.frames[0].type == pin.FrameType.BODY \
+            else frames[0].name  # fmt: skip
+        return self._chain(name, root, tip)
+
+    # --- queries ---------------------------------------------------------------------------
+
+    def manipulator(self, name: str) -> Manipulator:
+        found = self.manipulators.get(name)
+        if found is not None:
+            return found
+        if ":" in name:
+            base, _, tip = name.partition(":")
+            try:
+                return self._chain(name, base, tip)
+            except ValueError as exc:
+                raise ManipulatorNotFound(str(exc), field="manipulator") from None
+        raise ManipulatorNotFound(
+            f"robot {self.name} has no manipulator {name!r}; its manipulators are "
+            + ", ".join(sorted(self.manipulators)) + " (or ask for 'root_link:tip_link')",
+            field="manipulator", manipulators=sorted(self.manipulators),
+        )  # fmt: skip
+
+    def configuration(self, manipulator: Manipulator, joints: np.ndarray) -> np.ndarray:
+        """The full configuration: ``joints`` on the manipulator, every other joint at zero."""
+        if joints.shape != (len(manipulator.joint_ids),):
+            raise InputError(
+                "joints",
+                f"{manipulator.name} has {len(manipulator.joint_ids)} joints "
+                f"({', '.join(manipulator.joints)}), got {joints.size} values",
+            )
+        q = pin.neutral(self.model)
+        for joint_id, angle in zip(manipulator.joint_ids, joints, strict=True):
+            joint = self.model.joints[joint_id]
+            if joint.nq == 2:  # a continuous joint is stored as (cos, sin)
+                q[joint.idx_q : joint.idx_q + 2] = (np.cos(angle), np.sin(angle))
+            else:
+                q[joint.idx_q] = angle
+        return q
+
+    def forward(self, manipulator: Manipulator, joints: np.ndarray, frame: str | None = None
+                ) -> np.ndarray:  # fmt: skip
+        """The 4x4 pose of the tip (or ``frame``) in the robot's root frame."""
+        frame_id = manipulator.tip_frame if frame is None else self._query_frame(frame)
+        q = self.configuration(manipulator, joints)
+        data = self.model.createData()  # per call: the service keeps no mutable state
+        pin.forwardKinematics(self.model, data, q)
+        return np.array(pin.updateFramePlacement(self.model, data, frame_id).homogeneous)
+
+    def _query_frame(self, name: str) -> int:
+        if not self.model.existFrame(name):
+            raise InputError("frame", f"robot {self.name} has no frame {name!r}")
+        return int(self.model.getFrameId(name))
+
+
+def _read_srdf(path: str) -> tuple[dict[str, dict[str, Any]], dict[str, str]]:
+    root = ET.parse(path).getroot()
+    groups: dict[str, dict[str, Any]] = {}
+    for group in root.iter("group"):
+        name = group.get("name")
+        if not name or name in groups and groups[name]:
+            continue
+        chain = group.find("chain")
+        if chain is not None:
+            groups[name] = {"chain": (chain.get("base_link"), chain.get("tip_link"))}
+        else:
+            joints = [j.get("name") for j in group.findall("joint") if j.get("name")]
+            if joints:
+                groups[name] = {"joints": joints}
+    effectors: dict[str, str] = {}
+    for effector in root.iter("end_effector"):
+        link = effector.get("parent_link")
+        for key in ("parent_group", "group"):
+            group_name = effector.get(key)
+            if link and group_name in groups and group_name not in effectors:
+                effectors[group_name] = link
+    return groups, effectors
+
+
+def load_overrides(path: Path) -> dict[str, Any]:
+    data: dict[str, Any] = json.loads(path.read_text())
+    return data
