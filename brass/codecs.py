@@ -1,7 +1,8 @@
 """Wire formats: JSON, BSON and msgpack.
 
 JSON carries arrays as nested lists and bytes as base64 strings; the declared types turn them
-back into numpy arrays and bytes. BSON and msgpack carry an array as a map
+back into numpy arrays and bytes (nested lists cannot tell an empty array's shape: ``[]`` is
+shape ``(0,)``). BSON and msgpack carry an array as a map
 ``{"__ndarray__": dtype, "shape": [...], "data": <little-endian bytes>}``, decoded here straight
 into a numpy array. The internal queue messages use the msgpack form.
 """

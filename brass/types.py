@@ -236,7 +236,7 @@ def _shape_text(shape: Shape) -> str:
     return f"shape ({dims}{',' if len(shape) == 1 else ''})"
 
 
-_NUMERIC_KINDS = {"float64": "biuf", "float32": "biuf", "int64": "biu", "int32": "biu"}
+_NUMERIC_KINDS = {"float64": "biuf", "float32": "biuf", "int64": "biuf", "int32": "biuf", "uint8": "biuf"}
 
 
 class Array(Type):
@@ -275,6 +275,11 @@ class Array(Type):
                 ) from None
         else:
             raise self.fail(field, value)
+        if array.size == 0 and self.shape is not None and not isinstance(value, np.ndarray):
+            # JSON's [] has no shape of its own: take the declared one, with no rows.
+            empty = tuple(0 if dim is None else dim for dim in self.shape)
+            if 0 in empty:
+                array = np.zeros(empty, dtype=np.dtype(self.dtype))
         allowed = _NUMERIC_KINDS.get(self.dtype, target.kind)
         if array.dtype.kind == "b" and target.kind != "b":
             allowed = allowed.replace("b", "")

@@ -52,6 +52,10 @@ def make_app(gateway: Gateway) -> tornado.web.Application:
 async def serve(settings: Settings, ready: asyncio.Event | None = None,
                 stop: asyncio.Event | None = None) -> None:  # fmt: skip
     """Run the gateway until ``stop`` is set (or SIGTERM/SIGINT when run standalone)."""
+    if not settings.debug:
+        # One line per request is too much for a server meant to take thousands a second;
+        # errors (5xx) are still logged.
+        logging.getLogger("tornado.access").setLevel(logging.ERROR)
     gateway = Gateway.create(settings)
     await gateway.start()
     server = tornado.httpserver.HTTPServer(

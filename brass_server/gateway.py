@@ -13,6 +13,8 @@ from brass_server.registry import Registry
 
 __all__ = ["Gateway"]
 
+POOL_SIZE = 32
+
 
 @dataclass
 class Gateway:
@@ -24,7 +26,12 @@ class Gateway:
 
     @classmethod
     def create(cls, settings: Settings) -> Gateway:
-        redis = aioredis.Redis.from_url(settings.redis_url, max_connections=256)
+        # A bounded pool: a burst of calls queues for a connection instead of opening one
+        # each; waiting for results needs none (one reader serves every waiting call).
+        pool = aioredis.BlockingConnectionPool.from_url(
+            settings.redis_url, max_connections=POOL_SIZE, timeout=30
+        )
+        redis = aioredis.Redis(connection_pool=pool)
         return cls(
             settings=settings,
             redis=redis,

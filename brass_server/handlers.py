@@ -165,13 +165,21 @@ class CallHandler(BaseHandler):
         self._chunks: list[bytes] = []
         self._size = 0
         self._too_large = False
-        length = self.request.headers.get("Content-Length")
         limit = self.gateway.settings.max_body_bytes
-        if length and length.isdigit() and int(length) > limit:
-            raise PayloadTooLarge(
-                f"the body is {int(length)} bytes; the limit is {limit}", limit_bytes=limit
-            )
-        self.request.connection.set_max_body_size(self.gateway.settings.max_body_bytes + 1)  # type: ignore[attr-defined]
+        length = self.request.headers.get("Content-Length", "")
+        declared = int(length) if length.isdigit() else 0
+        if declared > limit:
+            waiting = self.request.headers.get("Expect", "").lower() == "100-continue"
+            if waiting or declared > self.gateway.settings.max_upload_bytes:
+                # The client has not sent the body (or it is absurd): answer at once.
+                raise PayloadTooLarge(
+                    f"the body is {declared} bytes; the limit is {limit}", limit_bytes=limit
+                )
+            # Read and drop the body first: closing on a client still sending resets the
+            # connection, and it would never see this answer.
+            self._too_large = True
+        connection: Any = self.request.connection
+        connection.set_max_body_size(max(declared, limit + 1))
 
     def data_received(self, chunk: bytes) -> None:
         self._size += len(chunk)

@@ -31,6 +31,7 @@ from brass.errors import (
     InputError,
     ServiceError,
 )
+from brass.lifecycle import die_with_parent
 from brass.context import ClusterContext, set_cluster
 from brass.loading import load_class
 from brass.service import DataResource, Service, shutdown_hooks, spec_of, startup_hooks
@@ -41,6 +42,7 @@ __all__ = ["Executor", "Outcome"]
 log = logging.getLogger("brass.worker")
 
 Outcome = tuple[bool, Any, int]  # ok, outputs bytes or error dict, HTTP status
+TICK_S = 0.1  # how often a running call is checked for cancellation and its lease extended
 
 
 def _pack(*items: Any) -> bytes:
@@ -124,6 +126,7 @@ def _child_main(conn: Connection, start: Mapping[str, Any], mounts: Mapping[str,
     # The worker handles SIGINT/SIGTERM (drain); the child only dies when told or killed.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    die_with_parent(signal.SIGKILL)  # a worker killed outright takes its call down with it
     try:
         child = _Child(conn, start, mounts, debug, context)
         child.run_hooks(startup_hooks(child.cls))
@@ -195,6 +198,7 @@ class Executor:
         stops it, as does the deadline: the child is killed and started again."""
         assert self.conn is not None
         self.conn.send_bytes(_pack("call", call_id, method, inputs))
+        next_tick = time.monotonic() + TICK_S
         while True:
             remaining_s = deadline_ms / 1000 - time.time()
             if remaining_s <= 0:
@@ -202,21 +206,23 @@ class Executor:
                 return _error_outcome(
                     DeadlineExceeded(f"{method} did not finish before its deadline", method=method)
                 )
-            if self.conn.poll(min(remaining_s, 0.1)):
+            if self.conn.poll(min(remaining_s, max(next_tick - time.monotonic(), 0.0))):
                 try:
                     message = msgpack.unpackb(self.conn.recv_bytes(), raw=False)
                 except EOFError:
                     return self._died(method)
-                if message[0] == "progress":
-                    on_progress(message[1], message[2])
-                    continue
-                _, ok, payload, status = message
-                return ok, payload, status
-            if not self.process.is_alive():
+                if message[0] == "result":
+                    _, ok, payload, status = message
+                    return ok, payload, status
+                on_progress(message[1], message[2])
+            elif not self.process.is_alive():
                 return self._died(method)
-            if tick() == "cancel":
-                self.restart()
-                return _error_outcome(CallCancelled(f"{method} was cancelled", method=method))
+            if time.monotonic() >= next_tick:
+                # Ticks keep their pace however chatty the call is with its progress.
+                next_tick = time.monotonic() + TICK_S
+                if tick() == "cancel":
+                    self.restart()
+                    return _error_outcome(CallCancelled(f"{method} was cancelled", method=method))
 
     def _died(self, method: str) -> Outcome:
         code = self.process.exitcode if self.process is not None else None

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import redis
 
-from orchestrator.process import die_with_parent
+from brass.lifecycle import die_with_parent
 
 __all__ = ["EmbeddedValkey", "find_valkey_server", "free_port"]
 
@@ -60,7 +60,7 @@ class EmbeddedValkey:
             args += ["--dir", str(self.directory)]
         if self.persist and self.directory is not None:
             args += ["--appendonly", "yes"]
-        self.process = subprocess.Popen(args, preexec_fn=die_with_parent,
+        self.process = subprocess.Popen(args, preexec_fn=die_with_parent, start_new_session=True,
                                         stdout=subprocess.DEVNULL)  # fmt: skip
         client = redis.Redis.from_url(self.url)
         deadline = time.monotonic() + timeout_s

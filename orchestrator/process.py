@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import ctypes
 import logging
 import os
 import signal
@@ -12,22 +11,12 @@ import time
 from typing import Any
 
 from brass import protocol as p
+from brass.lifecycle import die_with_parent
 from brass.settings import Settings
 
-__all__ = ["ProcessBackend", "die_with_parent"]
+__all__ = ["ProcessBackend"]
 
 log = logging.getLogger("brass.orchestrator")
-_PR_SET_PDEATHSIG = 1
-
-
-def die_with_parent(sig: int = signal.SIGTERM) -> None:
-    """In a child (``preexec_fn``): get ``sig`` when the parent dies, so none is orphaned."""
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(sig))
-    except (OSError, AttributeError):  # not Linux: best effort only
-        pass
-
-
 class ProcessBackend:
     def __init__(self, settings: Settings, drain_timeout_s: float = 60.0) -> None:
         self.settings = settings
@@ -38,7 +27,10 @@ class ProcessBackend:
         args = [sys.executable, "-m", "brass_worker", f"{queue.service}@{queue.version}"]
         for resource, ref in sorted(queue.bindings.items()):
             args += ["--bind", f"{resource}={ref}"]
-        return subprocess.Popen(args, env=self.env, preexec_fn=die_with_parent)
+        # A session of its own: a Ctrl-C at the terminal reaches `brass up` alone, which then
+        # stops everything in order (workers drain before Valkey stops).
+        return subprocess.Popen(args, env=self.env, preexec_fn=die_with_parent,
+                                start_new_session=True)
 
     def stop(self, handle: subprocess.Popen[bytes]) -> None:
         """SIGTERM (the worker drains its call), then SIGKILL if it outlives the drain."""

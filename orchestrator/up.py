@@ -22,7 +22,8 @@ import httpx
 from brass.settings import Settings
 from orchestrator.control import Orchestrator
 from orchestrator.embedded import EmbeddedValkey
-from orchestrator.process import ProcessBackend, die_with_parent
+from brass.lifecycle import die_with_parent
+from orchestrator.process import ProcessBackend
 
 __all__ = ["find_content_dir", "up"]
 
@@ -100,7 +101,7 @@ def up(settings: Settings, examples: bool = True) -> int:
         url = f"http://{settings.host}:{settings.port}"
         settings = settings.replace(url=url)
         env = {**ProcessBackend(settings).env}
-        gateway = subprocess.Popen([sys.executable, "-m", "brass_server"], env=env,
+        gateway = subprocess.Popen([sys.executable, "-m", "brass_server"], env=env, start_new_session=True,
                                    preexec_fn=die_with_parent)  # fmt: skip
         _wait_healthy(url, gateway)
         orchestrator = Orchestrator(settings, ProcessBackend(settings))

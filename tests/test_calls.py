@@ -1,0 +1,243 @@
+"""Calls through a real gateway to real workers: every format, every error, async calls,
+cancellation and deadlines."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from brass import codecs
+from tests.conftest import ECHO, Cluster, decode, wait_for
+
+FORMATS = [codecs.JSON, codecs.BSON, codecs.MSGPACK]
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+@pytest.mark.parametrize("accept", [None, *FORMATS])
+def test_echo_in_every_format(cluster: Cluster, echo: str, fmt: str, accept: str | None):
+    value = {"name": "arm", "joints": [0.5, -1.0], "n": 3, "ok": True}
+    response = cluster.post(echo, "echo", {"value": value}, fmt=fmt, accept=accept or fmt)
+    assert response.status_code == 200, response.text
+    assert response.headers["Content-Type"] == (accept or fmt)
+    assert decode(response) == {"value": value}
+    assert response.headers["X-Brass-Call-Id"]
+
+
+@pytest.mark.parametrize("fmt", [codecs.BSON, codecs.MSGPACK])
+def test_binary_formats_return_arrays(cluster: Cluster, echo: str, fmt: str):
+    array = np.random.default_rng(1).normal(size=(100, 9))
+    body = decode(cluster.post(echo, "echo", {"value": array}, fmt=fmt))
+    assert isinstance(body["value"], np.ndarray)
+    assert np.array_equal(body["value"], array)
+
+
+def test_json_arrays_are_nested_lists(cluster: Cluster, echo: str):
+    array = np.arange(6.0).reshape(2, 3)
+    response = cluster.post(echo, "echo", {"value": array}, fmt=codecs.MSGPACK,
+                            accept=codecs.JSON)  # fmt: skip
+    assert response.json() == {"value": [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]]}
+
+
+def test_curl_default_content_type_is_read_as_json(cluster: Cluster, echo: str):
+    response = cluster.http.post(f"/services/{echo}/echo", content=b'{"value": 7}',
+                                 headers={"Content-Type": "application/x-www-form-urlencoded"})  # fmt: skip
+    assert response.status_code == 200 and response.json() == {"value": 7}
+
+
+def _error(response) -> dict:
+    body = decode(response)
+    assert set(body) == {"error"}, body
+    return body["error"]
+
+
+@pytest.mark.parametrize(
+    ("path", "body", "status", "kind", "words"),
+    [
+        ("tests/Nope/echo", {}, 404, "ServiceNotFound", "tests/Nope"),
+        ("{echo_name}@99/echo", {}, 404, "VersionNotFound", "no version 99"),
+        ("{echo}/nope", {}, 404, "MethodNotFound", "echo, sleep, block, fail"),
+        ("{echo}/echo", {}, 400, "InputError", "value: missing"),
+        ("{echo}/echo", {"value": 1, "extra": 2}, 400, "InputError", "extra: unknown input"),
+        ("{echo}/sleep", {"seconds": "long"}, 400, "InputError", "seconds: expected a number"),
+        ("{echo}/fail", {"message": "boom"}, 500, "ServiceError", "RuntimeError: boom"),
+        ("{echo}/echo?timeout_s=-1", {"value": 1}, 400, "InputError", "timeout_s"),
+        ("{echo}/echo?robot=robots/PR2", {"value": 1}, 400, "InputError", "robot: unknown"),
+        ("bad name/x/echo", {}, 400, "InputError", "not a valid name"),
+    ],
+)
+def test_errors_are_structured_and_name_what_is_wrong(cluster, echo, path, body, status, kind,
+                                                      words):  # fmt: skip
+    path = path.format(echo=echo, echo_name=echo.split("@")[0])
+    for fmt in FORMATS:
+        response = cluster.http.post(f"/services/{path}", content=codecs.encode(body, fmt),
+                                     headers={"Content-Type": fmt})  # fmt: skip
+        assert response.status_code == status, response.text
+        assert response.headers["Content-Type"] == fmt  # the error in the request's format
+        error = _error(response)
+        assert error["type"] == kind and words in error["message"], error
+
+
+def test_service_error_carries_the_exception_type(cluster: Cluster, echo: str):
+    error = _error(cluster.post(echo, "fail", {"message": "no"}))
+    assert error["exception"] == "RuntimeError"
+    assert "traceback" not in error  # only in debug mode
+
+
+def test_malformed_bodies(cluster: Cluster, echo: str):
+    for fmt, body in [(codecs.JSON, b"{"), (codecs.MSGPACK, b"\xc1"), (codecs.BSON, b"\x01")]:
+        response = cluster.http.post(f"/services/{echo}/echo", content=body,
+                                     headers={"Content-Type": fmt})  # fmt: skip
+        assert response.status_code == 400
+        assert _error(response)["type"] == "MalformedBody"
+    response = cluster.http.post(f"/services/{echo}/echo", content=b"[1]")
+    assert response.status_code == 400 and "object of inputs" in _error(response)["message"]
+    response = cluster.http.post(f"/services/{echo}/echo", content=b"x",
+                                 headers={"Content-Type": "text/plain"})  # fmt: skip
+    assert response.status_code == 415
+
+
+def test_unknown_routes_and_methods_are_structured(cluster: Cluster):
+    response = cluster.http.get("/no/such/thing")
+    assert response.status_code == 404 and _error(response)["type"] == "NotFound"
+    response = cluster.http.put("/healthz")
+    assert response.status_code == 405 and "error" in response.json()
+
+
+def test_service_description(cluster: Cluster, echo: str):
+    name = echo.split("@")[0]
+    described = cluster.http.get(f"/services/{name}").json()
+    assert described["name"] == name and described["version"] == int(echo.split("@")[1])
+    assert list(described["methods"]) == ["echo", "sleep", "block", "fail"]
+    listed = {s["name"]: s for s in cluster.http.get("/services").json()["services"]}
+    assert listed[name]["methods"] == ["echo", "sleep", "block", "fail"]
+
+
+def test_openapi_is_valid_3_1(cluster: Cluster, echo: str):
+    from openapi_spec_validator import validate
+
+    document = cluster.http.get("/openapi.json").json()
+    assert document["openapi"].startswith("3.1")
+    validate(document)
+    assert f"/services/{echo.split('@')[0]}/echo" in document["paths"]
+
+
+def test_async_call_reports_progress_and_result(cluster: Cluster, echo: str):
+    response = cluster.post(echo, "sleep", {"seconds": 1.0}, params={"async": "1"})
+    assert response.status_code == 202
+    call_id = response.json()["call_id"]
+    assert response.headers["Location"] == f"/calls/{call_id}"
+    seen = wait_for(lambda: (s := cluster.http.get(f"/calls/{call_id}").json())["progress"] > 0
+                    and s, what="progress")  # fmt: skip
+    assert seen["status"] == "running" and 0 < seen["progress"] <= 1
+    done = wait_for(lambda: (s := cluster.http.get(f"/calls/{call_id}").json())["status"] == "done"
+                    and s, what="the result")  # fmt: skip
+    assert done["outputs"]["slept"] >= 1.0 and done["progress"] == 1.0
+    assert cluster.http.get("/calls/0123456789abcdef").status_code == 404
+
+
+def test_cancel_a_running_call(cluster: Cluster, echo: str):
+    call_id = cluster.post(echo, "sleep", {"seconds": 30}, params={"async": "1"}).json()["call_id"]
+    wait_for(lambda: cluster.http.get(f"/calls/{call_id}").json()["status"] == "running",
+             what="running")  # fmt: skip
+    began = time.monotonic()
+    assert cluster.http.delete(f"/calls/{call_id}").json()["status"] == "cancelling"
+    final = wait_for(lambda: (s := cluster.http.get(f"/calls/{call_id}").json())["status"]
+                     == "cancelled" and s, what="cancelled")  # fmt: skip
+    assert final["error"]["type"] == "CallCancelled"
+    assert time.monotonic() - began < 5
+    # The worker restarted its service process and serves the next call.
+    assert cluster.post(echo, "echo", {"value": 1}).json() == {"value": 1}
+
+
+def test_cancel_a_waiting_synchronous_call(cluster: Cluster, echo: str):
+    results = {}
+
+    def call() -> None:
+        results["response"] = cluster.post(echo, "sleep", {"seconds": 30})
+
+    thread = threading.Thread(target=call)
+    thread.start()
+    record = wait_for(lambda: [k for k in cluster.redis.scan_iter("brass:call:*")
+                               if cluster.redis.hget(k, "method") == b"sleep"
+                               and cluster.redis.hget(k, "status") == b"running"],
+                      what="the running call")  # fmt: skip
+    call_id = record[0].decode().split("{")[1].rstrip("}")
+    cluster.http.delete(f"/calls/{call_id}")
+    thread.join(10)
+    assert results["response"].status_code == 409
+    assert _error(results["response"])["type"] == "CallCancelled"
+
+
+def test_deadline_stops_a_python_call(cluster: Cluster, echo: str):
+    began = time.monotonic()
+    response = cluster.post(echo, "sleep", {"seconds": 20}, params={"timeout_s": "1"})
+    assert response.status_code == 504 and _error(response)["type"] == "DeadlineExceeded"
+    assert time.monotonic() - began < 5
+
+
+def test_deadline_stops_a_call_stuck_in_native_code(cluster: Cluster, echo: str):
+    began = time.monotonic()
+    response = cluster.post(echo, "block", {"seconds": 30}, params={"timeout_s": "1"})
+    assert response.status_code == 504
+    assert time.monotonic() - began < 5
+    assert cluster.post(echo, "echo", {"value": "after"}).json() == {"value": "after"}
+
+
+def test_payload_too_large(valkey, tmp_path):
+    small = Cluster(valkey, tmp_path, max_body_bytes=1000)
+    try:
+        service = small.load(ECHO)
+        response = small.post(service, "echo", {"value": "x" * 5000})
+        assert response.status_code == 413 and _error(response)["type"] == "PayloadTooLarge"
+        assert small.post(service, "echo", {"value": "x"}, params={}).status_code != 413
+    finally:
+        small.close()
+
+
+def test_no_worker_answers_503_and_the_call_is_withdrawn(valkey, tmp_path):
+    quick = Cluster(valkey, tmp_path, queue_wait_s=0.5)
+    try:
+        service = quick.load(ECHO)
+        began = time.monotonic()
+        response = quick.post(service, "echo", {"value": 1})
+        assert response.status_code == 503 and _error(response)["type"] == "NoWorkerAvailable"
+        assert time.monotonic() - began < 3
+        # A worker that comes later must not run the withdrawn call.
+        quick.worker(service)
+        assert quick.post(service, "echo", {"value": 2}).json() == {"value": 2}
+        statuses = {quick.redis.hget(k, "status") for k in quick.redis.scan_iter("brass:call:*")
+                    if quick.redis.hget(k, "service") == service.encode()}  # fmt: skip
+        assert statuses == {b"failed", b"done"}
+    finally:
+        quick.close()
+
+
+def test_cancel_a_queued_call(valkey, tmp_path):
+    idle = Cluster(valkey, tmp_path)
+    try:
+        service = idle.load(ECHO)
+        call_id = idle.post(service, "echo", {"value": 1}, params={"async": "1"}).json()["call_id"]
+        assert idle.http.delete(f"/calls/{call_id}").json()["status"] == "cancelled"
+        status = idle.http.get(f"/calls/{call_id}").json()
+        assert status["status"] == "cancelled" and status["error"]["type"] == "CallCancelled"
+    finally:
+        idle.close()
+
+
+def test_many_concurrent_calls_share_one_reply_reader(cluster: Cluster, echo: str):
+    import httpx
+
+    async def burst() -> list[int]:
+        async with httpx.AsyncClient(base_url=cluster.url, timeout=60) as client:
+            calls = [client.post(f"/services/{echo}/echo", json={"value": i}) for i in range(300)]
+            responses = await asyncio.gather(*calls)
+            return [r.json()["value"] for r in responses]
+
+    import asyncio
+
+    assert asyncio.run(burst()) == list(range(300))
+    clients = cluster.redis.client_list()
+    assert len(clients) < 60  # not one connection per waiting call

@@ -1,0 +1,131 @@
+"""Nothing accepted is lost: worker death, draining, leases and dead letters, for real."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import httpx
+
+from brass import protocol as p
+from tests.conftest import ROOT, Cluster, decode, wait_for
+
+LIFECYCLE = ROOT / "tests" / "services" / "lifecycle" / "service.py"
+
+
+def _call_in_thread(cluster: Cluster, service: str, method: str, body: dict) -> tuple[threading.Thread, dict]:
+    box: dict = {}
+
+    def run() -> None:
+        box["response"] = httpx.post(f"{cluster.url}/services/{service}/{method}", json=body,
+                                     timeout=60)  # fmt: skip
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    return thread, box
+
+
+def _running_call(cluster: Cluster, service: str) -> str:
+    def find() -> str | None:
+        for key in cluster.redis.scan_iter("brass:call:*"):
+            record = cluster.redis.hgetall(key)
+            if record.get(b"service") == service.encode() and record.get(b"status") == b"running":
+                return key.decode().split("{")[1].rstrip("}")
+        return None
+
+    return wait_for(find, what="a running call")
+
+
+def _events(folder: Path) -> list[str]:
+    path = folder / "events"
+    return [line.split()[0] for line in path.read_text().splitlines()] if path.exists() else []
+
+
+def test_a_killed_workers_call_completes_on_another_worker_once(cluster: Cluster, tmp_path):
+    cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
+    service = cluster.load(LIFECYCLE)
+    doomed = cluster.worker(service)
+    thread, box = _call_in_thread(cluster, service, "sleep", {"seconds": 1.0})
+    call_id = _running_call(cluster, service)
+    doomed.send_signal(signal.SIGKILL)
+    doomed.wait()
+    survivor = cluster.worker(service)
+    thread.join(30)
+    response = box["response"]
+    assert response.status_code == 200, response.text
+    assert response.json() == {"slept": 1.0}
+    record = cluster.redis.hgetall(p.call_key(call_id))
+    assert record[b"attempt"] == b"2" and record[b"status"] == b"done"
+    assert record[b"worker"].decode() == survivor.worker_id  # type: ignore[attr-defined]
+    assert _events(tmp_path).count("run") == 2  # once on each worker; one result to the caller
+    stream = p.queue_stream(p.queue_name(*_split(service), {}))
+    assert cluster.redis.xlen(stream) == 0
+
+
+def _split(service: str) -> tuple[str, int]:
+    name, version = service.split("@")
+    return name, int(version)
+
+
+def test_a_long_call_is_not_run_twice(cluster: Cluster, tmp_path):
+    cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
+    service = cluster.load(LIFECYCLE)
+    cluster.worker(service)
+    cluster.worker(service)  # idle, and reclaiming every lapsed lease
+    # Four times the 1.5 s lease: the running worker keeps extending its claim.
+    response = httpx.post(f"{cluster.url}/services/{service}/sleep", json={"seconds": 6.0},
+                          timeout=60)  # fmt: skip
+    assert response.status_code == 200
+    assert _events(tmp_path).count("run") == 1
+
+
+def test_sigterm_drains_the_current_call_then_runs_shutdown(cluster: Cluster, tmp_path):
+    cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
+    service = cluster.load(LIFECYCLE)
+    worker = cluster.worker(service)
+    thread, box = _call_in_thread(cluster, service, "sleep", {"seconds": 1.5})
+    _running_call(cluster, service)
+    worker.send_signal(signal.SIGTERM)
+    thread.join(30)
+    assert box["response"].status_code == 200 and box["response"].json() == {"slept": 1.5}
+    assert worker.wait(15) == 0
+    assert _events(tmp_path) == ["startup", "run", "shutdown"]
+    assert not cluster.redis.exists(p.worker_key(worker.worker_id))  # type: ignore[attr-defined]
+
+
+def test_a_call_that_kills_every_worker_is_dead_lettered(cluster: Cluster, tmp_path):
+    cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
+    service = cluster.load(LIFECYCLE)
+    thread, box = _call_in_thread(cluster, service, "sleep", {"seconds": 30})
+    for _ in range(2):  # max_deliveries=2: two workers die running it
+        worker = cluster.worker(service, max_deliveries=2)
+        wait_for(lambda: _events(tmp_path).count("run") > _, what="the call to start")
+        os.kill(worker.pid, signal.SIGKILL)
+        worker.wait()
+    cluster.worker(service, max_deliveries=2)
+    thread.join(30)
+    response = box["response"]
+    assert response.status_code == 502, response.text
+    error = decode(response)["error"]
+    assert error["type"] == "WorkerLost" and "delivered 2 times" in error["message"]
+    dead = cluster.redis.xrange(p.dead_letter_stream(p.queue_name(*_split(service), {})))
+    assert len(dead) == 1 and b"every worker" in dead[0][1][b"reason"]
+    assert _events(tmp_path).count("run") == 2
+
+
+def test_worker_heartbeat_names_its_queue_and_call(cluster: Cluster, tmp_path):
+    cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
+    service = cluster.load(LIFECYCLE)
+    worker = cluster.worker(service)
+    thread, _ = _call_in_thread(cluster, service, "sleep", {"seconds": 2.5})
+    call_id = _running_call(cluster, service)
+    key = p.worker_key(worker.worker_id)  # type: ignore[attr-defined]
+    beat = wait_for(lambda: (raw := cluster.redis.get(key)) and call_id.encode() in raw and raw,
+                    what="a heartbeat naming the call")  # fmt: skip
+    assert service.encode() in beat
+    assert 0 < cluster.redis.ttl(key) <= p.HEARTBEAT_TTL_S
+    thread.join(30)
+
