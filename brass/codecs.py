@@ -51,9 +51,21 @@ _ALIASES = {
 ARRAY_MARKER = "__ndarray__"
 # Only plain numeric dtypes cross the wire: never object arrays.
 _WIRE_DTYPES = {
-    "bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64",
-    "float16", "float32", "float64", "complex64", "complex128",
-}  # fmt: skip
+    "bool",
+    "int8",
+    "int16",
+    "int32",
+    "int64",
+    "uint8",
+    "uint16",
+    "uint32",
+    "uint64",
+    "float16",
+    "float32",
+    "float64",
+    "complex64",
+    "complex128",
+}
 
 
 def format_for_content_type(header: str | None) -> str:
@@ -225,7 +237,9 @@ def _decode_form(data: bytes) -> Any:
     if data.lstrip().startswith((b"{", b"[")):
         return json.loads(data)
     decoded: dict[str, Any] = {}
-    for key, value in urllib.parse.parse_qsl(data.decode(), keep_blank_values=True, strict_parsing=True):
+    for key, value in urllib.parse.parse_qsl(
+        data.decode(), keep_blank_values=True, strict_parsing=True
+    ):
         try:
             decoded[key] = json.loads(value)
         except json.JSONDecodeError:

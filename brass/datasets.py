@@ -7,9 +7,11 @@ Under ``<data_dir>/datasets/<ns>/<name>/``: ``draft/`` holds uploaded files, and
 
 from __future__ import annotations
 
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
-__all__ = ["blob_dir", "dataset_dir", "draft_dir", "version_dir", "version_manifest"]
+from brass.errors import InputError
+
+__all__ = ["blob_dir", "clean_path", "dataset_dir", "draft_dir", "version_dir", "version_manifest"]
 
 
 def dataset_dir(data_dir: Path, name: str) -> Path:
@@ -30,3 +32,11 @@ def version_manifest(data_dir: Path, name: str, version: int) -> Path:
 
 def blob_dir(data_dir: Path) -> Path:
     return Path(data_dir) / "blobs"
+
+
+def clean_path(path: str) -> str:
+    """A file path inside a dataset, normalised to ``a/b/c`` (no leading slash, no ``..``)."""
+    parts = [part for part in PurePosixPath("/" + path).parts[1:] if part not in ("", ".")]
+    if not parts or ".." in parts or any(part.startswith(".brass") for part in parts):
+        raise InputError("path", f"{path!r} is not a valid file path in a dataset")
+    return "/".join(parts)

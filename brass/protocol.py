@@ -38,8 +38,21 @@ REPLY_FIELD = b"r"
 # Statuses of a call record.
 QUEUED, RUNNING, DONE, FAILED, CANCELLED = "queued", "running", "done", "failed", "cancelled"
 FINAL_STATUSES = (DONE, FAILED, CANCELLED)
-CALL_FIELDS = ("status", "service", "method", "queue", "reply", "created_ms", "started_ms",
-               "finished_ms", "worker", "attempt", "progress", "message", "cancel")  # fmt: skip
+CALL_FIELDS = (
+    "status",
+    "service",
+    "method",
+    "queue",
+    "reply",
+    "created_ms",
+    "started_ms",
+    "finished_ms",
+    "worker",
+    "attempt",
+    "progress",
+    "message",
+    "cancel",
+)
 
 # Time constants that are protocol, not tuning.
 HEARTBEAT_INTERVAL_S = 1.0
@@ -186,19 +199,27 @@ def stage_submit(pipe: Any, envelope: CallEnvelope, record_ttl_s: int, now_ms: i
     so it can be looked up at once, then the queue entry, then the queue's registration."""
     queue = envelope.queue
     key = call_key(envelope.id)
-    pipe.hset(key, mapping={
-        "status": QUEUED, "service": f"{envelope.service}@{envelope.version}",
-        "method": envelope.method, "queue": queue, "reply": envelope.reply,
-        "created_ms": now_ms, "deadline_ms": envelope.deadline_ms,
-    })  # fmt: skip
+    pipe.hset(
+        key,
+        mapping={
+            "status": QUEUED,
+            "service": f"{envelope.service}@{envelope.version}",
+            "method": envelope.method,
+            "queue": queue,
+            "reply": envelope.reply,
+            "created_ms": now_ms,
+            "deadline_ms": envelope.deadline_ms,
+        },
+    )
     pipe.expire(key, record_ttl_s)
     pipe.xadd(queue_stream(queue), {ENTRY_FIELD: envelope.pack()})
     info = QueueInfo(envelope.service, envelope.version, envelope.bindings)
     pipe.hsetnx(QUEUES_KEY, queue, json.dumps(asdict(info)))
 
 
-def record_ttl_s(envelope: CallEnvelope, result_ttl_s: int, sync_result_ttl_s: int,
-                 now_ms: int) -> int:  # fmt: skip
+def record_ttl_s(
+    envelope: CallEnvelope, result_ttl_s: int, sync_result_ttl_s: int, now_ms: int
+) -> int:
     """A call record lives at least until a minute after the call's deadline."""
     ttl = result_ttl_s if envelope.tracked else sync_result_ttl_s
     return max(ttl, (envelope.deadline_ms - now_ms) // 1000 + 60)

@@ -80,7 +80,9 @@ def _check_name(name: Any, what: str) -> None:
         raise TypeError(f"{what} names are identifiers not starting with '_', not {name!r}")
 
 
-def input(type: Type, name: str, doc: str | None = None, default: Any = MISSING) -> Callable[[F], F]:  # noqa: A001, A002
+def input(
+    type: Type, name: str, doc: str | None = None, default: Any = MISSING
+) -> Callable[[F], F]:
     """Declare an input of a method. Write inputs top to bottom in the order callers pass them.
 
     ``default`` makes the input optional; it is checked against ``type`` here, at import.
@@ -102,7 +104,7 @@ def input(type: Type, name: str, doc: str | None = None, default: Any = MISSING)
     return decorate
 
 
-def output(type: Type, name: str, doc: str | None = None) -> Callable[[F], F]:  # noqa: A002
+def output(type: Type, name: str, doc: str | None = None) -> Callable[[F], F]:
     """Declare an output. One output: return the value. Several: return a dict or a tuple."""
     if not isinstance(type, Type):
         raise TypeError(f"@output({name!r}): the type must be a brass type, not {type!r}")
@@ -118,7 +120,7 @@ def output(type: Type, name: str, doc: str | None = None) -> Callable[[F], F]:  
     return decorate
 
 
-def data_resource(name: str, type: str = "binary", mode: str = "r") -> Callable[[C], C]:  # noqa: A002
+def data_resource(name: str, type: str = "binary", mode: str = "r") -> Callable[[C], C]:
     """Declare a data resource of the class: a dataset bound per call (``?robot=robots/PR2``)."""
     _check_name(name, "data resource")
     if type not in RESOURCE_KINDS:
@@ -238,7 +240,11 @@ def spec_of(cls: type) -> dict[str, Any]:
                         "schema": i.type.schema(),
                         "doc": i.doc or "",
                         "required": i.default is MISSING,
-                        **({} if i.default is MISSING else {"default": _jsonable_default(i.default)}),
+                        **(
+                            {}
+                            if i.default is MISSING
+                            else {"default": _jsonable_default(i.default)}
+                        ),
                     }
                     for i in meta.inputs
                 ],

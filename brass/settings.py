@@ -61,9 +61,7 @@ class Settings:
     idle_timeout_s: float = 300.0
 
     @classmethod
-    def from_env(
-        cls, environ: Mapping[str, str] | None = None, **overrides: Any
-    ) -> Settings:
+    def from_env(cls, environ: Mapping[str, str] | None = None, **overrides: Any) -> Settings:
         """Build settings from ``environ`` (default ``os.environ``), then ``overrides``."""
         environ = os.environ if environ is None else environ
         known = {f.name: f for f in fields(cls)}

@@ -56,11 +56,15 @@ class MethodSpec:
                 values[spec.name] = spec.type.coerce(raw[spec.name], spec.name)
             elif spec.required:
                 raise InputError(
-                    spec.name, f"missing; expected {spec.type.expected()}", expected=spec.type.expected()
+                    spec.name,
+                    f"missing; expected {spec.type.expected()}",
+                    expected=spec.type.expected(),
                 )
             else:
                 default = spec.default
-                values[spec.name] = None if default is None else spec.type.coerce(default, spec.name)
+                values[spec.name] = (
+                    None if default is None else spec.type.coerce(default, spec.name)
+                )
         return values
 
     def bind_arguments(self, args: tuple[Any, ...], kwargs: Mapping[str, Any]) -> dict[str, Any]:

@@ -22,7 +22,6 @@ import numpy as np
 from brass.errors import InputError
 
 __all__ = [
-    "Value",
     "Array",
     "Bool",
     "Bytes",
@@ -37,6 +36,7 @@ __all__ = [
     "Record",
     "String",
     "Type",
+    "Value",
     "from_descriptor",
     "from_schema",
 ]
@@ -67,7 +67,13 @@ def _describe(value: Any) -> str:
 
 
 def _element_kinds(array: np.ndarray) -> str:
-    names = {"U": "strings", "S": "bytes", "O": "mixed values", "b": "booleans", "c": "complex numbers"}
+    names = {
+        "U": "strings",
+        "S": "bytes",
+        "O": "mixed values",
+        "b": "booleans",
+        "c": "complex numbers",
+    }
     return f"elements that are {names.get(array.dtype.kind, str(array.dtype))}"
 
 
@@ -236,7 +242,13 @@ def _shape_text(shape: Shape) -> str:
     return f"shape ({dims}{',' if len(shape) == 1 else ''})"
 
 
-_NUMERIC_KINDS = {"float64": "biuf", "float32": "biuf", "int64": "biuf", "int32": "biuf", "uint8": "biuf"}
+_NUMERIC_KINDS = {
+    "float64": "biuf",
+    "float32": "biuf",
+    "int64": "biuf",
+    "int32": "biuf",
+    "uint8": "biuf",
+}
 
 
 class Array(Type):
@@ -290,9 +302,12 @@ class Array(Type):
                 expected=self.expected(),
                 got=_describe(array),
             )
-        if target.kind in "iu" and array.dtype.kind == "f":
-            if not np.all(np.isfinite(array)) or not np.all(array == np.round(array)):
-                raise InputError(field, f"expected {self.expected()}, got non-integer numbers")
+        if (
+            target.kind in "iu"
+            and array.dtype.kind == "f"
+            and not (np.all(np.isfinite(array)) and np.all(array == np.round(array)))
+        ):
+            raise InputError(field, f"expected {self.expected()}, got non-integer numbers")
         self._check_shape(array, field)
         array = np.ascontiguousarray(array, dtype=target)
         if target.kind == "f" and not np.all(np.isfinite(array)):
@@ -326,7 +341,7 @@ class Array(Type):
 
 
 class _Pose(Array):
-    """A 4×4 homogeneous rigid transform (rotation orthonormal with det +1, last row 0 0 0 1)."""
+    """A 4x4 homogeneous rigid transform (rotation orthonormal with det +1, last row 0 0 0 1)."""
 
     kind = "pose"
     tolerance = 1e-4
@@ -356,7 +371,7 @@ class _Pose(Array):
 
 
 class _Image(Array):
-    """An 8-bit image: H×W (grey) or H×W×C with C in 1, 3, 4."""
+    """An 8-bit image: HxW (grey) or HxWxC with C in 1, 3, 4."""
 
     kind = "image"
 
@@ -609,4 +624,3 @@ def from_schema(schema: Mapping[str, Any]) -> Type:
     if "x-brass" not in schema:
         raise ValueError("not a brass type schema: no 'x-brass' descriptor")
     return from_descriptor(schema["x-brass"])
-

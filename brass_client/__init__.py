@@ -55,13 +55,20 @@ def _cluster_transport() -> ClusterTransport | None:
         return None
     with _cluster_lock:
         if _cluster is None:
-            _cluster = ClusterTransport(context.redis_url, context.call_timeout_s,
-                                        context.result_ttl_s)  # fmt: skip
+            _cluster = ClusterTransport(
+                context.redis_url, context.call_timeout_s, context.result_ttl_s
+            )
     return _cluster
 
 
-def connect(target: str, *, format: str = "msgpack", timeout_s: float | None = None,  # noqa: A002
-            url: str | None = None, **bindings: str) -> ServiceProxy:  # fmt: skip
+def connect(
+    target: str,
+    *,
+    format: str = "msgpack",
+    timeout_s: float | None = None,
+    url: str | None = None,
+    **bindings: str,
+) -> ServiceProxy:
     """A proxy for the service at ``target`` (a URL, or a name such as ``example/Echo``).
 
     ``bindings`` bind data resources to datasets (``robot='robots/PR2'``); ``format`` is
@@ -75,9 +82,14 @@ def connect(target: str, *, format: str = "msgpack", timeout_s: float | None = N
     return ServiceProxy(transport, transport.describe(service), bindings, timeout_s)
 
 
-async def connect_async(target: str, *, format: str = "msgpack",  # noqa: A002
-                        timeout_s: float | None = None, url: str | None = None,
-                        **bindings: str) -> AsyncServiceProxy:  # fmt: skip
+async def connect_async(
+    target: str,
+    *,
+    format: str = "msgpack",
+    timeout_s: float | None = None,
+    url: str | None = None,
+    **bindings: str,
+) -> AsyncServiceProxy:
     """Like ``connect``, but the proxy's methods are coroutines (many calls in flight)."""
     base, service = _split(target, url)
     parse_ref(service, "service")

@@ -14,10 +14,9 @@ from typing import Any
 
 from brass import codecs
 from brass.errors import BrassError
-from brass.loading import resolve_target
+from brass.loading import load_class, resolve_target
 from brass.names import check_name
 from brass.service import spec_of
-from brass.loading import load_class
 from brass_client import connect, connect_to_dataset
 from brass_client.transport import HTTPTransport
 
@@ -79,11 +78,16 @@ def _load_parser(parser: argparse.ArgumentParser, name_optional: bool) -> None:
         parser.add_argument("--namespace", default="example")
     else:
         parser.add_argument("name", help="service name, as example/Kinematics")
-        parser.add_argument("target", nargs="?",
-                            help="FILE.py[:Class] or module:Class (default "
-                                 "services/<name>/service.py)")  # fmt: skip
-    parser.add_argument("--if-changed", action="store_true",
-                        help="make a new version only if the spec or code changed")  # fmt: skip
+        parser.add_argument(
+            "target",
+            nargs="?",
+            help="FILE.py[:Class] or module:Class (default services/<name>/service.py)",
+        )
+    parser.add_argument(
+        "--if-changed",
+        action="store_true",
+        help="make a new version only if the spec or code changed",
+    )
     parser.add_argument("--url", help=f"gateway URL (default $BRASS_URL or {DEFAULT_URL})")
 
 
@@ -108,8 +112,14 @@ def cmd_create_dataset(args: argparse.Namespace) -> int:
 
 def create_dataset_main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="brass_create_dataset", description="Create a dataset.")
-    parser.add_argument("--binary", dest="kind", action="store_const", const="binary",
-                        default="binary", help="a dataset of files (the default)")  # fmt: skip
+    parser.add_argument(
+        "--binary",
+        dest="kind",
+        action="store_const",
+        const="binary",
+        default="binary",
+        help="a dataset of files (the default)",
+    )
     parser.add_argument("name", help="dataset name, as robots/PR2")
     parser.add_argument("--url", help=f"gateway URL (default $BRASS_URL or {DEFAULT_URL})")
     return _guarded(cmd_create_dataset)(parser.parse_args(argv))
@@ -119,7 +129,8 @@ def cmd_datasets(args: argparse.Namespace) -> int:
     http = HTTPTransport(_url(args), "json")
     if args.action == "list":
         for info in http.get("/datasets")["datasets"]:
-            print(f"{info['name']:32} latest {info['latest'] or '-':>4}  {len(info['versions'])} versions")
+            latest = info["latest"] or "-"
+            print(f"{info['name']:32} latest {latest:>4}  {len(info['versions'])} versions")
     elif args.action == "show":
         _print(http.get(f"/datasets/{args.name}"))
         _print(connect_to_dataset(args.name, url=_url(args)).list(args.version))
@@ -164,8 +175,9 @@ def _parse_inputs(items: list[str]) -> dict[str, Any]:
 
 def cmd_call(args: argparse.Namespace) -> int:
     bindings = dict(b.split("=", 1) for b in args.bind)
-    service = connect(f"{_url(args)}/services/{args.service}", format="json",
-                      timeout_s=args.timeout_s, **bindings)  # fmt: skip
+    service = connect(
+        f"{_url(args)}/services/{args.service}", format="json", timeout_s=args.timeout_s, **bindings
+    )
     method = getattr(service, args.method, None)
     if method is None:
         service.spec.method(args.method)  # raises MethodNotFound naming the methods
@@ -231,8 +243,9 @@ def main(argv: list[str] | None = None) -> int:
     load.set_defaults(run=_guarded(cmd_load))
 
     datasets = sub.add_parser("datasets", help="list, show, create, put, version")
-    datasets.add_argument("action", nargs="?", default="list",
-                          choices=["list", "show", "create", "put", "version"])  # fmt: skip
+    datasets.add_argument(
+        "action", nargs="?", default="list", choices=["list", "show", "create", "put", "version"]
+    )
     datasets.add_argument("name", nargs="?")
     datasets.add_argument("files", nargs="*", help="for put: files or folders to upload")
     datasets.add_argument("--prefix", default="", help="for put: folder inside the dataset")

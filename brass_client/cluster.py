@@ -25,10 +25,12 @@ __all__ = ["ClusterTransport"]
 
 
 class ClusterTransport:
-    def __init__(self, redis_url: str, call_timeout_s: float = 300.0, result_ttl_s: int = 120
-                 ) -> None:  # fmt: skip
-        self.redis = redis.Redis.from_url(redis_url)
-        self.reader_redis = redis.Redis.from_url(redis_url)
+    def __init__(
+        self, redis_url: str, call_timeout_s: float = 300.0, result_ttl_s: int = 120
+    ) -> None:
+        # Typed Any: redis-py's reply types are unions of every possible shape.
+        self.redis: Any = redis.Redis.from_url(redis_url)
+        self.reader_redis: Any = redis.Redis.from_url(redis_url)
         self.call_timeout_s = call_timeout_s
         self.result_ttl_s = result_ttl_s
         self.reply = p.reply_stream(f"svc-{os.getpid()}-{os.urandom(4).hex()}")
@@ -46,8 +48,7 @@ class ClusterTransport:
         record = raw.get(str(version).encode())
         if record is None:
             raise VersionNotFound(f"{name} has no version {version}", service=name)
-        return {"name": name, "version": version, "latest": latest,
-                **json.loads(record)["spec"]}  # fmt: skip
+        return {"name": name, "version": version, "latest": latest, **json.loads(record)["spec"]}
 
     def _resolve(self, resource: str, ref: str) -> str:
         name, version = parse_ref(ref, resource)
@@ -61,31 +62,49 @@ class ClusterTransport:
             raise DatasetNotFound(f"dataset {name} has no version {version}")
         return f"{name}@{version}"
 
-    def submit(self, service: str, method: str, inputs: dict[str, Any],
-               bindings: dict[str, str], timeout_s: float | None) -> Future[dict[str, Any]]:  # fmt: skip
+    def submit(
+        self,
+        service: str,
+        method: str,
+        inputs: dict[str, Any],
+        bindings: dict[str, str],
+        timeout_s: float | None,
+    ) -> Future[dict[str, Any]]:
         name, _, version = service.rpartition("@")
         envelope = p.CallEnvelope(
-            id=p.new_call_id(), service=name, version=int(version), method=method,
+            id=p.new_call_id(),
+            service=name,
+            version=int(version),
+            method=method,
             inputs=codecs.encode(inputs, codecs.MSGPACK),
             bindings={k: self._resolve(k, v) for k, v in bindings.items()},
             reply=self.reply,
             deadline_ms=int((time.time() + (timeout_s or self.call_timeout_s)) * 1000),
-        )  # fmt: skip
+        )
         future: Future[dict[str, Any]] = Future()
         with self._lock:
             self._waiters[envelope.id] = future
             if self._reader is None:
-                self._reader = threading.Thread(target=self._read, daemon=True,
-                                                name="brass-replies")  # fmt: skip
+                self._reader = threading.Thread(
+                    target=self._read, daemon=True, name="brass-replies"
+                )
                 self._reader.start()
         now = int(time.time() * 1000)
         pipe = self.redis.pipeline(transaction=False)
-        p.stage_submit(pipe, envelope, p.record_ttl_s(envelope, self.result_ttl_s, self.result_ttl_s, now), now)
+        p.stage_submit(
+            pipe, envelope, p.record_ttl_s(envelope, self.result_ttl_s, self.result_ttl_s, now), now
+        )
         pipe.execute()
         return future
 
-    def call(self, service: str, method: str, inputs: dict[str, Any],
-             bindings: dict[str, str], timeout_s: float | None) -> dict[str, Any]:  # fmt: skip
+    def call(
+        self,
+        service: str,
+        method: str,
+        inputs: dict[str, Any],
+        bindings: dict[str, str],
+        timeout_s: float | None,
+    ) -> dict[str, Any]:
         return self.submit(service, method, inputs, bindings, timeout_s).result()
 
     def _read(self) -> None:
@@ -102,7 +121,9 @@ class ClusterTransport:
                 if future is None:
                     continue
                 if result.ok:
-                    outputs = codecs.decode(result.outputs, codecs.MSGPACK) if result.outputs else {}
+                    outputs = (
+                        codecs.decode(result.outputs, codecs.MSGPACK) if result.outputs else {}
+                    )
                     future.set_result(outputs)
                 else:
                     future.set_exception(error_from_dict(result.error or {}, result.status))

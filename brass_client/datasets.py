@@ -7,6 +7,7 @@ from typing import IO, Any
 
 import httpx
 
+from brass.datasets import clean_path
 from brass.errors import TransportError
 from brass.names import check_name
 from brass_client.transport import HTTPTransport, raise_for_body
@@ -24,27 +25,27 @@ class DatasetClient:
 
     def create(self, kind: str = "binary") -> dict[str, Any]:
         """Create the dataset if it does not exist (idempotent)."""
-        return self._http.request("POST", self._base, json={"kind": kind})  # type: ignore[no-any-return]
+        return self._http.request("POST", self._base, json={"kind": kind})
 
     def info(self) -> dict[str, Any]:
-        return self._http.get(self._base)  # type: ignore[no-any-return]
+        return self._http.get(self._base)
 
     def put(self, path: str, data: bytes | str | Path | IO[bytes]) -> dict[str, Any]:
         """Upload ``data`` (bytes, an open binary file, or a local file path) to ``path``."""
-        url = f"{self._base}/files/{path.lstrip('/')}"
+        url = f"{self._base}/files/{clean_path(path)}"
         if isinstance(data, (str, Path)):
             with open(data, "rb") as f:
-                return self._http.request("PUT", url, content=f)  # type: ignore[no-any-return]
+                return self._http.request("PUT", url, content=f)
         if isinstance(data, (bytes, bytearray)):
-            return self._http.request("PUT", url, content=bytes(data))  # type: ignore[no-any-return]
-        return self._http.request("PUT", url, content=data.read())  # type: ignore[no-any-return]
+            return self._http.request("PUT", url, content=bytes(data))
+        return self._http.request("PUT", url, content=data.read())
 
     def get(self, path: str, version: int | None = None) -> bytes:
         """The bytes of ``path`` in the draft, or in ``version``."""
         params = {} if version is None else {"version": str(version)}
         try:
             response = self._http.client.get(
-                f"{self._http.base_url}{self._base}/files/{path.lstrip('/')}", params=params
+                f"{self._http.base_url}{self._base}/files/{clean_path(path)}", params=params
             )
         except httpx.HTTPError as exc:
             raise TransportError(f"cannot reach {self._http.base_url}: {exc}") from None
@@ -56,15 +57,15 @@ class DatasetClient:
     def list(self, version: int | None = None) -> list[dict[str, Any]]:
         """Files of the draft, or of ``version``: ``[{"path": "/model", "bytes": ...}]``."""
         params = {} if version is None else {"version": version}
-        return self._http.get(f"{self._base}/files", **params)["files"]  # type: ignore[no-any-return]
+        return self._http.get(f"{self._base}/files", **params)["files"]
 
     def delete(self, path: str) -> None:
-        self._http.request("DELETE", f"{self._base}/files/{path.lstrip('/')}")
+        self._http.request("DELETE", f"{self._base}/files/{clean_path(path)}")
 
     def create_version(self) -> dict[str, Any]:
         """Snapshot the draft as a new immutable version (an unchanged draft returns the
         newest version, with ``created: False``)."""
-        return self._http.request("POST", f"{self._base}/versions")  # type: ignore[no-any-return]
+        return self._http.request("POST", f"{self._base}/versions")
 
     def __repr__(self) -> str:
         return f"<brass dataset {self.name} at {self._http.base_url}>"

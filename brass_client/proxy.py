@@ -35,8 +35,10 @@ def _docstring(service: ServiceSpec, method: MethodSpec) -> str:
     lines = [method.doc or f"{method.name} of {service.name}.", ""]
     if method.inputs:
         lines.append("Inputs:")
-        lines += [f"    {i.name}: {i.type.expected()}" + (f" -- {i.doc}" if i.doc else "")
-                  for i in method.inputs]  # fmt: skip
+        lines += [
+            f"    {i.name}: {i.type.expected()}" + (f" -- {i.doc}" if i.doc else "")
+            for i in method.inputs
+        ]
     if method.outputs:
         lines.append("Outputs:")
         lines += [f"    {o.name}: {o.type.expected()}" for o in method.outputs]
@@ -45,8 +47,13 @@ def _docstring(service: ServiceSpec, method: MethodSpec) -> str:
 
 
 class _Base:
-    def __init__(self, transport: Any, description: dict[str, Any], bindings: dict[str, str],
-                 timeout_s: float | None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        transport: Any,
+        description: dict[str, Any],
+        bindings: dict[str, str],
+        timeout_s: float | None,
+    ) -> None:
         self._transport = transport
         self._description = description
         self._name = str(description["name"])
@@ -62,8 +69,9 @@ class _Base:
     def _make_method(self, method: MethodSpec) -> Callable[..., Any]:
         raise NotImplementedError
 
-    def _prepare(self, method: MethodSpec, args: tuple[Any, ...], kwargs: dict[str, Any]
-                 ) -> tuple[dict[str, Any], float | None]:  # fmt: skip
+    def _prepare(
+        self, method: MethodSpec, args: tuple[Any, ...], kwargs: dict[str, Any]
+    ) -> tuple[dict[str, Any], float | None]:
         timeout_s = kwargs.pop("_timeout_s", None) or self._timeout_s
         return method.validate_inputs(method.bind_arguments(args, kwargs)), timeout_s
 
@@ -101,7 +109,7 @@ _TUPLES: dict[tuple[str, ...], type] = {}
 def _tuple_type(method: MethodSpec) -> type:
     names = tuple(o.name for o in method.outputs)
     if names not in _TUPLES:
-        _TUPLES[names] = namedtuple(f"{method.name}_result", names)  # type: ignore[misc]  # noqa: PYI024
+        _TUPLES[names] = namedtuple(f"{method.name}_result", names)
     return _TUPLES[names]
 
 
@@ -121,8 +129,9 @@ class ServiceProxy(_Base):
             if submit_native is not None:
                 inputs, timeout_s = self._prepare(method, args, kwargs)
                 future: Future[Any] = Future()
-                raw_future = submit_native(self._target, method.name, inputs, self._bindings,
-                                           timeout_s)  # fmt: skip
+                raw_future = submit_native(
+                    self._target, method.name, inputs, self._bindings, timeout_s
+                )
                 raw_future.add_done_callback(lambda f: _chain(f, future, method, self))
                 return future
             if ServiceProxy._pool is None:
@@ -153,8 +162,9 @@ class AsyncServiceProxy(_Base):
     def _make_method(self, method: MethodSpec) -> Callable[..., Any]:
         async def call(*args: Any, **kwargs: Any) -> Any:
             inputs, timeout_s = self._prepare(method, args, kwargs)
-            raw = await self._transport.call(self._target, method.name, inputs, self._bindings,
-                                             timeout_s)  # fmt: skip
+            raw = await self._transport.call(
+                self._target, method.name, inputs, self._bindings, timeout_s
+            )
             return self._unpack(method, raw)
 
         call.__name__ = call.__qualname__ = method.name

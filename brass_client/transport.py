@@ -4,6 +4,8 @@ above it is the same for both."""
 
 from __future__ import annotations
 
+import atexit
+import threading
 from typing import Any, Protocol
 
 import httpx
@@ -19,8 +21,14 @@ FORMAT_NAMES = {"json": codecs.JSON, "msgpack": codecs.MSGPACK, "bson": codecs.B
 class Transport(Protocol):
     def describe(self, service: str) -> dict[str, Any]: ...
 
-    def call(self, service: str, method: str, inputs: dict[str, Any],
-             bindings: dict[str, str], timeout_s: float | None) -> dict[str, Any]: ...  # fmt: skip
+    def call(
+        self,
+        service: str,
+        method: str,
+        inputs: dict[str, Any],
+        bindings: dict[str, str],
+        timeout_s: float | None,
+    ) -> dict[str, Any]: ...
 
 
 def raise_for_body(response: httpx.Response) -> Any:
@@ -59,21 +67,37 @@ def _http_timeout(timeout_s: float | None) -> httpx.Timeout:
     return httpx.Timeout(None if timeout_s is None else timeout_s + 10, connect=10)
 
 
+_shared: httpx.Client | None = None
+_shared_lock = threading.Lock()
+
+
+def shared_client() -> httpx.Client:
+    """One connection pool for every proxy and dataset client of the process."""
+    global _shared
+    with _shared_lock:
+        if _shared is None:
+            limits = httpx.Limits(max_connections=256, max_keepalive_connections=64)
+            _shared = httpx.Client(timeout=None, limits=limits)
+            atexit.register(_shared.close)
+        return _shared
+
+
 class HTTPTransport:
     """Calls through a Brass gateway, msgpack by default."""
 
     def __init__(self, base_url: str, fmt: str = "msgpack", client: httpx.Client | None = None):
         self.base_url = base_url.rstrip("/")
         self.format = _format(fmt)
-        self.client = client or httpx.Client(timeout=None)
+        self.client = client or shared_client()
 
     def describe(self, service: str) -> dict[str, Any]:
-        return self.get(f"/services/{service}")  # type: ignore[no-any-return]
+        return self.get(f"/services/{service}")
 
     def get(self, path: str, **params: Any) -> Any:
         try:
-            response = self.client.get(self.base_url + path, params=params,
-                                       headers={"Accept": codecs.JSON})  # fmt: skip
+            response = self.client.get(
+                self.base_url + path, params=params, headers={"Accept": codecs.JSON}
+            )
         except httpx.HTTPError as exc:
             raise TransportError(f"cannot reach {self.base_url}: {exc}") from None
         return raise_for_body(response)
@@ -85,8 +109,14 @@ class HTTPTransport:
             raise TransportError(f"cannot reach {self.base_url}: {exc}") from None
         return raise_for_body(response)
 
-    def call(self, service: str, method: str, inputs: dict[str, Any],
-             bindings: dict[str, str], timeout_s: float | None) -> dict[str, Any]:  # fmt: skip
+    def call(
+        self,
+        service: str,
+        method: str,
+        inputs: dict[str, Any],
+        bindings: dict[str, str],
+        timeout_s: float | None,
+    ) -> dict[str, Any]:
         try:
             response = self.client.post(
                 f"{self.base_url}/services/{service}/{method}",
@@ -97,17 +127,15 @@ class HTTPTransport:
             )
         except httpx.HTTPError as exc:
             raise TransportError(f"cannot reach {self.base_url}: {exc}") from None
-        return raise_for_body(response)  # type: ignore[no-any-return]
-
-    def close(self) -> None:
-        self.client.close()
+        return raise_for_body(response)
 
 
 class AsyncHTTPTransport:
     """The asyncio twin of ``HTTPTransport``."""
 
-    def __init__(self, base_url: str, fmt: str = "msgpack",
-                 client: httpx.AsyncClient | None = None) -> None:  # fmt: skip
+    def __init__(
+        self, base_url: str, fmt: str = "msgpack", client: httpx.AsyncClient | None = None
+    ) -> None:
         self.base_url = base_url.rstrip("/")
         self.format = _format(fmt)
         limits = httpx.Limits(max_connections=1000, max_keepalive_connections=100)
@@ -115,14 +143,21 @@ class AsyncHTTPTransport:
 
     async def describe(self, service: str) -> dict[str, Any]:
         try:
-            response = await self.client.get(f"{self.base_url}/services/{service}",
-                                             headers={"Accept": codecs.JSON})  # fmt: skip
+            response = await self.client.get(
+                f"{self.base_url}/services/{service}", headers={"Accept": codecs.JSON}
+            )
         except httpx.HTTPError as exc:
             raise TransportError(f"cannot reach {self.base_url}: {exc}") from None
-        return raise_for_body(response)  # type: ignore[no-any-return]
+        return raise_for_body(response)
 
-    async def call(self, service: str, method: str, inputs: dict[str, Any],
-                   bindings: dict[str, str], timeout_s: float | None) -> dict[str, Any]:  # fmt: skip
+    async def call(
+        self,
+        service: str,
+        method: str,
+        inputs: dict[str, Any],
+        bindings: dict[str, str],
+        timeout_s: float | None,
+    ) -> dict[str, Any]:
         try:
             response = await self.client.post(
                 f"{self.base_url}/services/{service}/{method}",
@@ -133,7 +168,7 @@ class AsyncHTTPTransport:
             )
         except httpx.HTTPError as exc:
             raise TransportError(f"cannot reach {self.base_url}: {exc}") from None
-        return raise_for_body(response)  # type: ignore[no-any-return]
+        return raise_for_body(response)
 
     async def aclose(self) -> None:
         await self.client.aclose()

@@ -49,8 +49,9 @@ def make_app(gateway: Gateway) -> tornado.web.Application:
     )
 
 
-async def serve(settings: Settings, ready: asyncio.Event | None = None,
-                stop: asyncio.Event | None = None) -> None:  # fmt: skip
+async def serve(
+    settings: Settings, ready: asyncio.Event | None = None, stop: asyncio.Event | None = None
+) -> None:
     """Run the gateway until ``stop`` is set (or SIGTERM/SIGINT when run standalone)."""
     if not settings.debug:
         # One line per request is too much for a server meant to take thousands a second;

@@ -17,7 +17,13 @@ from typing import Any
 import redis.asyncio as aioredis
 
 from brass import protocol as p
-from brass.errors import BrassError, CallCancelled, CallNotFound, DeadlineExceeded, NoWorkerAvailable
+from brass.errors import (
+    BrassError,
+    CallCancelled,
+    CallNotFound,
+    DeadlineExceeded,
+    NoWorkerAvailable,
+)
 from brass.settings import Settings
 
 __all__ = ["CallBroker"]
@@ -33,7 +39,7 @@ def _now_ms() -> int:
 
 class CallBroker:
     def __init__(self, redis: aioredis.Redis, settings: Settings) -> None:
-        self.redis = redis
+        self.redis: Any = redis  # redis-py's reply types are unions of every shape
         self.settings = settings
         self.owner = f"gw-{os.getpid()}-{os.urandom(4).hex()}"
         self.reply_stream = p.reply_stream(self.owner)
@@ -45,8 +51,11 @@ class CallBroker:
 
     async def start(self) -> None:
         # The reader gets a connection of its own: it blocks in XREAD most of the time.
-        self._reader_redis = aioredis.Redis(connection_pool=aioredis.ConnectionPool.from_url(
-            self.settings.redis_url, max_connections=2))  # fmt: skip
+        self._reader_redis: Any = aioredis.Redis(
+            connection_pool=aioredis.ConnectionPool.from_url(
+                self.settings.redis_url, max_connections=2
+            )
+        )
         self._reader = asyncio.create_task(self._read_replies())
 
     async def stop(self) -> None:
@@ -99,8 +108,9 @@ class CallBroker:
         now = _now_ms()
         s = self.settings
         pipe = self.redis.pipeline(transaction=False)
-        p.stage_submit(pipe, envelope, p.record_ttl_s(envelope, s.result_ttl_s,
-                                                      s.sync_result_ttl_s, now), now)  # fmt: skip
+        p.stage_submit(
+            pipe, envelope, p.record_ttl_s(envelope, s.result_ttl_s, s.sync_result_ttl_s, now), now
+        )
         await pipe.execute()
 
     async def call(self, envelope: p.CallEnvelope) -> p.CallResult:
@@ -115,9 +125,15 @@ class CallBroker:
                 wait_s = min(self.settings.queue_wait_s, remaining_s + _DEADLINE_GRACE_S)
                 return await asyncio.wait_for(asyncio.shield(waiter), max(wait_s, 0.001))
             if await self._withdraw(keys=[p.call_key(envelope.id)]):
-                return await self._settle(envelope, NoWorkerAvailable(
-                    f"no worker took the call within {self.settings.queue_wait_s:g} s; the "
-                    f"queue {envelope.queue} has no free worker", queue=envelope.queue), notify=False)  # fmt: skip
+                return await self._settle(
+                    envelope,
+                    NoWorkerAvailable(
+                        f"no worker took the call within {self.settings.queue_wait_s:g} s; the "
+                        f"queue {envelope.queue} has no free worker",
+                        queue=envelope.queue,
+                    ),
+                    notify=False,
+                )
             remaining_s = envelope.deadline_ms / 1000 - time.time() + _DEADLINE_GRACE_S
             with contextlib.suppress(TimeoutError):
                 return await asyncio.wait_for(asyncio.shield(waiter), max(remaining_s, 0.001))
@@ -146,7 +162,9 @@ class CallBroker:
     async def status(self, call_id: str) -> tuple[dict[str, str], p.CallResult | None]:
         raw = await self.redis.hgetall(p.call_key(call_id))
         if not raw:
-            raise CallNotFound(f"no call {call_id!r} (unknown, or its result expired)", call=call_id)
+            raise CallNotFound(
+                f"no call {call_id!r} (unknown, or its result expired)", call=call_id
+            )
         record = {k.decode(): v.decode() for k, v in raw.items()}
         result = None
         if record.get("status") in p.FINAL_STATUSES:

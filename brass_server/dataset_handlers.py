@@ -59,7 +59,8 @@ class FileHandler(BaseHandler):
         length = self.request.headers.get("Content-Length")
         if length and length.isdigit() and int(length) > limit:
             raise PayloadTooLarge(f"the file is {length} bytes; the limit is {limit}")
-        self.request.connection.set_max_body_size(limit)  # type: ignore[attr-defined]
+        connection: Any = self.request.connection
+        connection.set_max_body_size(limit)
         name = self.path_kwargs["name"]
         await self.gateway.datasets.info(name)  # 404 before reading a large body
         self._upload = self.gateway.datasets.new_upload(name)

@@ -16,28 +16,27 @@ import shutil
 import stat
 import tempfile
 import time
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 from typing import IO, Any
 
 import redis.asyncio as aioredis
 
 from brass import protocol as p
-from brass.datasets import blob_dir, dataset_dir, draft_dir, version_dir, version_manifest
+from brass.datasets import (
+    blob_dir,
+    clean_path,
+    dataset_dir,
+    draft_dir,
+    version_dir,
+    version_manifest,
+)
 from brass.errors import Conflict, DatasetNotFound, FileNotFound, InputError
 from brass.names import check_name, parse_ref
 from brass.service import RESOURCE_KINDS
 
-__all__ = ["DatasetStore", "clean_path"]
+__all__ = ["DatasetStore"]
 
 _CHUNK = 1 << 20
-
-
-def clean_path(path: str) -> str:
-    """A dataset file path, normalised to ``a/b/c`` (no leading slash, no ``..``)."""
-    parts = [part for part in PurePosixPath("/" + path).parts[1:] if part not in ("", ".")]
-    if not parts or ".." in parts or any(part.startswith(".brass") for part in parts):
-        raise InputError("path", f"{path!r} is not a valid file path in a dataset")
-    return "/".join(parts)
 
 
 def _sha256_file(path: Path) -> str:
@@ -51,7 +50,7 @@ def _sha256_file(path: Path) -> str:
 class DatasetStore:
     def __init__(self, data_dir: Path, redis: aioredis.Redis) -> None:
         self.data_dir = Path(data_dir)
-        self.redis = redis
+        self.redis: Any = redis  # redis-py's reply types are unions of every shape
         self._version_script = redis.register_script(p.DATASET_VERSION_SCRIPT)
         self._locks: dict[str, asyncio.Lock] = {}
 

@@ -153,8 +153,10 @@ class ServiceHandler(BaseHandler):
         version, created = await self.gateway.registry.register(
             f"{ns}/{name}", body["spec"], body["start"], if_changed=bool(body.get("if_changed"))
         )
-        self.send({"name": f"{ns}/{name}", "version": version, "created": created},
-                  201 if created else 200)  # fmt: skip
+        self.send(
+            {"name": f"{ns}/{name}", "version": version, "created": created},
+            201 if created else 200,
+        )
 
 
 @tornado.web.stream_request_body
@@ -243,7 +245,9 @@ class CallHandler(BaseHandler):
             if not 0 < value <= 86400:
                 raise ValueError
         except ValueError:
-            raise InputError("timeout_s", f"must be a number of seconds in (0, 86400], not {text!r}") from None
+            raise InputError(
+                "timeout_s", f"must be a number of seconds in (0, 86400], not {text!r}"
+            ) from None
         return value
 
     async def _bindings(self, resources: list[str], in_body: Any) -> dict[str, str]:
@@ -252,7 +256,9 @@ class CallHandler(BaseHandler):
             if key not in CALL_OPTIONS:
                 given[key] = self.get_query_argument(key)
         if in_body is not None:
-            if not isinstance(in_body, dict) or not all(isinstance(v, str) for v in in_body.values()):
+            if not isinstance(in_body, dict) or not all(
+                isinstance(v, str) for v in in_body.values()
+            ):
                 raise InputError("_datasets", "must be an object of data resource -> dataset name")
             given.update(in_body)
         for key in given:
@@ -284,8 +290,11 @@ class CallStatusHandler(BaseHandler):
         for key in ("created_ms", "started_ms", "finished_ms", "attempt"):
             if record.get(key):
                 body[key] = int(record[key])
-        body["progress"] = float(record["progress"]) if record.get("progress") else (
-            1.0 if record.get("status") == p.DONE else 0.0)  # fmt: skip
+        body["progress"] = (
+            float(record["progress"])
+            if record.get("progress")
+            else (1.0 if record.get("status") == p.DONE else 0.0)
+        )
         if result is not None:
             if result.ok:
                 outputs = codecs.decode(result.outputs, codecs.MSGPACK) if result.outputs else {}
@@ -308,4 +317,3 @@ class OpenAPIHandler(BaseHandler):
         for name in await self.gateway.registry.names():
             services.append(await self.gateway.registry.get(name))
         self.send(openapi_document(services), fmt=codecs.JSON)
-

@@ -70,11 +70,21 @@ def _method_operation(service: ServiceVersion, name: str) -> dict[str, Any]:
         for r in service.spec.data_resources
     ]
     parameters += [
-        {"name": "async", "in": "query", "required": False, "schema": {"type": "string"},
-         "description": "1: answer 202 with a call id at once"},
-        {"name": "timeout_s", "in": "query", "required": False, "schema": {"type": "number"},
-         "description": "deadline of the call in seconds"},
-    ]  # fmt: skip
+        {
+            "name": "async",
+            "in": "query",
+            "required": False,
+            "schema": {"type": "string"},
+            "description": "1: answer 202 with a call id at once",
+        },
+        {
+            "name": "timeout_s",
+            "in": "query",
+            "required": False,
+            "schema": {"type": "number"},
+            "description": "deadline of the call in seconds",
+        },
+    ]
     content = {fmt: {"schema": body} for fmt in codecs.FORMATS}
     return {
         "operationId": f"{service.name.replace('/', '_')}_{name}",
@@ -84,31 +94,62 @@ def _method_operation(service: ServiceVersion, name: str) -> dict[str, Any]:
         "parameters": parameters,
         "requestBody": {"required": True, "content": content},
         "responses": {
-            "200": {"description": "the outputs", "content": {fmt: {"schema": outputs} for fmt in codecs.FORMATS}},
-            "202": _json("accepted (async=1)", {"type": "object", "properties": {"call_id": {"type": "string"}}}),
+            "200": {
+                "description": "the outputs",
+                "content": {fmt: {"schema": outputs} for fmt in codecs.FORMATS},
+            },
+            "202": _json(
+                "accepted (async=1)",
+                {"type": "object", "properties": {"call_id": {"type": "string"}}},
+            ),
             **_ERROR_RESPONSES,
         },
-    }  # fmt: skip
+    }
 
 
 def openapi_document(services: list[ServiceVersion]) -> dict[str, Any]:
     paths: dict[str, Any] = {
-        "/services": {"get": {"operationId": "list_services", "summary": "Loaded services",
-                              "responses": {"200": _json("the services")}}},
-        "/healthz": {"get": {"operationId": "health", "summary": "Health",
-                             "responses": {"200": _json("healthy")}}},
-        "/calls/{call_id}": {
-            "parameters": [{"name": "call_id", "in": "path", "required": True,
-                            "schema": {"type": "string"}}],
-            "get": {"operationId": "call_status", "summary": "Status and result of a call",
-                    "responses": {"200": _json("status"), "404": _ERROR_RESPONSES["404"]}},
-            "delete": {"operationId": "cancel_call", "summary": "Cancel a call",
-                       "responses": {"200": _json("cancelled"), "202": _json("cancelling"),
-                                     "404": _ERROR_RESPONSES["404"]}},
+        "/services": {
+            "get": {
+                "operationId": "list_services",
+                "summary": "Loaded services",
+                "responses": {"200": _json("the services")},
+            }
         },
-        "/datasets": {"get": {"operationId": "list_datasets", "summary": "Datasets",
-                              "responses": {"200": _json("the datasets")}}},
-    }  # fmt: skip
+        "/healthz": {
+            "get": {
+                "operationId": "health",
+                "summary": "Health",
+                "responses": {"200": _json("healthy")},
+            }
+        },
+        "/calls/{call_id}": {
+            "parameters": [
+                {"name": "call_id", "in": "path", "required": True, "schema": {"type": "string"}}
+            ],
+            "get": {
+                "operationId": "call_status",
+                "summary": "Status and result of a call",
+                "responses": {"200": _json("status"), "404": _ERROR_RESPONSES["404"]},
+            },
+            "delete": {
+                "operationId": "cancel_call",
+                "summary": "Cancel a call",
+                "responses": {
+                    "200": _json("cancelled"),
+                    "202": _json("cancelling"),
+                    "404": _ERROR_RESPONSES["404"],
+                },
+            },
+        },
+        "/datasets": {
+            "get": {
+                "operationId": "list_datasets",
+                "summary": "Datasets",
+                "responses": {"200": _json("the datasets")},
+            }
+        },
+    }
     for service in services:
         paths[f"/services/{service.name}"] = {
             "get": {
@@ -124,8 +165,11 @@ def openapi_document(services: list[ServiceVersion]) -> dict[str, Any]:
             }
     return {
         "openapi": "3.1.0",
-        "info": {"title": "Brass", "version": __version__,
-                 "description": "Robotics and automation algorithms as web services."},
+        "info": {
+            "title": "Brass",
+            "version": __version__,
+            "description": "Robotics and automation algorithms as web services.",
+        },
         "paths": paths,
         "components": {"schemas": {"Error": _ERROR}},
-    }  # fmt: skip
+    }

@@ -48,7 +48,7 @@ def _digest(spec: dict[str, Any], start: dict[str, Any]) -> str:
 
 class Registry:
     def __init__(self, redis: aioredis.Redis) -> None:
-        self.redis = redis
+        self.redis: Any = redis  # redis-py's reply types are unions of every shape
         self._cache: dict[str, dict[str, Any]] = {}
         self._register = redis.register_script(p.REGISTER_SCRIPT)
         self._listener: asyncio.Task[None] | None = None
@@ -107,7 +107,7 @@ class Registry:
                 service=name,
                 version=version,
             )
-        return found  # type: ignore[no-any-return]
+        return found
 
     async def names(self) -> list[str]:
         return sorted(n.decode() for n in await self.redis.smembers(p.SERVICES_KEY))

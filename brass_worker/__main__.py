@@ -39,8 +39,9 @@ def main(argv: list[str] | None = None) -> int:
             bindings[resource] = ref
             if path:
                 mounts[resource] = path
-        worker = Worker(settings, name, version, bindings, mounts, burst=args.burst,
-                        worker_id=args.id)  # fmt: skip
+        worker = Worker(
+            settings, name, version, bindings, mounts, burst=args.burst, worker_id=args.id
+        )
         worker.run()
     except Exception as exc:  # a worker that cannot start says why in one line
         print(f"brass_worker: {exc}", file=sys.stderr)

@@ -24,6 +24,7 @@ from typing import Any
 import msgpack
 
 from brass import codecs
+from brass.context import ClusterContext, set_cluster
 from brass.errors import (
     BrassError,
     CallCancelled,
@@ -32,7 +33,6 @@ from brass.errors import (
     ServiceError,
 )
 from brass.lifecycle import die_with_parent
-from brass.context import ClusterContext, set_cluster
 from brass.loading import load_class
 from brass.service import DataResource, Service, shutdown_hooks, spec_of, startup_hooks
 from brass.spec import ServiceSpec
@@ -64,8 +64,14 @@ def _service_error(exc: BaseException, debug: bool) -> ServiceError:
 class _Child:
     """Runs inside the service process."""
 
-    def __init__(self, conn: Connection, start: Mapping[str, Any], mounts: Mapping[str, Any],
-                 debug: bool, context: Mapping[str, Any]) -> None:  # fmt: skip
+    def __init__(
+        self,
+        conn: Connection,
+        start: Mapping[str, Any],
+        mounts: Mapping[str, Any],
+        debug: bool,
+        context: Mapping[str, Any],
+    ) -> None:
         self.conn = conn
         self.debug = debug
         cls = load_class(start)
@@ -121,8 +127,13 @@ class _Child:
             self.conn.send_bytes(_pack("result", ok, payload, status))
 
 
-def _child_main(conn: Connection, start: Mapping[str, Any], mounts: Mapping[str, Any],
-                debug: bool, context: Mapping[str, Any]) -> None:  # fmt: skip
+def _child_main(
+    conn: Connection,
+    start: Mapping[str, Any],
+    mounts: Mapping[str, Any],
+    debug: bool,
+    context: Mapping[str, Any],
+) -> None:
     # The worker handles SIGINT/SIGTERM (drain); the child only dies when told or killed.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
@@ -144,8 +155,15 @@ class StartupFailed(Exception):
 class Executor:
     """The worker's handle on its service process."""
 
-    def __init__(self, start: Mapping[str, Any], mounts: Mapping[str, Any], *, debug: bool,
-                 context: Mapping[str, Any], startup_timeout_s: float = 600.0) -> None:  # fmt: skip
+    def __init__(
+        self,
+        start: Mapping[str, Any],
+        mounts: Mapping[str, Any],
+        *,
+        debug: bool,
+        context: Mapping[str, Any],
+        startup_timeout_s: float = 600.0,
+    ) -> None:
         self.start_info = dict(start)
         self.mounts = dict(mounts)
         self.debug = debug
@@ -173,7 +191,9 @@ class Executor:
         try:
             message = msgpack.unpackb(parent.recv_bytes(), raw=False)
         except EOFError:
-            raise StartupFailed(f"the service process exited (code {self.process.exitcode})")
+            raise StartupFailed(
+                f"the service process exited (code {self.process.exitcode})"
+            ) from None
         if message[0] != "ready":
             self.kill()
             raise StartupFailed(message[1].get("message", "startup failed"))
@@ -191,9 +211,15 @@ class Executor:
         self.kill()
         self.start()
 
-    def run(self, call_id: str, method: str, inputs: bytes, deadline_ms: int,
-            tick: Callable[[], str | None],
-            on_progress: Callable[[float, str | None], None]) -> Outcome:  # fmt: skip
+    def run(
+        self,
+        call_id: str,
+        method: str,
+        inputs: bytes,
+        deadline_ms: int,
+        tick: Callable[[], str | None],
+        on_progress: Callable[[float, str | None], None],
+    ) -> Outcome:
         """Run one call. ``tick`` is polled while it runs; a non-None answer ("cancel")
         stops it, as does the deadline: the child is killed and started again."""
         assert self.conn is not None
@@ -229,8 +255,10 @@ class Executor:
         reason = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
         self.restart()
         return _error_outcome(
-            ServiceError(f"the service process died ({reason}) while running {method}",
-                         exception="ProcessDied")  # fmt: skip
+            ServiceError(
+                f"the service process died ({reason}) while running {method}",
+                exception="ProcessDied",
+            )
         )
 
     def shutdown(self, timeout_s: float = 30.0) -> None:

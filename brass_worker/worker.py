@@ -26,7 +26,13 @@ import redis
 
 from brass import protocol as p
 from brass.datasets import version_dir
-from brass.errors import CallCancelled, DeadlineExceeded, ServiceNotFound, VersionNotFound, WorkerLost
+from brass.errors import (
+    CallCancelled,
+    DeadlineExceeded,
+    ServiceNotFound,
+    VersionNotFound,
+    WorkerLost,
+)
 from brass.names import parse_ref
 from brass.settings import Settings
 from brass_worker.executor import Executor, Outcome
@@ -41,9 +47,17 @@ def _now_ms() -> int:
 
 
 class Worker:
-    def __init__(self, settings: Settings, service: str, version: int,
-                 bindings: Mapping[str, str], mounts: Mapping[str, str] | None = None,
-                 *, burst: bool = False, worker_id: str | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        settings: Settings,
+        service: str,
+        version: int,
+        bindings: Mapping[str, str],
+        mounts: Mapping[str, str] | None = None,
+        *,
+        burst: bool = False,
+        worker_id: str | None = None,
+    ) -> None:
         self.settings = settings
         self.service = service
         self.version = version
@@ -52,7 +66,8 @@ class Worker:
         self.stream = p.queue_stream(self.queue)
         self.burst = burst
         self.id = worker_id or f"{socket.gethostname()}-{os.getpid()}-{os.urandom(2).hex()}"
-        self.redis = redis.Redis.from_url(settings.redis_url)
+        # Typed Any: redis-py's reply types are unions of every possible shape.
+        self.redis: Any = redis.Redis.from_url(settings.redis_url)
         self.mounts = self._mounts(mounts or {})
         self.stopping = False
         self.current: str | None = None
@@ -96,11 +111,14 @@ class Worker:
     def run(self) -> None:
         record = self._record()
         self._ensure_group()
-        context = {"redis_url": self.settings.redis_url,
-                   "call_timeout_s": self.settings.call_timeout_s,
-                   "result_ttl_s": self.settings.sync_result_ttl_s}  # fmt: skip
-        self.executor = Executor(record["start"], self.mounts, debug=self.settings.debug,
-                                 context=context)  # fmt: skip
+        context = {
+            "redis_url": self.settings.redis_url,
+            "call_timeout_s": self.settings.call_timeout_s,
+            "result_ttl_s": self.settings.sync_result_ttl_s,
+        }
+        self.executor = Executor(
+            record["start"], self.mounts, debug=self.settings.debug, context=context
+        )
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
         try:
             self.executor.start()
@@ -178,19 +196,30 @@ class Worker:
         started = time.monotonic()
         lease = _Lease(self, entry_id, call)
         outcome = self.executor.run(
-            envelope.id, envelope.method, envelope.inputs, envelope.deadline_ms,
-            tick=lease.tick, on_progress=lease.progress,
-        )  # fmt: skip
+            envelope.id,
+            envelope.method,
+            envelope.inputs,
+            envelope.deadline_ms,
+            tick=lease.tick,
+            on_progress=lease.progress,
+        )
         self.current = None
         self._finish_call(entry_id, envelope, outcome, (time.monotonic() - started) * 1000)
 
-    def _finish_call(self, entry_id: bytes, envelope: p.CallEnvelope, outcome: Outcome,
-                     elapsed_ms: float = 0.0) -> None:  # fmt: skip
+    def _finish_call(
+        self, entry_id: bytes, envelope: p.CallEnvelope, outcome: Outcome, elapsed_ms: float = 0.0
+    ) -> None:
         ok, payload, status = outcome
         result = p.CallResult(
-            envelope.id, ok, outputs=payload if ok else None, error=None if ok else payload,
-            status=status, worker=self.id, attempt=envelope.attempt, elapsed_ms=elapsed_ms,
-        ).pack()  # fmt: skip
+            envelope.id,
+            ok,
+            outputs=payload if ok else None,
+            error=None if ok else payload,
+            status=status,
+            worker=self.id,
+            attempt=envelope.attempt,
+            elapsed_ms=elapsed_ms,
+        ).pack()
         ttl = self.settings.result_ttl_s if envelope.tracked else self.settings.sync_result_ttl_s
         final = p.DONE if ok else (p.CANCELLED if status == 409 else p.FAILED)
         pipe = self.redis.pipeline(transaction=False)
@@ -202,8 +231,12 @@ class Worker:
             client=pipe,
         )
         if envelope.reply:
-            pipe.xadd(envelope.reply, {p.REPLY_FIELD: result}, maxlen=p.REPLY_STREAM_MAXLEN,
-                      approximate=True)  # fmt: skip
+            pipe.xadd(
+                envelope.reply,
+                {p.REPLY_FIELD: result},
+                maxlen=p.REPLY_STREAM_MAXLEN,
+                approximate=True,
+            )
         pipe.xack(self.stream, p.GROUP, entry_id)
         pipe.xdel(self.stream, entry_id)
         pipe.execute()
@@ -217,16 +250,23 @@ class Worker:
         stored = self.redis.get(p.result_key(envelope.id))
         pipe = self.redis.pipeline(transaction=False)
         if stored is not None and envelope.reply:  # its worker died before replying
-            pipe.xadd(envelope.reply, {p.REPLY_FIELD: stored}, maxlen=p.REPLY_STREAM_MAXLEN,
-                      approximate=True)  # fmt: skip
+            pipe.xadd(
+                envelope.reply,
+                {p.REPLY_FIELD: stored},
+                maxlen=p.REPLY_STREAM_MAXLEN,
+                approximate=True,
+            )
         pipe.xack(self.stream, p.GROUP, entry_id)
         pipe.xdel(self.stream, entry_id)
         pipe.execute()
 
-    def _dead_letter(self, entry_id: bytes, envelope: p.CallEnvelope,
-                     fields: Mapping[bytes, bytes]) -> None:  # fmt: skip
-        reason = (f"every worker that took this call died: delivered {envelope.attempt - 1} "
-                  f"times (the limit is {self.settings.max_deliveries})")  # fmt: skip
+    def _dead_letter(
+        self, entry_id: bytes, envelope: p.CallEnvelope, fields: Mapping[bytes, bytes]
+    ) -> None:
+        reason = (
+            f"every worker that took this call died: delivered {envelope.attempt - 1} "
+            f"times (the limit is {self.settings.max_deliveries})"
+        )
         log.error("dead-lettering %s: %s", envelope.id, reason)
         self.redis.xadd(
             p.dead_letter_stream(self.queue),
@@ -242,8 +282,12 @@ class Worker:
         if not force and now - self._last_beat < p.HEARTBEAT_INTERVAL_S:
             return
         self._last_beat = now
-        state = {"queue": self.queue, "call": self.current, "pid": os.getpid(),
-                 "stopping": self.stopping}  # fmt: skip
+        state = {
+            "queue": self.queue,
+            "call": self.current,
+            "pid": os.getpid(),
+            "stopping": self.stopping,
+        }
         self.redis.set(p.worker_key(self.id), json.dumps(state), ex=p.HEARTBEAT_TTL_S)
 
 

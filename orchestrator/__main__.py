@@ -21,7 +21,9 @@ def main(argv: list[str] | None = None) -> int:
     start = sub.add_parser("up", help="start Valkey, the gateway, the orchestrator, examples")
     start.add_argument("--host", help="address to listen on (default 127.0.0.1)")
     start.add_argument("--port", type=int, help="port to listen on (default 8888)")
-    start.add_argument("--data-dir", type=Path, help="where state lives (default ~/.local/share/brass)")
+    start.add_argument(
+        "--data-dir", type=Path, help="where state lives (default ~/.local/share/brass)"
+    )
     start.add_argument("--no-examples", action="store_true", help="do not load the examples")
     sub.add_parser("run", help="run the control loop against BRASS_REDIS_URL")
     args = parser.parse_args(argv)

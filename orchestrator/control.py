@@ -51,7 +51,8 @@ class Orchestrator:
         self.settings = settings
         self.backend = backend
         self.interval_s = interval_s
-        self.redis = redis.Redis.from_url(settings.redis_url)
+        # Typed Any: redis-py's reply types are unions of every possible shape.
+        self.redis: Any = redis.Redis.from_url(settings.redis_url)
         self.queues: dict[str, QueueState] = {}
 
     # --- what exists ----------------------------------------------------------------------
@@ -104,8 +105,13 @@ class Orchestrator:
             settling = now - state.started_at < 2.0
             if count < floor or (waiting and not settling and count < self.settings.max_workers):
                 self._start(queue, state, now)
-            elif (count > floor or not warm) and count > 0 and not waiting and not running \
-                    and now - state.last_busy > self.settings.idle_timeout_s:  # fmt: skip
+            elif (
+                (count > floor or not warm)
+                and count > 0
+                and not waiting
+                and not running
+                and now - state.last_busy > self.settings.idle_timeout_s
+            ):
                 log.info("stopping an idle worker of %s", queue)
                 self.backend.stop(state.workers.pop())
                 state.last_busy = now
@@ -127,8 +133,9 @@ class Orchestrator:
                 state.failures += 1
                 delay = min(2.0**state.failures, 60.0)
                 state.retry_at = now + delay
-                log.warning("a worker of %s exited with code %s; retrying in %.0f s",
-                            queue, code, delay)  # fmt: skip
+                log.warning(
+                    "a worker of %s exited with code %s; retrying in %.0f s", queue, code, delay
+                )
             else:
                 state.failures = 0
 

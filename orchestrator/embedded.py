@@ -41,8 +41,9 @@ def free_port() -> int:
 class EmbeddedValkey:
     """A real valkey-server on a loopback port, persisting (AOF) under ``directory``."""
 
-    def __init__(self, directory: Path | None = None, port: int | None = None,
-                 persist: bool = True) -> None:  # fmt: skip
+    def __init__(
+        self, directory: Path | None = None, port: int | None = None, persist: bool = True
+    ) -> None:
         self.directory = directory
         self.port = port or free_port()
         self.persist = persist
@@ -53,15 +54,27 @@ class EmbeddedValkey:
         return f"redis://127.0.0.1:{self.port}/0"
 
     def start(self, timeout_s: float = 10.0) -> EmbeddedValkey:
-        args = [find_valkey_server(), "--port", str(self.port), "--bind", "127.0.0.1",
-                "--save", "", "--loglevel", "warning", "--daemonize", "no"]  # fmt: skip
+        args = [
+            find_valkey_server(),
+            "--port",
+            str(self.port),
+            "--bind",
+            "127.0.0.1",
+            "--save",
+            "",
+            "--loglevel",
+            "warning",
+            "--daemonize",
+            "no",
+        ]
         if self.directory is not None:
             self.directory.mkdir(parents=True, exist_ok=True)
             args += ["--dir", str(self.directory)]
         if self.persist and self.directory is not None:
             args += ["--appendonly", "yes"]
-        self.process = subprocess.Popen(args, preexec_fn=die_with_parent, start_new_session=True,
-                                        stdout=subprocess.DEVNULL)  # fmt: skip
+        self.process = subprocess.Popen(
+            args, preexec_fn=die_with_parent, start_new_session=True, stdout=subprocess.DEVNULL
+        )
         client = redis.Redis.from_url(self.url)
         deadline = time.monotonic() + timeout_s
         while True:
@@ -71,7 +84,7 @@ class EmbeddedValkey:
             except redis.ConnectionError:
                 if self.process.poll() is not None or time.monotonic() > deadline:
                     self.stop()
-                    raise RuntimeError(f"valkey-server did not start on port {self.port}")
+                    raise RuntimeError(f"valkey-server did not start on port {self.port}") from None
                 time.sleep(0.02)
             finally:
                 client.close()

@@ -17,6 +17,8 @@ from brass.settings import Settings
 __all__ = ["ProcessBackend"]
 
 log = logging.getLogger("brass.orchestrator")
+
+
 class ProcessBackend:
     def __init__(self, settings: Settings, drain_timeout_s: float = 60.0) -> None:
         self.settings = settings
@@ -29,8 +31,9 @@ class ProcessBackend:
             args += ["--bind", f"{resource}={ref}"]
         # A session of its own: a Ctrl-C at the terminal reaches `brass up` alone, which then
         # stops everything in order (workers drain before Valkey stops).
-        return subprocess.Popen(args, env=self.env, preexec_fn=die_with_parent,
-                                start_new_session=True)
+        return subprocess.Popen(
+            args, env=self.env, preexec_fn=die_with_parent, start_new_session=True
+        )
 
     def stop(self, handle: subprocess.Popen[bytes]) -> None:
         """SIGTERM (the worker drains its call), then SIGKILL if it outlives the drain."""
@@ -40,8 +43,9 @@ class ProcessBackend:
         try:
             handle.wait(self.drain_timeout_s)
         except subprocess.TimeoutExpired:
-            log.warning("worker %d did not drain in %.0f s: killing it", handle.pid,
-                        self.drain_timeout_s)  # fmt: skip
+            log.warning(
+                "worker %d did not drain in %.0f s: killing it", handle.pid, self.drain_timeout_s
+            )
             handle.kill()
             handle.wait()
 

@@ -19,10 +19,10 @@ from types import FrameType
 
 import httpx
 
+from brass.lifecycle import die_with_parent
 from brass.settings import Settings
 from orchestrator.control import Orchestrator
 from orchestrator.embedded import EmbeddedValkey
-from brass.lifecycle import die_with_parent
 from orchestrator.process import ProcessBackend
 
 __all__ = ["find_content_dir", "up"]
@@ -58,10 +58,22 @@ def load_examples(url: str, services_dir: Path, env: dict[str, str]) -> None:
     changed). Each runs in its own process: service modules share the name ``service``."""
     for file in sorted(services_dir.glob("*/service.py")):
         result = subprocess.run(
-            [sys.executable, "-m", "brass_client.cli", "load", "--url", url, "--if-changed",
-             "--namespace", EXAMPLE_NAMESPACE, str(file)],
-            env=env, capture_output=True, text=True,
-        )  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "brass_client.cli",
+                "load",
+                "--url",
+                url,
+                "--if-changed",
+                "--namespace",
+                EXAMPLE_NAMESPACE,
+                str(file),
+            ],
+            env=env,
+            capture_output=True,
+            text=True,
+        )
         if result.returncode:
             log.error("could not load %s: %s", file, result.stderr.strip())
         else:
@@ -73,9 +85,11 @@ def create_datasets(url: str, datasets_dir: Path, env: dict[str, str]) -> None:
     if not recipe.exists():
         return
     result = subprocess.run(
-        [sys.executable, str(recipe), "--url", url, "--if-missing"], env=env,
-        capture_output=True, text=True,
-    )  # fmt: skip
+        [sys.executable, str(recipe), "--url", url, "--if-missing"],
+        env=env,
+        capture_output=True,
+        text=True,
+    )
     if result.returncode:
         log.error("could not create the robot datasets: %s", result.stderr.strip()[-2000:])
     elif result.stdout.strip():
@@ -101,8 +115,12 @@ def up(settings: Settings, examples: bool = True) -> int:
         url = f"http://{settings.host}:{settings.port}"
         settings = settings.replace(url=url)
         env = {**ProcessBackend(settings).env}
-        gateway = subprocess.Popen([sys.executable, "-m", "brass_server"], env=env, start_new_session=True,
-                                   preexec_fn=die_with_parent)  # fmt: skip
+        gateway = subprocess.Popen(
+            [sys.executable, "-m", "brass_server"],
+            env=env,
+            start_new_session=True,
+            preexec_fn=die_with_parent,
+        )
         _wait_healthy(url, gateway)
         orchestrator = Orchestrator(settings, ProcessBackend(settings))
         runner = threading.Thread(target=orchestrator.run, args=(stop,), name="orchestrator")

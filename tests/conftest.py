@@ -19,7 +19,7 @@ import redis
 
 from brass import codecs
 from brass import protocol as p
-from orchestrator.embedded import EmbeddedValkey, free_port, find_valkey_server
+from orchestrator.embedded import EmbeddedValkey, find_valkey_server, free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 ECHO = ROOT / "services" / "echo" / "service.py"
@@ -62,9 +62,14 @@ class Cluster:
         self.redis = redis.Redis.from_url(valkey.url)
         self.data_dir = data_dir
         base = {
-            "redis_url": valkey.url, "port": self.port, "data_dir": data_dir,
-            "queue_wait_s": 5, "lease_ms": 1500, "call_timeout_s": 60, "debug": 0,
-        }  # fmt: skip
+            "redis_url": valkey.url,
+            "port": self.port,
+            "data_dir": data_dir,
+            "queue_wait_s": 5,
+            "lease_ms": 1500,
+            "call_timeout_s": 60,
+            "debug": 0,
+        }
         base.update(settings)
         clean = {k: v for k, v in os.environ.items() if not k.startswith("BRASS_")}
         self.env = {**clean, **{f"BRASS_{k.upper()}": str(v) for k, v in base.items()}}
@@ -84,14 +89,28 @@ class Cluster:
         """Load a service under a fresh name; returns ``name@version``."""
         name = name or f"tests/{target.parent.name.title()}_{uuid.uuid4().hex[:8]}"
         out = subprocess.run(
-            [sys.executable, "-m", "brass_client.cli", "load", "--url", self.url, "--name", name,
-             str(target)], env=self.env, capture_output=True, text=True, check=True,
-        ).stdout  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "brass_client.cli",
+                "load",
+                "--url",
+                self.url,
+                "--name",
+                name,
+                str(target),
+            ],
+            env=self.env,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
         version = out.strip().rsplit(" ", 1)[-1]
         return f"{name}@{version}"
 
-    def worker(self, service: str, *binds: str, wait: bool = True, **settings: Any
-               ) -> subprocess.Popen[bytes]:  # fmt: skip
+    def worker(
+        self, service: str, *binds: str, wait: bool = True, **settings: Any
+    ) -> subprocess.Popen[bytes]:
         env = {**self.env, **{f"BRASS_{k.upper()}": str(v) for k, v in settings.items()}}
         worker_id = f"test-{uuid.uuid4().hex[:8]}"
         args = [sys.executable, "-m", "brass_worker", service, "--id", worker_id]
@@ -101,17 +120,27 @@ class Cluster:
         process.worker_id = worker_id  # type: ignore[attr-defined]
         self.workers.append(process)
         if wait:
-            wait_for(lambda: process.poll() is not None or self.redis.exists(p.worker_key(worker_id)),
-                     what=f"worker {worker_id}")  # fmt: skip
+            wait_for(
+                lambda: process.poll() is not None or self.redis.exists(p.worker_key(worker_id)),
+                what=f"worker {worker_id}",
+            )
             assert process.poll() is None, f"worker exited with {process.returncode}"
         return process
 
-    def post(self, service: str, method: str, body: Any = None, fmt: str = codecs.JSON,
-             accept: str | None = None, params: dict[str, str] | None = None) -> httpx.Response:  # fmt: skip
+    def post(
+        self,
+        service: str,
+        method: str,
+        body: Any = None,
+        fmt: str = codecs.JSON,
+        accept: str | None = None,
+        params: dict[str, str] | None = None,
+    ) -> httpx.Response:
         content = codecs.encode(body if body is not None else {}, fmt)
         headers = {"Content-Type": fmt, "Accept": accept or fmt}
-        return self.http.post(f"/services/{service}/{method}", content=content, headers=headers,
-                              params=params or {})  # fmt: skip
+        return self.http.post(
+            f"/services/{service}/{method}", content=content, headers=headers, params=params or {}
+        )
 
     def close(self) -> None:
         for process in self.workers:

@@ -36,14 +36,16 @@ def test_binary_formats_return_arrays(cluster: Cluster, echo: str, fmt: str):
 
 def test_json_arrays_are_nested_lists(cluster: Cluster, echo: str):
     array = np.arange(6.0).reshape(2, 3)
-    response = cluster.post(echo, "echo", {"value": array}, fmt=codecs.MSGPACK,
-                            accept=codecs.JSON)  # fmt: skip
+    response = cluster.post(echo, "echo", {"value": array}, fmt=codecs.MSGPACK, accept=codecs.JSON)
     assert response.json() == {"value": [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]]}
 
 
 def test_curl_default_content_type_is_read_as_json(cluster: Cluster, echo: str):
-    response = cluster.http.post(f"/services/{echo}/echo", content=b'{"value": 7}',
-                                 headers={"Content-Type": "application/x-www-form-urlencoded"})  # fmt: skip
+    response = cluster.http.post(
+        f"/services/{echo}/echo",
+        content=b'{"value": 7}',
+        headers={"Content-Type": "application/x-www-form-urlencoded"},
+    )
     assert response.status_code == 200 and response.json() == {"value": 7}
 
 
@@ -68,12 +70,14 @@ def _error(response) -> dict:
         ("bad name/x/echo", {}, 400, "InputError", "not a valid name"),
     ],
 )
-def test_errors_are_structured_and_name_what_is_wrong(cluster, echo, path, body, status, kind,
-                                                      words):  # fmt: skip
+def test_errors_are_structured_and_name_what_is_wrong(
+    cluster, echo, path, body, status, kind, words
+):
     path = path.format(echo=echo, echo_name=echo.split("@")[0])
     for fmt in FORMATS:
-        response = cluster.http.post(f"/services/{path}", content=codecs.encode(body, fmt),
-                                     headers={"Content-Type": fmt})  # fmt: skip
+        response = cluster.http.post(
+            f"/services/{path}", content=codecs.encode(body, fmt), headers={"Content-Type": fmt}
+        )
         assert response.status_code == status, response.text
         assert response.headers["Content-Type"] == fmt  # the error in the request's format
         error = _error(response)
@@ -88,14 +92,16 @@ def test_service_error_carries_the_exception_type(cluster: Cluster, echo: str):
 
 def test_malformed_bodies(cluster: Cluster, echo: str):
     for fmt, body in [(codecs.JSON, b"{"), (codecs.MSGPACK, b"\xc1"), (codecs.BSON, b"\x01")]:
-        response = cluster.http.post(f"/services/{echo}/echo", content=body,
-                                     headers={"Content-Type": fmt})  # fmt: skip
+        response = cluster.http.post(
+            f"/services/{echo}/echo", content=body, headers={"Content-Type": fmt}
+        )
         assert response.status_code == 400
         assert _error(response)["type"] == "MalformedBody"
     response = cluster.http.post(f"/services/{echo}/echo", content=b"[1]")
     assert response.status_code == 400 and "object of inputs" in _error(response)["message"]
-    response = cluster.http.post(f"/services/{echo}/echo", content=b"x",
-                                 headers={"Content-Type": "text/plain"})  # fmt: skip
+    response = cluster.http.post(
+        f"/services/{echo}/echo", content=b"x", headers={"Content-Type": "text/plain"}
+    )
     assert response.status_code == 415
 
 
@@ -129,23 +135,30 @@ def test_async_call_reports_progress_and_result(cluster: Cluster, echo: str):
     assert response.status_code == 202
     call_id = response.json()["call_id"]
     assert response.headers["Location"] == f"/calls/{call_id}"
-    seen = wait_for(lambda: (s := cluster.http.get(f"/calls/{call_id}").json())["progress"] > 0
-                    and s, what="progress")  # fmt: skip
+    seen = wait_for(
+        lambda: (s := cluster.http.get(f"/calls/{call_id}").json())["progress"] > 0 and s,
+        what="progress",
+    )
     assert seen["status"] == "running" and 0 < seen["progress"] <= 1
-    done = wait_for(lambda: (s := cluster.http.get(f"/calls/{call_id}").json())["status"] == "done"
-                    and s, what="the result")  # fmt: skip
+    done = wait_for(
+        lambda: (s := cluster.http.get(f"/calls/{call_id}").json())["status"] == "done" and s,
+        what="the result",
+    )
     assert done["outputs"]["slept"] >= 1.0 and done["progress"] == 1.0
     assert cluster.http.get("/calls/0123456789abcdef").status_code == 404
 
 
 def test_cancel_a_running_call(cluster: Cluster, echo: str):
     call_id = cluster.post(echo, "sleep", {"seconds": 30}, params={"async": "1"}).json()["call_id"]
-    wait_for(lambda: cluster.http.get(f"/calls/{call_id}").json()["status"] == "running",
-             what="running")  # fmt: skip
+    wait_for(
+        lambda: cluster.http.get(f"/calls/{call_id}").json()["status"] == "running", what="running"
+    )
     began = time.monotonic()
     assert cluster.http.delete(f"/calls/{call_id}").json()["status"] == "cancelling"
-    final = wait_for(lambda: (s := cluster.http.get(f"/calls/{call_id}").json())["status"]
-                     == "cancelled" and s, what="cancelled")  # fmt: skip
+    final = wait_for(
+        lambda: (s := cluster.http.get(f"/calls/{call_id}").json())["status"] == "cancelled" and s,
+        what="cancelled",
+    )
     assert final["error"]["type"] == "CallCancelled"
     assert time.monotonic() - began < 5
     # The worker restarted its service process and serves the next call.
@@ -160,10 +173,15 @@ def test_cancel_a_waiting_synchronous_call(cluster: Cluster, echo: str):
 
     thread = threading.Thread(target=call)
     thread.start()
-    record = wait_for(lambda: [k for k in cluster.redis.scan_iter("brass:call:*")
-                               if cluster.redis.hget(k, "method") == b"sleep"
-                               and cluster.redis.hget(k, "status") == b"running"],
-                      what="the running call")  # fmt: skip
+    record = wait_for(
+        lambda: [
+            k
+            for k in cluster.redis.scan_iter("brass:call:*")
+            if cluster.redis.hget(k, "method") == b"sleep"
+            and cluster.redis.hget(k, "status") == b"running"
+        ],
+        what="the running call",
+    )
     call_id = record[0].decode().split("{")[1].rstrip("}")
     cluster.http.delete(f"/calls/{call_id}")
     thread.join(10)
@@ -208,8 +226,11 @@ def test_no_worker_answers_503_and_the_call_is_withdrawn(valkey, tmp_path):
         # A worker that comes later must not run the withdrawn call.
         quick.worker(service)
         assert quick.post(service, "echo", {"value": 2}).json() == {"value": 2}
-        statuses = {quick.redis.hget(k, "status") for k in quick.redis.scan_iter("brass:call:*")
-                    if quick.redis.hget(k, "service") == service.encode()}  # fmt: skip
+        statuses = {
+            quick.redis.hget(k, "status")
+            for k in quick.redis.scan_iter("brass:call:*")
+            if quick.redis.hget(k, "service") == service.encode()
+        }
         assert statuses == {b"failed", b"done"}
     finally:
         quick.close()

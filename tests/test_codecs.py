@@ -8,8 +8,20 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from brass import Bool, Bytes, Float, Image, Int, List, PointCloud, Polygon, Pose, Record, String
-from brass import codecs
+from brass import (
+    Bool,
+    Bytes,
+    Float,
+    Image,
+    Int,
+    List,
+    PointCloud,
+    Polygon,
+    Pose,
+    Record,
+    String,
+    codecs,
+)
 from brass.errors import MalformedBody, UnsupportedFormat
 
 FORMATS = [codecs.JSON, codecs.BSON, codecs.MSGPACK]
@@ -30,8 +42,11 @@ def rotations() -> st.SearchStrategy[np.ndarray]:
         return pose
 
     unit = st.floats(-1, 1).filter(lambda v: abs(v) > 1e-3)
-    return st.builds(build, st.lists(unit, min_size=4, max_size=4),
-                     st.lists(st.floats(-1e3, 1e3), min_size=3, max_size=3))  # fmt: skip
+    return st.builds(
+        build,
+        st.lists(unit, min_size=4, max_size=4),
+        st.lists(st.floats(-1e3, 1e3), min_size=3, max_size=3),
+    )
 
 
 def arrays(dtype: str, shape: st.SearchStrategy[tuple[int, ...]]) -> st.SearchStrategy[np.ndarray]:
@@ -53,8 +68,11 @@ CASES = [
     (Polygon, arrays("float64", st.tuples(st.integers(3, 20), st.just(2)))),
     (Image, hnp.arrays("uint8", st.tuples(st.integers(1, 8), st.integers(1, 8), st.just(3)))),
     (List[Float], st.lists(finite, max_size=10)),
-    (Record("R", name=String, pose=Pose), st.fixed_dictionaries({"name": st.text(), "pose": rotations()})),
-]  # fmt: skip
+    (
+        Record("R", name=String, pose=Pose),
+        st.fixed_dictionaries({"name": st.text(), "pose": rotations()}),
+    ),
+]
 
 
 def _equal(a, b) -> bool:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import signal
 import threading
-import time
 from pathlib import Path
 
 import httpx
@@ -16,12 +15,15 @@ from tests.conftest import ROOT, Cluster, decode, wait_for
 LIFECYCLE = ROOT / "tests" / "services" / "lifecycle" / "service.py"
 
 
-def _call_in_thread(cluster: Cluster, service: str, method: str, body: dict) -> tuple[threading.Thread, dict]:
+def _call_in_thread(
+    cluster: Cluster, service: str, method: str, body: dict
+) -> tuple[threading.Thread, dict]:
     box: dict = {}
 
     def run() -> None:
-        box["response"] = httpx.post(f"{cluster.url}/services/{service}/{method}", json=body,
-                                     timeout=60)  # fmt: skip
+        box["response"] = httpx.post(
+            f"{cluster.url}/services/{service}/{method}", json=body, timeout=60
+        )
 
     thread = threading.Thread(target=run)
     thread.start()
@@ -76,8 +78,9 @@ def test_a_long_call_is_not_run_twice(cluster: Cluster, tmp_path):
     cluster.worker(service)
     cluster.worker(service)  # idle, and reclaiming every lapsed lease
     # Four times the 1.5 s lease: the running worker keeps extending its claim.
-    response = httpx.post(f"{cluster.url}/services/{service}/sleep", json={"seconds": 6.0},
-                          timeout=60)  # fmt: skip
+    response = httpx.post(
+        f"{cluster.url}/services/{service}/sleep", json={"seconds": 6.0}, timeout=60
+    )
     assert response.status_code == 200
     assert _events(tmp_path).count("run") == 1
 
@@ -100,9 +103,9 @@ def test_a_call_that_kills_every_worker_is_dead_lettered(cluster: Cluster, tmp_p
     cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
     service = cluster.load(LIFECYCLE)
     thread, box = _call_in_thread(cluster, service, "sleep", {"seconds": 30})
-    for _ in range(2):  # max_deliveries=2: two workers die running it
+    for deaths in range(2):  # max_deliveries=2: two workers die running it
         worker = cluster.worker(service, max_deliveries=2)
-        wait_for(lambda: _events(tmp_path).count("run") > _, what="the call to start")
+        wait_for(lambda n=deaths: _events(tmp_path).count("run") > n, what="the call to start")
         os.kill(worker.pid, signal.SIGKILL)
         worker.wait()
     cluster.worker(service, max_deliveries=2)
@@ -123,9 +126,10 @@ def test_worker_heartbeat_names_its_queue_and_call(cluster: Cluster, tmp_path):
     thread, _ = _call_in_thread(cluster, service, "sleep", {"seconds": 2.5})
     call_id = _running_call(cluster, service)
     key = p.worker_key(worker.worker_id)  # type: ignore[attr-defined]
-    beat = wait_for(lambda: (raw := cluster.redis.get(key)) and call_id.encode() in raw and raw,
-                    what="a heartbeat naming the call")  # fmt: skip
+    beat = wait_for(
+        lambda: (raw := cluster.redis.get(key)) and call_id.encode() in raw and raw,
+        what="a heartbeat naming the call",
+    )
     assert service.encode() in beat
     assert 0 < cluster.redis.ttl(key) <= p.HEARTBEAT_TTL_S
     thread.join(30)
-

@@ -103,7 +103,9 @@ def test_outputs_from_return_values():
     spec = ServiceSpec.parse(spec_of(Kinematics), "example/Kinematics", 1)
     assert spec.method("split").outputs_from_return((2.0, 0.5)) == {"double": 2.0, "half": 0.5}
     assert spec.method("split").outputs_from_return({"half": 1, "double": 4}) == {
-        "double": 4.0, "half": 1.0}  # fmt: skip
+        "double": 4.0,
+        "half": 1.0,
+    }
     with pytest.raises(InputError, match="output pose"):
         spec.method("forwardKinematics").outputs_from_return(np.zeros((3, 3)))
 

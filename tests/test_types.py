@@ -23,10 +23,25 @@ from brass.errors import InputError
 from brass.types import Array, from_schema
 
 ALL_TYPES = [
-    String, Int, Float, Bool, Bytes, Float[...], Float[3], Float[4, 4], Int[...], Float[None, 3],
-    Pose, Image, PointCloud, Polygon, List[Float], List[Float[3]], Optional[String],
+    String,
+    Int,
+    Float,
+    Bool,
+    Bytes,
+    Float[...],
+    Float[3],
+    Float[4, 4],
+    Int[...],
+    Float[None, 3],
+    Pose,
+    Image,
+    PointCloud,
+    Polygon,
+    List[Float],
+    List[Float[3]],
+    Optional[String],
     Record("Obstacle", kind=String, pose=Pose, radius=Optional[Float]),
-]  # fmt: skip
+]
 
 
 @pytest.mark.parametrize("kind", ALL_TYPES, ids=repr)

@@ -51,8 +51,10 @@ def robots_root() -> Path:
     candidates = [Path(override)] if override else []
     for key in ("purelib", "platlib", "data"):
         base = Path(sysconfig.get_paths()[key])
-        candidates += [base / "cmeel.prefix/share/example-robot-data/robots",
-                       base / "share/example-robot-data/robots"]  # fmt: skip
+        candidates += [
+            base / "cmeel.prefix/share/example-robot-data/robots",
+            base / "share/example-robot-data/robots",
+        ]
     candidates += [Path(p) / "cmeel.prefix/share/example-robot-data/robots" for p in sys.path]
     for candidate in candidates:
         if candidate.is_dir():

@@ -37,8 +37,13 @@ class Manipulator:
 
 
 class Robot:
-    def __init__(self, urdf: str, srdf: str | None = None, package_dirs: list[str] | None = None,
-                 manipulators: dict[str, Any] | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        urdf: str,
+        srdf: str | None = None,
+        package_dirs: list[str] | None = None,
+        manipulators: dict[str, Any] | None = None,
+    ) -> None:
         self.model = pin.buildModelFromUrdf(urdf)
         self.data = self.model.createData()
         self.name = self.model.name
@@ -56,8 +61,9 @@ class Robot:
             if base is None:
                 raise ValueError(f"/manipulators: {alias!r} names unknown group {override!r}")
             tip = override.get("tip", base.tip)
-            self.manipulators[alias] = Manipulator(alias, base.joints, base.joint_ids, tip,
-                                                   self._frame(tip))  # fmt: skip
+            self.manipulators[alias] = Manipulator(
+                alias, base.joints, base.joint_ids, tip, self._frame(tip)
+            )
 
     # --- building manipulators ---------------------------------------------------------------
 
@@ -80,23 +86,30 @@ class Robot:
         names = tuple(self.model.names[j] for j in path)
         return Manipulator(name, names, tuple(path), tip, self._frame(tip))
 
-    def _from_group(self, group: str, spec: dict[str, Any], effector: str | None
-                    ) -> Manipulator | None:  # fmt: skip
+    def _from_group(
+        self, group: str, spec: dict[str, Any], effector: str | None
+    ) -> Manipulator | None:
         if "chain" in spec:
             base, tip = spec["chain"]
             chain = self._chain(group, base, tip)
             tip = effector or tip
             return Manipulator(group, chain.joints, chain.joint_ids, tip, self._frame(tip))
-        ids = [self.model.getJointId(j) for j in spec.get("joints", [])
-               if self.model.existJointName(j)]  # fmt: skip
+        ids = [
+            self.model.getJointId(j) for j in spec.get("joints", []) if self.model.existJointName(j)
+        ]
         ids = [j for j in ids if self.model.joints[j].nq > 0]
         if not ids:
             return None
         if effector is None:
             body = [f for f in self.model.frames if f.parentJoint == ids[-1]]
             effector = body[-1].name if body else self.model.names[ids[-1]]
-        return Manipulator(group, tuple(self.model.names[j] for j in ids), tuple(ids), effector,
-                           self._frame(effector))  # fmt: skip
+        return Manipulator(
+            group,
+            tuple(self.model.names[j] for j in ids),
+            tuple(ids),
+            effector,
+            self._frame(effector),
+        )
 
     def _longest_chain(self, name: str) -> Manipulator:
         def depth(joint: int) -> int:
@@ -105,8 +118,11 @@ class Robot:
         frames = [f for f in self.model.frames if f.type == pin.FrameType.BODY]
         deepest = max(depth(f.parentJoint) for f in frames)
         tip = [f for f in frames if depth(f.parentJoint) == deepest][-1].name
-        root = self.model.frames[0].name if self.model.frames[0].type == pin.FrameType.BODY \
-            else frames[0].name  # fmt: skip
+        root = (
+            self.model.frames[0].name
+            if self.model.frames[0].type == pin.FrameType.BODY
+            else frames[0].name
+        )
         return self._chain(name, root, tip)
 
     # --- queries ---------------------------------------------------------------------------
@@ -123,9 +139,11 @@ class Robot:
                 raise ManipulatorNotFound(str(exc), field="manipulator") from None
         raise ManipulatorNotFound(
             f"robot {self.name} has no manipulator {name!r}; its manipulators are "
-            + ", ".join(sorted(self.manipulators)) + " (or ask for 'root_link:tip_link')",
-            field="manipulator", manipulators=sorted(self.manipulators),
-        )  # fmt: skip
+            + ", ".join(sorted(self.manipulators))
+            + " (or ask for 'root_link:tip_link')",
+            field="manipulator",
+            manipulators=sorted(self.manipulators),
+        )
 
     def configuration(self, manipulator: Manipulator, joints: np.ndarray) -> np.ndarray:
         """The full configuration: ``joints`` on the manipulator, every other joint at zero."""
@@ -144,8 +162,9 @@ class Robot:
                 q[joint.idx_q] = angle
         return q
 
-    def forward(self, manipulator: Manipulator, joints: np.ndarray, frame: str | None = None
-                ) -> np.ndarray:  # fmt: skip
+    def forward(
+        self, manipulator: Manipulator, joints: np.ndarray, frame: str | None = None
+    ) -> np.ndarray:
         """The 4x4 pose of the tip (or ``frame``) in the robot's root frame."""
         frame_id = manipulator.tip_frame if frame is None else self._query_frame(frame)
         q = self.configuration(manipulator, joints)
@@ -164,7 +183,7 @@ def _read_srdf(path: str) -> tuple[dict[str, dict[str, Any]], dict[str, str]]:
     groups: dict[str, dict[str, Any]] = {}
     for group in root.iter("group"):
         name = group.get("name")
-        if not name or name in groups and groups[name]:
+        if not name or groups.get(name):
             continue
         chain = group.find("chain")
         if chain is not None:

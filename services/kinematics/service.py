@@ -31,8 +31,9 @@ class Kinematics(Service):
     @input(Float[...], "joints", doc="joint values of the manipulator, in chain order (rad, m)")
     @input(Optional[String], "frame", doc="another frame to give the pose of", default=None)
     @output(Pose, "pose", doc="the tip's pose in the robot's root frame")
-    def forwardKinematics(self, manipulator: str, joints: np.ndarray, frame: str | None = None
-                          ) -> Any:  # fmt: skip
+    def forwardKinematics(
+        self, manipulator: str, joints: np.ndarray, frame: str | None = None
+    ) -> Any:
         """Pose of the manipulator's tip for the given joint values; other joints at zero."""
         chain = self.robot.manipulator(manipulator)
         return self.robot.forward(chain, joints, frame)

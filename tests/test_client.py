@@ -1,0 +1,103 @@
+"""The proxy client against a real gateway: signatures, outputs, errors, formats, async."""
+
+from __future__ import annotations
+
+import asyncio
+import inspect
+
+import numpy as np
+import pytest
+
+import brass
+from brass.errors import (
+    DeadlineExceeded,
+    InputError,
+    MethodNotFound,
+    ServiceError,
+    ServiceNotFound,
+    TransportError,
+)
+from tests.conftest import ROOT, Cluster
+
+CALLER = ROOT / "tests" / "services" / "caller" / "service.py"
+SPLIT = ROOT / "tests" / "services" / "split" / "service.py"
+
+
+def test_methods_have_real_signatures_and_docs(cluster: Cluster, echo: str):
+    service = brass.connect(f"{cluster.url}/services/{echo}")
+    assert str(inspect.signature(service.sleep)) == "(seconds, *, _timeout_s=None)"
+    assert "Sleep in Python" in service.sleep.__doc__
+    assert "seconds: a number" in service.sleep.__doc__
+    assert {"echo", "sleep", "block", "fail"} <= set(dir(service))
+    assert repr(service).startswith(f"<brass service {echo}")
+
+
+@pytest.mark.parametrize("fmt", ["msgpack", "json", "bson"])
+def test_positional_and_keyword_arguments_in_each_format(cluster: Cluster, echo: str, fmt: str):
+    service = brass.connect(f"{cluster.url}/services/{echo}", format=fmt)
+    assert service.echo([1, 2]) == [1, 2]
+    assert service.echo(value={"a": 1}) == {"a": 1}
+    array = np.arange(12.0).reshape(3, 4)
+    returned = service.echo(array)
+    if fmt == "json":
+        assert returned == array.tolist()  # Value has no declared dtype: JSON gives lists
+    else:
+        assert np.array_equal(returned, array)
+    with pytest.raises(InputError, match="given both"):
+        service.echo(1, value=2)
+
+
+def test_several_outputs_come_back_as_a_named_tuple(cluster: Cluster):
+    service_name = cluster.load(SPLIT)
+    cluster.worker(service_name)
+    split = brass.connect(f"{cluster.url}/services/{service_name}")
+    result = split.split(3.0)
+    assert result == (6.0, 1.5) and result.double == 6.0 and result.half == 1.5
+    pose = split.identity()
+    assert isinstance(pose, np.ndarray) and pose.shape == (4, 4)
+
+
+def test_remote_errors_raise_the_matching_types(cluster: Cluster, echo: str):
+    service = brass.connect(f"{cluster.url}/services/{echo}")
+    with pytest.raises(ServiceError, match="RuntimeError: kaput") as info:
+        service.fail("kaput")
+    assert info.value.details["exception"] == "RuntimeError"
+    with pytest.raises(InputError) as bad:
+        service.sleep("long")  # checked locally before it is sent
+    assert bad.value.field == "seconds"
+    with pytest.raises(DeadlineExceeded):
+        service.sleep(10, _timeout_s=0.5)
+    with pytest.raises(ServiceNotFound):
+        brass.connect(f"{cluster.url}/services/tests/Missing")
+    with pytest.raises(TransportError):
+        brass.connect("http://127.0.0.1:9/services/a/B")
+    with pytest.raises(MethodNotFound):
+        service.spec.method("nope")
+
+
+def test_futures_for_many_calls_in_flight(cluster: Cluster, echo: str):
+    service = brass.connect(f"{cluster.url}/services/{echo}")
+    futures = [service.echo.submit(i) for i in range(50)]
+    assert [f.result(30) for f in futures] == list(range(50))
+
+
+def test_asyncio_variant(cluster: Cluster, echo: str):
+    async def run() -> list[int]:
+        service = await brass.connect_async(f"{cluster.url}/services/{echo}")
+        try:
+            return list(await asyncio.gather(*(service.echo(i) for i in range(100))))
+        finally:
+            await service.aclose()
+
+    assert asyncio.run(run()) == list(range(100))
+
+
+def test_services_call_services_through_the_cluster(cluster: Cluster, echo: str):
+    caller_name = cluster.load(CALLER)
+    cluster.worker(caller_name)
+    caller = brass.connect(f"{cluster.url}/services/{caller_name}")
+    assert caller.relay(echo, {"x": [1, 2]}) == {"x": [1, 2]}
+    assert caller.fanout(echo, 40) == list(range(40))
+    # The inner calls went straight to the Echo queue: this gateway never saw them.
+    with pytest.raises(ServiceNotFound):
+        caller.relay("tests/NoSuchService", 1)

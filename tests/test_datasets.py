@@ -1,0 +1,101 @@
+"""The dataset store over HTTP, versions, and binding datasets to calls."""
+
+from __future__ import annotations
+
+import os
+import uuid
+
+import pytest
+
+import brass
+from brass.errors import DatasetNotFound, FileNotFound, InputError
+from tests.conftest import ROOT, Cluster
+
+READER = ROOT / "tests" / "services" / "reader" / "service.py"
+
+
+def _name() -> str:
+    return f"tests/ds_{uuid.uuid4().hex[:8]}"
+
+
+def test_upload_version_download(cluster: Cluster, tmp_path):
+    dataset = brass.connect_to_dataset(_name(), url=cluster.url, create=True)
+    local = tmp_path / "model.urdf"
+    local.write_bytes(b"<robot/>")
+    dataset.put("/model", local)
+    dataset.put("/meshes/a.stl", b"solid a")
+    assert [f["path"] for f in dataset.list()] == ["/meshes/a.stl", "/model"]
+    first = dataset.create_version()
+    assert first["version"] == 1 and first["created"] and first["files"] == 2
+    again = dataset.create_version()  # nothing changed: the same version
+    assert again["version"] == 1 and not again["created"]
+    dataset.put("/model", b"<robot name='v2'/>")
+    second = dataset.create_version()
+    assert second["version"] == 2
+    assert dataset.get("/model", version=1) == b"<robot/>"  # versions never change
+    assert dataset.get("/model", version=2) == b"<robot name='v2'/>"
+    assert dataset.info()["latest"] == 2
+    listed = dataset.list(version=1)
+    assert {f["path"] for f in listed} == {"/model", "/meshes/a.stl"}
+    assert all(len(f["sha256"]) == 64 for f in listed)
+
+
+def test_versions_are_read_only_on_disk(cluster: Cluster):
+    name = _name()
+    dataset = brass.connect_to_dataset(name, url=cluster.url, create=True)
+    dataset.put("/model", b"x")
+    dataset.create_version()
+    folder = cluster.data_dir / "datasets" / name / "versions" / "1"
+    assert not os.stat(folder / "model").st_mode & 0o222
+    assert not os.stat(folder).st_mode & 0o222
+
+
+def test_dataset_errors(cluster: Cluster):
+    missing = brass.connect_to_dataset(_name(), url=cluster.url)
+    with pytest.raises(DatasetNotFound):
+        missing.put("/model", b"x")
+    dataset = brass.connect_to_dataset(_name(), url=cluster.url, create=True)
+    with pytest.raises(FileNotFound):
+        dataset.get("/nothing")
+    with pytest.raises(InputError, match="path"):
+        dataset.put("/../escape", b"x")
+    with pytest.raises(DatasetNotFound):
+        dataset.get("/model", version=7)
+    with pytest.raises(InputError, match="not a valid name"):
+        brass.connect_to_dataset("no-namespace", url=cluster.url)
+
+
+def test_calls_bind_the_latest_version_unless_one_is_named(cluster: Cluster):
+    name = _name()
+    dataset = brass.connect_to_dataset(name, url=cluster.url, create=True)
+    dataset.put("/greeting", b"hello")
+    dataset.create_version()
+    dataset.put("/greeting", b"bonjour")
+    dataset.create_version()
+    service = cluster.load(READER)
+    cluster.worker(service, f"data={name}@1")
+    cluster.worker(service, f"data={name}@2")
+    read = brass.connect(f"{cluster.url}/services/{service}", data=name)
+    assert read.read("/greeting") == "bonjour"
+    pinned = brass.connect(f"{cluster.url}/services/{service}", data=f"{name}@1")
+    assert pinned.read("/greeting") == "hello"
+    body = cluster.post(service, "read", {"path": "/greeting", "_datasets": {"data": f"{name}@1"}})
+    assert body.json() == {"text": "hello"}
+    unbound = cluster.post(service, "read", {"path": "/greeting"})
+    assert unbound.status_code == 400 and unbound.json()["error"]["field"] == "data"
+    unknown = cluster.post(service, "read", {"path": "/x"}, params={"data": "tests/none"})
+    assert unknown.status_code == 404 and unknown.json()["error"]["type"] == "DatasetNotFound"
+    nover = cluster.post(service, "read", {"path": "/x"}, params={"data": f"{name}@9"})
+    assert nover.status_code == 404
+
+
+def test_a_worker_sees_its_dataset_read_only(cluster: Cluster):
+    name = _name()
+    dataset = brass.connect_to_dataset(name, url=cluster.url, create=True)
+    dataset.put("/greeting", b"hi")
+    dataset.create_version()
+    service = cluster.load(READER)
+    cluster.worker(service, f"data={name}@1")
+    read = brass.connect(f"{cluster.url}/services/{service}", data=name)
+    info = read.where("/greeting")
+    assert info.exists and not info.writable_bits

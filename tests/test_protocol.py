@@ -1,0 +1,79 @@
+"""Key names, envelopes and the call-state scripts, against a real Valkey."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+import redis
+
+from brass import protocol as p
+from brass.settings import Settings, SettingsError
+
+
+def _tag(key: str) -> str:
+    return re.search(r"\{([^}]*)\}", key).group(1)  # type: ignore[union-attr]
+
+
+def test_queue_names_are_canonical_and_keys_share_a_hash_tag():
+    name = p.queue_name("example/Kinematics", 2, {"scene": "s/A@1", "robot": "robots/PR2@3"})
+    assert name == "example/Kinematics@2?robot=robots/PR2@3&scene=s/A@1"
+    assert p.parse_queue_name(name) == (
+        "example/Kinematics",
+        2,
+        {"robot": "robots/PR2@3", "scene": "s/A@1"},
+    )
+    assert _tag(p.queue_stream(name)) == _tag(p.dead_letter_stream(name)) == name
+    call = p.new_call_id()
+    assert _tag(p.call_key(call)) == _tag(p.result_key(call)) == call
+
+
+def test_envelopes_round_trip():
+    envelope = p.CallEnvelope(
+        "abc",
+        "example/Echo",
+        1,
+        "echo",
+        b"\x81\xa1x\x01",
+        {"r": "d/x@1"},
+        "brass:replies:{gw}",
+        123,
+        tracked=True,
+    )
+    assert p.CallEnvelope.unpack(envelope.pack()) == envelope
+    result = p.CallResult("abc", True, outputs=b"\x80", worker="w", attempt=2)
+    assert p.CallResult.unpack(result.pack()) == result
+
+
+def test_call_state_scripts(r: redis.Redis):
+    start = r.register_script(p.START_SCRIPT)
+    finish = r.register_script(p.FINISH_SCRIPT)
+    withdraw = r.register_script(p.WITHDRAW_SCRIPT)
+    cancel = r.register_script(p.CANCEL_SCRIPT)
+    key, result = p.call_key("s1"), p.result_key("s1")
+    r.hset(key, "status", p.QUEUED)
+    assert start(keys=[key], args=["w1", 1, 0]) == b"run"
+    assert withdraw(keys=[key]) == 0  # a running call cannot be withdrawn
+    assert start(keys=[key], args=["w2", 1, 0]) == b"running"  # nor taken twice
+    assert start(keys=[key], args=["w2", 2, 0]) == b"run"  # but a redelivery takes over
+    assert cancel(keys=[key]) == b"running" and r.hget(key, "cancel") == b"1"
+    assert finish(keys=[key, result], args=[p.DONE, b"result", 60, 0]) == 1
+    assert finish(keys=[key, result], args=[p.FAILED, b"other", 60, 0]) == 0  # first one wins
+    assert r.get(result) == b"result" and 0 < r.ttl(key) <= 60
+    assert start(keys=[key], args=["w3", 3, 0]) == b"done"
+
+    queued = p.call_key("s2")
+    r.hset(queued, "status", p.QUEUED)
+    assert withdraw(keys=[queued]) == 1
+    assert start(keys=[queued], args=["w1", 1, 0]) == b"withdrawing"
+
+
+def test_settings_reject_unknown_variables_and_bad_values():
+    settings = Settings.from_env({"BRASS_PORT": "9000", "BRASS_DEBUG": "yes", "HOME": "/x"})
+    assert settings.port == 9000 and settings.debug is True
+    with pytest.raises(SettingsError, match="BRASS_PROT"):
+        Settings.from_env({"BRASS_PROT": "9000"})
+    with pytest.raises(SettingsError, match="not a valid int"):
+        Settings.from_env({"BRASS_PORT": "many"})
+    round_trip = Settings.from_env(settings.to_env())
+    assert round_trip == settings
