@@ -1,0 +1,116 @@
+"""A gateway and workers as local processes against one Redis: for tests, benchmarks, demos.
+
+Unlike ``brass up`` it starts no orchestrator: the caller decides which workers run.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import httpx
+import redis
+
+from brass import protocol as p
+from brass.lifecycle import die_with_parent
+from orchestrator.embedded import free_port
+
+__all__ = ["LocalCluster"]
+
+
+def _wait(predicate: Any, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.02)
+
+
+class LocalCluster:
+    def __init__(
+        self, redis_url: str, data_dir: Path, port: int | None = None, **settings: Any
+    ) -> None:
+        self.port = port or free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.redis_url = redis_url
+        self.redis: Any = redis.Redis.from_url(redis_url)
+        self.data_dir = Path(data_dir)
+        values = {"redis_url": redis_url, "port": self.port, "data_dir": data_dir, **settings}
+        clean = {k: v for k, v in os.environ.items() if not k.startswith("BRASS_")}
+        self.env = {**clean, **{f"BRASS_{k.upper()}": str(v) for k, v in values.items()}}
+        self.workers: list[subprocess.Popen[bytes]] = []
+        self.gateway = subprocess.Popen(
+            [sys.executable, "-m", "brass_server"], env=self.env, preexec_fn=die_with_parent
+        )
+        _wait(self._healthy, 30, "the gateway")
+
+    def _healthy(self) -> bool:
+        if self.gateway.poll() is not None:
+            raise RuntimeError(f"the gateway exited with code {self.gateway.returncode}")
+        try:
+            return httpx.get(f"{self.url}/healthz", timeout=1).is_success
+        except httpx.HTTPError:
+            return False
+
+    def load(self, target: Path, name: str | None = None) -> str:
+        """Load the service in ``target`` (a new version); returns ``name@version``."""
+        name = name or f"tests/{target.parent.name.title()}_{uuid.uuid4().hex[:8]}"
+        out = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "brass_client.cli",
+                "load",
+                "--url",
+                self.url,
+                "--name",
+                name,
+                str(target),
+            ],
+            env=self.env,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+        return f"{name}@{out.strip().rsplit(' ', 1)[-1]}"
+
+    def worker(
+        self, service: str, *binds: str, wait: bool = True, **settings: Any
+    ) -> subprocess.Popen[bytes]:
+        """Start a worker for ``service`` (``name@version``); ``binds`` as ``res=ds@v``."""
+        env = {**self.env, **{f"BRASS_{k.upper()}": str(v) for k, v in settings.items()}}
+        worker_id = f"local-{uuid.uuid4().hex[:8]}"
+        args = [sys.executable, "-m", "brass_worker", service, "--id", worker_id]
+        for bind in binds:
+            args += ["--bind", bind]
+        process = subprocess.Popen(args, env=env, preexec_fn=die_with_parent)
+        process.worker_id = worker_id  # type: ignore[attr-defined]
+        self.workers.append(process)
+        if wait:
+            _wait(
+                lambda: process.poll() is not None or self.redis.exists(p.worker_key(worker_id)),
+                60,
+                f"worker {worker_id}",
+            )
+            if process.poll() is not None:
+                raise RuntimeError(f"worker {worker_id} exited with {process.returncode}")
+        return process
+
+    def close(self) -> None:
+        for process in self.workers:
+            if process.poll() is None:
+                process.kill()
+            process.wait()
+        self.gateway.send_signal(signal.SIGTERM)
+        try:
+            self.gateway.wait(10)
+        except subprocess.TimeoutExpired:
+            self.gateway.kill()
+            self.gateway.wait()
+        self.redis.close()
