@@ -92,4 +92,3 @@ def echo(cluster: Cluster) -> str:
 def decode(response: httpx.Response) -> Any:
     fmt = codecs.format_for_content_type(response.headers["Content-Type"])
     return codecs.decode(response.content, fmt)
-
