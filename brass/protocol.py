@@ -151,7 +151,13 @@ class CallEnvelope:
     tracked: bool = False  # asynchronous calls: the worker records progress
 
     def pack(self) -> bytes:
-        return codecs.encode(asdict(self), codecs.MSGPACK)
+        return codecs.encode(
+            {"id": self.id, "service": self.service, "version": self.version,
+             "method": self.method, "inputs": self.inputs, "bindings": self.bindings,
+             "reply": self.reply, "deadline_ms": self.deadline_ms, "attempt": self.attempt,
+             "tracked": self.tracked},
+            codecs.MSGPACK,
+        )  # fmt: skip
 
     @classmethod
     def unpack(cls, data: bytes) -> CallEnvelope:
@@ -176,7 +182,12 @@ class CallResult:
     elapsed_ms: float = 0.0
 
     def pack(self) -> bytes:
-        return codecs.encode(asdict(self), codecs.MSGPACK)
+        return codecs.encode(
+            {"id": self.id, "ok": self.ok, "outputs": self.outputs, "error": self.error,
+             "status": self.status, "worker": self.worker, "attempt": self.attempt,
+             "elapsed_ms": self.elapsed_ms},
+            codecs.MSGPACK,
+        )  # fmt: skip
 
     @classmethod
     def unpack(cls, data: bytes) -> CallResult:

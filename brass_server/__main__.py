@@ -6,6 +6,11 @@ import asyncio
 import logging
 import sys
 
+try:
+    import uvloop  # a faster event loop, where it is available (Linux, macOS)
+except ImportError:  # pragma: no cover
+    uvloop = None
+
 from brass.settings import Settings, SettingsError
 from brass_server.app import serve
 
@@ -20,7 +25,10 @@ def main() -> int:
     if not settings.redis_url:
         print("brass_server: set BRASS_REDIS_URL (or use `brass up`)", file=sys.stderr)
         return 2
-    asyncio.run(serve(settings))
+    if uvloop is not None:
+        uvloop.run(serve(settings))
+    else:
+        asyncio.run(serve(settings))
     return 0
 
 

@@ -45,6 +45,8 @@ class CallBroker:
         self.reply_stream = p.reply_stream(self.owner)
         self._waiters: dict[str, asyncio.Future[p.CallResult]] = {}
         self._reader: asyncio.Task[None] | None = None
+        self._trimmer: asyncio.Task[None] | None = None
+        self._trim_after = "0-0"
         self._finish = redis.register_script(p.FINISH_SCRIPT)
         self._withdraw = redis.register_script(p.WITHDRAW_SCRIPT)
         self._cancel = redis.register_script(p.CANCEL_SCRIPT)
@@ -100,9 +102,17 @@ class CallBroker:
                 if waiter is not None and not waiter.done():
                     waiter.set_result(result)
             last_id = entries[-1][0].decode()
-            # Read entries are trimmed at once: results can be large.
-            millis, _, seq = last_id.partition("-")
-            await self._reader_redis.xtrim(self.reply_stream, minid=f"{millis}-{int(seq) + 1}")
+            self._trim_after = last_id
+            if self._trimmer is None or self._trimmer.done():
+                # Off the critical path: read entries are trimmed at once (results can be
+                # large), while the next XREAD already waits.
+                self._trimmer = asyncio.create_task(self._trim())
+
+    async def _trim(self) -> None:
+        last_id = self._trim_after
+        millis, _, seq = last_id.partition("-")
+        with contextlib.suppress(Exception):
+            await self.redis.xtrim(self.reply_stream, minid=f"{millis}-{int(seq) + 1}")
 
     async def submit(self, envelope: p.CallEnvelope) -> None:
         now = _now_ms()

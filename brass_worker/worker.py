@@ -1,18 +1,26 @@
-"""The worker: takes calls from one queue and runs them in its service process.
+"""The worker: serves one queue with one service process, and supervises it.
 
-One worker serves one queue (service, version, dataset bindings). It reads with
-``XREADGROUP``; while a call runs it extends its lease (``XCLAIM ... JUSTID`` resets the idle
-time), polls for cancellation and beats its heartbeat; when idle it reclaims calls whose
-lease lapsed (``XAUTOCLAIM``) because their worker died. A call delivered more than
-``max_deliveries`` times goes to the dead-letter stream and its caller gets ``WorkerLost``.
+One worker serves one queue (service, version, dataset bindings). Its service process
+(``runner.py``) reads and runs the calls itself; this supervisor reads the call the process
+is running from shared memory every ``TICK_S`` and, off the fast path:
 
-SIGTERM or SIGINT: stop taking calls, finish the current one, run ``@shutdown``, exit.
+- extends the call's lease (``XCLAIM ... JUSTID`` resets its idle time) every lease/3, so a
+  long call is never reclaimed by another worker merely for being long;
+- beats the worker's heartbeat (its queue and current call, with a TTL);
+- kills the service process when the call passes its deadline or is cancelled (SIGKILL stops
+  native code too), stores that outcome, and starts a fresh process;
+- if the service process dies by itself, fails its call with the reason and restarts it.
+
+SIGTERM or SIGINT: the service process finishes its current call, takes no more, runs
+``@shutdown`` and exits; then the worker exits. A worker killed outright takes its service
+process with it, and other workers reclaim the call when its lease lapses.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import multiprocessing
 import os
 import signal
 import socket
@@ -27,23 +35,29 @@ import redis
 from brass import protocol as p
 from brass.datasets import version_dir
 from brass.errors import (
+    BrassError,
     CallCancelled,
     DeadlineExceeded,
+    ServiceError,
     ServiceNotFound,
     VersionNotFound,
-    WorkerLost,
 )
 from brass.names import parse_ref
 from brass.settings import Settings
-from brass_worker.executor import Executor, Outcome
+from brass_worker.queue import finish_call
+from brass_worker.runner import runner_main
+from brass_worker.slot import CallSlot, RunningCall
 
-__all__ = ["Worker"]
+__all__ = ["StartupFailed", "Worker"]
 
 log = logging.getLogger("brass.worker")
 
+TICK_S = 0.1
+STARTUP_TIMEOUT_S = 600.0
 
-def _now_ms() -> int:
-    return int(time.time() * 1000)
+
+class StartupFailed(Exception):
+    pass
 
 
 class Worker:
@@ -68,13 +82,15 @@ class Worker:
         self.id = worker_id or f"{socket.gethostname()}-{os.getpid()}-{os.urandom(2).hex()}"
         # Typed Any: redis-py's reply types are unions of every possible shape.
         self.redis: Any = redis.Redis.from_url(settings.redis_url)
+        self._finish = self.redis.register_script(p.FINISH_SCRIPT)
+        self._finish.sha = self.redis.script_load(p.FINISH_SCRIPT)
         self.mounts = self._mounts(mounts or {})
         self.stopping = False
-        self.current: str | None = None
+        self._ctx = multiprocessing.get_context("spawn")
+        self.slot = CallSlot(self._ctx)
+        self.process: Any = None
         self._last_beat = 0.0
-        self._last_reclaim = 0.0
-        self._start = self.redis.register_script(p.START_SCRIPT)
-        self._finish = self.redis.register_script(p.FINISH_SCRIPT)
+        self._extended: dict[str, float] = {}
 
     # --- setup ----------------------------------------------------------------------------
 
@@ -106,27 +122,59 @@ class Worker:
             if "BUSYGROUP" not in str(exc):
                 raise
 
-    # --- main loop ------------------------------------------------------------------------
+    def _spawn(self) -> None:
+        parent, child = self._ctx.Pipe(duplex=False)
+        began = time.monotonic()
+        self.process = self._ctx.Process(
+            target=runner_main,
+            args=(
+                self.settings,
+                self.id,
+                self.queue,
+                self.start_info,
+                self.mounts,
+                self.slot,
+                child,
+                self.burst,
+            ),
+            name="brass-service",
+            daemon=True,
+        )
+        self.process.start()
+        child.close()
+        try:
+            if not parent.poll(STARTUP_TIMEOUT_S):
+                self._kill()
+                raise StartupFailed(f"the service did not start within {STARTUP_TIMEOUT_S:.0f} s")
+            kind, detail = parent.recv()
+        except EOFError:
+            raise StartupFailed(
+                f"the service process exited during startup (code {self.process.exitcode})"
+            ) from None
+        finally:
+            parent.close()
+        if kind != "ready":
+            self._kill()
+            raise StartupFailed(detail.get("message", "startup failed"))
+        log.info("service process %d ready in %.2f s", self.process.pid, time.monotonic() - began)
+
+    def _kill(self) -> None:
+        if self.process is not None and self.process.is_alive():
+            os.kill(self.process.pid, signal.SIGKILL)
+            self.process.join(10)
+
+    # --- supervision ----------------------------------------------------------------------
 
     def run(self) -> None:
-        record = self._record()
+        self.start_info = self._record()["start"]
         self._ensure_group()
-        context = {
-            "redis_url": self.settings.redis_url,
-            "call_timeout_s": self.settings.call_timeout_s,
-            "result_ttl_s": self.settings.sync_result_ttl_s,
-        }
-        self.executor = Executor(
-            record["start"], self.mounts, debug=self.settings.debug, context=context
-        )
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
         try:
-            self.executor.start()
+            self._spawn()
             log.info("worker %s serving %s", self.id, self.queue)
-            self._beat(force=True)
-            self._loop()
+            self._supervise()
         finally:
-            self.executor.shutdown()
+            self._kill()
             self.redis.delete(p.worker_key(self.id))
             for s, handler in previous.items():
                 signal.signal(s, handler)
@@ -134,181 +182,89 @@ class Worker:
 
     def _on_signal(self, signum: int, frame: FrameType | None) -> None:
         self.stopping = True
+        self.slot.request_stop()
 
-    def _loop(self) -> None:
-        block_ms = 200 if self.burst else 1000
-        while not self.stopping:
-            self._beat()
-            if self._reclaim():
-                continue
-            reply = self.redis.xreadgroup(
-                p.GROUP, self.id, {self.stream: ">"}, count=1, block=block_ms
-            )
-            if not reply:
-                if self.burst and not self._has_pending():
+    def _supervise(self) -> None:
+        while True:
+            self.process.join(TICK_S)
+            running = self.slot.read()
+            self._beat(running)
+            if not self.process.is_alive():
+                if self.process.exitcode == 0 and (self.stopping or self.burst):
+                    return
+                self._died(running)
+                if self.stopping:
                     return
                 continue
-            for entry_id, fields in reply[0][1]:
-                self._handle(entry_id, fields, attempt=1)
+            if running is not None:
+                self._watch(running)
 
-    def _has_pending(self) -> bool:
-        info = self.redis.xpending(self.stream, p.GROUP)
-        return bool(info and info.get("pending"))
-
-    def _reclaim(self) -> bool:
-        """Take over one call whose worker stopped extending its lease; True if one ran."""
+    def _watch(self, call: RunningCall) -> None:
         now = time.monotonic()
-        if now - self._last_reclaim < self.settings.lease_ms / 2000:
-            return False
-        self._last_reclaim = now
-        _, claimed, *_ = self.redis.xautoclaim(
-            self.stream, p.GROUP, self.id, min_idle_time=self.settings.lease_ms, count=1
-        )
-        for entry_id, fields in claimed:
-            if not fields:
-                continue
-            pending = self.redis.xpending_range(self.stream, p.GROUP, entry_id, entry_id, 1)
-            attempt = int(pending[0]["times_delivered"]) if pending else 2
-            log.warning("reclaimed %s (delivery %d)", entry_id, attempt)
-            self._handle(entry_id, fields, attempt=attempt)
-            return True
-        return False
-
-    # --- one call -------------------------------------------------------------------------
-
-    def _handle(self, entry_id: bytes, fields: Mapping[bytes, bytes], attempt: int) -> None:
-        envelope = p.CallEnvelope.unpack(fields[p.ENTRY_FIELD])
-        envelope.attempt = attempt
-        call = p.call_key(envelope.id)
-        if attempt > self.settings.max_deliveries:
-            self._dead_letter(entry_id, envelope, fields)
-            return
-        verdict = self._start(keys=[call], args=[self.id, attempt, _now_ms()])
-        verdict = verdict.decode() if isinstance(verdict, bytes) else str(verdict)
-        if verdict != "run":
-            self._skip(entry_id, envelope, verdict)
-            return
-        if _now_ms() >= envelope.deadline_ms:
-            err = DeadlineExceeded(f"{envelope.method} reached its deadline before it started")
-            self._finish_call(entry_id, envelope, (False, err.to_dict(), err.status))
-            return
-        self.current = envelope.id
-        started = time.monotonic()
-        lease = _Lease(self, entry_id, call)
-        outcome = self.executor.run(
-            envelope.id,
-            envelope.method,
-            envelope.inputs,
-            envelope.deadline_ms,
-            tick=lease.tick,
-            on_progress=lease.progress,
-        )
-        self.current = None
-        self._finish_call(entry_id, envelope, outcome, (time.monotonic() - started) * 1000)
-
-    def _finish_call(
-        self, entry_id: bytes, envelope: p.CallEnvelope, outcome: Outcome, elapsed_ms: float = 0.0
-    ) -> None:
-        ok, payload, status = outcome
-        result = p.CallResult(
-            envelope.id,
-            ok,
-            outputs=payload if ok else None,
-            error=None if ok else payload,
-            status=status,
-            worker=self.id,
-            attempt=envelope.attempt,
-            elapsed_ms=elapsed_ms,
-        ).pack()
-        ttl = self.settings.result_ttl_s if envelope.tracked else self.settings.sync_result_ttl_s
-        final = p.DONE if ok else (p.CANCELLED if status == 409 else p.FAILED)
-        pipe = self.redis.pipeline(transaction=False)
-        # Result first, reply second, ack last: a worker dying in between leaves the call
-        # pending, and its redelivery finds the stored result instead of running it again.
-        self._finish(
-            keys=[p.call_key(envelope.id), p.result_key(envelope.id)],
-            args=[final, result, ttl, _now_ms()],
-            client=pipe,
-        )
-        if envelope.reply:
-            pipe.xadd(
-                envelope.reply,
-                {p.REPLY_FIELD: result},
-                maxlen=p.REPLY_STREAM_MAXLEN,
-                approximate=True,
+        last = self._extended.get(call.call_id, call.started)
+        if now - last >= self.settings.lease_ms / 3000:
+            self.redis.xclaim(self.stream, p.GROUP, self.id, 0, [call.entry_id], justid=True)
+            self._extended = {call.call_id: now}
+        error: BrassError | None = None
+        if time.time() * 1000 >= call.deadline_ms:
+            error = DeadlineExceeded(
+                f"{call.method} did not finish before its deadline", method=call.method
             )
-        pipe.xack(self.stream, p.GROUP, entry_id)
-        pipe.xdel(self.stream, entry_id)
-        pipe.execute()
+        elif now - call.started >= TICK_S and self.redis.hget(p.call_key(call.call_id), "cancel"):
+            error = CallCancelled(f"{call.method} was cancelled", method=call.method)
+        if error is not None:
+            self._stop_call(call, error)
 
-    def _skip(self, entry_id: bytes, envelope: p.CallEnvelope, verdict: str) -> None:
-        """A call this worker must not run: finished already, cancelled, or withdrawn."""
-        if verdict == p.CANCELLED:  # cancel asked while a worker that since died ran it
-            err = CallCancelled(f"{envelope.method} was cancelled")
-            self._finish_call(entry_id, envelope, (False, err.to_dict(), err.status))
-            return
-        stored = self.redis.get(p.result_key(envelope.id))
-        pipe = self.redis.pipeline(transaction=False)
-        if stored is not None and envelope.reply:  # its worker died before replying
-            pipe.xadd(
-                envelope.reply,
-                {p.REPLY_FIELD: stored},
-                maxlen=p.REPLY_STREAM_MAXLEN,
-                approximate=True,
+    def _stop_call(self, call: RunningCall, error: BrassError) -> None:
+        """Kill the service process running ``call``, store ``error`` for it, start afresh."""
+        self._kill()
+        log.info("stopped %s of %s: %s", call.call_id, call.method, type(error).__name__)
+        self._fail(call, error)
+        self._restart()
+
+    def _died(self, running: RunningCall | None) -> None:
+        code = self.process.exitcode
+        reason = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+        log.error("the service process died (%s)", reason)
+        if running is not None:
+            self._fail(
+                running,
+                ServiceError(
+                    f"the service process died ({reason}) while running {running.method}",
+                    exception="ProcessDied",
+                ),
             )
-        pipe.xack(self.stream, p.GROUP, entry_id)
-        pipe.xdel(self.stream, entry_id)
-        pipe.execute()
+        self._restart()
 
-    def _dead_letter(
-        self, entry_id: bytes, envelope: p.CallEnvelope, fields: Mapping[bytes, bytes]
-    ) -> None:
-        reason = (
-            f"every worker that took this call died: delivered {envelope.attempt - 1} "
-            f"times (the limit is {self.settings.max_deliveries})"
+    def _restart(self) -> None:
+        self.slot.end()
+        if not self.stopping:
+            self._spawn()
+
+    def _fail(self, call: RunningCall, error: BrassError) -> None:
+        finish_call(
+            self.redis,
+            self._finish,
+            self.settings,
+            self.stream,
+            call.entry_id,
+            call.call_id,
+            call.reply,
+            call.tracked,
+            call.attempt,
+            (False, error.to_dict(), error.status),
+            self.id,
         )
-        log.error("dead-lettering %s: %s", envelope.id, reason)
-        self.redis.xadd(
-            p.dead_letter_stream(self.queue),
-            {p.ENTRY_FIELD: fields[p.ENTRY_FIELD], b"reason": reason, b"worker": self.id},
-        )
-        err = WorkerLost(reason, deliveries=envelope.attempt - 1)
-        self._finish_call(entry_id, envelope, (False, err.to_dict(), err.status))
 
-    # --- liveness -------------------------------------------------------------------------
-
-    def _beat(self, force: bool = False) -> None:
+    def _beat(self, running: RunningCall | None) -> None:
         now = time.monotonic()
-        if not force and now - self._last_beat < p.HEARTBEAT_INTERVAL_S:
+        if now - self._last_beat < p.HEARTBEAT_INTERVAL_S:
             return
         self._last_beat = now
         state = {
             "queue": self.queue,
-            "call": self.current,
+            "call": running.call_id if running else None,
             "pid": os.getpid(),
             "stopping": self.stopping,
         }
         self.redis.set(p.worker_key(self.id), json.dumps(state), ex=p.HEARTBEAT_TTL_S)
-
-
-class _Lease:
-    """Polled while a call runs: extends the lease, beats, and watches for cancellation."""
-
-    def __init__(self, worker: Worker, entry_id: bytes, call: str) -> None:
-        self.worker = worker
-        self.entry_id = entry_id
-        self.call = call
-        self.last_extend = time.monotonic()
-        self.extend_every_s = worker.settings.lease_ms / 3000
-
-    def tick(self) -> str | None:
-        w = self.worker
-        now = time.monotonic()
-        if now - self.last_extend >= self.extend_every_s:
-            w.redis.xclaim(w.stream, p.GROUP, w.id, 0, [self.entry_id], justid=True)
-            self.last_extend = now
-        w._beat()
-        return "cancel" if w.redis.hget(self.call, "cancel") else None
-
-    def progress(self, fraction: float, message: str | None) -> None:
-        self.worker.redis.hset(self.call, mapping={"progress": fraction, "message": message or ""})

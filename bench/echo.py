@@ -1,0 +1,152 @@
+"""Core figures with ``example/Echo``: latency, throughput, large arrays.
+
+    python bench/echo.py [--calls 3000] [--duration-s 10] [--workers 2]
+
+Starts its own Valkey, gateway and workers (real processes, loopback only), then prints:
+- ``echo`` over HTTP JSON, one client in a loop: p50 / p99 end to end;
+- calls/s with 64 concurrent connections from ``wrk`` (a separate load generator);
+- echo of a 10,000 x 9 float64 array through the Python proxy in msgpack and in JSON
+  (end to end: encode, HTTP, queue, worker, back, decode).
+"""
+
+from __future__ import annotations
+
+import argparse
+import http.client
+import json
+import re
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+import brass
+from orchestrator.embedded import EmbeddedValkey
+from orchestrator.local import LocalCluster
+
+ROOT = Path(__file__).resolve().parent.parent
+ECHO = ROOT / "services" / "echo" / "service.py"
+
+
+def percentile(values: list[float], q: float) -> float:
+    return float(np.percentile(np.array(values), q))
+
+
+def latency(port: int, service: str, calls: int) -> dict[str, float]:
+    connection = http.client.HTTPConnection("127.0.0.1", port)
+    body = b'{"value": 42}'
+    headers = {"Content-Type": "application/json"}
+    path = f"/services/{service}/echo"
+    times = []
+    for i in range(calls + 200):
+        began = time.perf_counter()
+        connection.request("POST", path, body, headers)
+        response = connection.getresponse()
+        payload = response.read()
+        elapsed = time.perf_counter() - began
+        assert response.status == 200, payload
+        if i >= 200:  # warm-up excluded
+            times.append(elapsed * 1000)
+    connection.close()
+    return {
+        "p50_ms": percentile(times, 50),
+        "p99_ms": percentile(times, 99),
+        "mean_ms": statistics.fmean(times),
+    }
+
+
+def throughput(url: str, service: str, duration_s: int) -> dict[str, float]:
+    wrk = shutil.which("wrk")
+    if wrk is None:
+        raise SystemExit("wrk is not installed: apt-get install wrk")
+    with tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False) as script:
+        script.write(
+            'wrk.method = "POST"\nwrk.body = \'{"value": 42}\'\n'
+            'wrk.headers["Content-Type"] = "application/json"\n'
+        )
+    out = subprocess.run(
+        [
+            wrk,
+            "-t2",
+            "-c64",
+            f"-d{duration_s}s",
+            "--latency",
+            "-s",
+            script.name,
+            f"{url}/services/{service}/echo",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    Path(script.name).unlink()
+    rate = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))  # type: ignore[union-attr]
+    errors = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
+    p99 = re.search(r"99%\s+([\d.]+)(us|ms|s)", out)
+    scale = {"us": 0.001, "ms": 1.0, "s": 1000.0}
+    return {
+        "calls_per_s": rate,
+        "non_2xx": int(errors.group(1)) if errors else 0,
+        "p99_ms": float(p99.group(1)) * scale[p99.group(2)] if p99 else float("nan"),
+    }
+
+
+def big_array(url: str, service: str, fmt: str, calls: int) -> dict[str, float]:
+    proxy = brass.connect(f"{url}/services/{service}", format=fmt)
+    array = np.random.default_rng(0).normal(size=(10_000, 9))
+    times = []
+    for i in range(calls + 3):
+        began = time.perf_counter()
+        back = proxy.echo(array)
+        elapsed = time.perf_counter() - began
+        if i >= 3:
+            times.append(elapsed * 1000)
+    assert np.allclose(np.asarray(back), array)
+    return {"p50_ms": percentile(times, 50), "p90_ms": percentile(times, 90)}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--calls", type=int, default=3000)
+    parser.add_argument("--duration-s", type=int, default=10)
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    valkey = EmbeddedValkey(persist=False).start()
+    data = tempfile.mkdtemp(prefix="brass-bench-")
+    cluster = LocalCluster(valkey.url, Path(data))
+    try:
+        service = cluster.load(ECHO, "bench/Echo")
+        for _ in range(args.workers):
+            cluster.worker(service)
+        results = {
+            "latency_json": latency(cluster.port, service, args.calls),
+            "throughput_64": throughput(cluster.url, service, args.duration_s),
+            "array_10000x9_msgpack": big_array(cluster.url, service, "msgpack", 30),
+            "array_10000x9_json": big_array(cluster.url, service, "json", 10),
+        }
+    finally:
+        cluster.close()
+        valkey.stop()
+        shutil.rmtree(data, ignore_errors=True)
+    lat, thr = results["latency_json"], results["throughput_64"]
+    print(f"echo JSON, one client:   p50 {lat['p50_ms']:.3f} ms   p99 {lat['p99_ms']:.3f} ms")
+    print(
+        f"64 connections ({args.workers} workers): {thr['calls_per_s']:.0f} calls/s "
+        f"(p99 {thr['p99_ms']:.1f} ms, non-2xx {thr['non_2xx']})"
+    )
+    for fmt in ("msgpack", "json"):
+        big = results[f"array_10000x9_{fmt}"]
+        print(
+            f"10000x9 float64 echo, {fmt:7}: p50 {big['p50_ms']:.1f} ms  p90 {big['p90_ms']:.1f} ms"
+        )
+    print(json.dumps(results), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

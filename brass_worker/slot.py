@@ -1,0 +1,94 @@
+"""The call a service process is running, in shared memory its supervisor reads.
+
+The service process writes it at the start and end of every call (no system call, a few
+microseconds); the supervisor reads it on its own timer. A sequence number, odd while a write
+is in progress, lets the reader see a consistent snapshot without locks.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["CallSlot", "RunningCall"]
+
+_SIZE = 1024
+_SEP = "\t"
+
+
+@dataclass(frozen=True)
+class RunningCall:
+    call_id: str
+    entry_id: str
+    method: str
+    reply: str
+    attempt: int
+    tracked: bool
+    deadline_ms: int
+    started: float  # time.monotonic() in the service process (the clock is system-wide)
+
+
+class CallSlot:
+    def __init__(self, ctx: Any) -> None:
+        self._seq = ctx.RawValue("Q", 0)
+        self._text = ctx.RawArray("c", _SIZE)
+        self._started = ctx.RawValue("d", 0.0)
+        self._stopping = ctx.RawValue("b", 0)
+
+    # --- written by the service process -----------------------------------------------------
+
+    def begin(
+        self,
+        call_id: str,
+        entry_id: str,
+        method: str,
+        reply: str,
+        attempt: int,
+        tracked: bool,
+        deadline_ms: int,
+    ) -> None:
+        fields = (
+            call_id,
+            entry_id,
+            method,
+            reply,
+            str(attempt),
+            "1" if tracked else "",
+            str(deadline_ms),
+        )
+        text = _SEP.join(fields).encode()[: _SIZE - 1]
+        self._seq.value += 1
+        self._text.value = text
+        self._started.value = time.monotonic()
+        self._seq.value += 1
+
+    def end(self) -> None:
+        self._seq.value += 1
+        self._text.value = b""
+        self._seq.value += 1
+
+    @property
+    def stopping(self) -> bool:
+        return bool(self._stopping.value)
+
+    # --- read by the supervisor -------------------------------------------------------------
+
+    def request_stop(self) -> None:
+        self._stopping.value = 1
+
+    def read(self) -> RunningCall | None:
+        while True:
+            before = self._seq.value
+            if before % 2:
+                continue
+            text = self._text.value.decode()
+            started = self._started.value
+            if self._seq.value == before:
+                break
+        if not text:
+            return None
+        call_id, entry_id, method, reply, attempt, tracked, deadline_ms = text.split(_SEP)
+        return RunningCall(
+            call_id, entry_id, method, reply, int(attempt), bool(tracked), int(deadline_ms), started
+        )
