@@ -7,7 +7,11 @@ slot and each script touches one slot only.
 
 The state of a call lives in its call record (a hash), whose ``status`` moves
 ``queued -> running -> done | failed | cancelled`` only through the scripts below, so a
-withdrawal (no worker came), a cancellation and a worker's start never race.
+withdrawal (no worker came), a cancellation and a worker's start never race. A fast call may
+go from ``queued`` straight to ``done``: a worker marks a first delivery ``running`` only once
+it has run for a tick (``brass_worker.worker``), which keeps that round trip off the fast
+path. Services keep no state, so a call that was withdrawn in that window and ran anyway
+did no harm; its result is not stored over the withdrawal's.
 """
 
 from __future__ import annotations
@@ -247,6 +251,10 @@ if not st then
              'started_ms', ARGV[3])
   return 'run'
 end
+if st == 'running' and redis.call('HGET', KEYS[1], 'worker') == ARGV[1] and
+    redis.call('HGET', KEYS[1], 'attempt') == ARGV[2] then
+  return 'run'  -- this worker started it already: starting again is harmless
+end
 if st == 'queued' or (st == 'running' and
     tonumber(ARGV[2]) > tonumber(redis.call('HGET', KEYS[1], 'attempt') or '0')) then
   if redis.call('HGET', KEYS[1], 'cancel') then
@@ -272,14 +280,16 @@ redis.call('SET', KEYS[2], ARGV[2], 'EX', ARGV[3])
 return 1
 """
 
-#: KEYS: call record. Withdraws a call no worker has started: returns 1 if withdrawn.
-#: ARGV: status to set (failed/cancelled).
+#: KEYS: call record, result key. ARGV: status, result bytes, ttl_s, now_ms.
+#: Gives a call that no worker has started its final result; returns 1 if it did.
 WITHDRAW_SCRIPT = """
-if redis.call('HGET', KEYS[1], 'status') == 'queued' then
-  redis.call('HSET', KEYS[1], 'status', 'withdrawing')
-  return 1
+if redis.call('HGET', KEYS[1], 'status') ~= 'queued' then
+  return 0
 end
-return 0
+redis.call('HSET', KEYS[1], 'status', ARGV[1], 'finished_ms', ARGV[4])
+redis.call('EXPIRE', KEYS[1], ARGV[3])
+redis.call('SET', KEYS[2], ARGV[2], 'EX', ARGV[3])
+return 1
 """
 
 #: KEYS: call record. Asks a running call to stop; returns its status.

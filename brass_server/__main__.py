@@ -5,14 +5,16 @@ from __future__ import annotations
 import asyncio
 import logging
 import sys
+from typing import Any
 
+from brass.settings import Settings, SettingsError
+from brass_server.app import serve
+
+uvloop: Any
 try:
     import uvloop  # a faster event loop, where it is available (Linux, macOS)
 except ImportError:  # pragma: no cover
     uvloop = None
-
-from brass.settings import Settings, SettingsError
-from brass_server.app import serve
 
 
 def main() -> int:

@@ -47,7 +47,6 @@ class CallBroker:
         self._reader: asyncio.Task[None] | None = None
         self._trimmer: asyncio.Task[None] | None = None
         self._trim_after = "0-0"
-        self._finish = redis.register_script(p.FINISH_SCRIPT)
         self._withdraw = redis.register_script(p.WITHDRAW_SCRIPT)
         self._cancel = redis.register_script(p.CANCEL_SCRIPT)
 
@@ -134,16 +133,14 @@ class CallBroker:
             with contextlib.suppress(TimeoutError):
                 wait_s = min(self.settings.queue_wait_s, remaining_s + _DEADLINE_GRACE_S)
                 return await asyncio.wait_for(asyncio.shield(waiter), max(wait_s, 0.001))
-            if await self._withdraw(keys=[p.call_key(envelope.id)]):
-                return await self._settle(
-                    envelope,
-                    NoWorkerAvailable(
-                        f"no worker took the call within {self.settings.queue_wait_s:g} s; the "
-                        f"queue {envelope.queue} has no free worker",
-                        queue=envelope.queue,
-                    ),
-                    notify=False,
-                )
+            unserved = NoWorkerAvailable(
+                f"no worker took the call within {self.settings.queue_wait_s:g} s; the "
+                f"queue {envelope.queue} has no free worker",
+                queue=envelope.queue,
+            )
+            withdrawn = await self._withdraw_with(envelope, unserved, notify=False)
+            if withdrawn is not None:
+                return withdrawn
             remaining_s = envelope.deadline_ms / 1000 - time.time() + _DEADLINE_GRACE_S
             with contextlib.suppress(TimeoutError):
                 return await asyncio.wait_for(asyncio.shield(waiter), max(remaining_s, 0.001))
@@ -154,17 +151,20 @@ class CallBroker:
         finally:
             self._waiters.pop(envelope.id, None)
 
-    async def _settle(
+    async def _withdraw_with(
         self, envelope: p.CallEnvelope, error: BrassError, notify: bool = True
-    ) -> p.CallResult:
-        """Give a withdrawn call its final result, and tell whoever waits for it."""
+    ) -> p.CallResult | None:
+        """Give a call no worker has started ``error`` as its final result, atomically (a
+        worker starting it at the same moment loses); tell whoever waits. None if too late."""
         result = p.CallResult.failure(envelope.id, error)
         packed = result.pack()
         status = p.CANCELLED if isinstance(error, CallCancelled) else p.FAILED
-        await self._finish(
+        withdrawn = await self._withdraw(
             keys=[p.call_key(envelope.id), p.result_key(envelope.id)],
             args=[status, packed, self.settings.result_ttl_s, _now_ms()],
         )
+        if not withdrawn:
+            return None
         if notify and envelope.reply:
             await self.redis.xadd(envelope.reply, {p.REPLY_FIELD: packed})
         return result
@@ -185,11 +185,10 @@ class CallBroker:
     async def cancel(self, call_id: str) -> str:
         """Cancel a call: at once if still queued, else ask its worker. Returns the status."""
         record, _ = await self.status(call_id)
-        if await self._withdraw(keys=[p.call_key(call_id)]):
-            envelope = p.CallEnvelope(
-                call_id, "", 0, record.get("method", ""), b"", {}, record.get("reply", ""), 0
-            )
-            await self._settle(envelope, CallCancelled("cancelled before it started"))
+        envelope = p.CallEnvelope(
+            call_id, "", 0, record.get("method", ""), b"", {}, record.get("reply", ""), 0
+        )
+        if await self._withdraw_with(envelope, CallCancelled("the call was cancelled")):
             return p.CANCELLED
         status = await self._cancel(keys=[p.call_key(call_id)])
         return str(status.decode() if isinstance(status, bytes) else status)

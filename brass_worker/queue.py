@@ -10,7 +10,7 @@ from redis.exceptions import NoScriptError
 from brass import protocol as p
 from brass.settings import Settings
 
-__all__ = ["Outcome", "finish_call", "now_ms"]
+__all__ = ["Outcome", "finish_call", "now_ms", "skip_call"]
 
 Outcome = tuple[bool, Any, int]  # ok, outputs (msgpack bytes) or error dict, HTTP status
 
@@ -74,4 +74,20 @@ def finish_call(
     for reply_ in replies[1:]:
         if isinstance(reply_, Exception):
             raise reply_
+    return replies[-1] if read_next else None
+
+
+def skip_call(redis: Any, stream: str, entry_id: str | bytes, call_id: str, reply: str,
+              read_next: str | None = None) -> Any:  # fmt: skip
+    """Drop an entry whose call already has its final result, re-sending that result to the
+    caller (its worker may have died before replying; callers keep the first reply)."""
+    stored = redis.get(p.result_key(call_id))
+    pipe = redis.pipeline(transaction=False)
+    if stored is not None and reply:
+        pipe.xadd(reply, {p.REPLY_FIELD: stored}, maxlen=p.REPLY_STREAM_MAXLEN, approximate=True)
+    pipe.xack(stream, p.GROUP, entry_id)
+    pipe.xdel(stream, entry_id)
+    if read_next:
+        pipe.xreadgroup(p.GROUP, read_next, {stream: ">"}, count=1)
+    replies = pipe.execute()
     return replies[-1] if read_next else None

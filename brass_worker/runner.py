@@ -33,7 +33,7 @@ from brass.loading import load_class
 from brass.service import DataResource, Service, shutdown_hooks, spec_of, startup_hooks
 from brass.settings import Settings
 from brass.spec import ServiceSpec
-from brass_worker.queue import Outcome, finish_call, now_ms
+from brass_worker.queue import Outcome, finish_call, now_ms, skip_call
 from brass_worker.slot import CallSlot
 
 __all__ = ["Runner", "runner_main"]
@@ -114,14 +114,20 @@ class Runner:
         self._finish.sha = self.redis.script_load(p.FINISH_SCRIPT)
         self._last_reclaim = 0.0
         self._progress_call: str | None = None
+        self._progress_attempt = 1
+        self._marked: set[str] = set()
         host.instance._progress = self._report_progress
 
     def _report_progress(self, fraction: float, message: str | None) -> None:
-        if self._progress_call is not None:
-            self.redis.hset(
-                p.call_key(self._progress_call),
-                mapping={"progress": fraction, "message": message or ""},
-            )
+        call = self._progress_call
+        if call is None:
+            return
+        if call not in self._marked:
+            # A call that reports progress is visibly running: mark it now, not at the
+            # supervisor's next tick (starting twice is harmless).
+            self._start(keys=[p.call_key(call)], args=[self.id, self._progress_attempt, now_ms()])
+            self._marked = {call}
+        self.redis.hset(p.call_key(call), mapping={"progress": fraction, "message": message or ""})
 
     # --- the loop -----------------------------------------------------------------------
 
@@ -183,10 +189,13 @@ class Runner:
         next_reader = self.id if read_next and not self.slot.stopping else None
         if attempt > self.settings.max_deliveries:
             return self._dead_letter(entry_id, envelope, fields, next_reader)
-        verdict = self._start(keys=[p.call_key(envelope.id)], args=[self.id, attempt, now_ms()])
-        verdict = verdict.decode() if isinstance(verdict, bytes) else str(verdict)
-        if verdict != "run":
-            return self._skip(entry_id, envelope, verdict, next_reader)
+        if attempt > 1:
+            # A redelivery: its call may have finished, or be cancelled, already. (A first
+            # delivery is marked running by the supervisor once it has run for a tick.)
+            verdict = self._start(keys=[p.call_key(envelope.id)], args=[self.id, attempt, now_ms()])
+            verdict = verdict.decode() if isinstance(verdict, bytes) else str(verdict)
+            if verdict != "run":
+                return self._skip(entry_id, envelope, verdict, next_reader)
         if now_ms() >= envelope.deadline_ms:
             err = DeadlineExceeded(f"{envelope.method} reached its deadline before it started")
             return self._finish_call(entry_id, envelope, _error_outcome(err), 0.0, next_reader)
@@ -200,6 +209,7 @@ class Runner:
             envelope.deadline_ms,
         )
         self._progress_call = envelope.id if envelope.tracked else None
+        self._progress_attempt = attempt
         began = time.perf_counter()
         outcome = self.host.call(envelope.method, envelope.inputs)
         elapsed_ms = (time.perf_counter() - began) * 1000
@@ -239,21 +249,7 @@ class Runner:
         if verdict == p.CANCELLED:  # cancel asked while a worker that since died ran it
             err = CallCancelled(f"{envelope.method} was cancelled")
             return self._finish_call(entry_id, envelope, _error_outcome(err), 0.0, read_next)
-        stored = self.redis.get(p.result_key(envelope.id))
-        pipe = self.redis.pipeline(transaction=False)
-        if stored is not None and envelope.reply:  # its worker died before replying
-            pipe.xadd(
-                envelope.reply,
-                {p.REPLY_FIELD: stored},
-                maxlen=p.REPLY_STREAM_MAXLEN,
-                approximate=True,
-            )
-        pipe.xack(self.stream, p.GROUP, entry_id)
-        pipe.xdel(self.stream, entry_id)
-        if read_next:
-            pipe.xreadgroup(p.GROUP, read_next, {self.stream: ">"}, count=1)
-        replies = pipe.execute()
-        return replies[-1] if read_next else None
+        return skip_call(self.redis, self.stream, entry_id, envelope.id, envelope.reply, read_next)
 
     def _dead_letter(
         self,

@@ -44,7 +44,7 @@ from brass.errors import (
 )
 from brass.names import parse_ref
 from brass.settings import Settings
-from brass_worker.queue import finish_call
+from brass_worker.queue import finish_call, now_ms, skip_call
 from brass_worker.runner import runner_main
 from brass_worker.slot import CallSlot, RunningCall
 
@@ -53,6 +53,7 @@ __all__ = ["StartupFailed", "Worker"]
 log = logging.getLogger("brass.worker")
 
 TICK_S = 0.1
+MARK_AFTER_S = 0.05
 STARTUP_TIMEOUT_S = 600.0
 
 
@@ -84,6 +85,7 @@ class Worker:
         self.redis: Any = redis.Redis.from_url(settings.redis_url)
         self._finish = self.redis.register_script(p.FINISH_SCRIPT)
         self._finish.sha = self.redis.script_load(p.FINISH_SCRIPT)
+        self._start = self.redis.register_script(p.START_SCRIPT)
         self.mounts = self._mounts(mounts or {})
         self.stopping = False
         self._ctx = multiprocessing.get_context("spawn")
@@ -91,6 +93,7 @@ class Worker:
         self.process: Any = None
         self._last_beat = 0.0
         self._extended: dict[str, float] = {}
+        self._started: set[str] = set()
 
     # --- setup ----------------------------------------------------------------------------
 
@@ -201,6 +204,11 @@ class Worker:
 
     def _watch(self, call: RunningCall) -> None:
         now = time.monotonic()
+        # Calls shorter than MARK_AFTER_S are never marked: no round trip, and no stale read
+        # of a call that has just finished.
+        fresh = call.attempt == 1 and call.call_id not in self._started
+        if fresh and now - call.started >= MARK_AFTER_S and not self._mark(call):
+            return
         last = self._extended.get(call.call_id, call.started)
         if now - last >= self.settings.lease_ms / 3000:
             self.redis.xclaim(self.stream, p.GROUP, self.id, 0, [call.entry_id], justid=True)
@@ -214,6 +222,26 @@ class Worker:
             error = CallCancelled(f"{call.method} was cancelled", method=call.method)
         if error is not None:
             self._stop_call(call, error)
+
+    def _mark(self, call: RunningCall) -> bool:
+        """Mark a first delivery running (so it is no longer withdrawn or cancelled as a
+        queued call). If it was withdrawn or cancelled meanwhile, stop it: False."""
+        self._started = {call.call_id}
+        verdict = self._start(keys=[p.call_key(call.call_id)], args=[self.id, 1, now_ms()])
+        verdict = verdict.decode() if isinstance(verdict, bytes) else str(verdict)
+        if verdict == "run":
+            return True
+        current = self.slot.read()
+        if current is None or current.call_id != call.call_id:
+            return False  # it finished meanwhile (its record says so): nothing to stop
+        self._kill()
+        log.info("stopped %s of %s: it is %s", call.call_id, call.method, verdict)
+        if verdict == p.CANCELLED:
+            self._fail(call, CallCancelled(f"{call.method} was cancelled", method=call.method))
+        else:
+            skip_call(self.redis, self.stream, call.entry_id, call.call_id, call.reply)
+        self._restart()
+        return False
 
     def _stop_call(self, call: RunningCall, error: BrassError) -> None:
         """Kill the service process running ``call``, store ``error`` for it, start afresh."""

@@ -53,19 +53,22 @@ def test_call_state_scripts(r: redis.Redis):
     key, result = p.call_key("s1"), p.result_key("s1")
     r.hset(key, "status", p.QUEUED)
     assert start(keys=[key], args=["w1", 1, 0]) == b"run"
-    assert withdraw(keys=[key]) == 0  # a running call cannot be withdrawn
+    assert withdraw(keys=[key, result], args=[p.FAILED, b"503", 60, 0]) == 0  # it is running
     assert start(keys=[key], args=["w2", 1, 0]) == b"running"  # nor taken twice
     assert start(keys=[key], args=["w2", 2, 0]) == b"run"  # but a redelivery takes over
+    assert start(keys=[key], args=["w2", 2, 0]) == b"run"  # and may mark itself again
     assert cancel(keys=[key]) == b"running" and r.hget(key, "cancel") == b"1"
     assert finish(keys=[key, result], args=[p.DONE, b"result", 60, 0]) == 1
     assert finish(keys=[key, result], args=[p.FAILED, b"other", 60, 0]) == 0  # first one wins
     assert r.get(result) == b"result" and 0 < r.ttl(key) <= 60
     assert start(keys=[key], args=["w3", 3, 0]) == b"done"
 
-    queued = p.call_key("s2")
+    queued, queued_result = p.call_key("s2"), p.result_key("s2")
     r.hset(queued, "status", p.QUEUED)
-    assert withdraw(keys=[queued]) == 1
-    assert start(keys=[queued], args=["w1", 1, 0]) == b"withdrawing"
+    assert withdraw(keys=[queued, queued_result], args=[p.FAILED, b"503", 60, 0]) == 1
+    assert r.get(queued_result) == b"503"
+    assert start(keys=[queued], args=["w1", 1, 0]) == b"failed"  # withdrawn: not to be run
+    assert finish(keys=[queued, queued_result], args=[p.DONE, b"late", 60, 0]) == 0
 
 
 def test_settings_reject_unknown_variables_and_bad_values():
