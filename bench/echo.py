@@ -22,6 +22,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -96,6 +97,12 @@ def throughput(url: str, service: str, duration_s: int) -> dict[str, float]:
     }
 
 
+def _median_run(url: str, service: str, duration_s: int, repeat: int) -> dict[str, Any]:
+    runs = [throughput(url, service, duration_s) for _ in range(repeat)]
+    runs.sort(key=lambda r: r["calls_per_s"])
+    return {**runs[len(runs) // 2], "runs": [round(r["calls_per_s"]) for r in runs]}
+
+
 def big_array(url: str, service: str, fmt: str, calls: int) -> dict[str, float]:
     proxy = brass.connect(f"{url}/services/{service}", format=fmt)
     array = np.random.default_rng(0).normal(size=(10_000, 9))
@@ -115,6 +122,7 @@ def main() -> int:
     parser.add_argument("--calls", type=int, default=3000)
     parser.add_argument("--duration-s", type=int, default=10)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--repeat", type=int, default=3, help="throughput runs (median shown)")
     args = parser.parse_args()
     valkey = EmbeddedValkey(persist=False).start()
     data = tempfile.mkdtemp(prefix="brass-bench-")
@@ -125,7 +133,7 @@ def main() -> int:
             cluster.worker(service)
         results = {
             "latency_json": latency(cluster.port, service, args.calls),
-            "throughput_64": throughput(cluster.url, service, args.duration_s),
+            "throughput_64": _median_run(cluster.url, service, args.duration_s, args.repeat),
             "array_10000x9_msgpack": big_array(cluster.url, service, "msgpack", 30),
             "array_10000x9_json": big_array(cluster.url, service, "json", 10),
         }
@@ -137,7 +145,7 @@ def main() -> int:
     print(f"echo JSON, one client:   p50 {lat['p50_ms']:.3f} ms   p99 {lat['p99_ms']:.3f} ms")
     print(
         f"64 connections ({args.workers} workers): {thr['calls_per_s']:.0f} calls/s "
-        f"(p99 {thr['p99_ms']:.1f} ms, non-2xx {thr['non_2xx']})"
+        f"(median of {thr['runs']}; p99 {thr['p99_ms']:.1f} ms, non-2xx {thr['non_2xx']})"
     )
     for fmt in ("msgpack", "json"):
         big = results[f"array_10000x9_{fmt}"]

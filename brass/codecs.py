@@ -19,6 +19,7 @@ import bson
 import msgpack
 import numpy as np
 from bson.codec_options import CodecOptions, TypeRegistry
+from bson.int64 import Int64
 
 from brass.errors import MalformedBody, UnsupportedFormat
 
@@ -179,6 +180,8 @@ def _bson_arrays(value: Any) -> Any:
         return {k: _bson_arrays(v) for k, v in value.items()}
     if isinstance(value, list):
         return [_bson_arrays(v) for v in value]
+    if isinstance(value, Int64):  # large integers come back as plain ints, as they went
+        return int(value)
     return value
 
 

@@ -67,8 +67,18 @@ REPLY_STREAM_MAXLEN = 100_000
 REGISTRY_CHANNEL = f"{PREFIX}:registry"
 
 
+_ID_BYTES = 12
+_random_pool = bytearray()
+
+
 def new_call_id() -> str:
-    return secrets.token_hex(12)
+    """A random call id (96 bits). Random bytes are fetched 4 KiB at a time: one system call
+    per 341 ids, instead of one each."""
+    if len(_random_pool) < _ID_BYTES:
+        _random_pool.extend(secrets.token_bytes(4096))
+    chunk = _random_pool[-_ID_BYTES:]
+    del _random_pool[-_ID_BYTES:]
+    return chunk.hex()
 
 
 def queue_name(service: str, version: int, bindings: Mapping[str, str]) -> str:

@@ -7,6 +7,8 @@ reply stream of its own, read by one background thread that resolves every call'
 
 from __future__ import annotations
 
+import concurrent.futures
+import contextlib
 import json
 import os
 import threading
@@ -18,10 +20,18 @@ import redis
 
 from brass import codecs
 from brass import protocol as p
-from brass.errors import DatasetNotFound, ServiceNotFound, VersionNotFound, error_from_dict
+from brass.errors import (
+    DatasetNotFound,
+    DeadlineExceeded,
+    ServiceNotFound,
+    VersionNotFound,
+    error_from_dict,
+)
 from brass.names import parse_ref
 
 __all__ = ["ClusterTransport"]
+
+_GRACE_S = 5.0  # past a call's deadline, how long to wait for the worker's own answer
 
 
 class ClusterTransport:
@@ -105,12 +115,23 @@ class ClusterTransport:
         bindings: dict[str, str],
         timeout_s: float | None,
     ) -> dict[str, Any]:
-        return self.submit(service, method, inputs, bindings, timeout_s).result()
+        future = self.submit(service, method, inputs, bindings, timeout_s)
+        wait_s = (timeout_s or self.call_timeout_s) + _GRACE_S
+        try:
+            return future.result(timeout=wait_s)
+        except concurrent.futures.TimeoutError:
+            raise DeadlineExceeded(
+                f"{service}.{method} gave no result within {wait_s:.0f} s"
+            ) from None
 
     def _read(self) -> None:
         last_id = "0-0"
         while True:
-            replies = self.reader_redis.xread({self.reply: last_id}, count=1000, block=1000)
+            try:
+                replies = self.reader_redis.xread({self.reply: last_id}, count=1000, block=1000)
+            except redis.RedisError:  # the server restarts: the calls wait, with deadlines
+                time.sleep(0.5)
+                continue
             if not replies:
                 continue
             entries = replies[0][1]
@@ -129,5 +150,6 @@ class ClusterTransport:
                     future.set_exception(error_from_dict(result.error or {}, result.status))
             last_id = entries[-1][0].decode()
             millis, _, seq = last_id.partition("-")
-            self.reader_redis.xtrim(self.reply, minid=f"{millis}-{int(seq) + 1}")
-            self.reader_redis.expire(self.reply, p.REPLY_STREAM_TTL_S)
+            with contextlib.suppress(redis.RedisError):
+                self.reader_redis.xtrim(self.reply, minid=f"{millis}-{int(seq) + 1}")
+                self.reader_redis.expire(self.reply, p.REPLY_STREAM_TTL_S)

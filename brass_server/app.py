@@ -62,7 +62,6 @@ async def serve(
     server = tornado.httpserver.HTTPServer(
         make_app(gateway),
         max_body_size=max(settings.max_body_bytes, settings.max_upload_bytes),
-        xheaders=True,
     )
     server.listen(settings.port, settings.host)
     log.info("gateway listening on http://%s:%d", settings.host, settings.port)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from brass import codecs
+from brass import protocol as p
 from tests.conftest import ECHO, Cluster, decode, wait_for
 
 FORMATS = [codecs.JSON, codecs.BSON, codecs.MSGPACK]
@@ -262,3 +263,20 @@ def test_many_concurrent_calls_share_one_reply_reader(cluster: Cluster, echo: st
     assert asyncio.run(burst()) == list(range(300))
     clients = cluster.redis.client_list()
     assert len(clients) < 60  # not one connection per waiting call
+
+
+def test_loading_again_makes_a_new_version_and_calls_can_pin_one(cluster: Cluster):
+    first = cluster.load(ECHO)
+    name = first.split("@")[0]
+    second = cluster.load(ECHO, name=name)
+    assert first.endswith("@1") and second == f"{name}@2"
+    cluster.worker(first)
+    cluster.worker(second)
+    described = cluster.http.get(f"/services/{name}").json()
+    assert described["version"] == 2 and described["latest"] == 2
+    assert cluster.http.get(f"/services/{first}").json()["version"] == 1
+    for ref, version in ((name, 2), (first, 1), (second, 2)):
+        response = cluster.post(ref, "echo", {"value": version})
+        assert response.status_code == 200
+        record = cluster.redis.hgetall(p.call_key(response.headers["X-Brass-Call-Id"]))
+        assert record[b"service"] == f"{name}@{version}".encode()

@@ -15,11 +15,13 @@ from brass import (
     Image,
     Int,
     List,
+    Optional,
     PointCloud,
     Polygon,
     Pose,
     Record,
     String,
+    Value,
     codecs,
 )
 from brass.errors import MalformedBody, UnsupportedFormat
@@ -27,6 +29,8 @@ from brass.errors import MalformedBody, UnsupportedFormat
 FORMATS = [codecs.JSON, codecs.BSON, codecs.MSGPACK]
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
 int64 = st.integers(min_value=-(2**63), max_value=2**63 - 1)
+# BSON cannot carry a NUL in an object's keys (they are C strings).
+keys = st.text(alphabet=st.characters(blacklist_characters="\x00"), max_size=5)
 
 
 def rotations() -> st.SearchStrategy[np.ndarray]:
@@ -68,6 +72,15 @@ CASES = [
     (Polygon, arrays("float64", st.tuples(st.integers(3, 20), st.just(2)))),
     (Image, hnp.arrays("uint8", st.tuples(st.integers(1, 8), st.integers(1, 8), st.just(3)))),
     (List[Float], st.lists(finite, max_size=10)),
+    (Optional[Float], st.none() | finite),
+    (
+        Value,
+        st.recursive(
+            st.none() | st.booleans() | int64 | finite | st.text(),
+            lambda inner: st.lists(inner, max_size=4) | st.dictionaries(keys, inner, max_size=4),
+            max_leaves=10,
+        ),
+    ),
     (
         Record("R", name=String, pose=Pose),
         st.fixed_dictionaries({"name": st.text(), "pose": rotations()}),
