@@ -166,12 +166,20 @@ class CallEnvelope:
 
     def pack(self) -> bytes:
         return codecs.encode(
-            {"id": self.id, "service": self.service, "version": self.version,
-             "method": self.method, "inputs": self.inputs, "bindings": self.bindings,
-             "reply": self.reply, "deadline_ms": self.deadline_ms, "attempt": self.attempt,
-             "tracked": self.tracked},
+            {
+                "id": self.id,
+                "service": self.service,
+                "version": self.version,
+                "method": self.method,
+                "inputs": self.inputs,
+                "bindings": self.bindings,
+                "reply": self.reply,
+                "deadline_ms": self.deadline_ms,
+                "attempt": self.attempt,
+                "tracked": self.tracked,
+            },
             codecs.MSGPACK,
-        )  # fmt: skip
+        )
 
     @classmethod
     def unpack(cls, data: bytes) -> CallEnvelope:
@@ -197,11 +205,18 @@ class CallResult:
 
     def pack(self) -> bytes:
         return codecs.encode(
-            {"id": self.id, "ok": self.ok, "outputs": self.outputs, "error": self.error,
-             "status": self.status, "worker": self.worker, "attempt": self.attempt,
-             "elapsed_ms": self.elapsed_ms},
+            {
+                "id": self.id,
+                "ok": self.ok,
+                "outputs": self.outputs,
+                "error": self.error,
+                "status": self.status,
+                "worker": self.worker,
+                "attempt": self.attempt,
+                "elapsed_ms": self.elapsed_ms,
+            },
             codecs.MSGPACK,
-        )  # fmt: skip
+        )
 
     @classmethod
     def unpack(cls, data: bytes) -> CallResult:
@@ -219,9 +234,16 @@ class QueueInfo:
     bindings: dict[str, str] = field(default_factory=dict)
 
 
-def stage_submit(pipe: Any, envelope: CallEnvelope, record_ttl_s: int, now_ms: int) -> None:
+def stage_submit(
+    pipe: Any,
+    envelope: CallEnvelope,
+    record_ttl_s: int,
+    now_ms: int,
+    known_queues: set[str] | None = None,
+) -> None:
     """Add the commands that queue a call to a pipeline (sync or asyncio): its record first,
-    so it can be looked up at once, then the queue entry, then the queue's registration."""
+    so it can be looked up at once, then the queue entry, then the queue's registration
+    (for the orchestrator; skipped for queues in ``known_queues``, which it then joins)."""
     queue = envelope.queue
     key = call_key(envelope.id)
     pipe.hset(
@@ -238,8 +260,12 @@ def stage_submit(pipe: Any, envelope: CallEnvelope, record_ttl_s: int, now_ms: i
     )
     pipe.expire(key, record_ttl_s)
     pipe.xadd(queue_stream(queue), {ENTRY_FIELD: envelope.pack()})
+    if known_queues is not None and queue in known_queues:
+        return
     info = QueueInfo(envelope.service, envelope.version, envelope.bindings)
     pipe.hsetnx(QUEUES_KEY, queue, json.dumps(asdict(info)))
+    if known_queues is not None:
+        known_queues.add(queue)
 
 
 def record_ttl_s(

@@ -47,6 +47,7 @@ class CallBroker:
         self._reader: asyncio.Task[None] | None = None
         self._trimmer: asyncio.Task[None] | None = None
         self._trim_after = "0-0"
+        self._known_queues: set[str] = set()
         self._withdraw = redis.register_script(p.WITHDRAW_SCRIPT)
         self._cancel = redis.register_script(p.CANCEL_SCRIPT)
 
@@ -117,9 +118,8 @@ class CallBroker:
         now = _now_ms()
         s = self.settings
         pipe = self.redis.pipeline(transaction=False)
-        p.stage_submit(
-            pipe, envelope, p.record_ttl_s(envelope, s.result_ttl_s, s.sync_result_ttl_s, now), now
-        )
+        ttl = p.record_ttl_s(envelope, s.result_ttl_s, s.sync_result_ttl_s, now)
+        p.stage_submit(pipe, envelope, ttl, now, self._known_queues)
         await pipe.execute()
 
     async def call(self, envelope: p.CallEnvelope) -> p.CallResult:
