@@ -8,8 +8,9 @@ and the client raises the same type back from the structured body
     ├── RequestError                400   the request itself is wrong
     │   ├── InputError              400   a field is missing, unknown or of the wrong type
     │   ├── MalformedBody           400   the body cannot be decoded
+    │   ├── MethodNotAllowed        405   an HTTP method the route does not have
     │   ├── PayloadTooLarge         413
-    │   └── UnsupportedFormat       415   unknown Content-Type or Accept
+    │   └── UnsupportedFormat       415   unknown Content-Type
     ├── NotFound                    404   something named in the request does not exist
     │   ├── ServiceNotFound, VersionNotFound, MethodNotFound
     │   ├── DatasetNotFound, FileNotFound, CallNotFound
@@ -39,6 +40,7 @@ __all__ = [
     "FileNotFound",
     "InputError",
     "MalformedBody",
+    "MethodNotAllowed",
     "MethodNotFound",
     "NoWorkerAvailable",
     "NotFound",
@@ -86,6 +88,10 @@ class InputError(RequestError):
 
 class MalformedBody(RequestError):
     pass
+
+
+class MethodNotAllowed(RequestError):
+    status = 405
 
 
 class PayloadTooLarge(RequestError):

@@ -16,6 +16,7 @@ from brass.errors import (
     BrassError,
     InputError,
     MalformedBody,
+    MethodNotAllowed,
     NotFound,
     PayloadTooLarge,
     UnsupportedFormat,
@@ -74,11 +75,6 @@ class BaseHandler(tornado.web.RequestHandler):
 
     # --- errors -----------------------------------------------------------------------------
 
-    def send_error_body(self, error: BrassError) -> None:
-        self.clear()
-        self.set_default_headers()
-        self.send({"error": error.to_dict()}, error.status, self.response_format())
-
     def write_error(self, status_code: int, **kwargs: Any) -> None:
         exc = kwargs.get("exc_info", (None, None, None))[1]
         if isinstance(exc, BrassError):
@@ -101,14 +97,10 @@ def _http_error(status: int, message: str) -> BrassError:
     if status == 404:
         return NotFound(message or "no such resource")
     if status == 405:
-        return _MethodNotAllowed(message or "method not allowed")
+        return MethodNotAllowed(message or "method not allowed")
     if status < 500:
         return MalformedBody(message or "bad request")
     return BrassError(message or "internal error")
-
-
-class _MethodNotAllowed(BrassError):
-    status = 405
 
 
 class NotFoundHandler(BaseHandler):

@@ -137,7 +137,7 @@ class Runner:
         own = self.redis.xreadgroup(p.GROUP, self.id, {self.stream: "0"}, count=100)
         for entry_id, fields in own[0][1] if own else []:
             if fields:
-                self._take(entry_id, fields, self._deliveries(entry_id))
+                self._take(entry_id, fields, self._deliveries(entry_id), read_next=False)
         pending: Any = None
         while not self.slot.stopping:
             if not pending or not pending[0][1]:
@@ -213,6 +213,8 @@ class Runner:
         began = time.perf_counter()
         outcome = self.host.call(envelope.method, envelope.inputs)
         elapsed_ms = (time.perf_counter() - began) * 1000
+        if self.slot.stopping:  # draining: take no next call with this one's result
+            next_reader = None
         self._progress_call = None
         following = self._finish_call(entry_id, envelope, outcome, elapsed_ms, next_reader)
         self.slot.end()

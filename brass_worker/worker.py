@@ -54,6 +54,7 @@ log = logging.getLogger("brass.worker")
 
 TICK_S = 0.1
 MARK_AFTER_S = 0.05
+QUICK_DEATH_S = 5.0
 STARTUP_TIMEOUT_S = 600.0
 
 
@@ -94,6 +95,8 @@ class Worker:
         self._last_beat = 0.0
         self._extended: dict[str, float] = {}
         self._started: set[str] = set()
+        self._spawned_at = 0.0
+        self._quick_deaths = 0
 
     # --- setup ----------------------------------------------------------------------------
 
@@ -144,6 +147,7 @@ class Worker:
             daemon=True,
         )
         self.process.start()
+        self._spawned_at = time.monotonic()
         child.close()
         try:
             if not parent.poll(STARTUP_TIMEOUT_S):
@@ -262,6 +266,12 @@ class Worker:
                     exception="ProcessDied",
                 ),
             )
+        # A process that keeps dying soon after it started (Redis gone, a broken service)
+        # is restarted with a growing pause, not in a tight loop.
+        quick = time.monotonic() - self._spawned_at < QUICK_DEATH_S
+        self._quick_deaths = self._quick_deaths + 1 if quick else 0
+        if self._quick_deaths:
+            time.sleep(min(2.0**self._quick_deaths, 30.0))
         self._restart()
 
     def _restart(self) -> None:

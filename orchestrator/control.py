@@ -106,8 +106,7 @@ class Orchestrator:
             if count < floor or (waiting and not settling and count < self.settings.max_workers):
                 self._start(queue, state, now)
             elif (
-                (count > floor or not warm)
-                and count > 0
+                count > floor
                 and not waiting
                 and not running
                 and now - state.last_busy > self.settings.idle_timeout_s

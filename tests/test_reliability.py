@@ -133,3 +133,16 @@ def test_worker_heartbeat_names_its_queue_and_call(cluster: Cluster, tmp_path):
     assert service.encode() in beat
     assert 0 < cluster.redis.ttl(key) <= p.HEARTBEAT_TTL_S
     thread.join(30)
+
+
+def test_a_service_process_that_crashes_fails_its_call_and_is_replaced(cluster: Cluster, tmp_path):
+    cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
+    service = cluster.load(LIFECYCLE)
+    cluster.worker(service)
+    response = httpx.post(f"{cluster.url}/services/{service}/crash", json={}, timeout=60)
+    assert response.status_code == 500, response.text
+    error = response.json()["error"]
+    assert error["exception"] == "ProcessDied" and "signal 11" in error["message"]
+    again = httpx.post(f"{cluster.url}/services/{service}/sleep", json={"seconds": 0}, timeout=60)
+    assert again.status_code == 200
+    assert _events(tmp_path).count("startup") == 2  # a fresh service process took over

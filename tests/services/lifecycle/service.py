@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import time
 from pathlib import Path
 
@@ -29,3 +30,10 @@ class Lifecycle(Service):
         self._mark("run")
         time.sleep(seconds)
         return seconds
+
+    @output(Float, "never")
+    def crash(self) -> float:
+        """Die the way native code does: a segmentation fault."""
+        self._mark("run")
+        os.kill(os.getpid(), signal.SIGSEGV)
+        return 0.0
