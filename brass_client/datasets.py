@@ -5,12 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import IO, Any
 
-import httpx
-
 from brass.datasets import clean_path
-from brass.errors import TransportError
 from brass.names import check_name
-from brass_client.transport import HTTPTransport, raise_for_body
+from brass_client.transport import HTTPTransport
 
 __all__ = ["DatasetClient"]
 
@@ -43,16 +40,7 @@ class DatasetClient:
     def get(self, path: str, version: int | None = None) -> bytes:
         """The bytes of ``path`` in the draft, or in ``version``."""
         params = {} if version is None else {"version": str(version)}
-        try:
-            response = self._http.client.get(
-                f"{self._http.base_url}{self._base}/files/{clean_path(path)}", params=params
-            )
-        except httpx.HTTPError as exc:
-            raise TransportError(f"cannot reach {self._http.base_url}: {exc}") from None
-        if response.is_success:
-            return response.content
-        raise_for_body(response)
-        return b""
+        return self._http.get_bytes(f"{self._base}/files/{clean_path(path)}", **params)
 
     def list(self, version: int | None = None) -> list[dict[str, Any]]:
         """Files of the draft, or of ``version``: ``[{"path": "/model", "bytes": ...}]``."""

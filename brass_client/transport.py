@@ -5,7 +5,9 @@ above it is the same for both."""
 from __future__ import annotations
 
 import atexit
+import contextlib
 import threading
+from collections.abc import Iterator
 from typing import Any, Protocol
 
 import httpx
@@ -55,16 +57,34 @@ def _format(name: str) -> str:
         raise ValueError(f"format must be one of {', '.join(FORMAT_NAMES)}, not {name!r}") from None
 
 
-def _call_params(bindings: dict[str, str], timeout_s: float | None) -> dict[str, str]:
+@contextlib.contextmanager
+def _reaching(base_url: str) -> Iterator[None]:
+    try:
+        yield
+    except httpx.HTTPError as exc:
+        raise TransportError(f"cannot reach {base_url}: {exc}") from None
+
+
+def _call_request(
+    transport: Any,
+    service: str,
+    method: str,
+    inputs: dict[str, Any],
+    bindings: dict[str, str],
+    timeout_s: float | None,
+) -> dict[str, Any]:
+    """The HTTP request of one call, for the sync and the asyncio transport alike."""
     params = dict(bindings)
     if timeout_s is not None:
         params["timeout_s"] = str(timeout_s)
-    return params
-
-
-def _http_timeout(timeout_s: float | None) -> httpx.Timeout:
-    # The server enforces the call's deadline; the socket waits a little longer for its answer.
-    return httpx.Timeout(None if timeout_s is None else timeout_s + 10, connect=10)
+    return {
+        "url": f"{transport.base_url}/services/{service}/{method}",
+        "content": codecs.encode(inputs, transport.format),
+        "params": params,
+        "headers": {"Content-Type": transport.format, "Accept": transport.format},
+        # The server enforces the deadline; the socket waits a little longer for its answer.
+        "timeout": httpx.Timeout(None if timeout_s is None else timeout_s + 10, connect=10),
+    }
 
 
 _shared: httpx.Client | None = None
@@ -94,19 +114,24 @@ class HTTPTransport:
         return self.get(f"/services/{service}")
 
     def get(self, path: str, **params: Any) -> Any:
-        try:
+        with _reaching(self.base_url):
             response = self.client.get(
                 self.base_url + path, params=params, headers={"Accept": codecs.JSON}
             )
-        except httpx.HTTPError as exc:
-            raise TransportError(f"cannot reach {self.base_url}: {exc}") from None
         return raise_for_body(response)
 
+    def get_bytes(self, path: str, **params: Any) -> bytes:
+        """A raw download (a dataset file); errors raise as usual."""
+        with _reaching(self.base_url):
+            response = self.client.get(self.base_url + path, params=params)
+        if response.is_success:
+            return response.content
+        raise_for_body(response)
+        return b""  # not reached: an error response always raises
+
     def request(self, method: str, path: str, **kw: Any) -> Any:
-        try:
+        with _reaching(self.base_url):
             response = self.client.request(method, self.base_url + path, **kw)
-        except httpx.HTTPError as exc:
-            raise TransportError(f"cannot reach {self.base_url}: {exc}") from None
         return raise_for_body(response)
 
     def call(
@@ -117,16 +142,10 @@ class HTTPTransport:
         bindings: dict[str, str],
         timeout_s: float | None,
     ) -> dict[str, Any]:
-        try:
+        with _reaching(self.base_url):
             response = self.client.post(
-                f"{self.base_url}/services/{service}/{method}",
-                content=codecs.encode(inputs, self.format),
-                params=_call_params(bindings, timeout_s),
-                headers={"Content-Type": self.format, "Accept": self.format},
-                timeout=_http_timeout(timeout_s),
+                **_call_request(self, service, method, inputs, bindings, timeout_s)
             )
-        except httpx.HTTPError as exc:
-            raise TransportError(f"cannot reach {self.base_url}: {exc}") from None
         return raise_for_body(response)
 
 
@@ -142,12 +161,10 @@ class AsyncHTTPTransport:
         self.client = client or httpx.AsyncClient(timeout=None, limits=limits)
 
     async def describe(self, service: str) -> dict[str, Any]:
-        try:
+        with _reaching(self.base_url):
             response = await self.client.get(
                 f"{self.base_url}/services/{service}", headers={"Accept": codecs.JSON}
             )
-        except httpx.HTTPError as exc:
-            raise TransportError(f"cannot reach {self.base_url}: {exc}") from None
         return raise_for_body(response)
 
     async def call(
@@ -158,16 +175,10 @@ class AsyncHTTPTransport:
         bindings: dict[str, str],
         timeout_s: float | None,
     ) -> dict[str, Any]:
-        try:
+        with _reaching(self.base_url):
             response = await self.client.post(
-                f"{self.base_url}/services/{service}/{method}",
-                content=codecs.encode(inputs, self.format),
-                params=_call_params(bindings, timeout_s),
-                headers={"Content-Type": self.format, "Accept": self.format},
-                timeout=_http_timeout(timeout_s),
+                **_call_request(self, service, method, inputs, bindings, timeout_s)
             )
-        except httpx.HTTPError as exc:
-            raise TransportError(f"cannot reach {self.base_url}: {exc}") from None
         return raise_for_body(response)
 
     async def aclose(self) -> None:
