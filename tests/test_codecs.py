@@ -30,7 +30,9 @@ FORMATS = [codecs.JSON, codecs.BSON, codecs.MSGPACK]
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
 int64 = st.integers(min_value=-(2**63), max_value=2**63 - 1)
 # BSON cannot carry a NUL in an object's keys (they are C strings).
-keys = st.text(alphabet=st.characters(blacklist_characters="\x00"), max_size=5)
+keys = st.text(
+    alphabet=st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00"), max_size=5
+)
 
 
 def rotations() -> st.SearchStrategy[np.ndarray]:
