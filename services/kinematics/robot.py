@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import pinocchio as pin
+from chain import Chain
 
 from brass.errors import InputError, NotFound
 
@@ -56,6 +57,7 @@ class Robot:
                 self.manipulators[group] = found
         if not self.manipulators:
             self.manipulators["arm"] = self._longest_chain("arm")
+        self.chains: dict[str, Chain] = {}
         for alias, override in (manipulators or {}).items():
             base = self.manipulators.get(override.get("group", alias))
             if base is None:
@@ -64,6 +66,9 @@ class Robot:
             self.manipulators[alias] = Manipulator(
                 alias, base.joints, base.joint_ids, tip, self._frame(tip)
             )
+        # Built once, at startup: read-only afterwards, so calls share them safely.
+        for name, manipulator in self.manipulators.items():
+            self.chains[name] = self._build_chain(manipulator)
 
     # --- building manipulators ---------------------------------------------------------------
 
@@ -125,7 +130,52 @@ class Robot:
         )
         return self._chain(name, root, tip)
 
+    def _build_chain(self, manipulator: Manipulator) -> Chain:
+        chain = Chain(self.model, manipulator.joint_ids, manipulator.tip)
+        names = tuple(chain.model.names[1:])
+        if names != manipulator.joints:
+            raise ValueError(
+                f"{manipulator.name}: joints {manipulator.joints} are not in tree order"
+            )
+        return chain
+
     # --- queries ---------------------------------------------------------------------------
+
+    def chain(self, name: str) -> tuple[Manipulator, Chain]:
+        """A manipulator by name (or ``root:tip``) and its kinematic chain."""
+        manipulator = self.manipulator(name)
+        chain = self.chains.get(manipulator.name)
+        return manipulator, chain if chain is not None else self._build_chain(manipulator)
+
+    def describe(self) -> dict[str, Any]:
+        """The robot's joints, manipulators and frames, for clients to build a UI from."""
+        model = self.model
+        joints = []
+        for j in range(1, model.njoints):
+            joint = model.joints[j]
+            if joint.nv != 1:
+                continue
+            continuous = joint.nq == 2
+            joints.append(
+                {
+                    "name": model.names[j],
+                    "type": "continuous"
+                    if continuous
+                    else joint.shortname().replace("JointModel", ""),
+                    "lower": None if continuous else float(model.lowerPositionLimit[joint.idx_q]),
+                    "upper": None if continuous else float(model.upperPositionLimit[joint.idx_q]),
+                    "velocity": float(model.velocityLimit[joint.idx_v]),
+                }
+            )
+        return {
+            "name": self.name,
+            "joints": joints,
+            "manipulators": [
+                {"name": m.name, "joints": list(m.joints), "tip": m.tip}
+                for m in self.manipulators.values()
+            ],
+            "frames": [f.name for f in model.frames],
+        }
 
     def manipulator(self, name: str) -> Manipulator:
         found = self.manipulators.get(name)

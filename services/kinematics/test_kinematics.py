@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -108,3 +109,88 @@ def test_bad_requests_name_the_field(pr2: Robot):
     assert bad.value.field == "joints" and "7 joints" in bad.value.message
     with pytest.raises(InputError, match="frame"):
         pr2.forward(pr2.manipulator("rightarm"), np.zeros(7), frame="nowhere")
+
+
+@pytest.mark.parametrize(
+    ("robot_name", "manipulator"),
+    [
+        ("PR2", "rightarm"),
+        ("PR2", "leftarm"),
+        ("Panda", "arm"),
+        ("UR5", "arm"),
+    ],
+)
+def test_batched_fk_equals_single_fk(robot_name, manipulator):
+    robot = _robot(robot_name)
+    chain_spec, chain = robot.chain(manipulator)
+    values = np.random.default_rng(3).uniform(
+        chain.sample_lower, chain.sample_upper, (200, chain.size)
+    )
+    batch = chain.forward_batch(values)
+    for pose, row in zip(batch, values, strict=True):
+        assert np.allclose(pose, robot.forward(chain_spec, row), atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("robot_name", "manipulator"),
+    [
+        ("PR2", "rightarm"),
+        ("Panda", "arm"),
+        ("UR5", "arm"),
+    ],
+)
+def test_ik_solutions_reach_the_target_within_limits(robot_name, manipulator):
+    robot = _robot(robot_name)
+    _, chain = robot.chain(manipulator)
+    rng = np.random.default_rng(11)
+    solved = 0
+    for _ in range(60):
+        target = chain.forward(rng.uniform(chain.sample_lower, chain.sample_upper))
+        result = chain.inverse(target, None, 1e-5, 1e-5, 0.05, rng)
+        assert chain.within_limits(result.joints)
+        if result.success:
+            solved += 1
+            reached = chain.forward(result.joints)
+            assert np.linalg.norm(reached[:3, 3] - target[:3, 3]) <= 1e-5
+            assert np.linalg.norm(pin.log3(reached[:3, :3].T @ target[:3, :3])) <= 1e-5
+    assert solved >= 58
+
+
+def test_unreachable_targets_fail_promptly():
+    robot = _robot("Panda")
+    _, chain = robot.chain("arm")
+    far = np.eye(4)
+    far[:3, 3] = (3.0, 0.0, 0.5)  # well beyond the arm's reach
+    began = time.perf_counter()
+    result = chain.inverse(far, None, 1e-5, 1e-5, 0.01, np.random.default_rng(0))
+    assert time.perf_counter() - began < 0.05
+    assert not result.success and result.position_error > 1.0
+    assert chain.within_limits(result.joints)
+
+
+def test_position_only_ik_ignores_orientation():
+    robot = _robot("Panda")
+    _, chain = robot.chain("arm")
+    target = chain.forward(chain.middle + 0.3)
+    target[:3, :3] = np.eye(3)  # an orientation the arm cannot have there
+    result = chain.inverse(
+        target, None, 1e-5, 1e-5, 0.05, np.random.default_rng(0), position_only=True
+    )
+    assert result.success
+    assert np.linalg.norm(chain.forward(result.joints)[:3, 3] - target[:3, 3]) <= 1e-5
+
+
+def test_jacobian_matches_finite_differences():
+    robot = _robot("PR2")
+    _, chain = robot.chain("rightarm")
+    values = np.array([0.1, 0.2, -0.3, -0.5, 0.4, -0.2, 0.3])
+    jacobian = chain.jacobian(values)
+    step = 1e-7
+    for column in range(chain.size):
+        moved = values.copy()
+        moved[column] += step
+        before, after = chain.forward(values), chain.forward(moved)
+        linear = (after[:3, 3] - before[:3, 3]) / step
+        angular = pin.log3(after[:3, :3] @ before[:3, :3].T) / step
+        assert np.allclose(jacobian[:3, column], linear, atol=1e-5)
+        assert np.allclose(jacobian[3:, column], angular, atol=1e-5)

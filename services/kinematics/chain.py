@@ -1,0 +1,218 @@
+"""One manipulator as a kinematic chain: forward kinematics (single and batched), Jacobians,
+and inverse kinematics.
+
+The chain is a Pinocchio model reduced to the manipulator's joints (every other joint locked
+at its neutral value), so a configuration is exactly the manipulator's joint values.
+Continuous joints take an angle (Pinocchio stores them as cos, sin). Poses are in the robot's
+root frame.
+
+Inverse kinematics is Levenberg-Marquardt on the 6-D pose error (position, and the rotation
+vector of R_target R^T, both in the root frame) with the damping proportional to the squared
+error, steps capped in size and clamped to the joint limits; a solve that stalls restarts from
+a random configuration within the limits, until the tolerances are met or the time is up.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+__all__ = ["Chain", "IKResult"]
+
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+_EYE6 = np.eye(6)
+_EYE3 = np.eye(3)
+# Solver constants, tuned on Panda and the PR2 arm (bench/ik.py).
+_DAMPING = 1e-2  # LM damping: lambda = _DAMPING * |e|^2
+_MAX_STEP_RAD = 1.0  # the largest change of one joint in one iteration
+_STALL_WINDOW = 10  # restart when the error did not fall by _STALL_RATIO in this many steps
+_STALL_RATIO = 0.25
+_MAX_ITERATIONS = 100  # per start
+
+
+@dataclass(frozen=True)
+class IKResult:
+    joints: np.ndarray
+    success: bool
+    position_error: float
+    orientation_error: float
+    iterations: int
+
+
+def _skew(axis: np.ndarray) -> np.ndarray:
+    x, y, z = axis
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+class Chain:
+    def __init__(self, model: pin.Model, joint_ids: tuple[int, ...], tip: str) -> None:
+        locked = [j for j in range(1, model.njoints) if j not in joint_ids]
+        self.model = pin.buildReducedModel(model, locked, pin.neutral(model))
+        self.frame = int(self.model.getFrameId(tip))
+        joints = [self.model.joints[j] for j in range(1, self.model.njoints)]
+        if any(j.nv != 1 for j in joints):
+            raise ValueError("a manipulator's joints must each have one degree of freedom")
+        self.size = len(joints)
+        self.idx_q = np.array([j.idx_q for j in joints])
+        self.continuous = np.array([j.nq == 2 for j in joints])
+        lower = np.array([self.model.lowerPositionLimit[i] for i in self.idx_q])
+        upper = np.array([self.model.upperPositionLimit[i] for i in self.idx_q])
+        self.lower = np.where(self.continuous, -np.inf, lower)
+        self.upper = np.where(self.continuous, np.inf, upper)
+        # Where random restarts draw from: continuous joints over one turn.
+        self.sample_lower = np.where(self.continuous, -np.pi, self.lower)
+        self.sample_upper = np.where(self.continuous, np.pi, self.upper)
+        self.middle = (self.sample_lower + self.sample_upper) / 2
+        self._build_batch_chain()
+
+    # --- configurations -----------------------------------------------------------------
+
+    def q(self, values: np.ndarray) -> np.ndarray:
+        q = np.empty(self.model.nq)
+        plain = ~self.continuous
+        q[self.idx_q[plain]] = values[plain]
+        if self.continuous.any():
+            angles = values[self.continuous]
+            q[self.idx_q[self.continuous]] = np.cos(angles)
+            q[self.idx_q[self.continuous] + 1] = np.sin(angles)
+        return q
+
+    def within_limits(self, values: np.ndarray, slack: float = 1e-9) -> bool:
+        return bool(np.all(values >= self.lower - slack) and np.all(values <= self.upper + slack))
+
+    # --- forward kinematics ---------------------------------------------------------------
+
+    def forward(self, values: np.ndarray) -> np.ndarray:
+        data = self.model.createData()  # per call: nothing persists between calls
+        pin.forwardKinematics(self.model, data, self.q(values))
+        return np.array(pin.updateFramePlacement(self.model, data, self.frame).homogeneous)
+
+    def _build_batch_chain(self) -> None:
+        """Placements and axes along the path to the tip, for numpy batched FK."""
+        frame = self.model.frames[self.frame]
+        path = []
+        joint = frame.parentJoint
+        while joint != 0:
+            path.append(joint)
+            joint = self.model.parents[joint]
+        data = self.model.createData()
+        self._steps = []
+        for joint in reversed(path):
+            placement = self.model.jointPlacements[joint].homogeneous
+            probe = pin.neutral(self.model)
+            model_joint = self.model.joints[joint]
+            column = joint - 1
+            if model_joint.nq == 2:
+                probe[model_joint.idx_q : model_joint.idx_q + 2] = (0.0, 1.0)  # +90 degrees
+            else:
+                probe[model_joint.idx_q] = 0.5
+            pin.forwardKinematics(self.model, data, probe)
+            motion = placement_inverse(placement) @ data.liMi[joint].homogeneous
+            if np.linalg.norm(motion[:3, 3]) > 1e-9:  # prismatic: translation along the axis
+                axis = motion[:3, 3] / np.linalg.norm(motion[:3, 3])
+                self._steps.append((placement, "P", axis, column))
+            else:
+                axis = pin.log3(motion[:3, :3])
+                axis /= np.linalg.norm(axis)
+                self._steps.append((placement, "R", axis, column))
+        self._tip_placement = frame.placement.homogeneous
+
+    def forward_batch(self, values: np.ndarray) -> np.ndarray:
+        """Tip poses for N configurations (N x size) at once: N x 4 x 4."""
+        count = values.shape[0]
+        poses = np.broadcast_to(np.eye(4), (count, 4, 4)).copy()
+        for placement, kind, axis, column in self._steps:
+            poses = poses @ placement
+            angle = values[:, column]
+            if kind == "R":
+                skew = _skew(axis)
+                rotation = (
+                    _EYE3
+                    + np.sin(angle)[:, None, None] * skew
+                    + (1 - np.cos(angle))[:, None, None] * (skew @ skew)
+                )
+                poses[:, :3, :3] = poses[:, :3, :3] @ rotation
+            else:
+                poses[:, :3, 3] += poses[:, :3, :3] @ axis * angle[:, None]
+        return poses @ self._tip_placement
+
+    def jacobian(self, values: np.ndarray) -> np.ndarray:
+        """6 x size: rows vx vy vz wx wy wz of the tip, in the root frame's axes."""
+        data = self.model.createData()
+        return np.array(
+            pin.computeFrameJacobian(self.model, data, self.q(values), self.frame, _LWA)
+        )
+
+    # --- inverse kinematics ---------------------------------------------------------------
+
+    def inverse(
+        self,
+        target: np.ndarray,
+        seed: np.ndarray | None,
+        position_tolerance: float,
+        orientation_tolerance: float,
+        timeout_s: float,
+        rng: np.random.Generator,
+        position_only: bool = False,
+    ) -> IKResult:
+        """Joint values that put the tip at ``target``; the best found if time runs out."""
+        began = time.perf_counter()
+        data = self.model.createData()
+        rotation_target, position_target = target[:3, :3], target[:3, 3]
+        rows = 3 if position_only else 6
+        eye = _EYE6[:rows, :rows]
+        values = np.clip(self.middle if seed is None else seed, self.lower, self.upper)
+        best = (np.inf, values, np.inf, np.inf)
+        iterations = 0
+        while True:
+            history: list[float] = []
+            for step in range(_MAX_ITERATIONS):
+                iterations += 1
+                jacobian = pin.computeFrameJacobian(
+                    self.model, data, self.q(values), self.frame, _LWA
+                )
+                placement = pin.updateFramePlacement(self.model, data, self.frame)
+                e_position = position_target - placement.translation
+                e_rotation = pin.log3(rotation_target @ placement.rotation.T)
+                p_err = float(np.sqrt(e_position @ e_position))
+                o_err = 0.0 if position_only else float(np.sqrt(e_rotation @ e_rotation))
+                score = p_err + o_err
+                if score < best[0]:
+                    best = (score, values, p_err, o_err)
+                if p_err <= position_tolerance and o_err <= orientation_tolerance:
+                    return self._result(values, True, p_err, o_err, iterations)
+                error = e_position if position_only else np.concatenate([e_position, e_rotation])
+                squared = float(error @ error)
+                history.append(squared)
+                if step >= _STALL_WINDOW and squared > _STALL_RATIO * history[step - _STALL_WINDOW]:
+                    break
+                jac = jacobian[:rows]
+                delta = jac.T @ np.linalg.solve(
+                    jac @ jac.T + (_DAMPING * squared + 1e-12) * eye, error
+                )
+                largest = float(np.abs(delta).max())
+                if largest > _MAX_STEP_RAD:
+                    delta *= _MAX_STEP_RAD / largest
+                values = np.clip(values + delta, self.lower, self.upper)
+                if time.perf_counter() - began > timeout_s:
+                    break
+            if time.perf_counter() - began > timeout_s:
+                _, values, p_err, o_err = best
+                return self._result(values, False, p_err, o_err, iterations)
+            values = rng.uniform(self.sample_lower, self.sample_upper)
+
+    def _result(
+        self, values: np.ndarray, ok: bool, p_err: float, o_err: float, iterations: int
+    ) -> IKResult:
+        wrapped = np.where(self.continuous, np.angle(np.exp(1j * values)), values)
+        return IKResult(wrapped, ok, p_err, o_err, iterations)
+
+
+def placement_inverse(matrix: np.ndarray) -> np.ndarray:
+    inverse = np.eye(4)
+    inverse[:3, :3] = matrix[:3, :3].T
+    inverse[:3, 3] = -matrix[:3, :3].T @ matrix[:3, 3]
+    return inverse
