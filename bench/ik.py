@@ -125,7 +125,8 @@ def main() -> int:
     if not args.no_service:
         s = through_service()
         print(
-            f"forwardKinematicsBatch, 10,000 configurations, msgpack: {s['fk_batch_10000_ms']:.1f} ms"
+            "forwardKinematicsBatch, 10,000 configurations, msgpack: "
+            f"{s['fk_batch_10000_ms']:.1f} ms"
         )
         print(
             f"inverseKinematicsBatch, 1,000 targets, msgpack: {s['ik_batch_1000_s']:.3f} s "
