@@ -8,8 +8,10 @@ root frame.
 
 Inverse kinematics is Levenberg-Marquardt on the 6-D pose error (position, and the rotation
 vector of R_target R^T, both in the root frame) with the damping proportional to the squared
-error, steps capped in size and clamped to the joint limits; a solve that stalls restarts from
-a random configuration within the limits, until the tolerances are met or the time is up.
+error, steps capped in size and clamped to the joint limits (a joint pressed against its limit
+is taken out of the step). It starts from the seed; if that stalls, it searches from many
+random starts within the limits at once (numpy-batched FK and Jacobians), replacing each start
+that stalls, until the tolerances are met or the time is up.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
+from scipy.linalg.lapack import dposv
 
 __all__ = ["Chain", "IKResult"]
 
@@ -30,7 +33,8 @@ _DAMPING = 1e-2  # LM damping: lambda = _DAMPING * |e|^2
 _MAX_STEP_RAD = 1.0  # the largest change of one joint in one iteration
 _STALL_WINDOW = 10  # restart when the error did not fall by _STALL_RATIO in this many steps
 _STALL_RATIO = 0.25
-_MAX_ITERATIONS = 100  # per start
+_MAX_ITERATIONS = 100  # for the first start
+_PARALLEL = 32  # random starts searched in lockstep once the first start stalls
 
 
 @dataclass(frozen=True)
@@ -58,6 +62,9 @@ class Chain:
         self.size = len(joints)
         self.idx_q = np.array([j.idx_q for j in joints])
         self.continuous = np.array([j.nq == 2 for j in joints])
+        self.has_continuous = bool(self.continuous.any())
+        if not self.has_continuous and list(self.idx_q) != list(range(self.size)):
+            raise ValueError("unexpected configuration layout of the reduced model")
         lower = np.array([self.model.lowerPositionLimit[i] for i in self.idx_q])
         upper = np.array([self.model.upperPositionLimit[i] for i in self.idx_q])
         self.lower = np.where(self.continuous, -np.inf, lower)
@@ -71,6 +78,8 @@ class Chain:
     # --- configurations -----------------------------------------------------------------
 
     def q(self, values: np.ndarray) -> np.ndarray:
+        if not self.has_continuous:
+            return values
         q = np.empty(self.model.nq)
         plain = ~self.continuous
         q[self.idx_q[plain]] = values[plain]
@@ -122,11 +131,18 @@ class Chain:
 
     def forward_batch(self, values: np.ndarray) -> np.ndarray:
         """Tip poses for N configurations (N x size) at once: N x 4 x 4."""
+        return self._batch(values, jacobians=False)[0]
+
+    def _batch(self, values: np.ndarray, jacobians: bool) -> tuple[np.ndarray, np.ndarray]:
+        """Poses (N x 4 x 4) and, if asked, Jacobians (N x 6 x size, as ``jacobian``)."""
         count = values.shape[0]
         poses = np.broadcast_to(np.eye(4), (count, 4, 4)).copy()
+        joints = []
         for placement, kind, axis, column in self._steps:
             poses = poses @ placement
             angle = values[:, column]
+            if jacobians:  # the joint's axis and origin in the root frame
+                joints.append((kind, column, poses[:, :3, :3] @ axis, poses[:, :3, 3].copy()))
             if kind == "R":
                 skew = _skew(axis)
                 rotation = (
@@ -137,7 +153,16 @@ class Chain:
                 poses[:, :3, :3] = poses[:, :3, :3] @ rotation
             else:
                 poses[:, :3, 3] += poses[:, :3, :3] @ axis * angle[:, None]
-        return poses @ self._tip_placement
+        poses = poses @ self._tip_placement
+        jacobian = np.zeros((count if jacobians else 0, 6, self.size))
+        tip = poses[:, :3, 3]
+        for kind, column, axis, origin in joints:
+            if kind == "R":
+                jacobian[:, :3, column] = np.cross(axis, tip - origin)
+                jacobian[:, 3:, column] = axis
+            else:
+                jacobian[:, :3, column] = axis
+        return poses, jacobian
 
     def jacobian(self, values: np.ndarray) -> np.ndarray:
         """6 x size: rows vx vy vz wx wy wz of the tip, in the root frame's axes."""
@@ -159,56 +184,157 @@ class Chain:
         position_only: bool = False,
     ) -> IKResult:
         """Joint values that put the tip at ``target``; the best found if time runs out."""
-        began = time.perf_counter()
+        deadline = time.perf_counter() + timeout_s
+        tolerances = (position_tolerance, orientation_tolerance)
+        start = np.clip(self.middle if seed is None else seed, self.lower, self.upper)
+        found, best = self._from_seed(target, start, tolerances, deadline, position_only)
+        if found is None and time.perf_counter() < deadline:
+            found = self._search(target, rng, tolerances, deadline, position_only)
+        if found is not None:
+            return found
+        values, p_err, o_err, iterations = best
+        return self._result(values, False, p_err, o_err, iterations)
+
+    def _from_seed(
+        self,
+        target: np.ndarray,
+        values: np.ndarray,
+        tolerances: tuple[float, float],
+        deadline: float,
+        position_only: bool,
+    ) -> tuple[IKResult | None, tuple[np.ndarray, float, float, int]]:
+        """LM from one start (Pinocchio's FK and Jacobian) until it converges or stalls."""
         data = self.model.createData()
+        model, frame, lower, upper = self.model, self.frame, self.lower, self.upper
         rotation_target, position_target = target[:3, :3], target[:3, 3]
         rows = 3 if position_only else 6
         eye = _EYE6[:rows, :rows]
-        values = np.clip(self.middle if seed is None else seed, self.lower, self.upper)
-        best = (np.inf, values, np.inf, np.inf)
-        iterations = 0
-        while True:
-            history: list[float] = []
-            for step in range(_MAX_ITERATIONS):
-                iterations += 1
-                jacobian = pin.computeFrameJacobian(
-                    self.model, data, self.q(values), self.frame, _LWA
-                )
-                placement = pin.updateFramePlacement(self.model, data, self.frame)
-                e_position = position_target - placement.translation
+        best = (values, np.inf, np.inf, 0)
+        history: list[float] = []
+        for step in range(_MAX_ITERATIONS):
+            jacobian = pin.computeFrameJacobian(model, data, self.q(values), frame, _LWA)
+            placement = pin.updateFramePlacement(model, data, frame)
+            e_position = position_target - placement.translation
+            p_err = float(np.sqrt(e_position @ e_position))
+            if position_only:
+                error, o_err = e_position, 0.0
+            else:
                 e_rotation = pin.log3(rotation_target @ placement.rotation.T)
-                p_err = float(np.sqrt(e_position @ e_position))
-                o_err = 0.0 if position_only else float(np.sqrt(e_rotation @ e_rotation))
-                score = p_err + o_err
-                if score < best[0]:
-                    best = (score, values, p_err, o_err)
-                if p_err <= position_tolerance and o_err <= orientation_tolerance:
-                    return self._result(values, True, p_err, o_err, iterations)
-                error = e_position if position_only else np.concatenate([e_position, e_rotation])
-                squared = float(error @ error)
-                history.append(squared)
-                if step >= _STALL_WINDOW and squared > _STALL_RATIO * history[step - _STALL_WINDOW]:
-                    break
-                jac = jacobian[:rows]
-                delta = jac.T @ np.linalg.solve(
-                    jac @ jac.T + (_DAMPING * squared + 1e-12) * eye, error
+                o_err = float(np.sqrt(e_rotation @ e_rotation))
+                error = np.concatenate((e_position, e_rotation))
+            if p_err + o_err < best[1] + best[2]:
+                best = (values, p_err, o_err, step + 1)
+            if p_err <= tolerances[0] and o_err <= tolerances[1]:
+                return self._result(values, True, p_err, o_err, step + 1), best
+            squared = float(error @ error)
+            history.append(squared)
+            if step >= _STALL_WINDOW and squared > _STALL_RATIO * history[step - _STALL_WINDOW]:
+                break
+            if time.perf_counter() > deadline:
+                break
+            jac = jacobian[:rows]
+            delta = _step(jac, error, _DAMPING * squared + 1e-12, eye)
+            pressed = ((values <= lower) & (delta < 0)) | ((values >= upper) & (delta > 0))
+            if pressed.any():
+                delta = _step(jac * ~pressed, error, _DAMPING * squared + 1e-12, eye)
+            largest = float(np.abs(delta).max())
+            if largest > _MAX_STEP_RAD:
+                delta *= _MAX_STEP_RAD / largest
+            values = np.minimum(np.maximum(values + delta, lower), upper)
+        return None, best
+
+    def _search(
+        self,
+        target: np.ndarray,
+        rng: np.random.Generator,
+        tolerances: tuple[float, float],
+        deadline: float,
+        position_only: bool,
+    ) -> IKResult | None:
+        """LM from _PARALLEL random starts in lockstep; a start that stalls is replaced by a
+        fresh one. None if time runs out."""
+        rows = 3 if position_only else 6
+        lower, upper = self.lower, self.upper
+        values = rng.uniform(self.sample_lower, self.sample_upper, (_PARALLEL, self.size))
+        ring = np.full((_STALL_WINDOW, _PARALLEL), np.inf)
+        eye = _EYE6[:rows, :rows]
+        step = 0
+        while time.perf_counter() < deadline:
+            poses, jacobian = self._batch(values, jacobians=True)
+            e_position = target[:3, 3] - poses[:, :3, 3]
+            p_err = np.sqrt(np.einsum("ij,ij->i", e_position, e_position))
+            if position_only:
+                error, o_err = e_position, np.zeros(_PARALLEL)
+            else:
+                e_rotation = _log3_batch(target[:3, :3] @ poses[:, :3, :3].transpose(0, 2, 1))
+                o_err = np.sqrt(np.einsum("ij,ij->i", e_rotation, e_rotation))
+                error = np.concatenate((e_position, e_rotation), axis=1)
+            met = np.flatnonzero((p_err <= tolerances[0]) & (o_err <= tolerances[1]))
+            if met.size:
+                i = int(met[0])
+                return self._result(values[i], True, float(p_err[i]), float(o_err[i]), step)
+            squared = np.einsum("ij,ij->i", error, error)
+            stalled = squared > _STALL_RATIO * ring[step % _STALL_WINDOW]
+            ring[step % _STALL_WINDOW] = squared
+            jac = jacobian[:, :rows]
+            damping = _DAMPING * squared + 1e-12
+            delta = _step_batch(jac, error, damping, eye)
+            pressed = ((values <= lower) & (delta < 0)) | ((values >= upper) & (delta > 0))
+            if pressed.any():
+                delta = _step_batch(jac * ~pressed[:, None, :], error, damping, eye)
+            largest = np.abs(delta).max(axis=1)
+            delta *= np.minimum(1.0, _MAX_STEP_RAD / np.maximum(largest, 1e-300))[:, None]
+            values = np.minimum(np.maximum(values + delta, lower), upper)
+            if stalled.any():
+                values[stalled] = rng.uniform(
+                    self.sample_lower, self.sample_upper, (int(stalled.sum()), self.size)
                 )
-                largest = float(np.abs(delta).max())
-                if largest > _MAX_STEP_RAD:
-                    delta *= _MAX_STEP_RAD / largest
-                values = np.clip(values + delta, self.lower, self.upper)
-                if time.perf_counter() - began > timeout_s:
-                    break
-            if time.perf_counter() - began > timeout_s:
-                _, values, p_err, o_err = best
-                return self._result(values, False, p_err, o_err, iterations)
-            values = rng.uniform(self.sample_lower, self.sample_upper)
+                ring[:, stalled] = np.inf
+            step += 1
+        return None
 
     def _result(
         self, values: np.ndarray, ok: bool, p_err: float, o_err: float, iterations: int
     ) -> IKResult:
         wrapped = np.where(self.continuous, np.angle(np.exp(1j * values)), values)
         return IKResult(wrapped, ok, p_err, o_err, iterations)
+
+
+def _step(jac: np.ndarray, error: np.ndarray, damping: float, eye: np.ndarray) -> np.ndarray:
+    """Damped least squares, J^T (J J^T + damping I)^-1 e, by LAPACK's Cholesky solver (numpy's
+    general solver costs five times more on a 6 x 6 system)."""
+    _, solved, info = dposv(jac @ jac.T + damping * eye, error)
+    if info:  # not positive definite: cannot happen with damping > 0, but be safe
+        solved = np.linalg.lstsq(jac @ jac.T + damping * eye, error, rcond=None)[0]
+    return jac.T @ solved
+
+
+def _step_batch(
+    jac: np.ndarray, error: np.ndarray, damping: np.ndarray, eye: np.ndarray
+) -> np.ndarray:
+    """Damped least squares for a stack of systems (N x rows x size)."""
+    normal = jac @ jac.transpose(0, 2, 1) + damping[:, None, None] * eye
+    return (jac.transpose(0, 2, 1) @ np.linalg.solve(normal, error[:, :, None]))[:, :, 0]
+
+
+def _log3_batch(rotations: np.ndarray) -> np.ndarray:
+    """Rotation vectors of a stack of rotation matrices (N x 3 x 3)."""
+    trace = np.einsum("nii->n", rotations)
+    theta = np.arccos(np.clip((trace - 1) / 2, -1.0, 1.0))
+    skew = np.stack(
+        (
+            rotations[:, 2, 1] - rotations[:, 1, 2],
+            rotations[:, 0, 2] - rotations[:, 2, 0],
+            rotations[:, 1, 0] - rotations[:, 0, 1],
+        ),
+        axis=1,
+    )
+    small = theta < 1e-6
+    factor = np.where(small, 0.5 + theta**2 / 12, theta / (2 * np.sin(np.where(small, 1.0, theta))))
+    vectors = skew * factor[:, None]
+    for i in np.flatnonzero(theta > np.pi - 1e-4):  # sin vanishes there: Pinocchio's careful log
+        vectors[i] = pin.log3(rotations[i])
+    return vectors
 
 
 def placement_inverse(matrix: np.ndarray) -> np.ndarray:
