@@ -119,7 +119,7 @@ class Chain:
             else:
                 probe[model_joint.idx_q] = 0.5
             pin.forwardKinematics(self.model, data, probe)
-            motion = placement_inverse(placement) @ data.liMi[joint].homogeneous
+            motion = _placement_inverse(placement) @ data.liMi[joint].homogeneous
             if np.linalg.norm(motion[:3, 3]) > 1e-9:  # prismatic: translation along the axis
                 axis = motion[:3, 3] / np.linalg.norm(motion[:3, 3])
                 self._steps.append((placement, "P", axis, column))
@@ -337,7 +337,7 @@ def _log3_batch(rotations: np.ndarray) -> np.ndarray:
     return vectors
 
 
-def placement_inverse(matrix: np.ndarray) -> np.ndarray:
+def _placement_inverse(matrix: np.ndarray) -> np.ndarray:
     inverse = np.eye(4)
     inverse[:3, :3] = matrix[:3, :3].T
     inverse[:3, 3] = -matrix[:3, :3].T @ matrix[:3, 3]
