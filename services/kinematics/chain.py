@@ -16,6 +16,7 @@ that stalls, until the tolerances are met or the time is up.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -211,22 +212,25 @@ class Chain:
         eye = _EYE6[:rows, :rows]
         best = (values, np.inf, np.inf, 0)
         history: list[float] = []
+        error = np.empty(rows)
+        at_limit = False  # whether the last step was clamped: only then look for pressed joints
+        continuous = self.has_continuous
         for step in range(_MAX_ITERATIONS):
-            jacobian = pin.computeFrameJacobian(model, data, self.q(values), frame, _LWA)
+            q = self.q(values) if continuous else values
+            jacobian = pin.computeFrameJacobian(model, data, q, frame, _LWA)
             placement = pin.updateFramePlacement(model, data, frame)
-            e_position = position_target - placement.translation
-            p_err = float(np.sqrt(e_position @ e_position))
+            error[:3] = position_target - placement.translation
+            p_err = math.sqrt(error[:3] @ error[:3])
             if position_only:
-                error, o_err = e_position, 0.0
+                o_err = 0.0
             else:
-                e_rotation = pin.log3(rotation_target @ placement.rotation.T)
-                o_err = float(np.sqrt(e_rotation @ e_rotation))
-                error = np.concatenate((e_position, e_rotation))
+                error[3:] = pin.log3(rotation_target @ placement.rotation.T)
+                o_err = math.sqrt(error[3:] @ error[3:])
             if p_err + o_err < best[1] + best[2]:
                 best = (values, p_err, o_err, step + 1)
             if p_err <= tolerances[0] and o_err <= tolerances[1]:
                 return self._result(values, True, p_err, o_err, step + 1), best
-            squared = float(error @ error)
+            squared = p_err * p_err + o_err * o_err
             history.append(squared)
             if step >= _STALL_WINDOW and squared > _STALL_RATIO * history[step - _STALL_WINDOW]:
                 break
@@ -234,13 +238,16 @@ class Chain:
                 break
             jac = jacobian[:rows]
             delta = _step(jac, error, _DAMPING * squared + 1e-12, eye)
-            pressed = ((values <= lower) & (delta < 0)) | ((values >= upper) & (delta > 0))
-            if pressed.any():
-                delta = _step(jac * ~pressed, error, _DAMPING * squared + 1e-12, eye)
+            if at_limit:
+                pressed = ((values <= lower) & (delta < 0)) | ((values >= upper) & (delta > 0))
+                if pressed.any():
+                    delta = _step(jac * ~pressed, error, _DAMPING * squared + 1e-12, eye)
             largest = float(np.abs(delta).max())
             if largest > _MAX_STEP_RAD:
                 delta *= _MAX_STEP_RAD / largest
-            values = np.minimum(np.maximum(values + delta, lower), upper)
+            moved = values + delta
+            values = np.minimum(np.maximum(moved, lower), upper)
+            at_limit = not np.array_equal(values, moved)
         return None, best
 
     def _search(
