@@ -17,6 +17,7 @@ did no harm; its result is not stored over the withdrawal's.
 from __future__ import annotations
 
 import json
+import os
 import secrets
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
@@ -25,7 +26,6 @@ from typing import Any
 from brass import codecs
 
 __all__ = [
-    "CALL_FIELDS",
     "GROUP",
     "CallEnvelope",
     "CallResult",
@@ -42,33 +42,18 @@ REPLY_FIELD = b"r"
 # Statuses of a call record.
 QUEUED, RUNNING, DONE, FAILED, CANCELLED = "queued", "running", "done", "failed", "cancelled"
 FINAL_STATUSES = (DONE, FAILED, CANCELLED)
-CALL_FIELDS = (
-    "status",
-    "service",
-    "method",
-    "queue",
-    "reply",
-    "created_ms",
-    "started_ms",
-    "finished_ms",
-    "worker",
-    "attempt",
-    "progress",
-    "message",
-    "cancel",
-)
 
 # Time constants that are protocol, not tuning.
 HEARTBEAT_INTERVAL_S = 1.0
 HEARTBEAT_TTL_S = 5
 REPLY_STREAM_TTL_S = 3600
-CANCEL_POLL_S = 0.1
 REPLY_STREAM_MAXLEN = 100_000
 REGISTRY_CHANNEL = f"{PREFIX}:registry"
 
 
 _ID_BYTES = 12
 _random_pool = bytearray()
+os.register_at_fork(after_in_child=_random_pool.clear)  # a forked child must not reuse ids
 
 
 def new_call_id() -> str:

@@ -7,6 +7,8 @@ import logging
 import sys
 from typing import Any
 
+import redis
+
 from brass.settings import Settings, SettingsError
 from brass_server.app import serve
 
@@ -27,10 +29,14 @@ def main() -> int:
     if not settings.redis_url:
         print("brass_server: set BRASS_REDIS_URL (or use `brass up`)", file=sys.stderr)
         return 2
-    if uvloop is not None:
-        uvloop.run(serve(settings))
-    else:
-        asyncio.run(serve(settings))
+    try:
+        if uvloop is not None:
+            uvloop.run(serve(settings))
+        else:
+            asyncio.run(serve(settings))
+    except (OSError, redis.RedisError) as exc:  # the port is taken, or Redis is unreachable
+        print(f"brass_server: {exc}", file=sys.stderr)
+        return 1
     return 0
 
 
