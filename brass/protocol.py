@@ -48,7 +48,19 @@ HEARTBEAT_INTERVAL_S = 1.0
 HEARTBEAT_TTL_S = 5
 REPLY_STREAM_TTL_S = 3600
 REPLY_STREAM_MAXLEN = 100_000
+#: Pub/sub channel on which a change to a service or a dataset is announced, so gateways drop
+#: what they cached about it. Messages: ``"service <name>"`` or ``"dataset <name>"``.
 REGISTRY_CHANNEL = f"{PREFIX}:registry"
+
+
+def announcement(kind: str, name: str) -> str:
+    return f"{kind} {name}"
+
+
+def parse_announcement(data: bytes | str) -> tuple[str, str]:
+    text = data.decode() if isinstance(data, bytes) else data
+    kind, _, name = text.partition(" ")
+    return kind, name
 
 
 _ID_BYTES = 12

@@ -53,6 +53,29 @@ class DatasetStore:
         self.redis: Any = redis  # redis-py's reply types are unions of every shape
         self._version_script = redis.register_script(p.DATASET_VERSION_SCRIPT)
         self._locks: dict[str, asyncio.Lock] = {}
+        # name -> (latest version, every version): calls resolve bindings without Redis.
+        self._versions: dict[str, tuple[int | None, frozenset[int]]] = {}
+
+    def forget(self, name: str | None = None) -> None:
+        """Drop what is cached about ``name`` (about every dataset if None)."""
+        if name is None:
+            self._versions.clear()
+        else:
+            self._versions.pop(name, None)
+
+    async def _known_versions(
+        self, name: str, refresh: bool = False
+    ) -> tuple[int | None, frozenset[int]]:
+        cached = None if refresh else self._versions.get(name)
+        if cached is None:
+            info = await self.info(name)
+            cached = (info["latest"], frozenset(v["version"] for v in info["versions"]))
+            self._versions[name] = cached
+        return cached
+
+    async def _announce(self, name: str) -> None:
+        self.forget(name)
+        await self.redis.publish(p.REGISTRY_CHANNEL, p.announcement("dataset", name))
 
     # --- metadata -----------------------------------------------------------------------
 
@@ -93,16 +116,19 @@ class DatasetStore:
     async def resolve(self, ref: str, field: str) -> str:
         """``robots/PR2`` or ``robots/PR2@3`` -> the ``name@version`` a call binds."""
         name, version = parse_ref(ref, field)
-        info = await self.info(name)
+        latest, versions = await self._known_versions(name)
+        if version is not None and version not in versions:
+            # A version made a moment ago may not have reached this cache yet.
+            latest, versions = await self._known_versions(name, refresh=True)
         if version is None:
-            if info["latest"] is None:
+            if latest is None:
                 raise DatasetNotFound(
                     f"dataset {name} has no version yet; create one with "
                     f"POST /datasets/{name}/versions",
                     dataset=name,
                 )
-            version = info["latest"]
-        elif version not in {v["version"] for v in info["versions"]}:
+            version = latest
+        elif version not in versions:
             raise DatasetNotFound(f"dataset {name} has no version {version}", dataset=name)
         return f"{name}@{version}"
 
@@ -178,6 +204,7 @@ class DatasetStore:
             version, created = int(version), bool(created)
             if created:
                 await asyncio.to_thread(self._publish, name, version, staging, manifest)
+                await self._announce(name)
             else:
                 await asyncio.to_thread(shutil.rmtree, staging)
         info = await self.info(name)

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import asyncio
+import contextlib
+from dataclasses import dataclass, field
+from typing import Any
 
 import redis.asyncio as aioredis
 
+from brass import protocol as p
 from brass.settings import Settings
 from brass_server.calls import CallBroker
 from brass_server.datasets import DatasetStore
@@ -23,6 +27,7 @@ class Gateway:
     registry: Registry
     broker: CallBroker
     datasets: DatasetStore
+    _listener: asyncio.Task[None] = field(init=False)
 
     @classmethod
     def create(cls, settings: Settings) -> Gateway:
@@ -42,10 +47,28 @@ class Gateway:
 
     async def start(self) -> None:
         await self.redis.ping()
-        await self.registry.start()
+        pubsub = self.redis.pubsub()
+        await pubsub.subscribe(p.REGISTRY_CHANNEL)
+        self._listener = asyncio.create_task(self._listen(pubsub))
         await self.broker.start()
 
     async def stop(self) -> None:
         await self.broker.stop()
-        await self.registry.stop()
+        self._listener.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await self._listener
         await self.redis.aclose()
+
+    async def _listen(self, pubsub: Any) -> None:
+        """Drop cached specs and dataset versions when another process announces a change."""
+        while True:
+            try:
+                message = await pubsub.get_message(ignore_subscribe_messages=True, timeout=5.0)
+            except (aioredis.ConnectionError, OSError):  # missed announcements: forget all
+                self.registry.forget()
+                self.datasets.forget()
+                await asyncio.sleep(0.5)
+                continue
+            if message and message.get("type") == "message":
+                kind, name = p.parse_announcement(message["data"])
+                (self.registry if kind == "service" else self.datasets).forget(name)

@@ -6,7 +6,6 @@ announces a change on its pub/sub channel, so a call costs no registry round tri
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import hashlib
 import json
@@ -51,29 +50,13 @@ class Registry:
         self.redis: Any = redis  # redis-py's reply types are unions of every shape
         self._cache: dict[str, dict[str, Any]] = {}
         self._register = redis.register_script(p.REGISTER_SCRIPT)
-        self._listener: asyncio.Task[None] | None = None
 
-    async def start(self) -> None:
-        pubsub = self.redis.pubsub()
-        await pubsub.subscribe(p.REGISTRY_CHANNEL)
-        self._listener = asyncio.create_task(self._listen(pubsub))
-
-    async def stop(self) -> None:
-        if self._listener is not None:
-            self._listener.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._listener
-
-    async def _listen(self, pubsub: Any) -> None:
-        while True:
-            try:
-                message = await pubsub.get_message(ignore_subscribe_messages=True, timeout=5.0)
-            except (aioredis.ConnectionError, OSError):
-                self._cache.clear()
-                await asyncio.sleep(0.5)
-                continue
-            if message and message.get("type") == "message":
-                self._cache.pop(message["data"].decode(), None)
+    def forget(self, name: str | None = None) -> None:
+        """Drop the cached versions of ``name`` (of every service if None)."""
+        if name is None:
+            self._cache.clear()
+        else:
+            self._cache.pop(name, None)
 
     async def _load(self, name: str) -> dict[str, Any]:
         cached = self._cache.get(name)
@@ -153,7 +136,7 @@ class Registry:
         record = {"spec": spec, "start": start, "digest": digest, "created_ms": _now_ms()}
         version = int(await self._register(keys=[p.service_key(name)], args=[json.dumps(record)]))
         await self.redis.sadd(p.SERVICES_KEY, name)
-        await self.redis.publish(p.REGISTRY_CHANNEL, name)
+        await self.redis.publish(p.REGISTRY_CHANNEL, p.announcement("service", name))
         self._cache.pop(name, None)
         log.info("loaded %s version %d", name, version)
         return version, True

@@ -9,7 +9,7 @@ import pytest
 
 import brass
 from brass.errors import DatasetNotFound, FileNotFound, InputError
-from tests.conftest import ROOT, Cluster
+from tests.conftest import ROOT, Cluster, wait_for
 
 READER = ROOT / "tests" / "services" / "reader" / "service.py"
 
@@ -99,3 +99,26 @@ def test_a_worker_sees_its_dataset_read_only(cluster: Cluster):
     read = brass.connect(f"{cluster.url}/services/{service}", data=name)
     info = read.where("/greeting")
     assert info.exists and not info.writable_bits
+
+
+def test_a_version_made_through_another_gateway_is_bound_at_once(
+    cluster: Cluster, valkey, tmp_path
+):
+    other = Cluster(valkey, cluster.data_dir)  # a second gateway on the same Redis and store
+    try:
+        name = _name()
+        dataset = brass.connect_to_dataset(name, url=cluster.url, create=True)
+        dataset.put("/greeting", b"one")
+        dataset.create_version()
+        service = cluster.load(READER)
+        cluster.worker(service, f"data={name}@1")
+        read = brass.connect(f"{cluster.url}/services/{service}", data=name)
+        assert read.read("/greeting") == "one"  # this gateway now caches version 1 as latest
+        via_other = brass.connect_to_dataset(name, url=other.url)
+        via_other.put("/greeting", b"two")
+        assert via_other.create_version()["version"] == 2
+        cluster.worker(service, f"data={name}@2")
+        # The announcement reaches the first gateway's cache within moments.
+        assert wait_for(lambda: read.read("/greeting") == "two", timeout_s=5, what="version 2")
+    finally:
+        other.close()
