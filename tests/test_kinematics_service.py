@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
+import pinocchio as pin
 import pytest
 
 import brass
@@ -125,3 +127,18 @@ def test_bad_input_names_the_field(cluster: Cluster, kinematics: str):
         headers={"Content-Type": "application/json"},
     )
     assert response.status_code == 400 and response.json()["error"]["field"] == "joints"
+
+
+def test_robot_datasets_resolve_their_meshes(cluster: Cluster, kinematics: str):
+    for robot in ("PR2", "Panda", "UR5"):
+        root = cluster.data_dir / "datasets" / "robots" / robot / "versions" / "1"
+        model = pin.buildModelFromUrdf(str(root / "model"))
+        geometry = pin.buildGeomFromUrdf(
+            model,
+            str(root / "model"),
+            pin.GeometryType.COLLISION,
+            package_dirs=[str(root / "packages")],
+        )
+        assert geometry.ngeoms > 0
+        meshes = [g.meshPath for g in geometry.geometryObjects if g.meshPath.endswith(".stl")]
+        assert meshes and all(Path(m).is_relative_to(root) and Path(m).is_file() for m in meshes)
