@@ -9,9 +9,10 @@ root frame.
 Inverse kinematics is Levenberg-Marquardt on the 6-D pose error (position, and the rotation
 vector of R_target R^T, both in the root frame) with the damping proportional to the squared
 error, steps capped in size and clamped to the joint limits (a joint pressed against its limit
-is taken out of the step). It starts from the seed; if that stalls, it searches from many
-random starts within the limits at once (numpy-batched FK and Jacobians), replacing each start
-that stalls, until the tolerances are met or the time is up.
+is taken out of the step). It starts from the seed; a start that stalls (its squared error did
+not halve in 6 steps) gives way to a random configuration within the limits, until the
+tolerances are met or the time is up. (Searching 32 random starts in lockstep with
+numpy-batched FK was tried: twice the mean time for no more success.)
 """
 
 from __future__ import annotations
@@ -29,13 +30,12 @@ __all__ = ["Chain", "IKResult"]
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _EYE6 = np.eye(6)
 _EYE3 = np.eye(3)
-# Solver constants, tuned on Panda and the PR2 arm (bench/ik.py).
+# Solver constants, tuned on Panda and the PR2 arm with bench/ik.py.
 _DAMPING = 1e-2  # LM damping: lambda = _DAMPING * |e|^2
 _MAX_STEP_RAD = 1.0  # the largest change of one joint in one iteration
-_STALL_WINDOW = 10  # restart when the error did not fall by _STALL_RATIO in this many steps
-_STALL_RATIO = 0.25
-_MAX_ITERATIONS = 100  # for the first start
-_PARALLEL = 32  # random starts searched in lockstep once the first start stalls
+_STALL_WINDOW = 6  # restart when the error did not fall to _STALL_RATIO of itself in 6 steps
+_STALL_RATIO = 0.5
+_MAX_ITERATIONS = 100  # per start
 
 
 @dataclass(frozen=True)
@@ -131,19 +131,14 @@ class Chain:
         self._tip_placement = frame.placement.homogeneous
 
     def forward_batch(self, values: np.ndarray) -> np.ndarray:
-        """Tip poses for N configurations (N x size) at once: N x 4 x 4."""
-        return self._batch(values, jacobians=False)[0]
-
-    def _batch(self, values: np.ndarray, jacobians: bool) -> tuple[np.ndarray, np.ndarray]:
-        """Poses (N x 4 x 4) and, if asked, Jacobians (N x 6 x size, as ``jacobian``)."""
+        """Tip poses for N configurations (N x size) at once: N x 4 x 4 (numpy; Pinocchio
+        has no batched FK in Python). Built from the model's placements and axes, and tested
+        equal to Pinocchio's FK."""
         count = values.shape[0]
         poses = np.broadcast_to(np.eye(4), (count, 4, 4)).copy()
-        joints = []
         for placement, kind, axis, column in self._steps:
             poses = poses @ placement
             angle = values[:, column]
-            if jacobians:  # the joint's axis and origin in the root frame
-                joints.append((kind, column, poses[:, :3, :3] @ axis, poses[:, :3, 3].copy()))
             if kind == "R":
                 skew = _skew(axis)
                 rotation = (
@@ -154,16 +149,7 @@ class Chain:
                 poses[:, :3, :3] = poses[:, :3, :3] @ rotation
             else:
                 poses[:, :3, 3] += poses[:, :3, :3] @ axis * angle[:, None]
-        poses = poses @ self._tip_placement
-        jacobian = np.zeros((count if jacobians else 0, 6, self.size))
-        tip = poses[:, :3, 3]
-        for kind, column, axis, origin in joints:
-            if kind == "R":
-                jacobian[:, :3, column] = np.cross(axis, tip - origin)
-                jacobian[:, 3:, column] = axis
-            else:
-                jacobian[:, :3, column] = axis
-        return poses, jacobian
+        return poses @ self._tip_placement
 
     def jacobian(self, values: np.ndarray) -> np.ndarray:
         """6 x size: rows vx vy vz wx wy wz of the tip, in the root frame's axes."""
@@ -189,8 +175,12 @@ class Chain:
         tolerances = (position_tolerance, orientation_tolerance)
         start = np.clip(self.middle if seed is None else seed, self.lower, self.upper)
         found, best = self._from_seed(target, start, tolerances, deadline, position_only)
-        if found is None and time.perf_counter() < deadline:
-            found = self._search(target, rng, tolerances, deadline, position_only)
+        while found is None and time.perf_counter() < deadline:
+            # Stalled: start again from a random configuration within the limits.
+            restart = rng.uniform(self.sample_lower, self.sample_upper)
+            found, again = self._from_seed(target, restart, tolerances, deadline, position_only)
+            if again[1] + again[2] < best[1] + best[2]:
+                best = again
         if found is not None:
             return found
         values, p_err, o_err, iterations = best
@@ -250,56 +240,6 @@ class Chain:
             at_limit = not np.array_equal(values, moved)
         return None, best
 
-    def _search(
-        self,
-        target: np.ndarray,
-        rng: np.random.Generator,
-        tolerances: tuple[float, float],
-        deadline: float,
-        position_only: bool,
-    ) -> IKResult | None:
-        """LM from _PARALLEL random starts in lockstep; a start that stalls is replaced by a
-        fresh one. None if time runs out."""
-        rows = 3 if position_only else 6
-        lower, upper = self.lower, self.upper
-        values = rng.uniform(self.sample_lower, self.sample_upper, (_PARALLEL, self.size))
-        ring = np.full((_STALL_WINDOW, _PARALLEL), np.inf)
-        eye = _EYE6[:rows, :rows]
-        step = 0
-        while time.perf_counter() < deadline:
-            poses, jacobian = self._batch(values, jacobians=True)
-            e_position = target[:3, 3] - poses[:, :3, 3]
-            p_err = np.sqrt(np.einsum("ij,ij->i", e_position, e_position))
-            if position_only:
-                error, o_err = e_position, np.zeros(_PARALLEL)
-            else:
-                e_rotation = _log3_batch(target[:3, :3] @ poses[:, :3, :3].transpose(0, 2, 1))
-                o_err = np.sqrt(np.einsum("ij,ij->i", e_rotation, e_rotation))
-                error = np.concatenate((e_position, e_rotation), axis=1)
-            met = np.flatnonzero((p_err <= tolerances[0]) & (o_err <= tolerances[1]))
-            if met.size:
-                i = int(met[0])
-                return self._result(values[i], True, float(p_err[i]), float(o_err[i]), step)
-            squared = np.einsum("ij,ij->i", error, error)
-            stalled = squared > _STALL_RATIO * ring[step % _STALL_WINDOW]
-            ring[step % _STALL_WINDOW] = squared
-            jac = jacobian[:, :rows]
-            damping = _DAMPING * squared + 1e-12
-            delta = _step_batch(jac, error, damping, eye)
-            pressed = ((values <= lower) & (delta < 0)) | ((values >= upper) & (delta > 0))
-            if pressed.any():
-                delta = _step_batch(jac * ~pressed[:, None, :], error, damping, eye)
-            largest = np.abs(delta).max(axis=1)
-            delta *= np.minimum(1.0, _MAX_STEP_RAD / np.maximum(largest, 1e-300))[:, None]
-            values = np.minimum(np.maximum(values + delta, lower), upper)
-            if stalled.any():
-                values[stalled] = rng.uniform(
-                    self.sample_lower, self.sample_upper, (int(stalled.sum()), self.size)
-                )
-                ring[:, stalled] = np.inf
-            step += 1
-        return None
-
     def _result(
         self, values: np.ndarray, ok: bool, p_err: float, o_err: float, iterations: int
     ) -> IKResult:
@@ -314,34 +254,6 @@ def _step(jac: np.ndarray, error: np.ndarray, damping: float, eye: np.ndarray) -
     if info:  # not positive definite: cannot happen with damping > 0, but be safe
         solved = np.linalg.lstsq(jac @ jac.T + damping * eye, error, rcond=None)[0]
     return jac.T @ solved
-
-
-def _step_batch(
-    jac: np.ndarray, error: np.ndarray, damping: np.ndarray, eye: np.ndarray
-) -> np.ndarray:
-    """Damped least squares for a stack of systems (N x rows x size)."""
-    normal = jac @ jac.transpose(0, 2, 1) + damping[:, None, None] * eye
-    return (jac.transpose(0, 2, 1) @ np.linalg.solve(normal, error[:, :, None]))[:, :, 0]
-
-
-def _log3_batch(rotations: np.ndarray) -> np.ndarray:
-    """Rotation vectors of a stack of rotation matrices (N x 3 x 3)."""
-    trace = np.einsum("nii->n", rotations)
-    theta = np.arccos(np.clip((trace - 1) / 2, -1.0, 1.0))
-    skew = np.stack(
-        (
-            rotations[:, 2, 1] - rotations[:, 1, 2],
-            rotations[:, 0, 2] - rotations[:, 2, 0],
-            rotations[:, 1, 0] - rotations[:, 0, 1],
-        ),
-        axis=1,
-    )
-    small = theta < 1e-6
-    factor = np.where(small, 0.5 + theta**2 / 12, theta / (2 * np.sin(np.where(small, 1.0, theta))))
-    vectors = skew * factor[:, None]
-    for i in np.flatnonzero(theta > np.pi - 1e-4):  # sin vanishes there: Pinocchio's careful log
-        vectors[i] = pin.log3(rotations[i])
-    return vectors
 
 
 def _placement_inverse(matrix: np.ndarray) -> np.ndarray:

@@ -15,7 +15,6 @@ from brass.errors import InputError, NotFound
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-from chain import _log3_batch  # noqa: E402
 from robot import Robot  # noqa: E402
 
 _recipe_spec = importlib.util.spec_from_file_location(
@@ -195,17 +194,3 @@ def test_jacobian_matches_finite_differences():
         angular = pin.log3(after[:3, :3] @ before[:3, :3].T) / step
         assert np.allclose(jacobian[:3, column], linear, atol=1e-5)
         assert np.allclose(jacobian[3:, column], angular, atol=1e-5)
-
-
-def test_batched_jacobians_and_rotation_logs_equal_pinocchio():
-    robot = _robot("PR2")
-    _, chain = robot.chain("rightarm")
-    values = np.random.default_rng(4).uniform(chain.sample_lower, chain.sample_upper, (30, 7))
-    poses, jacobians = chain._batch(values, jacobians=True)
-    for row, jacobian in zip(values, jacobians, strict=True):
-        assert np.allclose(jacobian, chain.jacobian(row), atol=1e-12)
-    rotations = poses[:, :3, :3]
-    half_turn = pin.exp3(np.array([0.0, np.pi - 1e-6, 0.0]))
-    rotations = np.concatenate([rotations, [np.eye(3), half_turn]])
-    expected = np.array([pin.log3(r) for r in rotations])
-    assert np.allclose(_log3_batch(rotations), expected, atol=1e-9)
