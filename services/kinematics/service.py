@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from chain import Chain, IKResult
 from robot import Robot, load_overrides
 
 from brass import (
@@ -110,15 +111,8 @@ class Kinematics(Service):
         _check_solver(position_tolerance, orientation_tolerance, timeout_s)
         if seed is not None:
             self.robot.configuration(manip, seed)  # checks the count
-        result = chain.inverse(
-            target,
-            seed,
-            position_tolerance,
-            orientation_tolerance,
-            timeout_s,
-            np.random.default_rng(random_seed),
-            position_only=mode == "position",
-        )
+        tolerances = (position_tolerance, orientation_tolerance)
+        result = _solve(chain, target, seed, tolerances, timeout_s, mode, random_seed)
         return {
             "joints": result.joints,
             "success": result.success,
@@ -158,23 +152,38 @@ class Kinematics(Service):
                 raise InputError(
                     "seeds", f"needs one row per pose ({len(poses)}), got {len(seeds)}"
                 )
+        # Every target is checked before any is solved: a bad one fails the call at once.
+        targets = [_target(pose, None, mode, field=f"poses[{i}]") for i, pose in enumerate(poses)]
+        tolerances = (position_tolerance, orientation_tolerance)
         joints = np.empty((len(poses), chain.size))
         success = np.zeros(len(poses), dtype=bool)
         error = np.empty((len(poses), 2))
-        for i, pose in enumerate(poses):
-            target = _target(pose, None, mode, field=f"poses[{i}]")
-            result = chain.inverse(
-                target,
-                None if seeds is None else seeds[i],
-                position_tolerance,
-                orientation_tolerance,
-                timeout_s,
-                np.random.default_rng(random_seed),
-                position_only=mode == "position",
-            )
+        for i, target in enumerate(targets):
+            seed = None if seeds is None else seeds[i]
+            result = _solve(chain, target, seed, tolerances, timeout_s, mode, random_seed)
             joints[i], success[i] = result.joints, result.success
             error[i] = (result.position_error, result.orientation_error)
         return {"joints": joints, "success": success, "error": error}
+
+
+def _solve(
+    chain: Chain,
+    target: np.ndarray,
+    seed: np.ndarray | None,
+    tolerances: tuple[float, float],
+    timeout_s: float,
+    mode: str,
+    random_seed: int,
+) -> IKResult:
+    """One solve, the same for the single and the batched method (the same seeded restarts)."""
+    return chain.inverse(
+        target,
+        seed,
+        *tolerances,
+        timeout_s,
+        np.random.default_rng(random_seed),
+        position_only=mode == "position",
+    )
 
 
 def _check_columns(values: np.ndarray, size: int, manipulator: str, field: str = "joints") -> None:
