@@ -1,0 +1,330 @@
+"""Trajopt figures: a deterministic suite of planning problems for Panda and the PR2 right arm in
+three scenes (a tabletop with clutter, a bookshelf, a kitchen counter with an overhead
+cabinet), planned through a real gateway and worker.
+
+    python bench/trajopt.py [--per-scene 35] [--in-process] [--robots Panda,PR2]
+
+Problems: start and goal configurations drawn by inverse kinematics to random tip positions in
+two regions of the scene (random seeds), each kept only when it is 3 cm clear of everything,
+the two tips 20 cm apart or more; every fourth problem asks for the goal's full tip pose
+instead of its joints. Success = the plan reaches the goal (1e-3) and an independent dense
+check, 100 interpolated configurations per segment, finds it collision-free (the optimiser's
+own flag is not used). Prints success, median and p95 time per problem, mean iterations, and
+every failure with its status.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import brass
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path[:0] = [str(ROOT / "services" / "trajopt"), str(ROOT / "services" / "kinematics")]
+from collision import CollisionModel, Scene, convex_geometry, disabled_pairs  # noqa: E402
+from robot import Robot  # noqa: E402
+
+from orchestrator.embedded import EmbeddedValkey  # noqa: E402
+from orchestrator.local import LocalCluster  # noqa: E402
+
+_spec = importlib.util.spec_from_file_location("recipe", ROOT / "datasets/robots/recipe.py")
+recipe = importlib.util.module_from_spec(_spec)  # type: ignore[arg-type]
+_spec.loader.exec_module(recipe)  # type: ignore[union-attr]
+
+#: Per robot: its manipulator, where its workspace starts in front (x), the work surface
+#: height (z) and the workspace's lateral centre (y).
+ROBOTS = {
+    "Panda": {"manipulator": "arm", "x": 0.3, "z": 0.0, "y": 0.0},
+    "PR2": {"manipulator": "rightarm", "x": 0.45, "z": 0.62, "y": -0.25},
+}
+SCENES = ("tabletop", "bookshelf", "kitchen")
+CLEARANCE = 0.03
+
+
+def box(center: tuple[float, float, float], size: tuple[float, float, float]) -> dict[str, Any]:
+    pose = np.eye(4)
+    pose[:3, 3] = center
+    return {"type": "box", "pose": pose.tolist(), "size": list(size)}
+
+
+def cylinder(center: tuple[float, float, float], radius: float, length: float) -> dict[str, Any]:
+    pose = np.eye(4)
+    pose[:3, 3] = center
+    return {"type": "cylinder", "pose": pose.tolist(), "radius": radius, "length": length}
+
+
+Region = tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
+
+
+def scene(name: str, x: float, y: float, z: float) -> tuple[list[dict[str, Any]], list[Region]]:
+    """Obstacles of a scene, and the regions (x, y, z ranges) where tips start and end."""
+    if name == "tabletop":
+        obstacles = [box((x + 0.35, y, z - 0.02), (0.7, 1.2, 0.04))]
+        for i, (dx, dy, h) in enumerate(
+            [(0.15, -0.35, 0.2), (0.3, 0.1, 0.25), (0.45, -0.1, 0.15), (0.2, 0.4, 0.12),
+             (0.5, 0.35, 0.22), (0.4, -0.45, 0.18)]
+        ):  # fmt: skip
+            if i % 2:
+                obstacles.append(cylinder((x + dx, y + dy, z + h / 2), 0.04, h))
+            else:
+                obstacles.append(box((x + dx, y + dy, z + h / 2), (0.07, 0.07, h)))
+        regions = [
+            ((x + 0.05, x + 0.3), (y - 0.45, y - 0.1), (z + 0.1, z + 0.35)),
+            ((x + 0.05, x + 0.3), (y + 0.1, y + 0.45), (z + 0.1, z + 0.35)),
+        ]
+    elif name == "bookshelf":
+        front, depth, width = x + 0.25, 0.3, 0.8
+        back = front + depth
+        obstacles = [
+            box((back + 0.01, y, z + 0.45), (0.02, width, 0.9)),  # back
+            box((front + depth / 2, y - width / 2, z + 0.45), (depth, 0.02, 0.9)),  # sides
+            box((front + depth / 2, y + width / 2, z + 0.45), (depth, 0.02, 0.9)),
+            box((front + depth / 2, y, z + 0.45), (depth, 0.02, 0.9)),  # divider
+        ]
+        for level in (0.0, 0.3, 0.6, 0.9):  # boards
+            obstacles.append(box((front + depth / 2, y, z + level), (depth, width, 0.02)))
+        regions = [
+            ((front + 0.05, front + 0.15), side, (z + lo, z + lo + 0.1))
+            for side in ((y - 0.3, y - 0.1), (y + 0.1, y + 0.3))
+            for lo in (0.1, 0.4)
+        ]
+        regions.append(((x - 0.1, x + 0.1), (y - 0.3, y + 0.3), (z + 0.3, z + 0.6)))
+    else:  # kitchen
+        obstacles = [
+            box((x + 0.3, y, z - 0.02), (0.6, 1.4, 0.04)),  # counter
+            box((x + 0.61, y, z + 0.5), (0.02, 1.4, 1.0)),  # wall
+            box((x + 0.45, y, z + 0.7), (0.3, 1.0, 0.3)),  # overhead cabinet
+            box((x + 0.4, y + 0.3, z + 0.1), (0.12, 0.12, 0.2)),
+            cylinder((x + 0.35, y - 0.35, z + 0.09), 0.05, 0.18),
+        ]
+        regions = [
+            ((x + 0.05, x + 0.3), (y - 0.3, y + 0.3), (z + 0.08, z + 0.3)),
+            ((x - 0.05, x + 0.15), (y - 0.3, y + 0.3), (z + 0.55, z + 0.8)),
+        ]
+    return obstacles, regions
+
+
+def load(name: str) -> tuple[Robot, CollisionModel]:
+    spec, root = recipe.ROBOTS[name], recipe.robots_root()
+    urdf = str(root / spec["urdf"])
+    srdf = str(root / spec["srdf"]) if spec.get("srdf") else None
+    packages = [str(root.parent.parent)]
+    robot = Robot(urdf, srdf, package_dirs=packages, manipulators=spec.get("manipulators"))
+    manipulator = robot.manipulator(ROBOTS[name]["manipulator"])
+    geometry = convex_geometry(robot.model, urdf, packages)
+    return robot, CollisionModel(robot.model, geometry, manipulator.joint_ids, disabled_pairs(srdf))
+
+
+def sample(chain: Any, scene_: Scene, region: Region, rng: np.random.Generator) -> np.ndarray | None:
+    """A configuration with the tip in ``region`` (IK from a random seed), or None."""
+    target = np.eye(4)
+    target[:3, 3] = [rng.uniform(*span) for span in region]
+    seed = rng.uniform(chain.sample_lower, chain.sample_upper)
+    solved = chain.inverse(target, seed, 1e-4, 1.0, 0.01, rng, position_only=True)
+    if not solved.success or scene_.distances(solved.joints).clearance < CLEARANCE:
+        return None
+    return solved.joints
+
+
+def problems(per_scene: int, robots: list[str]) -> list[dict[str, Any]]:
+    """The deterministic suite (seeded)."""
+    suite = []
+    for name in robots:
+        robot, collision = load(name)
+        _, chain = robot.chain(ROBOTS[name]["manipulator"])
+        for scene_name in SCENES:
+            obstacles, regions = scene(scene_name, ROBOTS[name]["x"], ROBOTS[name]["y"],
+                                       ROBOTS[name]["z"])  # fmt: skip
+            scene_ = collision.scene(obstacles)
+            rng = np.random.default_rng([SCENES.index(scene_name), len(name), 2014])
+            made = 0
+            while made < per_scene:
+                a, b = rng.choice(len(regions), 2, replace=False)
+                start = sample(chain, scene_, regions[a], rng)
+                goal = sample(chain, scene_, regions[b], rng) if start is not None else None
+                if start is None or goal is None:
+                    continue
+                tips = chain.forward(start)[:3, 3], chain.forward(goal)[:3, 3]
+                if np.linalg.norm(tips[0] - tips[1]) < 0.2:
+                    continue
+                problem = {
+                    "robot": name,
+                    "scene": scene_name,
+                    "manipulator": ROBOTS[name]["manipulator"],
+                    "obstacles": obstacles,
+                    "start": start,
+                    "goal_joints": goal,
+                }
+                if made % 4 == 3:
+                    problem["goal_pose"] = chain.forward(goal)
+                    del problem["goal_joints"]
+                suite.append(problem)
+                made += 1
+    return suite
+
+
+def dense_check(scene_: Scene, trajectory: np.ndarray, per_segment: int = 100) -> float:
+    """The smallest clearance at ``per_segment`` interpolated configurations per segment."""
+    smallest = np.inf
+    s = np.linspace(0.0, 1.0, per_segment, endpoint=False)[:, None]
+    for a, b in zip(trajectory[:-1], trajectory[1:], strict=True):
+        for q in (1 - s) * a + s * b:
+            smallest = min(smallest, scene_.distances(q).clearance)
+    return float(min(smallest, scene_.distances(trajectory[-1]).clearance))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--per-scene", type=int, default=35)
+    parser.add_argument("--robots", default="Panda,PR2")
+    parser.add_argument("--in-process", action="store_true", help="no gateway: call the planner")
+    parser.add_argument("--time-limit", type=float, default=10.0)
+    args = parser.parse_args()
+    robots = args.robots.split(",")
+    began = time.perf_counter()
+    suite = problems(args.per_scene, robots)
+    print(f"{len(suite)} problems generated in {time.perf_counter() - began:.1f} s", flush=True)
+
+    tmp = Path(tempfile.mkdtemp(prefix="brass-bench-"))
+    valkey = cluster = None
+    try:
+        if args.in_process:
+            call = in_process_planner()
+        else:
+            valkey = EmbeddedValkey(persist=False).start()
+            cluster = LocalCluster(valkey.url, tmp / "data", call_timeout_s=120)
+            subprocess.run(
+                [sys.executable, str(ROOT / "datasets/robots/recipe.py"), "--url", cluster.url]
+                + [f"--robot={r}" for r in robots],
+                env=cluster.env,
+                check=True,
+                capture_output=True,
+            )
+            service = cluster.load(ROOT / "services/trajopt/service.py")
+            proxies = {}
+            for r in robots:
+                cluster.worker(service, f"robot=robots/{r}@1")
+                proxies[r] = brass.connect(
+                    f"{cluster.url}/services/{service}", robot=f"robots/{r}", format="msgpack"
+                )
+            call = service_planner(proxies)
+        report(suite, call, robots, args.time_limit)
+    finally:
+        if cluster is not None:
+            cluster.close()
+        if valkey is not None:
+            valkey.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def in_process_planner() -> Any:
+    import service as trajopt_service  # the service module, without a gateway
+
+    planners: dict[str, Any] = {}
+
+    def call(problem: dict[str, Any], time_limit: float) -> dict[str, Any]:
+        name = problem["robot"]
+        if name not in planners:
+            root = recipe.robots_root()
+            spec = recipe.ROBOTS[name]
+            service = trajopt_service.Trajopt.__new__(trajopt_service.Trajopt)
+            service.data_resources = {"robot": _LocalDataset(root, spec)}
+            service.load_robot()
+            planners[name] = service
+        args = {k: v for k, v in problem.items() if k not in ("robot", "scene")}
+        return planners[name].plan(  # type: ignore[no-any-return]
+            goal_joints=args.pop("goal_joints", None),
+            goal_pose=args.pop("goal_pose", None),
+            goal_position=None,
+            n_steps=20,
+            safety_margin=0.025,
+            time_limit_s=time_limit,
+            seed=0,
+            **{**args, "obstacles": _coerced(args["obstacles"])},
+        )
+
+    return call
+
+
+class _LocalDataset:
+    """The recipe's files in place, shaped like a mounted dataset (for --in-process)."""
+
+    def __init__(self, root: Path, spec: dict[str, Any]) -> None:
+        self.tmp = Path(tempfile.mkdtemp(prefix="brass-robot-"))
+        for path, source in recipe.files_of(spec, root).items():
+            target = self.tmp / path.lstrip("/")
+            target.parent.mkdir(parents=True, exist_ok=True)
+            if isinstance(source, bytes):
+                target.write_bytes(source)
+            else:
+                target.symlink_to(source)
+        self.root = self.tmp
+
+    def get_file_path_for(self, path: str) -> str:
+        return str(self.root / path.lstrip("/"))
+
+
+def _coerced(obstacles: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    from service import Obstacle
+
+    return [Obstacle.coerce(o, f"obstacles[{i}]") for i, o in enumerate(obstacles)]
+
+
+def service_planner(proxies: dict[str, Any]) -> Any:
+    def call(problem: dict[str, Any], time_limit: float) -> dict[str, Any]:
+        args = {k: v for k, v in problem.items() if k not in ("robot", "scene")}
+        result = proxies[problem["robot"]].plan(**args, time_limit_s=time_limit, _timeout_s=120)
+        return dict(result._asdict())
+
+    return call
+
+
+def report(suite: list[dict[str, Any]], call: Any, robots: list[str], limit: float) -> None:
+    checkers = {name: load(name)[1] for name in robots}
+    times, iterations, failures, claims_wrong = [], [], [], 0
+    for i, problem in enumerate(suite):
+        began = time.perf_counter()
+        result = call(problem, limit)
+        times.append(time.perf_counter() - began)
+        iterations.append(result["iterations"])
+        checker = checkers[problem["robot"]].scene(problem["obstacles"])
+        clearance = dense_check(checker, np.asarray(result["trajectory"]))
+        ok = result["goal_reached"] and clearance > 0
+        if result["collision_free"] and clearance <= 0:
+            claims_wrong += 1
+        if not ok:
+            failures.append(
+                f"  #{i} {problem['robot']}/{problem['scene']}: goal_reached="
+                f"{result['goal_reached']} dense clearance {clearance:.4f} m, "
+                f"status: {result['status']}"
+            )
+    t = np.array(times)
+    print(f"problems: {len(suite)}")
+    print(f"success: {100 * (len(suite) - len(failures)) / len(suite):.1f}%")
+    print(f"time per problem: median {np.median(t):.3f} s, p95 {np.percentile(t, 95):.3f} s, "
+          f"mean {t.mean():.3f} s, max {t.max():.3f} s")  # fmt: skip
+    print(f"mean iterations: {np.mean(iterations):.1f}")
+    print(f"claimed collision-free but not (dense check): {claims_wrong}")
+    for scene_name in SCENES:
+        for name in robots:
+            picked = [
+                j for j, p in enumerate(suite) if p["robot"] == name and p["scene"] == scene_name
+            ]
+            print(f"  {name}/{scene_name}: median {np.median(t[picked]):.3f} s")
+    if failures:
+        print("failures:")
+        print("\n".join(failures))
+
+
+if __name__ == "__main__":
+    main()

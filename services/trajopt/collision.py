@@ -1,0 +1,328 @@
+"""Collision geometry of one manipulator among obstacles: signed distances with their gradients,
+and a certified check of straight-line motions.
+
+The robot's collision meshes become convex hulls once, at startup (coal's qhull): signed
+distances between convex shapes are what GJK/EPA give cheaply and what a linearisation needs.
+Pinocchio's geometry model is reduced to the manipulator's joints (the rest of the robot is
+fixed geometry); the pairs checked are the manipulator's links against every obstacle and
+against every other link, less the pairs the SRDF disables. Obstacles are added per call to a
+clone of the model, so calls share nothing mutable.
+
+Signed distances ``sd`` come with coal's witness points and normal (from the link to the other
+body); the gradient of ``sd`` in the joints is ``-n^T (J_a(p_a) - J_b(p_b))`` with the point
+Jacobians of the witness points on the two bodies.
+"""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from typing import Any
+
+import coal
+import numpy as np
+import pinocchio as pin
+
+from brass.errors import InputError
+
+__all__ = [
+    "CollisionModel",
+    "Distances",
+    "Scene",
+    "convex_geometry",
+    "disabled_pairs",
+    "obstacle_geometry",
+]
+
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+OBSTACLE_TYPES = ("box", "sphere", "cylinder", "mesh")
+
+
+def convex_geometry(model: pin.Model, urdf: str, package_dirs: list[str]) -> pin.GeometryModel:
+    """The robot's collision geometry with every mesh replaced by its convex hull."""
+    geometry = pin.buildGeomFromUrdf(
+        model, urdf, pin.GeometryType.COLLISION, package_dirs=package_dirs
+    )
+    for obj in geometry.geometryObjects:
+        shape = obj.geometry
+        if isinstance(shape, coal.BVHModelBase):
+            shape.buildConvexHull(True, "Qt")
+            obj.geometry = shape.convex
+    return geometry
+
+
+def disabled_pairs(srdf: str | None) -> set[frozenset[str]]:
+    """Link pairs the SRDF's ``<disable_collisions>`` exempt from checking."""
+    if not srdf:
+        return set()
+    root = ET.parse(srdf).getroot()
+    return {
+        frozenset((e.get("link1", ""), e.get("link2", "")))
+        for e in root.iter("disable_collisions")
+    }
+
+
+class CollisionModel:
+    """A manipulator's collision geometry, built once per robot and manipulator."""
+
+    def __init__(
+        self,
+        model: pin.Model,
+        geometry: pin.GeometryModel,
+        joint_ids: tuple[int, ...],
+        disabled: set[frozenset[str]],
+    ) -> None:
+        locked = [j for j in range(1, model.njoints) if j not in joint_ids]
+        self.model, self.geometry = pin.buildReducedModel(
+            model, geometry, locked, pin.neutral(model)
+        )
+        joints = [self.model.joints[j] for j in range(1, self.model.njoints)]
+        self.size = len(joints)
+        self.idx_q = np.array([j.idx_q for j in joints])
+        self.continuous = np.array([j.nq == 2 for j in joints])
+        self.prismatic = np.array(["Prismatic" in j.shortname() for j in joints])
+        lower = np.array([self.model.lowerPositionLimit[i] for i in self.idx_q])
+        upper = np.array([self.model.upperPositionLimit[i] for i in self.idx_q])
+        self.lower = np.where(self.continuous, -np.inf, lower)
+        self.upper = np.where(self.continuous, np.inf, upper)
+
+        objects = list(self.geometry.geometryObjects)
+        self.link_of = [self.model.frames[o.parentFrame].name for o in objects]
+        self.joint_of = np.array([o.parentJoint for o in objects])
+        for shape in (o.geometry for o in objects):
+            shape.computeLocalAABB()
+        self.moving = [i for i, o in enumerate(objects) if o.parentJoint != 0]
+        # Self pairs: a moving link against any link on another joint, unless disabled.
+        self.self_pairs = []
+        for a in self.moving:
+            for b in range(len(objects)):
+                if b == a or (b in self.moving and b < a):
+                    continue
+                if self.joint_of[a] == self.joint_of[b]:
+                    continue
+                if frozenset((self.link_of[a], self.link_of[b])) in disabled:
+                    continue
+                ja, jb = int(self.joint_of[a]), int(self.joint_of[b])
+                if self.model.parents[ja] == jb or self.model.parents[jb] == ja:
+                    continue  # adjacent links touch at their joint
+                self.self_pairs.append((a, b))
+        self.radii = self._motion_radii(objects)
+        # support[j, i]: whether joint i moves the body of joint j (row 0: the fixed world).
+        self.support = np.zeros((self.model.njoints, self.model.nv))
+        for j in range(1, self.model.njoints):
+            for i in self.model.supports[j][1:]:
+                self.support[j, self.model.joints[i].idx_v] = 1.0
+
+    def _motion_radii(self, objects: list[pin.GeometryObject]) -> np.ndarray:
+        """For each joint, a bound on how far any point of the geometry it carries moves per
+        radian (or metre) of that joint: the distance from the joint to the geometry's far side
+        along the chain, with prismatic joints at their largest extension."""
+        radii = np.zeros(self.size)
+        model = self.model
+        for obj in objects:
+            joint = obj.parentJoint
+            reach = float(np.linalg.norm(obj.placement.translation)) + float(
+                obj.geometry.aabb_radius + np.linalg.norm(obj.geometry.aabb_center)
+            )
+            while joint != 0:
+                column = joint - 1
+                if self.prismatic[column]:
+                    radii[column] = max(radii[column], 1.0)
+                    reach += max(abs(self.lower[column]), abs(self.upper[column]))
+                else:
+                    radii[column] = max(radii[column], reach)
+                reach += float(np.linalg.norm(model.jointPlacements[joint].translation))
+                joint = model.parents[joint]
+        return radii
+
+    def q(self, values: np.ndarray) -> np.ndarray:
+        """Pinocchio's configuration for joint values (continuous joints as cos, sin)."""
+        if not self.continuous.any():
+            return np.asarray(values, dtype=float)
+        q = np.empty(self.model.nq)
+        plain = ~self.continuous
+        q[self.idx_q[plain]] = values[plain]
+        angles = values[self.continuous]
+        q[self.idx_q[self.continuous]] = np.cos(angles)
+        q[self.idx_q[self.continuous] + 1] = np.sin(angles)
+        return q
+
+    def scene(self, obstacles: list[dict[str, Any]]) -> Scene:
+        return Scene(self, obstacles)
+
+
+def obstacle_geometry(obstacle: dict[str, Any], field: str) -> coal.CollisionGeometry:
+    """A coal shape for an obstacle record; ``InputError`` naming the field for a bad one."""
+    kind = obstacle.get("type")
+    if kind not in OBSTACLE_TYPES:
+        raise InputError(f"{field}.type", f"must be one of {', '.join(OBSTACLE_TYPES)}, not {kind!r}")
+    if kind == "box":
+        size = np.asarray(obstacle.get("size"), dtype=float)
+        if size.shape != (3,):
+            raise InputError(f"{field}.size", "a box needs size [x, y, z]")
+        if not np.all(size > 0):
+            raise InputError(f"{field}.size", "every side must be positive")
+        return coal.Box(*size)
+    if kind == "sphere":
+        return coal.Sphere(_positive(obstacle, "radius", field))
+    if kind == "cylinder":
+        radius = _positive(obstacle, "radius", field)
+        return coal.Cylinder(radius, _positive(obstacle, "length", field))
+    vertices = np.asarray(obstacle.get("vertices"), dtype=float)
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) < 4:
+        raise InputError(f"{field}.vertices", "a mesh needs at least 4 vertices, as N x 3")
+    if not np.isfinite(vertices).all():
+        raise InputError(f"{field}.vertices", "must be finite")
+    faces = obstacle.get("faces")
+    mesh = coal.BVHModelOBBRSS()
+    mesh.beginModel(0, len(vertices))
+    mesh.addVertices(vertices)
+    if faces is not None:
+        triangles = np.asarray(faces)
+        if triangles.ndim != 2 or triangles.shape[1] != 3:
+            raise InputError(f"{field}.faces", "must be M x 3 vertex indices")
+        if triangles.min(initial=0) < 0 or triangles.max(initial=0) >= len(vertices):
+            raise InputError(f"{field}.faces", f"indices must be in [0, {len(vertices)})")
+    mesh.endModel()
+    try:
+        mesh.buildConvexHull(True, "Qt")
+    except Exception:  # qhull: flat or degenerate point sets
+        raise InputError(f"{field}.vertices", "the vertices span no volume") from None
+    return mesh.convex
+
+
+def _positive(obstacle: dict[str, Any], key: str, field: str) -> float:
+    value = obstacle.get(key)
+    if value is None:
+        raise InputError(f"{field}.{key}", f"a {obstacle['type']} needs a number {key}")
+    if not (value > 0 and math.isfinite(value)):
+        raise InputError(f"{field}.{key}", "must be positive")
+    return float(value)
+
+
+@dataclass
+class Distances:
+    """Signed distances of the checked pairs at one configuration; the gradients (in the
+    joints) of the pairs nearer than the threshold asked for."""
+
+    sd: np.ndarray  # (m,) every pair
+    near: np.ndarray  # indices of the pairs with gradients
+    gradient: np.ndarray  # (len(near), k)
+    obstacle_min: float  # over link-obstacle pairs (inf without obstacles)
+    self_min: float  # over self pairs
+
+    @property
+    def clearance(self) -> float:
+        return min(self.obstacle_min, self.self_min)
+
+
+class Scene:
+    """A collision model plus one call's obstacles: the geometry and data of that call."""
+
+    def __init__(self, collision: CollisionModel, obstacles: list[dict[str, Any]]) -> None:
+        self.collision = collision
+        geometry = collision.geometry.clone()
+        first = geometry.ngeoms
+        for i, obstacle in enumerate(obstacles):
+            shape = obstacle_geometry(obstacle, f"obstacles[{i}]")
+            pose = pin.SE3(np.asarray(obstacle["pose"], dtype=float))
+            geometry.addGeometryObject(pin.GeometryObject(f"obstacle_{i}", 0, 0, pose, shape))
+        pairs = [(a, first + i) for a in collision.moving for i in range(len(obstacles))]
+        self.obstacle_count = len(pairs)
+        pairs += collision.self_pairs
+        for a, b in pairs:
+            geometry.addCollisionPair(pin.CollisionPair(a, b))
+        self.pairs = np.array(pairs, dtype=int).reshape(-1, 2)
+        self.geometry = geometry
+        self.data = collision.model.createData()
+        self.geometry_data = pin.GeometryData(geometry)
+        for request in self.geometry_data.distanceRequests:
+            request.enable_signed_distance = True
+        joint_of = np.concatenate([collision.joint_of, np.zeros(len(obstacles), dtype=int)])
+        self.joint_a = joint_of[self.pairs[:, 0]]
+        self.joint_b = joint_of[self.pairs[:, 1]]
+
+    def distances(self, values: np.ndarray, within: float | None = None) -> Distances:
+        """Signed distances of every pair at ``values``, and the gradients of those below
+        ``within`` (none when ``within`` is None)."""
+        model, data = self.collision.model, self.data
+        q = self.collision.q(values)
+        pin.computeDistances(model, data, self.geometry, self.geometry_data, q)
+        results = self.geometry_data.distanceResults
+        count = len(self.pairs)
+        sd = np.fromiter((r.min_distance for r in results), float, count)
+        obstacles = self.obstacle_count
+        obstacle_min = float(sd[:obstacles].min()) if obstacles else math.inf
+        self_min = float(sd[obstacles:].min()) if count > obstacles else math.inf
+        if within is None:
+            near = np.empty(0, dtype=int)
+        else:
+            near = np.flatnonzero(sd < within)
+        gradient = self._gradients(q, results, near) if len(near) else np.zeros((0, model.nv))
+        return Distances(sd, near, gradient, obstacle_min, self_min)
+
+    def _gradients(self, q: np.ndarray, results: Any, near: np.ndarray) -> np.ndarray:
+        """Rows d sd / dq for the pairs ``near``, vectorised over pairs: with the joints'
+        Jacobians in the world frame (spatial velocity at the origin: v + w x p at point p),
+        n . v_p = n . v + (p x n) . w, restricted to the joints that move the body."""
+        model, data = self.collision.model, self.data
+        pin.computeJointJacobians(model, data, q)
+        linear, angular = data.J[:3], data.J[3:]
+        chosen = [results[int(k)] for k in near]
+        normal = np.array([r.normal for r in chosen])
+        point_a = np.array([r.getNearestPoint1() for r in chosen])
+        point_b = np.array([r.getNearestPoint2() for r in chosen])
+        support = self.collision.support
+        along = normal @ linear
+        moves_a = support[self.joint_a[near]]
+        moves_b = support[self.joint_b[near]]
+        grad_a = (along + np.cross(point_a, normal) @ angular) * moves_a
+        grad_b = (along + np.cross(point_b, normal) @ angular) * moves_b
+        out: np.ndarray = grad_b - grad_a
+        return out
+
+    # --- certified motion check ---------------------------------------------------------
+
+    def motion_bound(self, delta: np.ndarray) -> float:
+        """How far any point of the manipulator can move along a straight joint-space step."""
+        return float(self.collision.radii @ np.abs(delta))
+
+    def check_segment(
+        self,
+        a: np.ndarray,
+        b: np.ndarray,
+        at_a: Distances | None = None,
+        at_b: Distances | None = None,
+        max_depth: int = 12,
+    ) -> tuple[bool, float, list[float]]:
+        """Whether the straight motion a -> b is collision-free, proven by subdivision: with
+        clearances d_a, d_b at the ends and no point moving farther than L between them, the
+        motion is free when L < d_a + d_b (2L for self pairs, where both links move).
+        Returns (free, smallest clearance seen, where along the segment it found contact)."""
+        at_a = at_a or self.distances(a)
+        at_b = at_b or self.distances(b)
+        smallest = min(at_a.clearance, at_b.clearance)
+        contacts: list[float] = []
+        stack = [(0.0, 1.0, a, b, at_a, at_b, 0)]
+        while stack:
+            s0, s1, qa, qb, da, db, depth = stack.pop()
+            if da.clearance <= 0:
+                contacts.append(s0)
+                continue
+            if db.clearance <= 0:
+                contacts.append(s1)
+                continue
+            bound = self.motion_bound(qb - qa)
+            if bound < da.obstacle_min + db.obstacle_min and 2 * bound < da.self_min + db.self_min:
+                continue
+            if depth >= max_depth:
+                contacts.append((s0 + s1) / 2)  # not provable at this resolution: treat as contact
+                continue
+            mid = (qa + qb) / 2
+            dm = self.distances(mid)
+            smallest = min(smallest, dm.clearance)
+            sm = (s0 + s1) / 2
+            stack.append((sm, s1, mid, qb, dm, db, depth + 1))
+            stack.append((s0, sm, qa, mid, da, dm, depth + 1))
+        return not contacts, smallest, sorted(set(contacts))

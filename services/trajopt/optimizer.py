@@ -1,0 +1,493 @@
+"""Trajectory optimisation by sequential convex optimisation, after TrajOpt (Schulman et al.,
+IJRR 2014).
+
+The variables are the waypoints q_1 .. q_{T-1} (q_0 is the start; with a joint goal, q_{T-1}
+is fixed too). The cost is the sum of squared joint steps. Collisions enter as hinge penalties
+max(0, margin - sd) on the signed distance of every checked pair near contact, at each
+waypoint and at points between waypoints (q_t + s (q_{t+1} - q_t)); a pose goal enters as the
+l1 norm of the pose error. Both are made exact by the l1 penalty method: each convex
+subproblem linearises sd (through the witness points' Jacobians) and the pose error, adds a
+box trust region, and is solved as a sparse QP by OSQP; a step is accepted when the true
+merit improves by at least a quarter of what the model promised (the box then grows), else
+the box shrinks. When the steps stop paying, the penalty grows tenfold until every penalty is
+satisfied.
+
+Nothing is called collision-free until it is proven: ``Scene.check_segment`` certifies each
+straight segment by subdivision with a bound on how far the links can move. Where the proof
+finds contact, a collision term is added at that place in the segment and the optimisation
+resumes. Initialisations: the straight line, then paths through seeded random via-points.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import osqp
+import pinocchio as pin
+import scipy.sparse as sp
+from collision import Distances, Scene
+
+__all__ = ["Goal", "PlanResult", "Planner"]
+
+# Constants of the SQP, TrajOpt's defaults where it has them.
+INITIAL_TRUST = 0.1  # rad (or m) per joint
+MIN_TRUST = 1e-4
+TRUST_SHRINK = 0.1
+TRUST_EXPAND = 1.5
+IMPROVE_RATIO = 0.25
+MIN_APPROX_IMPROVE = 1e-4
+MIN_APPROX_IMPROVE_FRAC = 1e-3
+INITIAL_PENALTY = 10.0
+PENALTY_GROWTH = 10.0
+MAX_PENALTY_GROWTHS = 4
+CONSTRAINT_TOLERANCE = 1e-4
+MAX_ITERATIONS = 60  # convex subproblems per initialisation
+NEAR_BUFFER = 0.05  # m: pairs within margin + this are linearised
+GOAL_TOLERANCE = 1e-3  # m and rad
+VIA_POINT_TRIES = 5
+_INFINITY = 1e20
+
+
+@dataclass(frozen=True)
+class Goal:
+    """Where the path must end: joint values, or a tip pose (position only if ``pose`` has no
+    orientation to match) through ``forward(q) -> 4x4`` and ``jacobian(q) -> 6 x k``."""
+
+    joints: np.ndarray | None = None
+    pose: np.ndarray | None = None
+    position_only: bool = False
+    forward: object = None
+    jacobian: object = None
+    # Where to end the initial paths for a pose goal (inverse kinematics solutions).
+    candidates: tuple[np.ndarray, ...] = ()
+
+
+@dataclass
+class PlanResult:
+    trajectory: np.ndarray
+    collision_free: bool
+    goal_reached: bool
+    cost: float
+    min_distance: float
+    iterations: int
+    time_s: float
+    status: str
+    initialisations: int = 1
+
+
+@dataclass
+class _Terms:
+    """Collision terms at one trajectory: per term, the waypoints it depends on, the weight
+    s of the second, its signed distance and gradient."""
+
+    first: np.ndarray
+    second: np.ndarray
+    weight: np.ndarray
+    sd: np.ndarray
+    gradient: np.ndarray
+    at_waypoints: list[Distances] = field(default_factory=list)
+
+
+class Planner:
+    def __init__(
+        self,
+        scene: Scene,
+        start: np.ndarray,
+        goal: Goal,
+        n_steps: int,
+        margin: float,
+        time_limit_s: float,
+        seed: int,
+    ) -> None:
+        self.scene = scene
+        self.k = scene.collision.size
+        self.lower = scene.collision.lower
+        self.upper = scene.collision.upper
+        self.start = start
+        self.goal = goal
+        self.steps = n_steps
+        self.margin = margin
+        self.deadline = time.perf_counter() + time_limit_s
+        self.rng = np.random.default_rng(seed)
+        self.iterations = 0
+        # Free waypoints: 1 .. T-1, or 1 .. T-2 with a joint goal.
+        self.free = n_steps - 1 if goal.joints is None else n_steps - 2
+        difference = sp.diags([-1.0, 1.0], [0, 1], shape=(n_steps - 1, n_steps))
+        self.smooth = sp.kron(difference.T @ difference, sp.eye(self.k)).tocsc()
+        free_columns = slice(self.k, self.k * (1 + self.free))
+        self.smooth_free = self.smooth[free_columns, free_columns].tocsc()
+
+    # --- the plan ----------------------------------------------------------------------
+
+    def plan(self) -> PlanResult:
+        began = time.perf_counter()
+        first = self.scene.distances(self.start)
+        if first.clearance <= 0:
+            return self._stopped(self._straight(self._goal_guess(0)), "start in collision", began)
+        if self.goal.joints is not None:
+            at_goal = self.scene.distances(self.goal.joints)
+            if at_goal.clearance <= 0:
+                return self._stopped(self._straight(self.goal.joints), "goal in collision", began)
+        best: PlanResult | None = None
+        tries = 0
+        for initial in self._initialisations():
+            tries += 1
+            result = self._optimise(initial, began)
+            result.initialisations = tries
+            if result.collision_free and result.goal_reached:
+                return result
+            if best is None or _rank(result) > _rank(best):
+                best = result
+            if time.perf_counter() > self.deadline:
+                break
+        assert best is not None
+        if time.perf_counter() > self.deadline and not (best.collision_free and best.goal_reached):
+            best.status = f"time limit reached; best attempt: {best.status}"
+        best.time_s = time.perf_counter() - began
+        best.initialisations = tries
+        return best
+
+    def _stopped(self, trajectory: np.ndarray, status: str, began: float) -> PlanResult:
+        distances = [self.scene.distances(q).clearance for q in trajectory]
+        return PlanResult(
+            trajectory,
+            False,
+            self._goal_error(trajectory[-1]) <= GOAL_TOLERANCE,
+            self._smoothness(trajectory),
+            float(min(distances)),
+            0,
+            time.perf_counter() - began,
+            status,
+        )
+
+    def _goal_guess(self, index: int) -> np.ndarray:
+        if self.goal.joints is not None:
+            return self.goal.joints
+        candidates = self.goal.candidates
+        return candidates[index % len(candidates)] if candidates else self.start
+
+    def _straight(self, end: np.ndarray) -> np.ndarray:
+        s = np.linspace(0.0, 1.0, self.steps)[:, None]
+        return (1 - s) * self.start + s * end
+
+    def _initialisations(self) -> list[np.ndarray]:
+        """The straight line, then paths through seeded random via-points (as TrajOpt's
+        multiple initialisations); for a pose goal, each ends at another IK solution."""
+        paths = [self._straight(self._goal_guess(0))]
+        sample_lower = np.where(np.isfinite(self.lower), self.lower, -np.pi)
+        sample_upper = np.where(np.isfinite(self.upper), self.upper, np.pi)
+        for attempt in range(VIA_POINT_TRIES):
+            end = self._goal_guess(attempt + 1)
+            middle = (self.start + end) / 2
+            if attempt < 2:
+                via = middle + self.rng.normal(0.0, 0.6, self.k)
+            else:
+                via = self.rng.uniform(sample_lower, sample_upper)
+            via = np.clip(via, self.lower, self.upper)
+            half = self.steps // 2
+            s1 = np.linspace(0.0, 1.0, half + 1)[:, None]
+            s2 = np.linspace(0.0, 1.0, self.steps - half)[1:, None]
+            path = np.vstack([(1 - s1) * self.start + s1 * via, (1 - s2) * via + s2 * end])
+            paths.append(path)
+        return paths
+
+    # --- one initialisation --------------------------------------------------------------
+
+    def _optimise(self, x: np.ndarray, began: float) -> PlanResult:
+        extra: dict[int, set[float]] = {t: {0.5} for t in range(self.steps - 1)}
+        penalty = INITIAL_PENALTY
+        trust = INITIAL_TRUST
+        status = "converged"
+        growths = 0
+        terms = self._terms(x, extra)
+        while True:
+            x, trust, status = self._penalty_round(x, terms, extra, penalty, trust)
+            terms = self._terms(x, extra)
+            if status in ("time limit", "iteration limit"):
+                break
+            violation = self._violation(x, terms)
+            if violation <= CONSTRAINT_TOLERANCE:
+                # The penalties hold at the sampled points: prove the segments between.
+                added = self._certify(x, extra)
+                if not added:
+                    status = "converged"
+                    break
+                terms = self._terms(x, extra)
+                trust = max(trust, INITIAL_TRUST)
+                continue
+            if growths >= MAX_PENALTY_GROWTHS:
+                status = f"penalties not satisfied (largest violation {violation:.2g})"
+                break
+            growths += 1
+            penalty *= PENALTY_GROWTH
+            trust = max(trust, INITIAL_TRUST)
+        free, clearance = self._proven(x)
+        goal_error = self._goal_error(x[-1])
+        if not free and status == "converged":
+            status = "no proof of a collision-free path"
+        return PlanResult(
+            x,
+            free,
+            goal_error <= GOAL_TOLERANCE,
+            self._smoothness(x),
+            clearance,
+            self.iterations,
+            time.perf_counter() - began,
+            status,
+        )
+
+    def _penalty_round(
+        self,
+        x: np.ndarray,
+        terms: _Terms,
+        extra: dict[int, set[float]],
+        penalty: float,
+        trust: float,
+    ) -> tuple[np.ndarray, float, str]:
+        """Trust-region SQP at a fixed penalty until the steps stop paying."""
+        merit = self._merit(x, terms, penalty)
+        while True:
+            if time.perf_counter() > self.deadline:
+                return x, trust, "time limit"
+            if self.iterations >= MAX_ITERATIONS * (1 + VIA_POINT_TRIES):
+                return x, trust, "iteration limit"
+            self.iterations += 1
+            candidate, predicted = self._subproblem(x, terms, penalty, trust)
+            improvement = merit - predicted
+            if improvement < MIN_APPROX_IMPROVE or improvement < MIN_APPROX_IMPROVE_FRAC * abs(
+                merit
+            ):
+                return x, trust, "converged"
+            new_terms = self._terms(candidate, extra)
+            new_merit = self._merit(candidate, new_terms, penalty)
+            ratio = (merit - new_merit) / improvement
+            if ratio > IMPROVE_RATIO:
+                x, terms, merit = candidate, new_terms, new_merit
+                trust = min(trust * TRUST_EXPAND, 1.0)
+            else:
+                trust *= TRUST_SHRINK
+                if trust < MIN_TRUST:
+                    return x, trust, "converged"
+
+    # --- pieces of the SQP ----------------------------------------------------------------
+
+    def _terms(self, x: np.ndarray, extra: dict[int, set[float]]) -> _Terms:
+        """Linearised collision terms at every waypoint but the start, and at the sampled
+        points between waypoints."""
+        within = self.margin + NEAR_BUFFER
+        first, second, weight, sds, grads = [], [], [], [], []
+        waypoints: list[Distances] = []
+        for t in range(self.steps):
+            found = self.scene.distances(x[t], within) if t else self.scene.distances(x[t])
+            waypoints.append(found)
+            if t and len(found.near):
+                n = len(found.near)
+                first.append(np.full(n, t))
+                second.append(np.full(n, t))
+                weight.append(np.zeros(n))
+                sds.append(found.sd[found.near])
+                grads.append(found.gradient)
+        for t, places in extra.items():
+            for s in sorted(places):
+                found = self.scene.distances((1 - s) * x[t] + s * x[t + 1], within)
+                n = len(found.near)
+                if n:
+                    first.append(np.full(n, t))
+                    second.append(np.full(n, t + 1))
+                    weight.append(np.full(n, s))
+                    sds.append(found.sd[found.near])
+                    grads.append(found.gradient)
+        if not sds:
+            empty = np.empty(0)
+            return _Terms(
+                empty.astype(int), empty.astype(int), empty, empty, np.empty((0, self.k)), waypoints
+            )
+        return _Terms(
+            np.concatenate(first),
+            np.concatenate(second),
+            np.concatenate(weight),
+            np.concatenate(sds),
+            np.vstack(grads),
+            waypoints,
+        )
+
+    def _smoothness(self, x: np.ndarray) -> float:
+        steps = np.diff(x, axis=0)
+        return float(np.sum(steps * steps))
+
+    def _pose_error(self, q: np.ndarray) -> np.ndarray:
+        goal = self.goal
+        assert goal.pose is not None and callable(goal.forward)
+        pose = goal.forward(q)
+        error = goal.pose[:3, 3] - pose[:3, 3]
+        if goal.position_only:
+            return np.asarray(error)
+        rotation = pin.log3(goal.pose[:3, :3] @ pose[:3, :3].T)
+        return np.concatenate([error, rotation])
+
+    def _goal_error(self, q: np.ndarray) -> float:
+        if self.goal.joints is not None:
+            return float(np.abs(q - self.goal.joints).max())
+        return float(np.abs(self._pose_error(q)).max())
+
+    def _merit(self, x: np.ndarray, terms: _Terms, penalty: float) -> float:
+        hinge = np.maximum(0.0, self.margin - terms.sd).sum()
+        merit = self._smoothness(x) + penalty * hinge
+        if self.goal.joints is None:
+            merit += penalty * np.abs(self._pose_error(x[-1])).sum()
+        return float(merit)
+
+    def _violation(self, x: np.ndarray, terms: _Terms) -> float:
+        worst = float(np.maximum(0.0, self.margin - terms.sd).max(initial=0.0))
+        if self.goal.joints is None:
+            worst = max(worst, float(np.abs(self._pose_error(x[-1])).max()))
+        return worst
+
+    def _subproblem(
+        self, x: np.ndarray, terms: _Terms, penalty: float, trust: float
+    ) -> tuple[np.ndarray, float]:
+        """Solve the convexified problem in the step d of the free waypoints, with a slack
+        per collision term (and two per pose-error row); returns x + d and the model merit."""
+        k, free = self.k, self.free
+        n_step = k * free
+        m = len(terms.sd)
+        pose_rows = 0
+        if self.goal.joints is None:
+            h = self._pose_error(x[-1])
+            jacobian = np.asarray(self.goal.jacobian(x[-1]))  # type: ignore[operator]
+            rows = 3 if self.goal.position_only else 6
+            pose_rows = rows
+            # d h / d q = -J (position), -J_w (rotation error, to first order)
+            dh = -jacobian[:rows]
+        n = n_step + m + pose_rows
+        # Objective: smoothness of x + d, plus penalty times the slacks.
+        x_flat = x.reshape(-1)
+        gradient_smooth = 2 * (self.smooth @ x_flat)[k : k * (1 + free)]
+        P = sp.block_diag([2 * self.smooth_free, sp.csc_matrix((m + pose_rows, m + pose_rows))])
+        q = np.concatenate([gradient_smooth, np.full(m + pose_rows, penalty)])
+
+        blocks_rows, blocks_cols, blocks_vals = [], [], []
+        lower_bounds, upper_bounds = [], []
+        row = 0
+        # Step bounds: joint limits and the trust box.
+        x_free = x[1 : 1 + free].reshape(-1)
+        lower = np.tile(self.lower, free)
+        upper = np.tile(self.upper, free)
+        step_low = np.maximum(lower - x_free, -trust)
+        step_high = np.minimum(upper - x_free, trust)
+        blocks_rows.append(np.arange(n_step))
+        blocks_cols.append(np.arange(n_step))
+        blocks_vals.append(np.ones(n_step))
+        lower_bounds.append(step_low)
+        upper_bounds.append(step_high)
+        row += n_step
+        # Slacks are non-negative.
+        slack_count = m + pose_rows
+        blocks_rows.append(row + np.arange(slack_count))
+        blocks_cols.append(n_step + np.arange(slack_count))
+        blocks_vals.append(np.ones(slack_count))
+        lower_bounds.append(np.zeros(slack_count))
+        upper_bounds.append(np.full(slack_count, _INFINITY))
+        row += slack_count
+        # Hinges: slack_c + g_c . ((1 - s) d_first + s d_second) >= margin - sd_c.
+        if m:
+            term_rows = row + np.arange(m)
+            for waypoint, scale in ((terms.first, 1 - terms.weight), (terms.second, terms.weight)):
+                usable = (waypoint >= 1) & (waypoint <= free) & (scale > 0)
+                cols = (waypoint[usable] - 1)[:, None] * k + np.arange(k)
+                vals = terms.gradient[usable] * scale[usable, None]
+                blocks_rows.append(np.repeat(term_rows[usable], k))
+                blocks_cols.append(cols.reshape(-1))
+                blocks_vals.append(vals.reshape(-1))
+            blocks_rows.append(term_rows)
+            blocks_cols.append(n_step + np.arange(m))
+            blocks_vals.append(np.ones(m))
+            lower_bounds.append(self.margin - terms.sd)
+            upper_bounds.append(np.full(m, _INFINITY))
+            row += m
+        if pose_rows:
+            # u >= h + dh d_T and u >= -(h + dh d_T): u - dh d_T >= h, u + dh d_T >= -h
+            last = (free - 1) * k + np.arange(k)
+            for sign in (-1.0, 1.0):
+                rows_here = row + np.arange(pose_rows)
+                blocks_rows.append(np.repeat(rows_here, k))
+                blocks_cols.append(np.tile(last, pose_rows))
+                blocks_vals.append((sign * dh).reshape(-1))
+                blocks_rows.append(rows_here)
+                blocks_cols.append(n_step + m + np.arange(pose_rows))
+                blocks_vals.append(np.ones(pose_rows))
+                lower_bounds.append(h if sign < 0 else -h)
+                upper_bounds.append(np.full(pose_rows, _INFINITY))
+                row += pose_rows
+        A = sp.csc_matrix(
+            (
+                np.concatenate(blocks_vals),
+                (np.concatenate(blocks_rows), np.concatenate(blocks_cols)),
+            ),
+            shape=(row, n),
+        )
+        solver = osqp.OSQP()
+        solver.setup(
+            sp.triu(P).tocsc(),
+            q,
+            A,
+            np.concatenate(lower_bounds),
+            np.concatenate(upper_bounds),
+            verbose=False,
+            eps_abs=1e-6,
+            eps_rel=1e-6,
+            polish=False,
+            max_iter=20000,
+        )
+        solution = solver.solve()
+        z = solution.x
+        if z is None or not np.all(np.isfinite(z)):
+            return x, self._merit(x, terms, penalty)
+        step = z[:n_step]
+        candidate = x.copy()
+        candidate[1 : 1 + free] += step.reshape(free, k)
+        candidate[1 : 1 + free] = np.clip(candidate[1 : 1 + free], self.lower, self.upper)
+        # The model's merit at the candidate: its smoothness plus the penalised linear terms.
+        model = self._smoothness(candidate)
+        if m:
+            moved = np.zeros(m)
+            for waypoint, scale in ((terms.first, 1 - terms.weight), (terms.second, terms.weight)):
+                delta = candidate[waypoint] - x[waypoint]
+                moved += scale * np.einsum("ij,ij->i", terms.gradient, delta)
+            model += penalty * np.maximum(0.0, self.margin - terms.sd - moved).sum()
+        if pose_rows:
+            linear = h + dh @ (candidate[-1] - x[-1])
+            model += penalty * np.abs(linear).sum()
+        return candidate, float(model)
+
+    # --- proofs -------------------------------------------------------------------------
+
+    def _certify(self, x: np.ndarray, extra: dict[int, set[float]]) -> bool:
+        """Check every segment; where contact is possible, sample that place from now on.
+        Returns whether anything was added (False: the path is proven collision-free)."""
+        added = False
+        for t in range(self.steps - 1):
+            free, _, contacts = self.scene.check_segment(x[t], x[t + 1])
+            if not free:
+                for s in contacts:
+                    s = min(max(s, 1e-3), 1 - 1e-3)
+                    if s not in extra[t]:
+                        extra[t].add(s)
+                        added = True
+        return added
+
+    def _proven(self, x: np.ndarray) -> tuple[bool, float]:
+        """Whether the whole path is proven collision-free, and the smallest clearance seen."""
+        free, smallest = True, math.inf
+        for t in range(self.steps - 1):
+            ok, clearance, _ = self.scene.check_segment(x[t], x[t + 1])
+            free &= ok
+            smallest = min(smallest, clearance)
+        return free, smallest
+
+
+def _rank(result: PlanResult) -> tuple[bool, bool, float]:
+    return (result.collision_free, result.goal_reached, result.min_distance)
