@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import itertools
 import shutil
 import subprocess
 import sys
@@ -71,9 +72,15 @@ def scene(name: str, x: float, y: float, z: float) -> tuple[list[dict[str, Any]]
     if name == "tabletop":
         obstacles = [box((x + 0.35, y, z - 0.02), (0.7, 1.2, 0.04))]
         for i, (dx, dy, h) in enumerate(
-            [(0.15, -0.35, 0.2), (0.3, 0.1, 0.25), (0.45, -0.1, 0.15), (0.2, 0.4, 0.12),
-             (0.5, 0.35, 0.22), (0.4, -0.45, 0.18)]
-        ):  # fmt: skip
+            [
+                (0.15, -0.35, 0.2),
+                (0.3, 0.1, 0.25),
+                (0.45, -0.1, 0.15),
+                (0.2, 0.4, 0.12),
+                (0.5, 0.35, 0.22),
+                (0.4, -0.45, 0.18),
+            ]
+        ):
             if i % 2:
                 obstacles.append(cylinder((x + dx, y + dy, z + h / 2), 0.04, h))
             else:
@@ -125,7 +132,9 @@ def load(name: str) -> tuple[Robot, CollisionModel]:
     return robot, CollisionModel(robot.model, geometry, manipulator.joint_ids, disabled_pairs(srdf))
 
 
-def sample(chain: Any, scene_: Scene, region: Region, rng: np.random.Generator) -> np.ndarray | None:
+def sample(
+    chain: Any, scene_: Scene, region: Region, rng: np.random.Generator
+) -> np.ndarray | None:
     """A configuration with the tip in ``region`` (IK from a random seed), or None."""
     target = np.eye(4)
     target[:3, 3] = [rng.uniform(*span) for span in region]
@@ -143,8 +152,9 @@ def problems(per_scene: int, robots: list[str]) -> list[dict[str, Any]]:
         robot, collision = load(name)
         _, chain = robot.chain(ROBOTS[name]["manipulator"])
         for scene_name in SCENES:
-            obstacles, regions = scene(scene_name, ROBOTS[name]["x"], ROBOTS[name]["y"],
-                                       ROBOTS[name]["z"])  # fmt: skip
+            obstacles, regions = scene(
+                scene_name, ROBOTS[name]["x"], ROBOTS[name]["y"], ROBOTS[name]["z"]
+            )
             scene_ = collision.scene(obstacles)
             rng = np.random.default_rng([SCENES.index(scene_name), len(name), 2014])
             made = 0
@@ -177,7 +187,7 @@ def dense_check(scene_: Scene, trajectory: np.ndarray, per_segment: int = 100) -
     """The smallest clearance at ``per_segment`` interpolated configurations per segment."""
     smallest = np.inf
     s = np.linspace(0.0, 1.0, per_segment, endpoint=False)[:, None]
-    for a, b in zip(trajectory[:-1], trajectory[1:], strict=True):
+    for a, b in itertools.pairwise(trajectory):
         for q in (1 - s) * a + s * b:
             smallest = min(smallest, scene_.distances(q).clearance)
     return float(min(smallest, scene_.distances(trajectory[-1]).clearance))
@@ -302,6 +312,12 @@ def report(suite: list[dict[str, Any]], call: Any, robots: list[str], limit: flo
         ok = result["goal_reached"] and clearance > 0
         if result["collision_free"] and clearance <= 0:
             claims_wrong += 1
+        print(
+            f"#{i} {problem['robot']}/{problem['scene']}: {times[-1]:.3f} s, "
+            f"{result['iterations']} iterations, {'ok' if ok else 'FAILED'}",
+            file=sys.stderr,
+            flush=True,
+        )
         if not ok:
             failures.append(
                 f"  #{i} {problem['robot']}/{problem['scene']}: goal_reached="
@@ -311,8 +327,10 @@ def report(suite: list[dict[str, Any]], call: Any, robots: list[str], limit: flo
     t = np.array(times)
     print(f"problems: {len(suite)}")
     print(f"success: {100 * (len(suite) - len(failures)) / len(suite):.1f}%")
-    print(f"time per problem: median {np.median(t):.3f} s, p95 {np.percentile(t, 95):.3f} s, "
-          f"mean {t.mean():.3f} s, max {t.max():.3f} s")  # fmt: skip
+    print(
+        f"time per problem: median {np.median(t):.3f} s, p95 {np.percentile(t, 95):.3f} s, "
+        f"mean {t.mean():.3f} s, max {t.max():.3f} s"
+    )
     print(f"mean iterations: {np.mean(iterations):.1f}")
     print(f"claimed collision-free but not (dense check): {claims_wrong}")
     for scene_name in SCENES:

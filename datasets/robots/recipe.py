@@ -1,6 +1,6 @@
-"""Robot datasets from the ``example-robot-data`` wheel.
+"""Robot datasets from the ``example-robot-data`` wheel, and two planar robots shipped here.
 
-    python datasets/robots/recipe.py                   # robots/PR2, robots/Panda, robots/UR5
+    python datasets/robots/recipe.py                   # PR2, Panda, UR5, PlanarArm, PointRobot
     python datasets/robots/recipe.py --robot Z1 --urdf z1_description/urdf/z1.urdf
     python datasets/robots/recipe.py --list            # the wheel's robot folders
 
@@ -40,7 +40,11 @@ ROBOTS: dict[str, dict[str, Any]] = {
         "srdf": "panda_description/srdf/panda.srdf",
     },
     "UR5": {"urdf": "ur_description/urdf/ur5_robot.urdf"},
+    # Planar robots for the web demo, shipped beside this recipe (no meshes, no SRDF).
+    "PlanarArm": {"urdf": "planar/PlanarArm.urdf", "local": True},
+    "PointRobot": {"urdf": "planar/PointRobot.urdf", "local": True},
 }
+HERE = Path(__file__).resolve().parent
 PACKAGE = "example-robot-data"
 _MESH = re.compile(r'filename="package://([^/"]+)/([^"]+)"')
 
@@ -64,7 +68,7 @@ def robots_root() -> Path:
 
 def files_of(robot: dict[str, Any], root: Path) -> dict[str, Path | bytes]:
     """Dataset path -> local file (or bytes) for one robot."""
-    urdf = root / robot["urdf"]
+    urdf = (HERE if robot.get("local") else root) / robot["urdf"]
     files: dict[str, Path | bytes] = {"/model": urdf}
     if robot.get("srdf"):
         files["/srdf"] = root / robot["srdf"]

@@ -58,8 +58,7 @@ def disabled_pairs(srdf: str | None) -> set[frozenset[str]]:
         return set()
     root = ET.parse(srdf).getroot()
     return {
-        frozenset((e.get("link1", ""), e.get("link2", "")))
-        for e in root.iter("disable_collisions")
+        frozenset((e.get("link1", ""), e.get("link2", ""))) for e in root.iter("disable_collisions")
     }
 
 
@@ -81,7 +80,8 @@ class CollisionModel:
         self.size = len(joints)
         self.idx_q = np.array([j.idx_q for j in joints])
         self.continuous = np.array([j.nq == 2 for j in joints])
-        self.prismatic = np.array(["Prismatic" in j.shortname() for j in joints])
+        # JointModelPX, PY, PZ, PrismaticUnaligned
+        self.prismatic = np.array([j.shortname().startswith("JointModelP") for j in joints])
         lower = np.array([self.model.lowerPositionLimit[i] for i in self.idx_q])
         upper = np.array([self.model.upperPositionLimit[i] for i in self.idx_q])
         self.lower = np.where(self.continuous, -np.inf, lower)
@@ -108,6 +108,7 @@ class CollisionModel:
                     continue  # adjacent links touch at their joint
                 self.self_pairs.append((a, b))
         self.radii = self._motion_radii(objects)
+        self.hull_points = [_shape_points(o.geometry) for o in objects]
         # support[j, i]: whether joint i moves the body of joint j (row 0: the fixed world).
         self.support = np.zeros((self.model.njoints, self.model.nv))
         for j in range(1, self.model.njoints):
@@ -156,7 +157,9 @@ def obstacle_geometry(obstacle: dict[str, Any], field: str) -> coal.CollisionGeo
     """A coal shape for an obstacle record; ``InputError`` naming the field for a bad one."""
     kind = obstacle.get("type")
     if kind not in OBSTACLE_TYPES:
-        raise InputError(f"{field}.type", f"must be one of {', '.join(OBSTACLE_TYPES)}, not {kind!r}")
+        raise InputError(
+            f"{field}.type", f"must be one of {', '.join(OBSTACLE_TYPES)}, not {kind!r}"
+        )
     if kind == "box":
         size = np.asarray(obstacle.get("size"), dtype=float)
         if size.shape != (3,):
@@ -174,6 +177,9 @@ def obstacle_geometry(obstacle: dict[str, Any], field: str) -> coal.CollisionGeo
         raise InputError(f"{field}.vertices", "a mesh needs at least 4 vertices, as N x 3")
     if not np.isfinite(vertices).all():
         raise InputError(f"{field}.vertices", "must be finite")
+    spread = np.linalg.svd(vertices - vertices.mean(axis=0), compute_uv=False)
+    if spread[2] <= 1e-9 * max(spread[0], 1e-12):  # qhull would fail (or crash) on it
+        raise InputError(f"{field}.vertices", "the vertices span no volume (flat or a line)")
     faces = obstacle.get("faces")
     mesh = coal.BVHModelOBBRSS()
     mesh.beginModel(0, len(vertices))
@@ -185,10 +191,7 @@ def obstacle_geometry(obstacle: dict[str, Any], field: str) -> coal.CollisionGeo
         if triangles.min(initial=0) < 0 or triangles.max(initial=0) >= len(vertices):
             raise InputError(f"{field}.faces", f"indices must be in [0, {len(vertices)})")
     mesh.endModel()
-    try:
-        mesh.buildConvexHull(True, "Qt")
-    except Exception:  # qhull: flat or degenerate point sets
-        raise InputError(f"{field}.vertices", "the vertices span no volume") from None
+    mesh.buildConvexHull(True, "Qt")
     return mesh.convex
 
 
@@ -199,6 +202,31 @@ def _positive(obstacle: dict[str, Any], key: str, field: str) -> float:
     if not (value > 0 and math.isfinite(value)):
         raise InputError(f"{field}.{key}", "must be positive")
     return float(value)
+
+
+def _shape_points(shape: coal.CollisionGeometry) -> np.ndarray:
+    """Points whose convex hull is the shape (exact for hulls and boxes; 16 around each
+    end of a cylinder, and an octahedron-and-cube for a sphere, slightly inside them)."""
+    if isinstance(shape, coal.ConvexBase):
+        return np.array(shape.points())
+    if isinstance(shape, coal.Box):
+        half = np.asarray(shape.halfSide)
+        corners = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
+        return corners * half
+    if isinstance(shape, coal.Cylinder):
+        angles = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+        ring = np.stack([np.cos(angles), np.sin(angles)], axis=1) * shape.radius
+        return np.vstack(
+            [np.c_[ring, np.full(16, z)] for z in (-shape.halfLength, shape.halfLength)]
+        )
+    if isinstance(shape, coal.Sphere):
+        axes = np.vstack([np.eye(3), -np.eye(3)])
+        cube = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T / np.sqrt(3)
+        return np.vstack([axes, cube]) * shape.radius
+    shape.computeLocalAABB()
+    box = shape.aabb_local
+    corners = np.array(np.meshgrid(*zip(box.min_, box.max_, strict=True))).reshape(3, -1).T
+    return corners
 
 
 @dataclass
@@ -255,10 +283,7 @@ class Scene:
         obstacles = self.obstacle_count
         obstacle_min = float(sd[:obstacles].min()) if obstacles else math.inf
         self_min = float(sd[obstacles:].min()) if count > obstacles else math.inf
-        if within is None:
-            near = np.empty(0, dtype=int)
-        else:
-            near = np.flatnonzero(sd < within)
+        near = np.empty(0, dtype=int) if within is None else np.flatnonzero(sd < within)
         gradient = self._gradients(q, results, near) if len(near) else np.zeros((0, model.nv))
         return Distances(sd, near, gradient, obstacle_min, self_min)
 
@@ -282,11 +307,96 @@ class Scene:
         out: np.ndarray = grad_b - grad_a
         return out
 
+    def swept(
+        self, qa: np.ndarray, qb: np.ndarray, at_a: Distances, at_b: Distances, within: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Signed distances between each link's swept volume over the straight motion
+        qa -> qb (the convex hull of the link at both ends, as TrajOpt's continuous cost)
+        and the obstacles, for the link-obstacle pairs that may come within ``within``; and
+        their gradients in the joints at qa and at qb. A crossing that the waypoints alone
+        cannot see (a thin obstacle passed between them) pushes the whole segment aside."""
+        collision = self.collision
+        bound = self.motion_bound(qb - qa)
+        candidates = [
+            k for k in range(self.obstacle_count) if at_a.sd[k] + at_b.sd[k] < bound + 2 * within
+        ]
+        if not candidates:
+            empty = np.zeros((0, collision.size))
+            return np.zeros(0), empty, empty
+        model, data = collision.model, self.data
+        placements = []
+        for q in (qa, qb):
+            pin.forwardKinematics(model, data, collision.q(q))
+            pin.updateGeometryPlacements(model, data, self.geometry, self.geometry_data)
+            placements.append(
+                [self.geometry_data.oMg[i].copy() for i in range(self.geometry.ngeoms)]
+            )
+        request, result = coal.DistanceRequest(), coal.DistanceResult()
+        request.enable_signed_distance = True
+        sds, normals, supports, links = [], [], [], []
+        for k in candidates:
+            a, b = int(self.pairs[k, 0]), int(self.pairs[k, 1])
+            local = collision.hull_points[a]
+            ends = [
+                p.rotation @ local.T + p.translation[:, None]
+                for p in (placements[0][a], placements[1][a])
+            ]
+            points = coal.StdVec_Vec3s()
+            points.extend(list(np.hstack(ends).T))
+            hull = coal.Convex.convexHull(points, False, "Qt")
+            other = placements[0][b]
+            result.clear()
+            sd = coal.distance(
+                hull,
+                coal.Transform3s(),
+                self.geometry.geometryObjects[b].geometry,
+                coal.Transform3s(other.rotation, other.translation),
+                request,
+                result,
+            )
+            if sd >= within:
+                continue
+            normal = np.array(result.normal)
+            reach = [end.T @ normal for end in ends]  # how far each end extends toward b
+            supports.append([end[:, int(np.argmax(r))] for end, r in zip(ends, reach, strict=True)])
+            extents = [float(r.max()) for r in reach]
+            sds.append(sd)
+            normals.append(normal)
+            links.append((a, extents))
+        m = len(sds)
+        grads = [np.zeros((m, collision.size)), np.zeros((m, collision.size))]
+        for end, q in enumerate((qa, qb)):
+            if not m:
+                break
+            pin.computeJointJacobians(model, data, collision.q(q))
+            linear, angular = data.J[:3], data.J[3:]
+            for row in range(m):
+                a, extents = links[row]
+                gap = extents[1 - end] - extents[end]
+                # The end that reaches farther toward the obstacle carries the gradient;
+                # both do, equally, when they reach about as far.
+                weight = 1.0 if gap < -1e-3 else 0.0 if gap > 1e-3 else 0.5
+                if not weight:
+                    continue
+                normal, point = normals[row], supports[row][end]
+                joint = int(collision.joint_of[a])
+                velocity = normal @ linear + np.cross(point, normal) @ angular
+                grads[end][row] = -weight * velocity * collision.support[joint]
+        return np.array(sds), grads[0], grads[1]
+
     # --- certified motion check ---------------------------------------------------------
 
     def motion_bound(self, delta: np.ndarray) -> float:
         """How far any point of the manipulator can move along a straight joint-space step."""
         return float(self.collision.radii @ np.abs(delta))
+
+    def provable(self, bound: float, at_a: Distances, at_b: Distances, slack: float = 0.0) -> bool:
+        """Whether a motion that moves no point farther than ``bound`` between two
+        configurations with these clearances is collision-free (with ``slack`` to spare)."""
+        return (
+            bound + slack < at_a.obstacle_min + at_b.obstacle_min
+            and 2 * bound + slack < at_a.self_min + at_b.self_min
+        )
 
     def check_segment(
         self,
@@ -313,8 +423,7 @@ class Scene:
             if db.clearance <= 0:
                 contacts.append(s1)
                 continue
-            bound = self.motion_bound(qb - qa)
-            if bound < da.obstacle_min + db.obstacle_min and 2 * bound < da.self_min + db.self_min:
+            if self.provable(self.motion_bound(qb - qa), da, db):
                 continue
             if depth >= max_depth:
                 contacts.append((s0 + s1) / 2)  # not provable at this resolution: treat as contact

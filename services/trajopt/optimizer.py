@@ -22,13 +22,13 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import osqp
 import pinocchio as pin
 import scipy.sparse as sp
-from collision import Distances, Scene
+from collision import Scene
 
 __all__ = ["Goal", "PlanResult", "Planner"]
 
@@ -48,6 +48,8 @@ MAX_ITERATIONS = 60  # convex subproblems per initialisation
 NEAR_BUFFER = 0.05  # m: pairs within margin + this are linearised
 GOAL_TOLERANCE = 1e-3  # m and rad
 VIA_POINT_TRIES = 5
+SWEEP_PIECES = 4  # swept-volume terms per segment that failed a proof
+STALL_FRACTION = 0.8  # grow the penalty only while each growth cuts the violation by 20%
 _INFINITY = 1e20
 
 
@@ -80,15 +82,15 @@ class PlanResult:
 
 @dataclass
 class _Terms:
-    """Collision terms at one trajectory: per term, the waypoints it depends on, the weight
-    s of the second, its signed distance and gradient."""
+    """Collision terms at one trajectory: per term, the two waypoints it depends on (the
+    same one twice for a waypoint's own term), its signed distance and its gradients in
+    each (zero in the second for a waypoint's term)."""
 
     first: np.ndarray
     second: np.ndarray
-    weight: np.ndarray
     sd: np.ndarray
-    gradient: np.ndarray
-    at_waypoints: list[Distances] = field(default_factory=list)
+    gradient_first: np.ndarray
+    gradient_second: np.ndarray
 
 
 class Planner:
@@ -197,7 +199,11 @@ class Planner:
     # --- one initialisation --------------------------------------------------------------
 
     def _optimise(self, x: np.ndarray, began: float) -> PlanResult:
+        # Collisions are sampled at the waypoints and midway at first; segments that fail
+        # the proof are sampled more densely from then on.
         extra: dict[int, set[float]] = {t: {0.5} for t in range(self.steps - 1)}
+        self.swept: set[int] = set()
+        last_violation = math.inf
         penalty = INITIAL_PENALTY
         trust = INITIAL_TRUST
         status = "converged"
@@ -211,16 +217,20 @@ class Planner:
             violation = self._violation(x, terms)
             if violation <= CONSTRAINT_TOLERANCE:
                 # The penalties hold at the sampled points: prove the segments between.
-                added = self._certify(x, extra)
-                if not added:
+                failing = self._certify(x, extra)
+                if not failing:
                     status = "converged"
                     break
+                self.swept.update(failing)
                 terms = self._terms(x, extra)
+                last_violation = math.inf
                 trust = max(trust, INITIAL_TRUST)
                 continue
-            if growths >= MAX_PENALTY_GROWTHS:
-                status = f"penalties not satisfied (largest violation {violation:.2g})"
+            if growths >= MAX_PENALTY_GROWTHS or violation > STALL_FRACTION * last_violation:
+                # A larger penalty no longer helps: a local minimum, for another start.
+                status = f"penalties not satisfied (largest violation {violation:.2g} m)"
                 break
+            last_violation = violation
             growths += 1
             penalty *= PENALTY_GROWTH
             trust = max(trust, INITIAL_TRUST)
@@ -275,43 +285,51 @@ class Planner:
     # --- pieces of the SQP ----------------------------------------------------------------
 
     def _terms(self, x: np.ndarray, extra: dict[int, set[float]]) -> _Terms:
-        """Linearised collision terms at every waypoint but the start, and at the sampled
-        points between waypoints."""
+        """Linearised collision terms at every waypoint but the start, at the sampled points
+        between waypoints, and of the swept volumes of the segments that failed a proof."""
         within = self.margin + NEAR_BUFFER
-        first, second, weight, sds, grads = [], [], [], [], []
-        waypoints: list[Distances] = []
+        k = self.k
+        first, second, sds, grads_first, grads_second = [], [], [], [], []
+
+        def add(t1: int, t2: int, sd: np.ndarray, g1: np.ndarray, g2: np.ndarray) -> None:
+            if len(sd):
+                first.append(np.full(len(sd), t1))
+                second.append(np.full(len(sd), t2))
+                sds.append(sd)
+                grads_first.append(g1)
+                grads_second.append(g2)
+
+        waypoints = []
         for t in range(self.steps):
-            found = self.scene.distances(x[t], within) if t else self.scene.distances(x[t])
+            found = self.scene.distances(x[t], within if t else None)
             waypoints.append(found)
-            if t and len(found.near):
-                n = len(found.near)
-                first.append(np.full(n, t))
-                second.append(np.full(n, t))
-                weight.append(np.zeros(n))
-                sds.append(found.sd[found.near])
-                grads.append(found.gradient)
+            if t:
+                add(t, t, found.sd[found.near], found.gradient, np.zeros_like(found.gradient))
         for t, places in extra.items():
             for s in sorted(places):
                 found = self.scene.distances((1 - s) * x[t] + s * x[t + 1], within)
-                n = len(found.near)
-                if n:
-                    first.append(np.full(n, t))
-                    second.append(np.full(n, t + 1))
-                    weight.append(np.full(n, s))
-                    sds.append(found.sd[found.near])
-                    grads.append(found.gradient)
+                add(t, t + 1, found.sd[found.near], (1 - s) * found.gradient, s * found.gradient)
+        for t in sorted(self.swept):
+            # Hulls of a rotating link at two ends miss the bulge of its arc: sweep the
+            # segment in SWEEP_PIECES pieces, each gradient carried back to q_t and q_t+1.
+            places = np.linspace(0.0, 1.0, SWEEP_PIECES + 1)
+            configs = [(1 - p) * x[t] + p * x[t + 1] for p in places]
+            at = [waypoints[t]]
+            at += [self.scene.distances(q) for q in configs[1:-1]]
+            at.append(waypoints[t + 1])
+            for i in range(SWEEP_PIECES):
+                sd, ga, gb = self.scene.swept(configs[i], configs[i + 1], at[i], at[i + 1], within)
+                s0, s1 = places[i], places[i + 1]
+                add(t, t + 1, sd, (1 - s0) * ga + (1 - s1) * gb, s0 * ga + s1 * gb)
         if not sds:
-            empty = np.empty(0)
-            return _Terms(
-                empty.astype(int), empty.astype(int), empty, empty, np.empty((0, self.k)), waypoints
-            )
+            none = np.empty(0, dtype=int)
+            return _Terms(none, none, np.empty(0), np.empty((0, k)), np.empty((0, k)))
         return _Terms(
             np.concatenate(first),
             np.concatenate(second),
-            np.concatenate(weight),
             np.concatenate(sds),
-            np.vstack(grads),
-            waypoints,
+            np.vstack(grads_first),
+            np.vstack(grads_second),
         )
 
     def _smoothness(self, x: np.ndarray) -> float:
@@ -395,10 +413,13 @@ class Planner:
         # Hinges: slack_c + g_c . ((1 - s) d_first + s d_second) >= margin - sd_c.
         if m:
             term_rows = row + np.arange(m)
-            for waypoint, scale in ((terms.first, 1 - terms.weight), (terms.second, terms.weight)):
-                usable = (waypoint >= 1) & (waypoint <= free) & (scale > 0)
+            for waypoint, gradient in (
+                (terms.first, terms.gradient_first),
+                (terms.second, terms.gradient_second),
+            ):
+                usable = (waypoint >= 1) & (waypoint <= free)  # the others are fixed
                 cols = (waypoint[usable] - 1)[:, None] * k + np.arange(k)
-                vals = terms.gradient[usable] * scale[usable, None]
+                vals = gradient[usable]
                 blocks_rows.append(np.repeat(term_rows[usable], k))
                 blocks_cols.append(cols.reshape(-1))
                 blocks_vals.append(vals.reshape(-1))
@@ -437,12 +458,12 @@ class Planner:
             np.concatenate(lower_bounds),
             np.concatenate(upper_bounds),
             verbose=False,
-            eps_abs=1e-6,
-            eps_rel=1e-6,
-            polish=False,
-            max_iter=20000,
+            eps_abs=1e-5,
+            eps_rel=1e-5,
+            polishing=False,
+            max_iter=4000,
         )
-        solution = solver.solve()
+        solution = solver.solve(raise_error=False)
         z = solution.x
         if z is None or not np.all(np.isfinite(z)):
             return x, self._merit(x, terms, penalty)
@@ -454,9 +475,12 @@ class Planner:
         model = self._smoothness(candidate)
         if m:
             moved = np.zeros(m)
-            for waypoint, scale in ((terms.first, 1 - terms.weight), (terms.second, terms.weight)):
+            for waypoint, gradient in (
+                (terms.first, terms.gradient_first),
+                (terms.second, terms.gradient_second),
+            ):
                 delta = candidate[waypoint] - x[waypoint]
-                moved += scale * np.einsum("ij,ij->i", terms.gradient, delta)
+                moved += np.einsum("ij,ij->i", gradient, delta)
             model += penalty * np.maximum(0.0, self.margin - terms.sd - moved).sum()
         if pose_rows:
             linear = h + dh @ (candidate[-1] - x[-1])
@@ -465,19 +489,16 @@ class Planner:
 
     # --- proofs -------------------------------------------------------------------------
 
-    def _certify(self, x: np.ndarray, extra: dict[int, set[float]]) -> bool:
+    def _certify(self, x: np.ndarray, extra: dict[int, set[float]]) -> list[int]:
         """Check every segment; where contact is possible, sample that place from now on.
-        Returns whether anything was added (False: the path is proven collision-free)."""
-        added = False
+        Returns the segments that failed the proof (none: the path is collision-free)."""
+        failing = []
         for t in range(self.steps - 1):
             free, _, contacts = self.scene.check_segment(x[t], x[t + 1])
             if not free:
-                for s in contacts:
-                    s = min(max(s, 1e-3), 1 - 1e-3)
-                    if s not in extra[t]:
-                        extra[t].add(s)
-                        added = True
-        return added
+                failing.append(t)
+                extra[t].update(min(max(s, 1e-3), 1 - 1e-3) for s in contacts[:8])
+        return failing
 
     def _proven(self, x: np.ndarray) -> tuple[bool, float]:
         """Whether the whole path is proven collision-free, and the smallest clearance seen."""

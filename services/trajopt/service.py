@@ -12,11 +12,11 @@ import numpy as np
 # The robot model loading is the kinematics service's (robot.py, chain.py).
 sys.path.append(str(Path(__file__).resolve().parent.parent / "kinematics"))
 
-from collision import CollisionModel, convex_geometry, disabled_pairs  # noqa: E402
-from optimizer import Goal, Planner  # noqa: E402
-from robot import Robot, load_overrides  # noqa: E402
+from collision import CollisionModel, convex_geometry, disabled_pairs
+from optimizer import Goal, Planner
+from robot import Robot, load_overrides
 
-from brass import (  # noqa: E402
+from brass import (
     Array,
     Bool,
     Float,
@@ -32,7 +32,7 @@ from brass import (  # noqa: E402
     output,
     startup,
 )
-from brass.errors import InputError  # noqa: E402
+from brass.errors import InputError
 
 Obstacle = Record(
     "Obstacle",

@@ -1,0 +1,193 @@
+"""The trajopt planner in process, on real Pinocchio and coal models: known answers, the proof
+of collision-freedom between waypoints, gradients, determinism, bad input."""
+
+from __future__ import annotations
+
+import importlib.util
+import itertools
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from brass.errors import InputError
+
+HERE = Path(__file__).resolve().parent
+sys.path[:0] = [str(HERE), str(HERE.parent / "kinematics")]
+from collision import CollisionModel, Scene, convex_geometry, disabled_pairs  # noqa: E402
+from optimizer import Goal, Planner  # noqa: E402
+from robot import Robot  # noqa: E402
+
+_recipe_spec = importlib.util.spec_from_file_location(
+    "robots_recipe_trajopt", HERE.parent.parent / "datasets" / "robots" / "recipe.py"
+)
+recipe = importlib.util.module_from_spec(_recipe_spec)  # type: ignore[arg-type]
+_recipe_spec.loader.exec_module(recipe)  # type: ignore[union-attr]
+PLANAR = HERE.parent.parent / "datasets" / "robots" / "planar"
+
+
+def _collision(name: str, manipulator: str = "arm") -> tuple[Robot, CollisionModel]:
+    spec = recipe.ROBOTS[name]
+    root = recipe.HERE if spec.get("local") else recipe.robots_root()
+    urdf = str(root / spec["urdf"])
+    srdf = str(root / spec["srdf"]) if spec.get("srdf") else None
+    packages = [str(recipe.robots_root().parent.parent)]
+    robot = Robot(urdf, srdf, package_dirs=packages, manipulators=spec.get("manipulators"))
+    joints = robot.manipulator(manipulator).joint_ids
+    geometry = convex_geometry(robot.model, urdf, packages)
+    return robot, CollisionModel(robot.model, geometry, joints, disabled_pairs(srdf))
+
+
+@pytest.fixture(scope="module")
+def point() -> CollisionModel:
+    return _collision("PointRobot")[1]
+
+
+@pytest.fixture(scope="module")
+def panda() -> tuple[Robot, CollisionModel]:
+    return _collision("Panda")
+
+
+def _box(x: float, y: float, z: float, size: list[float]) -> dict:
+    pose = np.eye(4)
+    pose[:3, 3] = (x, y, z)
+    return {"type": "box", "pose": pose, "size": size}
+
+
+def _dense_clearance(scene: Scene, path: np.ndarray, per_segment: int = 100) -> float:
+    s = np.linspace(0, 1, per_segment + 1)[:, None]
+    return min(
+        scene.distances(q).clearance
+        for a, b in itertools.pairwise(path)
+        for q in (1 - s) * a + s * b
+    )
+
+
+def _plan(scene: Scene, start, goal, steps: int = 20, seed: int = 0):
+    return Planner(
+        scene, np.array(start, float), Goal(joints=np.array(goal, float)), steps, 0.025, 10, seed
+    ).plan()
+
+
+def test_free_space_gives_the_straight_line(point: CollisionModel):
+    result = _plan(point.scene([]), [-1, -0.5], [1, 0.5])
+    line = np.linspace([-1, -0.5], [1, 0.5], 20)
+    assert result.collision_free and result.goal_reached
+    assert np.allclose(result.trajectory, line, atol=1e-6)
+    assert result.cost == pytest.approx(np.sum(np.diff(line, axis=0) ** 2))
+
+
+def test_a_wall_between_start_and_goal_gives_a_path_around_it(point: CollisionModel):
+    scene = point.scene([_box(0, 0, 0, [0.2, 1.0, 0.3])])
+    result = _plan(scene, [-1, 0], [1, 0])
+    assert result.collision_free and result.goal_reached, result.status
+    assert np.abs(result.trajectory[:, 1]).max() > 0.5 + 0.1  # around the wall's end
+    assert _dense_clearance(scene, result.trajectory) > 0
+    assert result.min_distance > 0
+
+
+def test_a_thin_obstacle_between_waypoints_is_never_called_free(point: CollisionModel):
+    # Five waypoints at x = -1, -0.5, 0, 0.5, 1: each clear of the 2 cm wall at x = 0.25,
+    # the segment between two of them straight through it.
+    scene = point.scene([_box(0.25, 0, 0, [0.02, 0.6, 0.3])])
+    naive = np.linspace([-1, 0], [1, 0], 5)
+    assert min(scene.distances(q).clearance for q in naive) > 0.1
+    free, _, contacts = scene.check_segment(naive[2], naive[3])
+    assert not free and contacts
+    result = _plan(scene, [-1, 0], [1, 0], steps=5)
+    assert _dense_clearance(scene, result.trajectory) > 0 or not result.collision_free
+    assert result.collision_free, result.status  # and it finds the way around
+    assert np.abs(result.trajectory[:, 1]).max() > 0.3
+
+
+def test_the_segment_proof_agrees_with_dense_checks(panda: tuple[Robot, CollisionModel]):
+    _, collision = panda
+    scene = collision.scene(
+        [_box(0.5, 0.0, 0.4, [0.05, 0.6, 0.6]), _box(0.4, 0, -0.05, [1, 1, 0.1])]
+    )
+    rng = np.random.default_rng(1)
+    proven = 0
+    for _ in range(40):
+        a = rng.uniform(collision.lower, collision.upper)
+        b = np.clip(a + rng.normal(0, 0.4, collision.size), collision.lower, collision.upper)
+        free, _, _ = scene.check_segment(a, b)
+        if free:
+            proven += 1
+            assert _dense_clearance(scene, np.array([a, b]), 200) > 0
+    assert proven >= 5  # the proof is not vacuous
+
+
+def test_gradients_match_finite_differences(panda: tuple[Robot, CollisionModel]):
+    _, collision = panda
+    scene = collision.scene([_box(0.45, 0.1, 0.5, [0.1, 0.1, 0.1])])
+    q = np.array([0.2, 0.3, 0.0, -1.8, 0.0, 2.0, 0.5])
+    found = scene.distances(q, within=1.0)
+    assert len(found.near) > 10
+    numeric = np.empty_like(found.gradient)
+    for j in range(collision.size):
+        step = np.zeros(collision.size)
+        step[j] = 1e-6
+        numeric[:, j] = (
+            scene.distances(q + step).sd[found.near] - scene.distances(q - step).sd[found.near]
+        ) / 2e-6
+    errors = np.abs(numeric - found.gradient).max(axis=1)
+    assert np.median(errors) < 1e-5  # witness features can switch for a few pairs
+
+
+def test_plans_are_deterministic_for_a_seed(panda: tuple[Robot, CollisionModel]):
+    _, collision = panda
+    scene = collision.scene([_box(0.5, 0, 0.3, [0.2, 0.05, 0.6])])
+    start, goal = [-1.0, 0.3, 0, -1.8, 0, 2.0, 0.8], [1.0, 0.3, 0, -1.8, 0, 2.0, 0.8]
+    first, second = _plan(scene, start, goal, seed=3), _plan(scene, start, goal, seed=3)
+    assert np.array_equal(first.trajectory, second.trajectory)
+    assert first.iterations == second.iterations
+    assert first.collision_free == (_dense_clearance(scene, first.trajectory) > 0)
+
+
+def test_pose_goal_through_the_kinematics_chain(panda: tuple[Robot, CollisionModel]):
+    robot, collision = panda
+    _, chain = robot.chain("arm")
+    goal_joints = np.array([0.8, 0.2, 0, -2.0, 0, 2.2, 0.3])
+    target = chain.forward(goal_joints)
+    rng = np.random.default_rng(0)
+    seed_goal = chain.inverse(target, None, 1e-5, 1e-5, 0.05, rng).joints
+    goal = Goal(
+        pose=target, forward=chain.forward, jacobian=chain.jacobian, candidates=(seed_goal,)
+    )
+    start = np.array([-0.8, 0.2, 0, -2.0, 0, 2.2, 0.3])
+    result = Planner(collision.scene([]), start, goal, 15, 0.025, 10, 0).plan()
+    assert result.goal_reached and result.collision_free
+    assert np.allclose(chain.forward(result.trajectory[-1])[:3, 3], target[:3, 3], atol=1e-3)
+
+
+def test_start_in_collision_is_a_status_not_a_crash(point: CollisionModel):
+    scene = point.scene([_box(-1, 0, 0, [0.3, 0.3, 0.3])])
+    result = _plan(scene, [-1, 0], [1, 0])
+    assert not result.collision_free and result.status == "start in collision"
+
+
+@pytest.mark.parametrize(
+    ("obstacle", "field"),
+    [
+        ({"type": "cone", "pose": np.eye(4)}, "obstacles[0].type"),
+        ({"type": "box", "pose": np.eye(4), "size": [0.1, -0.1, 0.1]}, "obstacles[0].size"),
+        ({"type": "sphere", "pose": np.eye(4), "radius": -1.0}, "obstacles[0].radius"),
+        ({"type": "cylinder", "pose": np.eye(4), "radius": 0.1}, "obstacles[0].length"),
+        (
+            {"type": "mesh", "pose": np.eye(4), "vertices": np.zeros((4, 3))},
+            "obstacles[0].vertices",
+        ),
+    ],
+)
+def test_bad_obstacles_name_the_field(point: CollisionModel, obstacle: dict, field: str):
+    with pytest.raises(InputError) as caught:
+        point.scene([obstacle])
+    assert caught.value.field == field
+
+
+def test_mesh_obstacles_are_their_convex_hull(point: CollisionModel):
+    corners = np.array(np.meshgrid([-0.1, 0.1], [-0.1, 0.1], [-0.1, 0.1])).reshape(3, -1).T
+    mesh = {"type": "mesh", "pose": np.eye(4), "vertices": corners, "faces": None}
+    scene = point.scene([mesh])
+    assert scene.distances(np.array([0.5, 0.0])).obstacle_min == pytest.approx(0.3, abs=1e-6)
