@@ -1,0 +1,439 @@
+"""Push grasps of 2-D polygonal parts under shape uncertainty (after Kehoe et al., chapter 3 of
+the original dissertation: Algorithms 1 and 2), vectorised with numpy over candidate grasps.
+
+A candidate grasp is a nominal contact point ``p`` on the part and an approach direction
+``d`` (the filtered edge's inward normal turned by the approach angle phi). The first jaw, of
+width ``w``, sweeps in from infinity along ``d`` with one corner on the approach line (the
+jaw lies to the left of the line for phi >= 0, to the right for phi < 0, left and right seen
+along ``d``). For each perturbed part (every vertex and the centre of mass drawn from
+isotropic Gaussians) a grasp succeeds when:
+
+1. ``f_C``: the jaw's first contact is its corner on an edge of the part (a part vertex on
+   the jaw's face is counted as a failure: conservative);
+2. ``f_alpha``, zero-slip push: the push direction lies in the friction cone of that edge,
+   Mason's voting theorem (the cone's two edges and the push direction) turns the part
+   toward alignment with the jaw, the jaw can lie flush on the edge, and the centre of mass
+   projects inside the jaw's contact segment; conservative-slip push: outside the cone the
+   corner slides along the edge, which is accepted only when the sliding moves it toward the
+   centre of mass's foot on the edge and the rotation is toward alignment; the aligned
+   position is then anywhere between the first contact and the foot;
+3. ``f_beta``, force closure with the second jaw closing parallel to the first over the same
+   lateral span, on every aligned position the push can end in: convex-vertex closure (the
+   second jaw's first contact is a convex vertex whose projection falls inside the first
+   jaw's contact segment) or friction closure (its corner meets an edge, and some line
+   between the two contacts lies in both friction cones: Nguyen's condition).
+
+Slip of the second jaw into an adjacent edge (the paper's slip closure) is not credited: a
+grasp that only it would save counts as a failure, so Q stays a lower bound.
+
+Q(g) is the fraction of perturbations on which g succeeds, each perturbation weighted by its
+probability density (the paper's estimator; ``weighting="mean"`` gives the plain Monte Carlo
+mean, an unbiased estimate of the success probability, where the density weighting favours
+the perturbations nearest the nominal part).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from shapely.geometry import LinearRing, LineString, Point, Polygon
+
+__all__ = [
+    "Candidates",
+    "analyze",
+    "candidates",
+    "filter_polygon",
+    "max_radius",
+    "perturb",
+    "success",
+    "validate_polygon",
+]
+
+_EPS = 1e-9
+
+
+def validate_polygon(vertices: np.ndarray, field: str = "polygon") -> np.ndarray:
+    """The polygon as counter-clockwise N x 2 vertices; ValueError(field, reason) if it is
+    not a simple polygon of at least 3 vertices."""
+    points = np.asarray(vertices, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 2:
+        raise ValueError(field, "must be N x 2 vertices")
+    if len(points) < 3:
+        raise ValueError(field, f"needs at least 3 vertices, got {len(points)}")
+    if not np.isfinite(points).all():
+        raise ValueError(field, "vertices must be finite")
+    if len(points) > 3 and np.allclose(points[0], points[-1]):
+        points = points[:-1]  # a closing vertex repeated
+    steps = np.linalg.norm(np.diff(np.vstack([points, points[:1]]), axis=0), axis=1)
+    if (steps <= _EPS).any():
+        raise ValueError(field, "has repeated consecutive vertices")
+    if np.linalg.matrix_rank(points - points.mean(axis=0), tol=_EPS) < 2:
+        raise ValueError(field, "has no area: its vertices are collinear")
+    ring = LinearRing(points)
+    if not ring.is_simple:
+        raise ValueError(field, "intersects itself")
+    return points if ring.is_ccw else points[::-1].copy()
+
+
+def max_radius(vertices: np.ndarray, center: np.ndarray) -> float:
+    """The largest distance from ``center`` to a vertex (the paper's unit for tolerances)."""
+    return float(np.linalg.norm(vertices - center, axis=1).max())
+
+
+def _merge_collinear(points: np.ndarray, tolerance: float) -> np.ndarray:
+    keep = []
+    n = len(points)
+    for i in range(n):
+        a, b, c = points[i - 1], points[i], points[(i + 1) % n]
+        ab, bc = b - a, c - b
+        cross = abs(ab[0] * bc[1] - ab[1] * bc[0]) / max(
+            np.linalg.norm(ab) + np.linalg.norm(bc), _EPS
+        )
+        if cross > tolerance or ab @ bc < 0:
+            keep.append(i)
+    return points[keep] if len(keep) >= 3 else points
+
+
+def filter_polygon(points: np.ndarray, distance: float) -> np.ndarray:
+    """The paper's polygon extension of Ramer-Douglas-Peucker: remove each edge in turn,
+    simplify the remaining polyline (through every vertex) with tolerance ``distance``, close
+    it again, and keep the simple result with the fewest edges; collinear edges merged."""
+    merged = _merge_collinear(points, 1e-9)
+    if distance <= 0:
+        return merged
+    best = merged
+    n = len(merged)
+    for i in range(n):
+        # The polyline from vertex i+1 around to vertex i: edge (i, i+1) is removed.
+        order = [(i + 1 + j) % n for j in range(n)]
+        line = LineString(merged[order]).simplify(distance, preserve_topology=False)
+        candidate = np.asarray(line.coords)
+        if len(candidate) < 3:
+            continue
+        ring = LinearRing(candidate)
+        if not ring.is_simple or Polygon(candidate).area <= _EPS:
+            continue
+        candidate = _merge_collinear(candidate if ring.is_ccw else candidate[::-1], 1e-9)
+        if len(candidate) < len(best):
+            best = candidate
+    return best
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """Candidate grasps: nominal contact points (on the original polygon), approach
+    directions, approach angles, the filtered edge each came from, and the jaw's side."""
+
+    points: np.ndarray  # G x 2
+    directions: np.ndarray  # G x 2, unit
+    angles: np.ndarray  # G, radians
+    edges: np.ndarray  # G, index into the filtered polygon's edges
+    filtered: np.ndarray  # the filtered polygon
+
+    def __len__(self) -> int:
+        return len(self.angles)
+
+    def subset(self, keep: np.ndarray) -> Candidates:
+        return Candidates(
+            self.points[keep],
+            self.directions[keep],
+            self.angles[keep],
+            self.edges[keep],
+            self.filtered,
+        )
+
+
+def candidates(
+    points: np.ndarray, filter_distance: float, density: float, approach_angles: np.ndarray
+) -> Candidates:
+    """Algorithm 2's candidates: on each filtered edge, density x (length / mean length)
+    points evenly spaced inside the edge, mapped to the nearest point of the original
+    polygon's boundary; each with every approach angle."""
+    filtered = filter_polygon(points, filter_distance)
+    starts, ends = filtered, np.roll(filtered, -1, axis=0)
+    lengths = np.linalg.norm(ends - starts, axis=1)
+    mean = lengths.mean()
+    boundary = LinearRing(points)
+    contacts, normals, edges = [], [], []
+    for e, (a, b, length) in enumerate(zip(starts, ends, lengths, strict=True)):
+        count = max(1, round(density * length / mean))
+        tangent = (b - a) / length
+        inward = np.array([-tangent[1], tangent[0]])  # counter-clockwise: left is inside
+        for s in (np.arange(count) + 0.5) / count:
+            nominal = a + s * (b - a)
+            mapped = boundary.interpolate(boundary.project(Point(nominal)))
+            contacts.append((mapped.x, mapped.y))
+            normals.append(inward)
+            edges.append(e)
+    contacts_a, normals_a, edges_a = np.array(contacts), np.array(normals), np.array(edges)
+    g = len(contacts_a)
+    angles = np.repeat(np.asarray(approach_angles, dtype=float)[None, :], g, axis=0).reshape(-1)
+    point = np.repeat(contacts_a, len(approach_angles), axis=0)
+    normal = np.repeat(normals_a, len(approach_angles), axis=0)
+    cos, sin = np.cos(angles), np.sin(angles)
+    # Positive angles turn the approach clockwise (the paper's convention).
+    direction = np.stack(
+        [cos * normal[:, 0] + sin * normal[:, 1], -sin * normal[:, 0] + cos * normal[:, 1]], axis=1
+    )
+    return Candidates(point, direction, angles, np.repeat(edges_a, len(approach_angles)), filtered)
+
+
+def perturb(
+    points: np.ndarray,
+    center: np.ndarray,
+    vertex_std: float | np.ndarray,
+    com_std: float,
+    count: int,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``count`` perturbed parts: vertices (count x N x 2), centres of mass (count x 2), and
+    each one's log probability density (up to a constant)."""
+    std = np.broadcast_to(np.asarray(vertex_std, dtype=float), (len(points),))
+    vertex_noise = rng.standard_normal((count, len(points), 2))
+    com_noise = rng.standard_normal((count, 2))
+    vertices = points + vertex_noise * std[None, :, None]
+    centers = center + com_noise * com_std
+    # Only the random directions enter the density (a zero std contributes nothing).
+    log_density = -0.5 * (
+        np.where(std[None, :, None] > 0, vertex_noise**2, 0).sum(axis=(1, 2))
+        + (com_noise**2).sum(axis=1) * (com_std > 0)
+    )
+    return vertices, centers, log_density
+
+
+def _first_contact(
+    vertices: np.ndarray,
+    depth_axis: np.ndarray,
+    lateral_axis: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Where a segment jaw spanning lateral coordinates [lo, hi], swept along +depth_axis from
+    -infinity, first touches the polygon: the depth, the point, the edge index, and whether
+    the touch is a jaw corner on an edge (True) or a polygon vertex on the jaw face (False).
+    Vectorised over G jaws (axes G x 2, lo/hi G)."""
+    starts, ends = vertices, np.roll(vertices, -1, axis=0)
+    ls, le = lateral_axis @ starts.T, lateral_axis @ ends.T  # G x E
+    hs, he = depth_axis @ starts.T, depth_axis @ ends.T
+    span = le - ls
+    safe = np.where(np.abs(span) > _EPS, span, np.inf)
+    t_lo = (lo[:, None] - ls) / safe
+    t_hi = (hi[:, None] - ls) / safe
+    t0 = np.clip(np.minimum(t_lo, t_hi), 0.0, 1.0)
+    t1 = np.clip(np.maximum(t_lo, t_hi), 0.0, 1.0)
+    flat = np.abs(span) <= _EPS  # an edge along the depth axis: in the strip or not at all
+    inside_flat = flat & (ls >= lo[:, None] - _EPS) & (ls <= hi[:, None] + _EPS)
+    t0 = np.where(flat, 0.0, t0)
+    t1 = np.where(flat, 1.0, t1)
+    overlaps = np.where(flat, inside_flat, t1 > t0 + _EPS)
+    d0 = hs + t0 * (he - hs)
+    d1 = hs + t1 * (he - hs)
+    pick_first = d0 <= d1
+    depth = np.where(overlaps, np.where(pick_first, d0, d1), np.inf)
+    t = np.where(pick_first, t0, t1)
+    edge = np.argmin(depth, axis=1)
+    rows = np.arange(len(lo))
+    best_t = t[rows, edge]
+    best_depth = depth[rows, edge]
+    point = starts[edge] + best_t[:, None] * (ends[edge] - starts[edge])
+    on_edge = (best_t > 1e-7) & (best_t < 1 - 1e-7)
+    return best_depth, point, edge, on_edge
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.asarray(a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0])
+
+
+def _rotate(v: np.ndarray, angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], axis=-1)
+
+
+def success(
+    grasps: Candidates, vertices: np.ndarray, center: np.ndarray, width: float, friction: float
+) -> np.ndarray:
+    """Whether each grasp achieves a conservative-slip push grasp with force closure on one
+    (perturbed) part: a boolean per candidate."""
+    alpha = math.atan(friction)
+    d = grasps.directions
+    u = np.stack([-d[:, 1], d[:, 0]], axis=1)  # left of the approach direction
+    side = np.where(grasps.angles >= 0, 1.0, -1.0)
+    a = np.einsum("ij,ij->i", grasps.points, u)
+    lo = np.where(side > 0, a, a - width)
+    hi = np.where(side > 0, a + width, a)
+    _, contact, edge, on_edge = _first_contact(vertices, d, u, lo, hi)
+    starts, ends = vertices[edge], np.roll(vertices, -1, axis=0)[edge]
+    lengths = np.linalg.norm(ends - starts, axis=1)
+    tangent = (ends - starts) / lengths[:, None]
+    normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)  # inward (counter-clockwise)
+    # phi': the signed angle from the push direction to the edge's inward normal.
+    phi = np.arctan2(_cross(d, normal), np.einsum("ij,ij->i", d, normal))
+    ok = on_edge & (np.abs(phi) < math.pi / 2 - 1e-6)
+
+    # Mason's voting theorem: the torque sense about the centre of mass of the cone's edges
+    # and the push direction; the part must turn toward alignment (phi' toward 0).
+    lever = contact - center
+    votes = (
+        np.sign(_cross(lever, _rotate(normal, alpha)))
+        + np.sign(_cross(lever, _rotate(normal, -alpha)))
+        + np.sign(_cross(lever, d))
+    )
+    turn = np.sign(votes)
+    toward = (np.abs(phi) < 1e-9) | (turn == -np.sign(phi))
+    ok &= toward
+    # The jaw's extension along the edge once flush, and the centre of mass's foot.
+    # (the jaw extends from the touching corner toward its middle: either corner can touch)
+    toward_middle = (lo + hi) / 2 - np.einsum("ij,ij->i", contact, u)
+    along_jaw = np.sign(np.einsum("ij,ij->i", tangent, u) * toward_middle)
+    along_jaw = np.where(along_jaw == 0, 1.0, along_jaw)
+    s_contact = np.einsum("ij,ij->i", contact - starts, tangent)
+    s_foot = np.einsum("ij,ij->i", center - starts, tangent)
+    sticks = np.abs(phi) <= alpha
+    # A slipping corner slides along the edge with the push's tangential component; it must
+    # slide toward the foot, and the foot must be within one jaw width of the contact.
+    slide = np.sign(np.einsum("ij,ij->i", d, tangent))
+    toward_foot = slide * (s_foot - s_contact) > 0
+    ok &= sticks | toward_foot
+    # The aligned corner positions: the contact (zero slip), or anywhere from the contact to
+    # the foot (conservative slip): check the two ends and the middle.
+    far = np.where(sticks, s_contact, s_foot)
+    result = ok.copy()
+    for fraction in (0.0, 0.5, 1.0):
+        corner = s_contact + fraction * (far - s_contact)
+        result &= _aligned_closure(
+            vertices,
+            center,
+            edge,
+            starts,
+            tangent,
+            normal,
+            lengths,
+            corner,
+            along_jaw,
+            width,
+            alpha,
+        )
+        if not result.any():
+            break
+    return result
+
+
+def _aligned_closure(
+    vertices: np.ndarray,
+    center: np.ndarray,
+    edge: np.ndarray,
+    starts: np.ndarray,
+    tangent: np.ndarray,
+    normal: np.ndarray,
+    lengths: np.ndarray,
+    corner: np.ndarray,
+    along_jaw: np.ndarray,
+    width: float,
+    alpha: float,
+) -> np.ndarray:
+    """The first jaw flush on ``edge`` with its corner at arc length ``corner``, extending
+    ``along_jaw`` (+-1 along the edge) by ``width``: does the jaw lie flush (nothing of the
+    part beyond the edge's line within its span), does its contact segment hold the centre
+    of mass, and does the second jaw close in force closure?"""
+    jaw_a = np.minimum(corner, corner + along_jaw * width)
+    jaw_b = np.maximum(corner, corner + along_jaw * width)
+    seg_a = np.maximum(jaw_a, 0.0)
+    seg_b = np.minimum(jaw_b, lengths)
+    ok = seg_b > seg_a + 1e-9
+    s_foot = np.einsum("ij,ij->i", center - starts, tangent)
+    ok &= (s_foot > seg_a) & (s_foot < seg_b)
+    # Flush: every vertex within the jaw's span lies on the inner side of the edge's line.
+    rel = vertices[None, :, :] - starts[:, None, :]  # G x N x 2
+    s_v = np.einsum("gnk,gk->gn", rel, tangent)
+    h_v = np.einsum("gnk,gk->gn", rel, normal)
+    within = (s_v > jaw_a[:, None] + 1e-9) & (s_v < jaw_b[:, None] - 1e-9)
+    ok &= ~(within & (h_v < -1e-9)).any(axis=1)
+    # The second jaw: sweeping from deep inside back toward the edge's line, over the same
+    # lateral span; its first contact is the deepest point of the part in the strip.
+    origin_lateral = np.einsum("ij,ij->i", starts, tangent)
+    depth, point, far_edge, on_edge = _first_contact(
+        vertices, -normal, tangent, origin_lateral + jaw_a, origin_lateral + jaw_b
+    )
+    q_s = np.einsum("ij,ij->i", point - starts, tangent)
+    q_h = np.einsum("ij,ij->i", point - starts, normal)
+    ok &= np.isfinite(depth) & (q_h > 1e-9)
+    # Convex-vertex closure: a vertex (convex: the polygon is counter-clockwise) projecting
+    # inside the contact segment.
+    n = len(vertices)
+    prev_v = vertices[(far_edge - 1) % n]
+    next_v = vertices[(far_edge + 2) % n]
+    at_vertex = ~on_edge
+    vertex = point
+    # The vertex touched is an end of far_edge; convexity from its two neighbours.
+    at_start = np.linalg.norm(point - vertices[far_edge], axis=1) < 1e-7
+    before = np.where(at_start[:, None], prev_v, vertices[far_edge])
+    after = np.where(at_start[:, None], vertices[(far_edge + 1) % n], next_v)
+    convex = _cross(vertex - before, after - vertex) > 0
+    vertex_closure = at_vertex & convex & (q_s > seg_a) & (q_s < seg_b)
+    # Friction closure (Nguyen): some a in [seg_a, seg_b] on the first jaw's line with the
+    # line a-q inside the cone at a (normal `normal`) and the cone at q (the edge's normal).
+    mu = math.tan(alpha)
+    lo1, hi1 = q_s - mu * q_h, q_s + mu * q_h  # cone at the first jaw
+    far_start = vertices[far_edge]
+    far_end = vertices[(far_edge + 1) % n]
+    far_tangent = (far_end - far_start) / np.linalg.norm(far_end - far_start, axis=1)[:, None]
+    far_normal = np.stack([-far_tangent[:, 1], far_tangent[:, 0]], axis=1)
+    # Rays from q along the far edge's inward normal turned by +-alpha, to the edge line h=0.
+    lows = []
+    for turn in (alpha, -alpha):
+        ray = _rotate(far_normal, turn)
+        ray_h = np.einsum("ij,ij->i", ray, normal)
+        ray_s = np.einsum("ij,ij->i", ray, tangent)
+        reach = np.where(ray_h < -1e-12, q_h / np.maximum(-ray_h, 1e-12), np.inf)
+        hit = q_s + reach * ray_s
+        lows.append(np.where(np.isfinite(reach), hit, np.where(ray_s > 0, np.inf, -np.inf)))
+    cone_lo = np.minimum(lows[0], lows[1])
+    cone_hi = np.maximum(lows[0], lows[1])
+    # The far normal must point back toward the first jaw for the cone to reach its line.
+    facing = np.einsum("ij,ij->i", far_normal, normal) < 0
+    low = np.maximum.reduce([seg_a, lo1, cone_lo])
+    high = np.minimum.reduce([seg_b, hi1, cone_hi])
+    friction_closure = on_edge & facing & (high > low + 1e-12)
+    return ok & (vertex_closure | friction_closure)
+
+
+def analyze(
+    points: np.ndarray,
+    center: np.ndarray,
+    grasps: Candidates,
+    vertex_std: float | np.ndarray,
+    com_std: float,
+    width: float,
+    friction: float,
+    schedule: list[int],
+    elimination: float,
+    rng: np.random.Generator,
+    weighting: str = "density",
+) -> tuple[np.ndarray, int, np.ndarray]:
+    """Algorithm 1 with adaptive elimination: Q for every candidate (eliminated candidates
+    keep the Q they had when removed), the number of grasp-perturbation evaluations, and the
+    indices still alive at the end."""
+    alive = np.arange(len(grasps))
+    wins = np.zeros(len(grasps))
+    weights_seen = np.zeros(len(grasps))
+    evaluations = 0
+    for m, count in enumerate(schedule):
+        vertices, centers, log_density = perturb(points, center, vertex_std, com_std, count, rng)
+        # Densities share one constant across sets, so the sets' weights add up.
+        weights = np.exp(log_density) if weighting == "density" else np.ones(count)
+        subset = grasps.subset(alive)
+        for k in range(count):
+            hit = success(subset, vertices[k], centers[k], width, friction)
+            wins[alive] += weights[k] * hit
+            weights_seen[alive] += weights[k]
+        evaluations += count * len(alive)
+        if m < len(schedule) - 1 and elimination > 0 and len(alive) > 1:
+            quality = wins[alive] / weights_seen[alive]
+            keep = max(1, math.ceil((1 - elimination) * len(alive)))
+            # The top candidates by Q so far, ties broken at random (seeded).
+            order = np.lexsort((rng.random(len(alive)), -quality))
+            alive = np.sort(alive[order[:keep]])
+    quality = np.divide(wins, weights_seen, out=np.zeros_like(wins), where=weights_seen > 0)
+    return quality, evaluations, alive

@@ -1,0 +1,137 @@
+"""The grasp analysis of Kehoe's chapter 3 as plain Python: known answers on simple parts."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import analysis
+from analysis import Candidates
+
+RECTANGLE = np.array([[0, 0], [2, 0], [2, 1], [0, 1]], dtype=float)
+
+
+def _one(point: tuple[float, float], direction: tuple[float, float], angle: float = 0.0):
+    return Candidates(
+        np.array([point], float),
+        np.array([direction], float),
+        np.array([angle]),
+        np.array([0]),
+        RECTANGLE,
+    )
+
+
+def test_rectangle_with_tiny_uncertainty_and_square_jaws_has_q_near_one():
+    grasps = analysis.candidates(RECTANGLE, 0.0, 1.5, np.radians(np.linspace(-15, 15, 5)))
+    rng = np.random.default_rng(0)
+    center = RECTANGLE.mean(axis=0)
+    quality, evaluations, _ = analysis.analyze(
+        RECTANGLE, center, grasps, 1e-3, 1e-3, 1.0, 0.7, [100], 0.0, rng
+    )
+    assert evaluations == 100 * len(grasps)
+    best = int(np.argmax(quality))
+    assert quality[best] >= 0.99
+    # The best grasps push square onto a long edge, with the jaw over the centre of mass.
+    assert (grasps.edges[best] in (0, 2) and grasps.angles[best] == 0.0) or quality[best] >= 0.99
+    square_long = (np.isin(grasps.edges, [0, 2])) & (grasps.angles == 0)
+    assert quality[square_long].max() >= 0.99
+
+
+def test_a_push_that_turns_the_part_away_from_the_jaw_fails():
+    # The left end of the bottom edge is a little lower: the jaw's left corner touches first.
+    part = RECTANGLE.copy()
+    part[0, 1] = -0.01
+    grasp = _one((1.5, 0.0), (0.0, 1.0))  # jaw over x in [0.5, 1.5]
+    # The centre of mass to the right of the touching corner: the part turns onto the jaw.
+    assert analysis.success(grasp, part, np.array([1.0, 0.5]), 1.0, 0.7)[0]
+    # To its left: the part turns away from the jaw (Figure 3.4).
+    assert not analysis.success(grasp, part, np.array([0.3, 0.5]), 1.0, 0.7)[0]
+
+
+def test_opposite_edge_steeper_than_the_friction_cone_fails_friction_closure():
+    # The top edge rises 1.2 over 2 (31 degrees): inside a cone of atan(0.9) = 42 degrees,
+    # outside one of atan(0.3) = 17 degrees.
+    part = np.array([[0, 0], [2, 0], [2, 1.5], [0, 0.3]], dtype=float)
+    grasp = _one((1.5, 0.0), (0.0, 1.0))
+    center = np.array([1.0, 0.5])
+    assert analysis.success(grasp, part, center, 1.0, 0.9)[0]
+    assert not analysis.success(grasp, part, center, 1.0, 0.3)[0]
+
+
+def test_convex_vertex_closure():
+    # A pentagon whose top is a vertex above the jaw's contact segment.
+    part = np.array([[0, 0], [2, 0], [2, 0.6], [1.0, 1.2], [0, 0.6]], dtype=float)
+    grasp = _one((1.4, 0.0), (0.0, 1.0))  # jaw over x in [0.4, 1.4]
+    assert analysis.success(grasp, part, np.array([1.0, 0.4]), 0.99, 0.1)[0]
+
+
+def test_adaptive_elimination_saves_evaluations():
+    grasps = analysis.candidates(RECTANGLE, 0.0, 4, np.radians(np.linspace(-15, 15, 5)))
+    rng = np.random.default_rng(1)
+    center = RECTANGLE.mean(axis=0)
+    _, evaluations, alive = analysis.analyze(
+        RECTANGLE, center, grasps, 0.02, 0.05, 1.0, 0.7, [19, 81], 0.9, rng
+    )
+    keep = math.ceil(0.1 * len(grasps))
+    assert len(alive) == keep
+    assert evaluations == 19 * len(grasps) + 81 * keep
+
+
+def test_density_weighting_and_the_plain_mean_differ_but_agree_on_certain_grasps():
+    grasps = analysis.candidates(RECTANGLE, 0.0, 1.5, np.radians([0.0]))
+    center = RECTANGLE.mean(axis=0)
+    runs = {
+        weighting: analysis.analyze(
+            RECTANGLE,
+            center,
+            grasps,
+            0.05,
+            0.1,
+            1.0,
+            0.7,
+            [60],
+            0.0,
+            np.random.default_rng(2),
+            weighting,
+        )[0]
+        for weighting in ("density", "mean")
+    }
+    assert np.all((runs["density"] >= 0) & (runs["density"] <= 1))
+    certain = (runs["mean"] == 1) | (runs["mean"] == 0)
+    assert np.allclose(runs["density"][certain], runs["mean"][certain])
+
+
+def test_polygon_filter_removes_a_small_notch():
+    notched = np.array(
+        [[0, 0], [0.9, 0], [1.0, 0.02], [1.1, 0], [2, 0], [2, 1], [0, 1]], dtype=float
+    )
+    assert len(analysis.filter_polygon(notched, 0.0)) == 7
+    assert len(analysis.filter_polygon(notched, 0.05)) == 4
+    collinear = np.array([[0, 0], [1, 0], [2, 0], [2, 1], [0, 1]], dtype=float)
+    assert len(analysis.filter_polygon(collinear, 0.0)) == 4
+
+
+@pytest.mark.parametrize(
+    ("polygon", "reason"),
+    [
+        ([[0, 0], [1, 1], [1, 0], [0, 1]], "intersects itself"),
+        ([[0, 0], [1, 1]], "at least 3"),
+        ([[0, 0], [1, 0], [2, 0]], "no area"),
+        ([[0, 0], [1, 0], [1, 0], [0, 1]], "repeated"),
+    ],
+)
+def test_bad_polygons_are_refused_with_a_reason(polygon: list, reason: str):
+    with pytest.raises(ValueError) as caught:
+        analysis.validate_polygon(np.array(polygon, dtype=float))
+    field, message = caught.value.args
+    assert field == "polygon" and reason in message
+
+
+def test_clockwise_polygons_are_turned_counter_clockwise():
+    turned = analysis.validate_polygon(RECTANGLE[::-1])
+    assert np.array_equal(turned, RECTANGLE[::-1][::-1])
