@@ -13,9 +13,10 @@ the box shrinks. When the steps stop paying, the penalty grows tenfold until eve
 satisfied.
 
 Nothing is called collision-free until it is proven: ``Scene.check_segment`` certifies each
-straight segment by subdivision with a bound on how far the links can move. Where the proof
-finds contact, a collision term is added at that place in the segment and the optimisation
-resumes. Initialisations: the straight line, then paths through seeded random via-points.
+straight segment by subdivision with a bound on how far the links can move. A segment the
+proof rejects gets swept-volume terms (the hull of each link over quarter-segments, TrajOpt's
+continuous cost) and point terms where contact was found, and the optimisation resumes.
+Initialisations: the straight line, then paths through seeded random via-points.
 """
 
 from __future__ import annotations
@@ -115,6 +116,7 @@ class Planner:
         self.deadline = time.perf_counter() + time_limit_s
         self.rng = np.random.default_rng(seed)
         self.iterations = 0
+        self.swept: set[int] = set()  # segments with swept-volume terms
         # Free waypoints: 1 .. T-1, or 1 .. T-2 with a joint goal.
         self.free = n_steps - 1 if goal.joints is None else n_steps - 2
         difference = sp.diags([-1.0, 1.0], [0, 1], shape=(n_steps - 1, n_steps))
@@ -200,9 +202,9 @@ class Planner:
 
     def _optimise(self, x: np.ndarray, began: float) -> PlanResult:
         # Collisions are sampled at the waypoints and midway at first; segments that fail
-        # the proof are sampled more densely from then on.
+        # the proof get swept-volume terms and samples where contact was found.
         extra: dict[int, set[float]] = {t: {0.5} for t in range(self.steps - 1)}
-        self.swept: set[int] = set()
+        self.swept = set()
         last_violation = math.inf
         penalty = INITIAL_PENALTY
         trust = INITIAL_TRUST
