@@ -5,8 +5,9 @@ The robot's collision meshes become convex hulls once, at startup (coal's qhull)
 distances between convex shapes are what GJK/EPA give cheaply and what a linearisation needs.
 Pinocchio's geometry model is reduced to the manipulator's joints (the rest of the robot is
 fixed geometry); the pairs checked are the manipulator's links against every obstacle and
-against every other link, less the pairs the SRDF disables. Obstacles are added per call to a
-clone of the model, so calls share nothing mutable.
+against every other link, less the pairs the SRDF disables and adjacent links (which touch
+at their joint). Obstacles are added per call to a clone of the model, so calls share
+nothing mutable.
 
 Signed distances ``sd`` come with coal's witness points and normal (from the link to the other
 body); the gradient of ``sd`` in the joints is ``-n^T (J_a(p_a) - J_b(p_b))`` with the point
