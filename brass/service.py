@@ -191,6 +191,11 @@ class Service:
 
     data_resources: Mapping[str, DataResource]
 
+    #: ``namespace/Name@version`` of the service this instance serves, set by the worker
+    #: (None outside one): ``brass.connect(self.service_ref)`` reaches its own replicas, for
+    #: fanning work out.
+    service_ref: str | None = None
+
     def __init__(self, data_resources: Mapping[str, DataResource] | None = None) -> None:
         self.data_resources = dict(data_resources or {})
         self._progress: Callable[[float, str | None], None] | None = None

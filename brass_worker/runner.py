@@ -292,6 +292,8 @@ def runner_main(
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     try:
         host = ServiceHost(start, mounts, settings.debug)
+        name, version, _ = p.parse_queue_name(queue)
+        host.instance.service_ref = f"{name}@{version}"
         host.run_hooks(startup_hooks(host.cls))
     except Exception as exc:
         ready.send(("startup_failed", service_error(exc, True).to_dict()))

@@ -81,19 +81,22 @@ def load_examples(url: str, services_dir: Path, env: dict[str, str]) -> None:
 
 
 def create_datasets(url: str, datasets_dir: Path, env: dict[str, str]) -> None:
-    recipe = datasets_dir / "robots" / "recipe.py"
-    if not recipe.exists():
-        return
-    result = subprocess.run(
-        [sys.executable, str(recipe), "--url", url, "--if-missing"],
-        env=env,
-        capture_output=True,
-        text=True,
-    )
-    if result.returncode:
-        log.error("could not create the robot datasets: %s", result.stderr.strip()[-2000:])
-    elif result.stdout.strip():
-        print(result.stdout.strip(), flush=True)
+    """Run every ``datasets/*/recipe.py`` (robots, parts) with ``--if-missing``."""
+    for recipe in sorted(datasets_dir.glob("*/recipe.py")):
+        result = subprocess.run(
+            [sys.executable, str(recipe), "--url", url, "--if-missing"],
+            env=env,
+            capture_output=True,
+            text=True,
+        )
+        if result.returncode:
+            log.error(
+                "could not create the %s datasets: %s",
+                recipe.parent.name,
+                result.stderr.strip()[-2000:],
+            )
+        elif result.stdout.strip():
+            print(result.stdout.strip(), flush=True)
 
 
 def up(settings: Settings, examples: bool = True) -> int:

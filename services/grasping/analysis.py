@@ -35,20 +35,27 @@ the perturbations nearest the nominal part).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from shapely.geometry import LinearRing, LineString, Point, Polygon
 
 __all__ = [
+    "CHUNK",
     "Candidates",
+    "Evaluator",
     "analyze",
     "candidates",
+    "chunk_seeds",
+    "evaluate_chunk",
     "filter_polygon",
+    "local_evaluator",
     "max_radius",
     "perturb",
     "success",
     "validate_polygon",
+    "vertices_in_order",
 ]
 
 _EPS = 1e-9
@@ -57,6 +64,14 @@ _EPS = 1e-9
 def validate_polygon(vertices: np.ndarray, field: str = "polygon") -> np.ndarray:
     """The polygon as counter-clockwise N x 2 vertices; ValueError(field, reason) if it is
     not a simple polygon of at least 3 vertices."""
+    return vertices_in_order(vertices, field)[0]
+
+
+def vertices_in_order(
+    vertices: np.ndarray, field: str = "polygon"
+) -> tuple[np.ndarray, np.ndarray]:
+    """``validate_polygon``, and which input vertex each output vertex is (for per-vertex
+    data given in the input's order)."""
     points = np.asarray(vertices, dtype=float)
     if points.ndim != 2 or points.shape[1] != 2:
         raise ValueError(field, "must be N x 2 vertices")
@@ -64,8 +79,9 @@ def validate_polygon(vertices: np.ndarray, field: str = "polygon") -> np.ndarray
         raise ValueError(field, f"needs at least 3 vertices, got {len(points)}")
     if not np.isfinite(points).all():
         raise ValueError(field, "vertices must be finite")
+    order = np.arange(len(points))
     if len(points) > 3 and np.allclose(points[0], points[-1]):
-        points = points[:-1]  # a closing vertex repeated
+        points, order = points[:-1], order[:-1]  # a closing vertex repeated
     steps = np.linalg.norm(np.diff(np.vstack([points, points[:1]]), axis=0), axis=1)
     if (steps <= _EPS).any():
         raise ValueError(field, "has repeated consecutive vertices")
@@ -74,7 +90,9 @@ def validate_polygon(vertices: np.ndarray, field: str = "polygon") -> np.ndarray
     ring = LinearRing(points)
     if not ring.is_simple:
         raise ValueError(field, "intersects itself")
-    return points if ring.is_ccw else points[::-1].copy()
+    if ring.is_ccw:
+        return points, order
+    return points[::-1].copy(), order[::-1].copy()
 
 
 def max_radius(vertices: np.ndarray, center: np.ndarray) -> float:
@@ -184,23 +202,39 @@ def perturb(
     points: np.ndarray,
     center: np.ndarray,
     vertex_std: float | np.ndarray,
-    com_std: float,
+    com_std: float | None,
     count: int,
     rng: np.random.Generator,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``count`` perturbed parts: vertices (count x N x 2), centres of mass (count x 2), and
-    each one's log probability density (up to a constant)."""
+    each one's log probability density (up to a constant). ``com_std`` None puts each centre
+    of mass at its perturbed part's centroid (the paper's tolerancing protocol)."""
     std = np.broadcast_to(np.asarray(vertex_std, dtype=float), (len(points),))
     vertex_noise = rng.standard_normal((count, len(points), 2))
     com_noise = rng.standard_normal((count, 2))
     vertices = points + vertex_noise * std[None, :, None]
-    centers = center + com_noise * com_std
+    if com_std is None:
+        centers = _centroids(vertices)
+        com_part = np.zeros(count)
+    else:
+        centers = center + com_noise * com_std
+        com_part = (com_noise**2).sum(axis=1) * (com_std > 0)
     # Only the random directions enter the density (a zero std contributes nothing).
     log_density = -0.5 * (
-        np.where(std[None, :, None] > 0, vertex_noise**2, 0).sum(axis=(1, 2))
-        + (com_noise**2).sum(axis=1) * (com_std > 0)
+        np.where(std[None, :, None] > 0, vertex_noise**2, 0).sum(axis=(1, 2)) + com_part
     )
     return vertices, centers, log_density
+
+
+def _centroids(vertices: np.ndarray) -> np.ndarray:
+    """Area centroids of many polygons (count x N x 2), by the shoelace formula."""
+    x, y = vertices[..., 0], vertices[..., 1]
+    xn, yn = np.roll(x, -1, axis=1), np.roll(y, -1, axis=1)
+    cross = x * yn - xn * y
+    area = cross.sum(axis=1) / 2
+    cx = ((x + xn) * cross).sum(axis=1) / (6 * area)
+    cy = ((y + yn) * cross).sum(axis=1) / (6 * area)
+    return np.stack([cx, cy], axis=1)
 
 
 def _first_contact(
@@ -399,41 +433,105 @@ def _aligned_closure(
     return ok & (vertex_closure | friction_closure)
 
 
-def analyze(
+#: Perturbations are drawn in chunks of this many, each from its own seed, so the draws do
+#: not depend on how the chunks are spread over workers.
+CHUNK = 10
+
+#: Evaluate one perturbation set: (alive candidates, set index, count) -> (weighted wins per
+#: candidate, total weight, perturbations used).
+Evaluator = Callable[[Candidates, int, int], tuple[np.ndarray, float, int]]
+
+
+def chunk_seeds(seed: int, set_index: int, count: int) -> list[tuple[list[int], int]]:
+    """The chunks of one perturbation set: (seed sequence, perturbations) each."""
+    chunks = math.ceil(count / CHUNK)
+    return [([seed, set_index, j], min(CHUNK, count - j * CHUNK)) for j in range(chunks)]
+
+
+def evaluate_chunk(
     points: np.ndarray,
     center: np.ndarray,
     grasps: Candidates,
     vertex_std: float | np.ndarray,
-    com_std: float,
+    com_std: float | None,
     width: float,
     friction: float,
+    count: int,
+    seed: list[int],
+    weighting: str = "density",
+) -> tuple[np.ndarray, float]:
+    """One chunk of perturbations: each candidate's weighted successes, and the chunk's
+    total weight."""
+    rng = np.random.default_rng(seed)
+    vertices, centers, log_density = perturb(points, center, vertex_std, com_std, count, rng)
+    # Densities share one constant across chunks and sets, so the weights add up.
+    weights = np.exp(log_density) if weighting == "density" else np.ones(count)
+    wins = np.zeros(len(grasps))
+    for k in range(count):
+        wins += weights[k] * success(grasps, vertices[k], centers[k], width, friction)
+    return wins, float(weights.sum())
+
+
+def local_evaluator(
+    points: np.ndarray,
+    center: np.ndarray,
+    vertex_std: float | np.ndarray,
+    com_std: float | None,
+    width: float,
+    friction: float,
+    seed: int,
+    weighting: str = "density",
+) -> Evaluator:
+    """Every chunk in this process."""
+
+    def evaluate(grasps: Candidates, set_index: int, count: int) -> tuple[np.ndarray, float, int]:
+        wins, total = np.zeros(len(grasps)), 0.0
+        for chunk_seed, size in chunk_seeds(seed, set_index, count):
+            chunk_wins, weight = evaluate_chunk(
+                points,
+                center,
+                grasps,
+                vertex_std,
+                com_std,
+                width,
+                friction,
+                size,
+                chunk_seed,
+                weighting,
+            )
+            wins += chunk_wins
+            total += weight
+        return wins, total, count
+
+    return evaluate
+
+
+def analyze(
+    grasps: Candidates,
     schedule: list[int],
     elimination: float,
-    rng: np.random.Generator,
-    weighting: str = "density",
-) -> tuple[np.ndarray, int, np.ndarray]:
+    evaluate: Evaluator,
+    seed: int,
+) -> tuple[np.ndarray, int, np.ndarray, int]:
     """Algorithm 1 with adaptive elimination: Q for every candidate (eliminated candidates
-    keep the Q they had when removed), the number of grasp-perturbation evaluations, and the
-    indices still alive at the end."""
+    keep the Q they had when removed), the number of grasp-perturbation evaluations, the
+    indices still alive at the end, and the perturbations used."""
     alive = np.arange(len(grasps))
     wins = np.zeros(len(grasps))
     weights_seen = np.zeros(len(grasps))
-    evaluations = 0
+    evaluations = used = 0
+    ties = np.random.default_rng([seed, len(schedule), 2**31])
     for m, count in enumerate(schedule):
-        vertices, centers, log_density = perturb(points, center, vertex_std, com_std, count, rng)
-        # Densities share one constant across sets, so the sets' weights add up.
-        weights = np.exp(log_density) if weighting == "density" else np.ones(count)
-        subset = grasps.subset(alive)
-        for k in range(count):
-            hit = success(subset, vertices[k], centers[k], width, friction)
-            wins[alive] += weights[k] * hit
-            weights_seen[alive] += weights[k]
-        evaluations += count * len(alive)
+        set_wins, weight, done = evaluate(grasps.subset(alive), m, count)
+        wins[alive] += set_wins
+        weights_seen[alive] += weight
+        evaluations += done * len(alive)
+        used += done
         if m < len(schedule) - 1 and elimination > 0 and len(alive) > 1:
-            quality = wins[alive] / weights_seen[alive]
+            quality = wins[alive] / np.maximum(weights_seen[alive], 1e-300)
             keep = max(1, math.ceil((1 - elimination) * len(alive)))
             # The top candidates by Q so far, ties broken at random (seeded).
-            order = np.lexsort((rng.random(len(alive)), -quality))
+            order = np.lexsort((ties.random(len(alive)), -quality))
             alive = np.sort(alive[order[:keep]])
     quality = np.divide(wins, weights_seen, out=np.zeros_like(wins), where=weights_seen > 0)
-    return quality, evaluations, alive
+    return np.clip(quality, 0.0, 1.0), evaluations, alive, used

@@ -28,11 +28,9 @@ def _one(point: tuple[float, float], direction: tuple[float, float], angle: floa
 
 def test_rectangle_with_tiny_uncertainty_and_square_jaws_has_q_near_one():
     grasps = analysis.candidates(RECTANGLE, 0.0, 1.5, np.radians(np.linspace(-15, 15, 5)))
-    rng = np.random.default_rng(0)
     center = RECTANGLE.mean(axis=0)
-    quality, evaluations, _ = analysis.analyze(
-        RECTANGLE, center, grasps, 1e-3, 1e-3, 1.0, 0.7, [100], 0.0, rng
-    )
+    evaluate = analysis.local_evaluator(RECTANGLE, center, 1e-3, 1e-3, 1.0, 0.7, seed=0)
+    quality, evaluations, _, _ = analysis.analyze(grasps, [100], 0.0, evaluate, seed=0)
     assert evaluations == 100 * len(grasps)
     best = int(np.argmax(quality))
     assert quality[best] >= 0.99
@@ -72,11 +70,10 @@ def test_convex_vertex_closure():
 
 def test_adaptive_elimination_saves_evaluations():
     grasps = analysis.candidates(RECTANGLE, 0.0, 4, np.radians(np.linspace(-15, 15, 5)))
-    rng = np.random.default_rng(1)
     center = RECTANGLE.mean(axis=0)
-    _, evaluations, alive = analysis.analyze(
-        RECTANGLE, center, grasps, 0.02, 0.05, 1.0, 0.7, [19, 81], 0.9, rng
-    )
+    evaluate = analysis.local_evaluator(RECTANGLE, center, 0.02, 0.05, 1.0, 0.7, seed=1)
+    _, evaluations, alive, used = analysis.analyze(grasps, [19, 81], 0.9, evaluate, seed=1)
+    assert used == 100
     keep = math.ceil(0.1 * len(grasps))
     assert len(alive) == keep
     assert evaluations == 19 * len(grasps) + 81 * keep
@@ -87,17 +84,11 @@ def test_density_weighting_and_the_plain_mean_differ_but_agree_on_certain_grasps
     center = RECTANGLE.mean(axis=0)
     runs = {
         weighting: analysis.analyze(
-            RECTANGLE,
-            center,
             grasps,
-            0.05,
-            0.1,
-            1.0,
-            0.7,
             [60],
             0.0,
-            np.random.default_rng(2),
-            weighting,
+            analysis.local_evaluator(RECTANGLE, center, 0.05, 0.1, 1.0, 0.7, 2, weighting),
+            seed=2,
         )[0]
         for weighting in ("density", "mean")
     }
@@ -135,3 +126,26 @@ def test_bad_polygons_are_refused_with_a_reason(polygon: list, reason: str):
 def test_clockwise_polygons_are_turned_counter_clockwise():
     turned = analysis.validate_polygon(RECTANGLE[::-1])
     assert np.array_equal(turned, RECTANGLE[::-1][::-1])
+
+
+def test_near_edge_tolerance_matters_more_on_the_rectangle():
+    # Section 3.5's protocol: the best grasp on the tested edge with small tolerances, then
+    # that grasp with the near-edge vertices' std raised eightfold, or the others'; the
+    # centre of mass at each perturbed part's centroid.
+    part = np.array([[0, 0], [4, 0], [4, 2], [0, 2]], dtype=float)
+    center = part.mean(axis=0)
+    radius = analysis.max_radius(part, center)
+    width = 0.25 * float(np.hypot(4, 2))
+    grasps = analysis.candidates(part, 0.0, 4, np.radians(np.linspace(-15, 15, 5)))
+    on_edge = grasps.subset(np.flatnonzero(grasps.edges == 0))
+    base = 0.03 * radius
+    small = analysis.local_evaluator(part, center, base, None, width, 0.7, 0, "mean")
+    quality, *_ = analysis.analyze(on_edge, [100], 0.0, small, 0)
+    best = on_edge.subset(np.array([int(np.argmax(quality))]))
+    near = np.array([True, True, False, False])
+    raised = {}
+    for name, which in (("near", near), ("others", ~near)):
+        stds = np.where(which, 8 * base, base)
+        evaluate = analysis.local_evaluator(part, center, stds, None, width, 0.7, 1, "mean")
+        raised[name] = analysis.analyze(best, [200], 0.0, evaluate, 1)[0][0]
+    assert raised["near"] < raised["others"] < quality.max()

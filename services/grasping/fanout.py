@@ -1,0 +1,71 @@
+"""Spreading independent jobs over the service's own replicas, with the calling worker doing
+its share.
+
+The caller runs job 0 itself and submits the others as sub-calls to its own service
+(``brass.connect(service_ref)``, over the cluster). When its own job is done it waits for the
+others; a job that has not come back within ``steal_after_s`` (no free worker took it, or its
+worker is slow or lost) it computes itself. With ``needed`` below the number of jobs, it stops
+as soon as that many have come back (the paper's asynchronous parallelism: launch more than
+needed, finish with the first). Outside a worker (no ``service_ref``) every job runs locally.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import time
+from collections.abc import Callable
+from typing import Any
+
+import brass
+
+__all__ = ["run_jobs"]
+
+_SUBCALL_TIMEOUT_S = 120.0
+
+
+def run_jobs(
+    service_ref: str | None,
+    method: str,
+    jobs: list[dict[str, Any]],
+    local: Callable[[dict[str, Any]], Any],
+    needed: int | None = None,
+    steal_after_s: float | None = None,
+) -> dict[int, Any]:
+    """Results by job index: at least ``needed`` of them (default: all)."""
+    needed = len(jobs) if needed is None else min(needed, len(jobs))
+    results: dict[int, Any] = {}
+    if service_ref is None or len(jobs) == 1:
+        for index in range(needed):
+            results[index] = local(jobs[index])
+        return results
+    remote = getattr(brass.connect(service_ref), method)
+    futures = {
+        remote.submit(**job, _timeout_s=_SUBCALL_TIMEOUT_S): index
+        for index, job in enumerate(jobs)
+        if index > 0
+    }
+    began = time.perf_counter()
+    results[0] = local(jobs[0])
+    own_s = time.perf_counter() - began
+    patience = steal_after_s if steal_after_s is not None else 2 * own_s + 1.0
+    pending = set(futures)
+    while len(results) < needed and pending:
+        done, pending = concurrent.futures.wait(
+            pending, timeout=patience, return_when=concurrent.futures.FIRST_COMPLETED
+        )
+        for future in done:
+            index = futures[future]
+            if index in results:
+                continue
+            try:
+                result = future.result()
+                # Several outputs come back as a named tuple; make it a dict like local ones.
+                results[index] = result._asdict() if hasattr(result, "_asdict") else result
+            except Exception:  # a lost or failed sub-call: compute it here
+                results[index] = local(jobs[index])
+        if not done:
+            # Nothing came back in time: take over the first outstanding job.
+            stolen = min(futures[f] for f in pending if futures[f] not in results)
+            results[stolen] = local(jobs[stolen])
+            pending = {f for f in pending if futures[f] != stolen}
+    return results

@@ -1,0 +1,599 @@
+"""``example/Grasping``: push grasps of 2-D polygonal parts under shape uncertainty (Kehoe's
+conservative analysis, analysis.py) and pose uncertainty (quasi-static simulation,
+simulation.py), with the Monte Carlo samples fanned out over the service's own workers."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import analysis
+import numpy as np
+from analysis import Candidates
+from fanout import run_jobs
+from shapely.geometry import Polygon as ShapelyPolygon
+from simulation import PoseGrasp, simulate
+from whiskers import whisker_svg
+
+from brass import (
+    Array,
+    Bool,
+    Float,
+    Int,
+    List,
+    Optional,
+    Polygon,
+    Record,
+    Service,
+    String,
+    input,
+    output,
+)
+from brass.errors import InputError
+
+Grasp = Record("Grasp", point=Float[2], edge=Int, angle=Float, quality=Float)
+PoseGraspRecord = Record(
+    "PoseGrasp", direction=Float[2], point=Float[2], offset=Float, quality=Float
+)
+WEIGHTINGS = ("density", "mean")
+POSE_BATCH = 100  # simulated samples per pymunk space (and per sub-call chunk)
+MAX_CANDIDATES = 20000
+MAX_SAMPLES = 200000
+
+
+def _part(
+    polygon: np.ndarray, center_of_mass: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Counter-clockwise vertices, the centre of mass, and the input index of each vertex."""
+    try:
+        points, order = analysis.vertices_in_order(polygon)
+    except ValueError as exc:
+        field, reason = exc.args
+        raise InputError(field, reason) from None
+    if center_of_mass is None:
+        centroid = ShapelyPolygon(points).centroid
+        return points, np.array([centroid.x, centroid.y]), order
+    if not np.isfinite(center_of_mass).all():
+        raise InputError("center_of_mass", "must be finite")
+    return points, np.asarray(center_of_mass, dtype=float), order
+
+
+def _non_negative(value: float, field: str) -> float:
+    if not (math.isfinite(value) and value >= 0):
+        raise InputError(field, f"must be a non-negative number, got {value}")
+    return float(value)
+
+
+def _diameter(points: np.ndarray) -> float:
+    return float(np.max(np.linalg.norm(points[:, None] - points[None], axis=2)))
+
+
+def _shape_inputs(fn: Any) -> Any:
+    """The inputs of the shape-uncertainty methods (one list for both)."""
+    for decorator in reversed(_SHAPE_INPUTS):
+        fn = decorator(fn)
+    return fn
+
+
+_SHAPE_INPUTS = [
+    input(Polygon, "polygon", doc="the nominal part, N x 2 vertices"),
+    input(Optional[Float[2]], "center_of_mass", doc="default: the centroid", default=None),
+    input(Float, "vertex_std", doc="std of every vertex (isotropic Gaussian)", default=0.0),
+    input(
+        Optional[Float[...]],
+        "vertex_stds",
+        doc="one std per vertex (overrides vertex_std)",
+        default=None,
+    ),
+    input(Float, "com_std", doc="std of the centre of mass", default=0.0),
+    input(
+        Bool,
+        "relative",
+        doc="stds and filter_distance as fractions of the part's "
+        "maximum radius, gripper_width of its maximum diameter",
+        default=False,
+    ),
+    input(Optional[Float], "gripper_width", doc="default: 25% of the diameter", default=None),
+    input(Float, "friction", doc="jaw-part friction coefficient mu", default=0.7),
+    input(Float, "filter_distance", doc="d_C of the polygon filter", default=0.0),
+    input(Float, "density", doc="rho: candidate points per mean edge length", default=1.5),
+    input(
+        Optional[Float[...]],
+        "approach_angles",
+        doc="Phi, degrees (default 5 in [-15, 15])",
+        default=None,
+    ),
+    input(List[Int], "perturbations", doc="the schedule M, e.g. [19, 81]", default=[100]),
+    input(Float, "elimination", doc="R: fraction dropped after each set but the last", default=0.0),
+    input(String, "weighting", doc="'density' (the paper's) or 'mean'", default="density"),
+    input(Int, "seed", default=0),
+    input(Int, "workers", doc="jobs per perturbation set, spread over workers", default=1),
+    input(Int, "spare", doc="extra jobs launched; the first to finish are used", default=0),
+]
+
+
+class Grasping(Service):
+    """Parallel-jaw push grasps of extruded polygonal parts seen from above. Polygons are N x 2
+    vertices in part units (either orientation; not self-intersecting); angles are degrees."""
+
+    @_shape_inputs
+    @output(List[Grasp], "grasps", doc="every candidate with its Q")
+    @output(Grasp, "best", doc="the candidate with the highest Q")
+    @output(Int, "evaluations", doc="grasp-perturbation evaluations done (eta)")
+    @output(Int, "perturbations_used", doc="perturbations that entered Q")
+    @output(Polygon, "filtered", doc="the filtered polygon the candidates come from")
+    def analyzeShapeUncertainty(self, **inputs: Any) -> dict[str, Any]:
+        """Algorithm 2 then Algorithm 1: candidates on the filtered polygon, Q(g) a lower bound
+        on the probability of force closure under the vertex and centre-of-mass tolerances."""
+        result, _, _ = self._shape(**inputs)
+        return {
+            k: result[k]
+            for k in ("grasps", "best", "evaluations", "perturbations_used", "filtered")
+        }
+
+    @_shape_inputs
+    @output(String, "svg", doc="an SVG picture")
+    def whiskerDiagram(self, **inputs: Any) -> str:
+        """The part with every candidate as a whisker along its approach line, length
+        proportional to Q; the best labelled, with its jaws (Figures 3.9 and 3.10)."""
+        result, grasps, width = self._shape(**inputs)
+        return whisker_svg(result["points"], result["center"], grasps, result["quality"], width)
+
+    def _shape(
+        self,
+        polygon: np.ndarray,
+        center_of_mass: np.ndarray | None,
+        vertex_std: float,
+        vertex_stds: np.ndarray | None,
+        com_std: float,
+        relative: bool,
+        gripper_width: float | None,
+        friction: float,
+        filter_distance: float,
+        density: float,
+        approach_angles: np.ndarray | None,
+        perturbations: list[int],
+        elimination: float,
+        weighting: str,
+        seed: int,
+        workers: int,
+        spare: int,
+    ) -> tuple[dict[str, Any], Candidates, float]:
+        points, center, order = _part(polygon, center_of_mass)
+        radius = analysis.max_radius(points, center)
+        diameter = _diameter(points)
+        stds: float | np.ndarray = _non_negative(vertex_std, "vertex_std")
+        if vertex_stds is not None:
+            if len(vertex_stds) != len(polygon):
+                raise InputError("vertex_stds", f"needs one per vertex ({len(polygon)})")
+            if not (np.isfinite(vertex_stds).all() and (vertex_stds >= 0).all()):
+                raise InputError("vertex_stds", "must be non-negative numbers")
+            stds = np.asarray(vertex_stds, dtype=float)[order]
+        com_std = _non_negative(com_std, "com_std")
+        friction = _non_negative(friction, "friction")
+        filter_distance = _non_negative(filter_distance, "filter_distance")
+        if relative:
+            stds, com_std, filter_distance = (
+                stds * radius,
+                com_std * radius,
+                filter_distance * radius,
+            )
+        if gripper_width is None:
+            width = 0.25 * diameter
+        elif not (gripper_width > 0 and math.isfinite(gripper_width)):
+            raise InputError("gripper_width", "must be positive")
+        else:
+            width = gripper_width * (diameter if relative else 1.0)
+        if not 0 < density <= 1000:
+            raise InputError("density", "must be in (0, 1000]")
+        angles = np.radians([-15, -7.5, 0, 7.5, 15] if approach_angles is None else approach_angles)
+        if len(angles) == 0 or np.any(np.abs(angles) >= np.pi / 2):
+            raise InputError("approach_angles", "give at least one angle, each within (-90, 90)")
+        if not perturbations or any(n <= 0 for n in perturbations):
+            raise InputError("perturbations", "a non-empty list of positive counts")
+        if sum(perturbations) > MAX_SAMPLES:
+            raise InputError("perturbations", f"at most {MAX_SAMPLES} in all")
+        if not 0 <= elimination < 1:
+            raise InputError("elimination", "must be in [0, 1)")
+        if weighting not in WEIGHTINGS:
+            raise InputError("weighting", f"must be one of {', '.join(WEIGHTINGS)}")
+        if not 1 <= workers <= 256:
+            raise InputError("workers", "must be in [1, 256]")
+        if not 0 <= spare <= 256:
+            raise InputError("spare", "must be in [0, 256]")
+        grasps = analysis.candidates(points, filter_distance, density, angles)
+        if len(grasps) > MAX_CANDIDATES:
+            raise InputError("density", f"gives {len(grasps)} candidates; at most {MAX_CANDIDATES}")
+        common = {
+            "polygon": points,
+            "center_of_mass": center,
+            "vertex_std": np.broadcast_to(np.asarray(stds, dtype=float), (len(points),)).copy(),
+            "com_std": com_std,
+            "gripper_width": width,
+            "friction": friction,
+            "weighting": weighting,
+            "seed": seed,
+        }
+        evaluate = self._fanned_evaluator(common, workers, spare)
+        quality, evaluations, _, used = analysis.analyze(
+            grasps, list(perturbations), elimination, evaluate, seed
+        )
+        records = [
+            {
+                "point": grasps.points[i],
+                "edge": int(grasps.edges[i]),
+                "angle": float(np.degrees(grasps.angles[i])),
+                "quality": float(quality[i]),
+            }
+            for i in range(len(grasps))
+        ]
+        best = int(np.argmax(quality))
+        result = {
+            "grasps": records,
+            "best": records[best],
+            "evaluations": int(evaluations),
+            "perturbations_used": int(used),
+            "filtered": grasps.filtered,
+            # for whiskerDiagram
+            "points": points,
+            "center": center,
+            "quality": quality,
+        }
+        return result, grasps, width
+
+    def _fanned_evaluator(
+        self, common: dict[str, Any], workers: int, spare: int
+    ) -> analysis.Evaluator:
+        """Each perturbation set's chunks, grouped into ``workers`` jobs (plus ``spare``
+        extra jobs of fresh chunks), run by ``fanout.run_jobs``."""
+
+        def evaluate(
+            grasps: Candidates, set_index: int, count: int
+        ) -> tuple[np.ndarray, float, int]:
+            chunks = analysis.chunk_seeds(common["seed"], set_index, count)
+            groups = [
+                list(range(j, len(chunks), workers)) for j in range(min(workers, len(chunks)))
+            ]
+            extra = analysis.chunk_seeds(common["seed"], set_index + 10_000, spare * analysis.CHUNK)
+            jobs = []
+            for group in groups:
+                jobs.append(self._job(common, grasps, [chunks[j] for j in group]))
+            for j in range(spare):
+                jobs.append(self._job(common, grasps, [extra[j]]))
+            needed_jobs = len(groups)
+            results = run_jobs(
+                self.service_ref,
+                "evaluatePerturbations",
+                jobs,
+                self._run_job,
+                needed=needed_jobs if spare else None,
+            )
+            wins, total, used = np.zeros(len(grasps)), 0.0, 0
+            for result in results.values():
+                wins += np.asarray(result["wins"])
+                total += float(result["weight"])
+                used += int(result["count"])
+            return wins, total, used
+
+        return evaluate
+
+    @staticmethod
+    def _job(
+        common: dict[str, Any], grasps: Candidates, chunks: list[tuple[list[int], int]]
+    ) -> dict[str, Any]:
+        return {
+            **common,
+            "points": grasps.points,
+            "directions": grasps.directions,
+            "angles": grasps.angles,
+            "chunk_seeds": np.array([seed for seed, _ in chunks], dtype=np.int64),
+            "chunk_sizes": np.array([size for _, size in chunks], dtype=np.int64),
+        }
+
+    def _run_job(self, job: dict[str, Any]) -> dict[str, Any]:
+        result = self.evaluatePerturbations(**job)
+        return dict(result)
+
+    @input(Polygon, "polygon")
+    @input(Float[2], "center_of_mass")
+    @input(Float[...], "vertex_std", doc="one std per vertex")
+    @input(Float, "com_std")
+    @input(Float, "gripper_width")
+    @input(Float, "friction")
+    @input(String, "weighting")
+    @input(Int, "seed")
+    @input(Float[None, 2], "points", doc="candidates' nominal contact points")
+    @input(Float[None, 2], "directions", doc="candidates' approach directions")
+    @input(Float[...], "angles", doc="candidates' approach angles (radians)")
+    @input(Array("int64", (None, 3)), "chunk_seeds", doc="seed sequences of the chunks")
+    @input(Array("int64", (None,)), "chunk_sizes", doc="perturbations per chunk")
+    @output(Float[...], "wins", doc="weighted successes per candidate")
+    @output(Float, "weight", doc="total weight of the perturbations")
+    @output(Int, "count", doc="perturbations evaluated")
+    def evaluatePerturbations(
+        self,
+        polygon: np.ndarray,
+        center_of_mass: np.ndarray,
+        vertex_std: np.ndarray,
+        com_std: float,
+        gripper_width: float,
+        friction: float,
+        weighting: str,
+        seed: int,
+        points: np.ndarray,
+        directions: np.ndarray,
+        angles: np.ndarray,
+        chunk_seeds: np.ndarray,
+        chunk_sizes: np.ndarray,
+    ) -> dict[str, Any]:
+        """A share of a perturbation set (the fan-out's sub-call): chunks of perturbations,
+        each drawn from its own seed sequence, against the given candidates."""
+        grasps = Candidates(points, directions, angles, np.zeros(len(angles), dtype=int), polygon)
+        wins, total = np.zeros(len(angles)), 0.0
+        for chunk_seed, size in zip(chunk_seeds, chunk_sizes, strict=True):
+            chunk_wins, weight = analysis.evaluate_chunk(
+                polygon,
+                center_of_mass,
+                grasps,
+                vertex_std,
+                com_std,
+                gripper_width,
+                friction,
+                int(size),
+                [int(v) for v in chunk_seed],
+                weighting,
+            )
+            wins += chunk_wins
+            total += weight
+        return {"wins": wins, "weight": total, "count": int(np.sum(chunk_sizes))}
+
+    # --- pose uncertainty -------------------------------------------------------------
+
+    @input(Polygon, "polygon")
+    @input(Optional[Float[2]], "center_of_mass", default=None)
+    @input(Float[2], "approach_direction", doc="the first jaw's approach, part frame")
+    @input(
+        Float,
+        "offset",
+        doc="the jaws' centre line, left of the centre of mass along the approach",
+        default=0.0,
+    )
+    @input(Optional[Float], "gripper_width", doc="default: 25% of the diameter", default=None)
+    @input(
+        Optional[Float],
+        "opening",
+        doc="second jaw's start beyond the part (default 10% of the diameter)",
+        default=None,
+    )
+    @input(Float, "position_std", doc="perpendicular to the closing axis", default=0.0)
+    @input(Float, "orientation_std", doc="degrees", default=0.0)
+    @input(Int, "samples", default=100)
+    @input(Float, "friction", default=0.7)
+    @input(Int, "seed", default=0)
+    @input(Bool, "outcomes", doc="also return each sample and its outcome", default=False)
+    @input(Int, "workers", doc="jobs spread over workers", default=1)
+    @input(Int, "iterations", doc="pymunk solver iterations", default=20)
+    @output(Float, "quality", doc="density-weighted mean of successes, in [0, 1]")
+    @output(Float, "success_rate", doc="plain fraction of successes")
+    @output(Optional[Float[None, 3]], "samples", doc="lateral, rotation (deg), success")
+    def analyzePoseUncertainty(
+        self,
+        polygon: np.ndarray,
+        center_of_mass: np.ndarray | None,
+        approach_direction: np.ndarray,
+        offset: float,
+        gripper_width: float | None,
+        opening: float | None,
+        position_std: float,
+        orientation_std: float,
+        samples: int,
+        friction: float,
+        seed: int,
+        outcomes: bool,
+        workers: int,
+        iterations: int,
+    ) -> dict[str, Any]:
+        """Quality of one pre-grasp under Gaussian pose uncertainty, by quasi-static
+        simulation of each sampled pose (section 3.8)."""
+        points, center, _ = _part(polygon, center_of_mass)
+        grasp = self._pose_grasp(points, approach_direction, offset, gripper_width, opening)
+        position_std = _non_negative(position_std, "position_std")
+        orientation_std = _non_negative(orientation_std, "orientation_std")
+        friction = _non_negative(friction, "friction")
+        if not 1 <= samples <= MAX_SAMPLES:
+            raise InputError("samples", f"must be in [1, {MAX_SAMPLES}]")
+        if not 1 <= workers <= 256:
+            raise InputError("workers", "must be in [1, 256]")
+        if not 1 <= iterations <= 200:
+            raise InputError("iterations", "must be in [1, 200]")
+        rng = np.random.default_rng(seed)
+        z = rng.standard_normal((samples, 2))
+        lateral = z[:, 0] * position_std
+        rotation = z[:, 1] * math.radians(orientation_std)
+        success = self._simulate_all(
+            points, center, grasp, lateral, rotation, friction, workers, iterations
+        )
+        # Density weights of the samples (only the uncertain directions count).
+        used = np.array([position_std > 0, orientation_std > 0])
+        weights = np.exp(-0.5 * (z**2 * used).sum(axis=1))
+        quality = float(np.clip((weights * success).sum() / weights.sum(), 0.0, 1.0))
+        table = None
+        if outcomes:
+            table = np.column_stack([lateral, np.degrees(rotation), success.astype(float)])
+        return {"quality": quality, "success_rate": float(success.mean()), "samples": table}
+
+    def _pose_grasp(
+        self,
+        points: np.ndarray,
+        direction: np.ndarray,
+        offset: float,
+        gripper_width: float | None,
+        opening: float | None,
+    ) -> PoseGrasp:
+        diameter = _diameter(points)
+        norm = float(np.linalg.norm(direction))
+        if not (norm > 0 and math.isfinite(norm)):
+            raise InputError("approach_direction", "must be a non-zero vector")
+        width = 0.25 * diameter if gripper_width is None else gripper_width
+        if not (width > 0 and math.isfinite(width)):
+            raise InputError("gripper_width", "must be positive")
+        gap = 0.1 * diameter if opening is None else opening
+        if not (gap >= 0 and math.isfinite(gap)):
+            raise InputError("opening", "must be non-negative")
+        if not math.isfinite(offset):
+            raise InputError("offset", "must be finite")
+        return PoseGrasp(
+            (float(direction[0] / norm), float(direction[1] / norm)), offset, width, gap
+        )
+
+    def _simulate_all(
+        self,
+        points: np.ndarray,
+        center: np.ndarray,
+        grasp: PoseGrasp,
+        lateral: np.ndarray,
+        rotation: np.ndarray,
+        friction: float,
+        workers: int,
+        iterations: int,
+    ) -> np.ndarray:
+        batches = [slice(i, i + POSE_BATCH) for i in range(0, len(lateral), POSE_BATCH)]
+        groups = [batches[j::workers] for j in range(min(workers, len(batches)))]
+        common = {
+            "polygon": points,
+            "center_of_mass": center,
+            "approach_direction": grasp.direction,
+            "offset": grasp.offset,
+            "gripper_width": grasp.width,
+            "opening": grasp.opening,
+            "friction": friction,
+            "iterations": iterations,
+        }
+        jobs = []
+        for group in groups:
+            index = np.concatenate([np.arange(len(lateral))[b] for b in group])
+            jobs.append(
+                {**common, "lateral": lateral[index], "rotation": rotation[index], "_index": index}
+            )
+        sent = [{k: v for k, v in job.items() if k != "_index"} for job in jobs]
+        results = run_jobs(self.service_ref, "simulatePoses", sent, self._simulate_job)
+        success = np.zeros(len(lateral), dtype=bool)
+        for j, result in results.items():
+            success[jobs[j]["_index"]] = np.asarray(result, dtype=bool)
+        return success
+
+    def _simulate_job(self, job: dict[str, Any]) -> np.ndarray:
+        return np.asarray(self.simulatePoses(**job))
+
+    @input(Polygon, "polygon")
+    @input(Float[2], "center_of_mass")
+    @input(Float[2], "approach_direction")
+    @input(Float, "offset")
+    @input(Float, "gripper_width")
+    @input(Float, "opening")
+    @input(Float, "friction")
+    @input(Int, "iterations")
+    @input(Float[...], "lateral", doc="each sample's shift perpendicular to the closing axis")
+    @input(Float[...], "rotation", doc="each sample's rotation, radians")
+    @output(Array("bool", (None,)), "success")
+    def simulatePoses(
+        self,
+        polygon: np.ndarray,
+        center_of_mass: np.ndarray,
+        approach_direction: np.ndarray,
+        offset: float,
+        gripper_width: float,
+        opening: float,
+        friction: float,
+        iterations: int,
+        lateral: np.ndarray,
+        rotation: np.ndarray,
+    ) -> np.ndarray:
+        """A share of the pose samples (the fan-out's sub-call), in batches of 100 per
+        pymunk space."""
+        grasp = PoseGrasp(tuple(approach_direction), offset, gripper_width, opening)  # type: ignore[arg-type]
+        out = np.zeros(len(lateral), dtype=bool)
+        for start in range(0, len(lateral), POSE_BATCH):
+            part = slice(start, start + POSE_BATCH)
+            out[part] = simulate(
+                polygon, center_of_mass, grasp, lateral[part], rotation[part], friction, iterations
+            )
+        return out
+
+    @input(Polygon, "polygon", doc="the part in its own frame")
+    @input(
+        Float[3], "pose", doc="x, y, theta (degrees) of the part in the world", default=[0, 0, 0]
+    )
+    @input(Float[2], "pose_std", doc="position std, orientation std (degrees)", default=[0, 0])
+    @input(Int, "count", doc="how many grasps to return", default=5)
+    @input(Int, "samples", doc="simulated poses per candidate", default=50)
+    @input(Optional[Float], "gripper_width", default=None)
+    @input(Float, "friction", default=0.7)
+    @input(Float, "density", doc="candidate points per mean edge length", default=2.0)
+    @input(Int, "seed", default=0)
+    @input(Int, "workers", default=1)
+    @output(List[PoseGraspRecord], "grasps", doc="best first; direction and point in the world")
+    def planGrasps(
+        self,
+        polygon: np.ndarray,
+        pose: np.ndarray,
+        pose_std: np.ndarray,
+        count: int,
+        samples: int,
+        gripper_width: float | None,
+        friction: float,
+        density: float,
+        seed: int,
+        workers: int,
+    ) -> list[dict[str, Any]]:
+        """``count`` grasps for the part at ``pose``, each with its probability of force
+        closure under the pose uncertainty (the original example/Grasping's interface):
+        candidates square to the edges, each scored by simulation."""
+        points, center, _ = _part(polygon, None)
+        if not 1 <= count <= 1000:
+            raise InputError("count", "must be in [1, 1000]")
+        if not 1 <= samples <= 10000:
+            raise InputError("samples", "must be in [1, 10000]")
+        if np.any(np.asarray(pose_std) < 0):
+            raise InputError("pose_std", "must be non-negative")
+        if not 0 < density <= 50:
+            raise InputError("density", "must be in (0, 50]")
+        diameter = _diameter(points)
+        width = 0.25 * diameter if gripper_width is None else gripper_width
+        grasps = analysis.candidates(points, 0.0, density, np.array([0.0]))
+        u = np.stack([-grasps.directions[:, 1], grasps.directions[:, 0]], axis=1)
+        # The jaw lies left of the approach line through the point: its centre w/2 further.
+        offsets = np.einsum("ij,ij->i", grasps.points - center, u) + width / 2
+        qualities = []
+        for i in range(len(grasps)):
+            scored = self.analyzePoseUncertainty(
+                polygon=points,
+                center_of_mass=center,
+                approach_direction=grasps.directions[i],
+                offset=float(offsets[i]),
+                gripper_width=width,
+                opening=None,
+                position_std=float(pose_std[0]),
+                orientation_std=float(pose_std[1]),
+                samples=samples,
+                friction=friction,
+                seed=seed + i,
+                outcomes=False,
+                workers=workers,
+                iterations=20,
+            )
+            qualities.append(scored["quality"])
+        order = np.argsort(-np.array(qualities), kind="stable")[:count]
+        theta = math.radians(float(pose[2]))
+        rotation = np.array(
+            [[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]]
+        )
+        return [
+            {
+                "direction": rotation @ grasps.directions[i],
+                "point": rotation @ grasps.points[i] + np.asarray(pose[:2]),
+                "offset": float(offsets[i]),
+                "quality": float(qualities[i]),
+            }
+            for i in order
+        ]
