@@ -238,6 +238,8 @@ class Worker:
         current = self.slot.read()
         if current is None or current.call_id != call.call_id:
             return False  # it finished meanwhile (its record says so): nothing to stop
+        if verdict in (p.DONE, p.FAILED) and self._slot_clears(call.call_id):
+            return False  # this very run just stored its result: let it hand the slot back
         self._kill()
         log.info("stopped %s of %s: it is %s", call.call_id, call.method, verdict)
         if verdict == p.CANCELLED:
@@ -245,6 +247,17 @@ class Worker:
         else:
             skip_call(self.redis, self.stream, call.entry_id, call.call_id, call.reply)
         self._restart()
+        return False
+
+    def _slot_clears(self, call_id: str, within_s: float = 0.2) -> bool:
+        """Whether the service process lets go of ``call_id`` within ``within_s`` (it
+        stores a result just before it clears the slot)."""
+        deadline = time.monotonic() + within_s
+        while time.monotonic() < deadline:
+            current = self.slot.read()
+            if current is None or current.call_id != call_id:
+                return True
+            time.sleep(0.002)
         return False
 
     def _stop_call(self, call: RunningCall, error: BrassError) -> None:

@@ -255,24 +255,34 @@ class Grasping(Service):
                 list(range(j, len(chunks), workers)) for j in range(min(workers, len(chunks)))
             ]
             extra = analysis.chunk_seeds(common["seed"], set_index + 10_000, spare * analysis.CHUNK)
-            jobs = []
+            jobs, keys = [], []
             for group in groups:
                 jobs.append(self._job(common, grasps, [chunks[j] for j in group]))
+                keys.append(group)
             for j in range(spare):
                 jobs.append(self._job(common, grasps, [extra[j]]))
-            needed_jobs = len(groups)
+                keys.append([len(chunks) + j])
             results = run_jobs(
                 self.service_ref,
                 "evaluatePerturbations",
                 jobs,
                 self._run_job,
-                needed=needed_jobs if spare else None,
+                needed=len(groups) if spare else None,
             )
+            # Sum chunk by chunk in chunk order: the same floating-point sums however the
+            # chunks were spread (and the same as analysis.local_evaluator's).
+            rows: dict[int, tuple[np.ndarray, float, int]] = {}
+            for job, result in results.items():
+                wins_rows = np.asarray(result["wins"]).reshape(len(keys[job]), len(grasps))
+                for row, key in enumerate(keys[job]):
+                    size = int(jobs[job]["chunk_sizes"][row])
+                    rows[key] = (wins_rows[row], float(result["weights"][row]), size)
             wins, total, used = np.zeros(len(grasps)), 0.0, 0
-            for result in results.values():
-                wins += np.asarray(result["wins"])
-                total += float(result["weight"])
-                used += int(result["count"])
+            for key in sorted(rows):
+                chunk_wins, weight, size = rows[key]
+                wins += chunk_wins
+                total += weight
+                used += size
             return wins, total, used
 
         return evaluate
@@ -307,9 +317,8 @@ class Grasping(Service):
     @input(Float[...], "angles", doc="candidates' approach angles (radians)")
     @input(Array("int64", (None, 3)), "chunk_seeds", doc="seed sequences of the chunks")
     @input(Array("int64", (None,)), "chunk_sizes", doc="perturbations per chunk")
-    @output(Float[...], "wins", doc="weighted successes per candidate")
-    @output(Float, "weight", doc="total weight of the perturbations")
-    @output(Int, "count", doc="perturbations evaluated")
+    @output(Float[None, None], "wins", doc="per chunk, weighted successes per candidate")
+    @output(Float[...], "weights", doc="per chunk, the total weight of its perturbations")
     def evaluatePerturbations(
         self,
         polygon: np.ndarray,
@@ -329,9 +338,10 @@ class Grasping(Service):
         """A share of a perturbation set (the fan-out's sub-call): chunks of perturbations,
         each drawn from its own seed sequence, against the given candidates."""
         grasps = Candidates(points, directions, angles, np.zeros(len(angles), dtype=int), polygon)
-        wins, total = np.zeros(len(angles)), 0.0
-        for chunk_seed, size in zip(chunk_seeds, chunk_sizes, strict=True):
-            chunk_wins, weight = analysis.evaluate_chunk(
+        wins = np.zeros((len(chunk_sizes), len(angles)))
+        weights = np.zeros(len(chunk_sizes))
+        for row, (chunk_seed, size) in enumerate(zip(chunk_seeds, chunk_sizes, strict=True)):
+            wins[row], weights[row] = analysis.evaluate_chunk(
                 polygon,
                 center_of_mass,
                 grasps,
@@ -343,15 +353,13 @@ class Grasping(Service):
                 [int(v) for v in chunk_seed],
                 weighting,
             )
-            wins += chunk_wins
-            total += weight
-        return {"wins": wins, "weight": total, "count": int(np.sum(chunk_sizes))}
+        return {"wins": wins, "weights": weights}
 
     # --- pose uncertainty -------------------------------------------------------------
 
     @input(Polygon, "polygon")
-    @input(Optional[Float[2]], "center_of_mass", default=None)
     @input(Float[2], "approach_direction", doc="the first jaw's approach, part frame")
+    @input(Optional[Float[2]], "center_of_mass", default=None)
     @input(
         Float,
         "offset",
@@ -379,8 +387,8 @@ class Grasping(Service):
     def analyzePoseUncertainty(
         self,
         polygon: np.ndarray,
-        center_of_mass: np.ndarray | None,
         approach_direction: np.ndarray,
+        center_of_mass: np.ndarray | None,
         offset: float,
         gripper_width: float | None,
         opening: float | None,

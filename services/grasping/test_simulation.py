@@ -55,6 +55,6 @@ def test_outcomes_do_not_flip_with_solver_iterations(name: str):
     ten = simulate(part, center, grasp, lateral, rotation, 0.7, iterations=10)
     thirty = simulate(part, center, grasp, lateral, rotation, 0.7, iterations=30)
     assert np.array_equal(ten, thirty)
-    assert 0 < ten.sum()  # the grasp works on some poses
+    assert ten.sum() > 0  # the grasp works on some poses
     again = simulate(part, center, grasp, lateral, rotation, 0.7, iterations=10)
     assert np.array_equal(ten, again)  # deterministic

@@ -1,0 +1,245 @@
+"""Grasping figures, through a real gateway and workers of ``example/Grasping``.
+
+    python bench/grasping.py [--only parts,elimination,speedup,pose] [--workers 2]
+
+- parts: Q* and runtime for every part of ``datasets/parts/brackets`` under the paper's three
+  configurations, C1 (d_C 0, rho 1.5, 5 angles), C2 (0.03, 7.5, 9), C3 (0.09, 20, 15), with
+  N = 100 perturbations, vertex std 0.2 r and centre-of-mass std 0.7 r (r the part's maximum
+  radius; d_C in units of r too), gripper width 25% of the diameter, mu 0.7; one worker.
+  Whisker diagrams of C2 go to bench/whiskers/.
+- elimination: for every part, 20 seeds: non-adaptive (one set of 100) against adaptive
+  (schedule [5, 5, 10, 20, 60], R = 0.8) on C2: evaluations saved and Q*_adaptive / Q*.
+- speedup: C3 on every part with the perturbations split over 1 and over ``--workers``
+  workers (``bench/grasping_scaling.py`` measures the curve for any number).
+- pose: 10,000 simulated poses of one grasp on the tape-dispenser-like part over the
+  workers, and the 10 x 10 sweep of position std (0.055d..1.11d) and orientation std
+  (5..60 degrees), 100 samples each, as bench/grasping_pose_sweep.svg (Figure 3.23).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import brass
+from orchestrator.embedded import EmbeddedValkey
+from orchestrator.local import LocalCluster
+
+ROOT = Path(__file__).resolve().parent.parent
+PARTS = ROOT / "datasets" / "parts" / "brackets"
+CONFIGS = {"C1": (0.0, 1.5, 5), "C2": (0.03, 7.5, 9), "C3": (0.09, 20.0, 15)}
+SHAPE = {"vertex_std": 0.2, "com_std": 0.7, "relative": True, "friction": 0.7}
+
+
+def parts() -> dict[str, dict[str, Any]]:
+    return {p.stem: json.loads(p.read_text()) for p in sorted(PARTS.glob("*.json"))}
+
+
+def config(name: str) -> dict[str, Any]:
+    filter_distance, density, angles = CONFIGS[name]
+    return {
+        "filter_distance": filter_distance,
+        "density": density,
+        "approach_angles": list(np.linspace(-15, 15, angles)),
+    }
+
+
+def part_args(part: dict[str, Any]) -> dict[str, Any]:
+    args = {"polygon": part["polygon"]}
+    if "center_of_mass" in part:
+        args["center_of_mass"] = part["center_of_mass"]
+    return args
+
+
+def bench_parts(proxy: Any) -> None:
+    out = ROOT / "bench" / "whiskers"
+    out.mkdir(exist_ok=True)
+    print("\n## Q* and runtime per part (one worker, N = 100)")
+    print("| part | C1 Q* | C1 s | C2 Q* | C2 s | C3 Q* | C3 s |")
+    print("|---|---|---|---|---|---|---|")
+    times: dict[str, list[float]] = {c: [] for c in CONFIGS}
+    for name, part in parts().items():
+        row = [name]
+        for c in CONFIGS:
+            began = time.perf_counter()
+            result = proxy.analyzeShapeUncertainty(
+                **part_args(part), **SHAPE, **config(c), perturbations=[100]
+            )
+            elapsed = time.perf_counter() - began
+            times[c].append(elapsed)
+            row += [f"{result.best['quality']:.3f}", f"{elapsed:.2f}"]
+        svg = proxy.whiskerDiagram(**part_args(part), **SHAPE, **config("C2"), perturbations=[100])
+        (out / f"{name}.svg").write_text(svg)
+        print("| " + " | ".join(row) + " |", flush=True)
+    for c, values in times.items():
+        print(f"{c}: mean {np.mean(values):.3f} s, max {np.max(values):.3f} s per part")
+
+
+def bench_elimination(proxy: Any, seeds: int = 20) -> None:
+    print(f"\n## Adaptive elimination (C2, {seeds} seeds per part)")
+    saved, ratios, judged = [], [], []
+    for name, part in parts().items():
+        for seed in range(seeds):
+            common = {**part_args(part), **SHAPE, **config("C2"), "seed": seed}
+            full = proxy.analyzeShapeUncertainty(**common, perturbations=[100])
+            adaptive = proxy.analyzeShapeUncertainty(
+                **common, perturbations=[5, 5, 10, 20, 60], elimination=0.8
+            )
+            saved.append(1 - adaptive.evaluations / full.evaluations)
+            if full.best["quality"] > 0:
+                ratios.append(adaptive.best["quality"] / full.best["quality"])
+                # The grasp the adaptive run picked, judged on the non-adaptive run's 100
+                # perturbations (the same candidates, in the same order).
+                key = (adaptive.best["edge"], adaptive.best["angle"], *adaptive.best["point"])
+                picked = next(
+                    i
+                    for i, g in enumerate(adaptive.grasps)
+                    if (g["edge"], g["angle"], *g["point"]) == key
+                )
+                judged.append(full.grasps[picked]["quality"] / full.best["quality"])
+        print(f"  {name}: saved {np.mean(saved[-seeds:]):.1%}", flush=True)
+    print(f"evaluations saved: {np.mean(saved):.1%} (mean over parts and seeds)")
+    print(
+        f"Q*_adaptive / Q*_non-adaptive, as reported: {np.mean(ratios):.1%} (mean of "
+        f"{len(ratios)}; each Q* on its own perturbations)"
+    )
+    print(
+        f"Q(adaptive's pick) / Q*_non-adaptive, on the same 100 perturbations: "
+        f"{np.mean(judged):.1%}"
+    )
+
+
+def bench_speedup(proxy: Any, workers: int) -> None:
+    print(f"\n## Fan-out speedup, C3, 1 vs {workers} workers")
+    totals = {1: 0.0, workers: 0.0}
+    for _name, part in parts().items():
+        for w in (1, workers):
+            began = time.perf_counter()
+            proxy.analyzeShapeUncertainty(
+                **part_args(part), **SHAPE, **config("C3"), perturbations=[100], workers=w
+            )
+            totals[w] += time.perf_counter() - began
+    print(
+        f"1 worker: {totals[1]:.2f} s; {workers} workers: {totals[workers]:.2f} s; "
+        f"speedup {totals[1] / totals[workers]:.2f}x"
+    )
+
+
+def bench_pose(proxy: Any, workers: int) -> None:
+    part = parts()["tape_dispenser"]
+    polygon = np.array(part["polygon"], dtype=float)
+    diameter = float(np.max(np.linalg.norm(polygon[:, None] - polygon[None], axis=2)))
+    grasp = {"polygon": part["polygon"], "approach_direction": [0.0, 1.0], "offset": 0.0}
+    print(f"\n## Pose uncertainty (tape dispenser, grasp from below, {workers} workers)")
+    began = time.perf_counter()
+    result = proxy.analyzePoseUncertainty(
+        **grasp,
+        position_std=0.2 * diameter,
+        orientation_std=20.0,
+        samples=10_000,
+        workers=workers,
+        _timeout_s=600,
+    )
+    print(f"10,000 samples: {time.perf_counter() - began:.2f} s, quality {result.quality:.3f}")
+    positions = np.linspace(0.055, 1.11, 10) * diameter
+    orientations = np.linspace(5, 60, 10)
+    grid = np.zeros((10, 10))
+    began = time.perf_counter()
+    for i, position in enumerate(positions):
+        for j, orientation in enumerate(orientations):
+            grid[i, j] = proxy.analyzePoseUncertainty(
+                **grasp,
+                position_std=float(position),
+                orientation_std=float(orientation),
+                samples=100,
+                seed=100 * i + j,
+                workers=workers,
+            ).quality
+    print(f"10 x 10 sweep: {time.perf_counter() - began:.1f} s")
+    print("quality (rows: position std / d; columns: orientation std, degrees)")
+    print("       " + " ".join(f"{o:5.0f}" for o in orientations))
+    for i, position in enumerate(positions):
+        print(f"{position / diameter:6.3f} " + " ".join(f"{q:5.2f}" for q in grid[i]))
+    rises = sum(
+        int(np.any(np.diff(grid[i]) > 0.05)) for i in range(10)
+    )  # a rise of 5 points or more along a row
+    print(f"rows where quality rises with orientation std (non-monotone): {rises} of 10")
+    (ROOT / "bench" / "grasping_pose_sweep.svg").write_text(
+        sweep_svg(grid, positions / diameter, orientations)
+    )
+
+
+def sweep_svg(grid: np.ndarray, positions: np.ndarray, orientations: np.ndarray) -> str:
+    """Figure 3.23's dots: black for quality 1, white for 0."""
+    cell, left, top = 40, 70, 30
+    size_w, size_h = left + cell * 10 + 20, top + cell * 10 + 50
+    parts = [
+        f'<svg xmlns="http://www.w3.org/2000/svg" width="{size_w}" height="{size_h}">',
+        f'<rect width="{size_w}" height="{size_h}" fill="white"/>',
+        '<text x="10" y="18" font-family="sans-serif" font-size="13">quality of one grasp '
+        "under pose uncertainty (black = 1)</text>",
+    ]
+    for i in range(10):
+        for j in range(10):
+            shade = round(255 * (1 - grid[i, j]))
+            cx, cy = left + cell * j + cell / 2, top + cell * (9 - i) + cell / 2
+            parts.append(
+                f'<circle cx="{cx}" cy="{cy}" r="15" fill="rgb({shade},{shade},{shade})" '
+                'stroke="black" stroke-width="0.5"/>'
+            )
+        parts.append(
+            f'<text x="8" y="{top + cell * (9 - i) + cell / 2 + 4}" font-family="sans-serif" '
+            f'font-size="11">{positions[i]:.3f}d</text>'
+        )
+    for j in range(10):
+        parts.append(
+            f'<text x="{left + cell * j + 8}" y="{top + cell * 10 + 16}" '
+            f'font-family="sans-serif" font-size="11">{orientations[j]:.0f}°</text>'
+        )
+    parts.append(
+        f'<text x="{left + 100}" y="{top + cell * 10 + 38}" font-family="sans-serif" '
+        'font-size="12">orientation std (position std up the side)</text>'
+    )
+    parts.append("</svg>")
+    return "\n".join(parts)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--only", default="parts,elimination,speedup,pose")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--seeds", type=int, default=20)
+    args = parser.parse_args()
+    wanted = set(args.only.split(","))
+    tmp = Path(tempfile.mkdtemp(prefix="brass-bench-"))
+    valkey = EmbeddedValkey(persist=False).start()
+    cluster = LocalCluster(valkey.url, tmp / "data", call_timeout_s=900)
+    try:
+        service = cluster.load(ROOT / "services" / "grasping" / "service.py")
+        for _ in range(args.workers):
+            cluster.worker(service)
+        proxy = brass.connect(f"{cluster.url}/services/{service}", timeout_s=900)
+        proxy.analyzeShapeUncertainty([[0, 0], [1, 0], [0, 1]], perturbations=[10])  # warm up
+        if "parts" in wanted:
+            bench_parts(proxy)
+        if "elimination" in wanted:
+            bench_elimination(proxy, args.seeds)
+        if "speedup" in wanted:
+            bench_speedup(proxy, args.workers)
+        if "pose" in wanted:
+            bench_pose(proxy, args.workers)
+    finally:
+        cluster.close()
+        valkey.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,144 @@
+"""``example/Grasping`` through a real gateway and two workers: shape and pose uncertainty, the
+fan-out over the service's own workers, diagrams, the parts dataset, bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import brass
+from brass import codecs
+from tests.conftest import ROOT, Cluster
+
+GRASPING = ROOT / "services" / "grasping" / "service.py"
+PARTS = ROOT / "datasets" / "parts"
+RECTANGLE = [[0, 0], [4, 0], [4, 2], [0, 2]]
+
+
+@pytest.fixture(scope="module")
+def grasping(cluster: Cluster) -> str:
+    service = cluster.load(GRASPING)
+    cluster.worker(service)
+    cluster.worker(service)
+    return service
+
+
+def _proxy(cluster: Cluster, service: str) -> brass.ServiceProxy:
+    return brass.connect(f"{cluster.url}/services/{service}")
+
+
+def test_shape_uncertainty_on_a_rectangle(cluster: Cluster, grasping: str):
+    result = _proxy(cluster, grasping).analyzeShapeUncertainty(
+        RECTANGLE, vertex_std=0.001, com_std=0.001, gripper_width=2.0, perturbations=[50]
+    )
+    assert result.best["quality"] >= 0.99
+    assert result.evaluations == 50 * len(result.grasps)
+    assert result.perturbations_used == 50
+    assert {g["edge"] for g in result.grasps} == {0, 1, 2, 3}
+
+
+def test_fan_out_gives_the_same_answer_as_one_worker(cluster: Cluster, grasping: str):
+    proxy = _proxy(cluster, grasping)
+    args = {
+        "polygon": json.loads((PARTS / "brackets" / "L_bracket.json").read_text())["polygon"],
+        "vertex_std": 0.03,
+        "com_std": 0.1,
+        "relative": True,
+        "density": 4.0,
+        "perturbations": [30, 30],
+        "elimination": 0.5,
+    }
+    alone = proxy.analyzeShapeUncertainty(**args, workers=1)
+    spread = proxy.analyzeShapeUncertainty(**args, workers=2)
+    assert [g["quality"] for g in alone.grasps] == [g["quality"] for g in spread.grasps]
+    assert alone.evaluations == spread.evaluations
+    # Launching spare jobs: the first to come back are used, at least the schedule's count.
+    spare = proxy.analyzeShapeUncertainty(**args, workers=2, spare=2)
+    assert spare.perturbations_used >= 60
+    assert 0 <= spare.best["quality"] <= 1
+
+
+def test_pose_uncertainty_is_deterministic_and_fans_out(cluster: Cluster, grasping: str):
+    proxy = _proxy(cluster, grasping)
+    part = json.loads((PARTS / "brackets" / "tape_dispenser.json").read_text())["polygon"]
+    args = {
+        "polygon": part,
+        "approach_direction": [0.0, 1.0],
+        "position_std": 0.8,
+        "orientation_std": 30.0,
+        "samples": 300,
+        "seed": 4,
+        "outcomes": True,
+    }
+    one = proxy.analyzePoseUncertainty(**args, workers=1)
+    two = proxy.analyzePoseUncertainty(**args, workers=2)
+    assert 0 < one.quality < 1
+    assert one.quality == two.quality
+    assert np.array_equal(one.samples, two.samples)
+    assert one.samples.shape == (300, 3)
+    certain = proxy.analyzePoseUncertainty(RECTANGLE, [0.0, 1.0], samples=20)
+    assert certain.quality == 1.0
+
+
+def test_plan_grasps_and_whiskers(cluster: Cluster, grasping: str):
+    proxy = _proxy(cluster, grasping)
+    grasps = proxy.planGrasps(
+        RECTANGLE, pose=[1.0, 2.0, 90.0], pose_std=[0.1, 5.0], count=3, samples=20
+    )
+    assert len(grasps) == 3
+    qualities = [g["quality"] for g in grasps]
+    assert qualities == sorted(qualities, reverse=True) and qualities[0] > 0.5
+    svg = proxy.whiskerDiagram(RECTANGLE, vertex_std=0.01, perturbations=[20])
+    assert svg.startswith("<svg") and "Q* =" in svg and svg.rstrip().endswith("</svg>")
+
+
+def test_parts_dataset_recipe(cluster: Cluster):
+    subprocess.run(
+        [sys.executable, str(PARTS / "recipe.py"), "--url", cluster.url],
+        env=cluster.env,
+        check=True,
+        capture_output=True,
+    )
+    info = brass.connect_to_dataset("parts/brackets", url=cluster.url).info()
+    assert info["latest"] >= 1
+    root = cluster.data_dir / "datasets" / "parts" / "brackets" / "versions" / str(info["latest"])
+    names = sorted(p.stem for p in root.glob("*.json"))
+    assert len(names) == 16 and "tape_dispenser" in names and "tol_rectangle" in names
+
+
+@pytest.mark.parametrize(
+    ("body", "field"),
+    [
+        ({"polygon": [[0, 0], [1, 1], [1, 0], [0, 1]]}, "polygon"),
+        ({"polygon": [[0, 0], [1, 1]]}, "polygon"),
+        ({"polygon": RECTANGLE, "vertex_std": -0.1}, "vertex_std"),
+        ({"polygon": RECTANGLE, "com_std": -1}, "com_std"),
+        ({"polygon": RECTANGLE, "friction": -0.5}, "friction"),
+        ({"polygon": RECTANGLE, "elimination": 1.0}, "elimination"),
+        ({"polygon": RECTANGLE, "perturbations": []}, "perturbations"),
+        ({"polygon": RECTANGLE, "vertex_stds": [0.1, 0.1]}, "vertex_stds"),
+        ({"polygon": RECTANGLE, "weighting": "max"}, "weighting"),
+    ],
+)
+def test_bad_input_is_a_400_naming_the_field(
+    cluster: Cluster, grasping: str, body: dict, field: str
+):
+    response = cluster.post(grasping, "analyzeShapeUncertainty", body)
+    assert response.status_code == 400, response.text
+    error = codecs.decode(response.content, codecs.JSON)["error"]
+    assert error["field"] == field
+
+
+def test_bad_pose_input_is_a_400(cluster: Cluster, grasping: str):
+    body = {"polygon": RECTANGLE, "approach_direction": [0, 0]}
+    response = cluster.post(grasping, "analyzePoseUncertainty", body)
+    assert response.status_code == 400
+    assert response.json()["error"]["field"] == "approach_direction"
+    body = {"polygon": RECTANGLE, "approach_direction": [0, 1], "orientation_std": -5}
+    response = cluster.post(grasping, "analyzePoseUncertainty", body)
+    assert response.status_code == 400
+    assert response.json()["error"]["field"] == "orientation_std"
