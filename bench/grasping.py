@@ -82,12 +82,18 @@ def bench_parts(proxy: Any) -> None:
         print(f"{c}: mean {np.mean(values):.3f} s, max {np.max(values):.3f} s per part")
 
 
-def bench_elimination(proxy: Any, seeds: int = 20) -> None:
-    print(f"\n## Adaptive elimination (C2, {seeds} seeds per part)")
-    saved, ratios, judged = [], [], []
+def bench_elimination(proxy: Any, seeds: int = 20, weighting: str = "density") -> None:
+    print(f"\n## Adaptive elimination (C2, {seeds} seeds per part, {weighting} weighting)")
+    saved, ratios = [], []
     for name, part in parts().items():
         for seed in range(seeds):
-            common = {**part_args(part), **SHAPE, **config("C2"), "seed": seed}
+            common = {
+                **part_args(part),
+                **SHAPE,
+                **config("C2"),
+                "seed": seed,
+                "weighting": weighting,
+            }
             full = proxy.analyzeShapeUncertainty(**common, perturbations=[100])
             adaptive = proxy.analyzeShapeUncertainty(
                 **common, perturbations=[5, 5, 10, 20, 60], elimination=0.8
@@ -95,24 +101,15 @@ def bench_elimination(proxy: Any, seeds: int = 20) -> None:
             saved.append(1 - adaptive.evaluations / full.evaluations)
             if full.best["quality"] > 0:
                 ratios.append(adaptive.best["quality"] / full.best["quality"])
-                # The grasp the adaptive run picked, judged on the non-adaptive run's 100
-                # perturbations (the same candidates, in the same order).
-                key = (adaptive.best["edge"], adaptive.best["angle"], *adaptive.best["point"])
-                picked = next(
-                    i
-                    for i, g in enumerate(adaptive.grasps)
-                    if (g["edge"], g["angle"], *g["point"]) == key
-                )
-                judged.append(full.grasps[picked]["quality"] / full.best["quality"])
         print(f"  {name}: saved {np.mean(saved[-seeds:]):.1%}", flush=True)
     print(f"evaluations saved: {np.mean(saved):.1%} (mean over parts and seeds)")
     print(
-        f"Q*_adaptive / Q*_non-adaptive, as reported: {np.mean(ratios):.1%} (mean of "
-        f"{len(ratios)}; each Q* on its own perturbations)"
+        f"Q*_adaptive / Q*_non-adaptive: {np.mean(ratios):.1%} (mean of {len(ratios)}; the "
+        "same 100 perturbations, so the survivors' Q are the non-adaptive ones)"
     )
     print(
-        f"Q(adaptive's pick) / Q*_non-adaptive, on the same 100 perturbations: "
-        f"{np.mean(judged):.1%}"
+        f"worst: {np.min(ratios):.1%}; the overall best grasp kept: "
+        f"{np.mean(np.isclose(ratios, 1.0)):.0%} of runs"
     )
 
 
@@ -230,7 +227,8 @@ def main() -> None:
         if "parts" in wanted:
             bench_parts(proxy)
         if "elimination" in wanted:
-            bench_elimination(proxy, args.seeds)
+            bench_elimination(proxy, args.seeds, "density")
+            bench_elimination(proxy, args.seeds, "mean")
         if "speedup" in wanted:
             bench_speedup(proxy, args.workers)
         if "pose" in wanted:

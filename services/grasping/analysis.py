@@ -47,7 +47,7 @@ __all__ = [
     "Evaluator",
     "analyze",
     "candidates",
-    "chunk_seeds",
+    "chunks",
     "evaluate_chunk",
     "filter_polygon",
     "local_evaluator",
@@ -203,15 +203,20 @@ def perturb(
     center: np.ndarray,
     vertex_std: float | np.ndarray,
     com_std: float | None,
-    count: int,
-    rng: np.random.Generator,
+    indices: np.ndarray,
+    seed: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``count`` perturbed parts: vertices (count x N x 2), centres of mass (count x 2), and
-    each one's log probability density (up to a constant). ``com_std`` None puts each centre
+    """The perturbed parts numbered ``indices``: vertices (count x N x 2), centres of mass
+    (count x 2), and each one's log probability density (up to a constant). Perturbation k
+    is drawn from its own seed sequence (seed, k), so it is the same part whatever the
+    schedule, the chunking or the worker that draws it. ``com_std`` None puts each centre
     of mass at its perturbed part's centroid (the paper's tolerancing protocol)."""
+    count = len(indices)
     std = np.broadcast_to(np.asarray(vertex_std, dtype=float), (len(points),))
-    vertex_noise = rng.standard_normal((count, len(points), 2))
-    com_noise = rng.standard_normal((count, 2))
+    noise = np.empty((count, len(points) + 1, 2))
+    for row, k in enumerate(indices):
+        noise[row] = np.random.default_rng([seed, int(k)]).standard_normal((len(points) + 1, 2))
+    vertex_noise, com_noise = noise[:, :-1], noise[:, -1]
     vertices = points + vertex_noise * std[None, :, None]
     if com_std is None:
         centers = _centroids(vertices)
@@ -433,19 +438,20 @@ def _aligned_closure(
     return ok & (vertex_closure | friction_closure)
 
 
-#: Perturbations are drawn in chunks of this many, each from its own seed, so the draws do
-#: not depend on how the chunks are spread over workers.
+#: Perturbations are evaluated in chunks of this many consecutive indices (the unit of work
+#: spread over workers, and of the sums, which are always added in chunk order).
 CHUNK = 10
 
-#: Evaluate one perturbation set: (alive candidates, set index, count) -> (weighted wins per
-#: candidate, total weight, perturbations used).
+#: Evaluate one perturbation set: (alive candidates, index of its first perturbation, count)
+#: -> (weighted wins per candidate, total weight, perturbations used).
 Evaluator = Callable[[Candidates, int, int], tuple[np.ndarray, float, int]]
 
 
-def chunk_seeds(seed: int, set_index: int, count: int) -> list[tuple[list[int], int]]:
-    """The chunks of one perturbation set: (seed sequence, perturbations) each."""
-    chunks = math.ceil(count / CHUNK)
-    return [([seed, set_index, j], min(CHUNK, count - j * CHUNK)) for j in range(chunks)]
+def chunks(start: int, count: int) -> list[tuple[int, int]]:
+    """The chunks of perturbations start .. start+count-1: (first index, size) each."""
+    return [
+        (first, min(CHUNK, start + count - first)) for first in range(start, start + count, CHUNK)
+    ]
 
 
 def evaluate_chunk(
@@ -456,14 +462,15 @@ def evaluate_chunk(
     com_std: float | None,
     width: float,
     friction: float,
+    first: int,
     count: int,
-    seed: list[int],
+    seed: int,
     weighting: str = "density",
 ) -> tuple[np.ndarray, float]:
-    """One chunk of perturbations: each candidate's weighted successes, and the chunk's
+    """Perturbations first .. first+count-1: each candidate's weighted successes, and their
     total weight."""
-    rng = np.random.default_rng(seed)
-    vertices, centers, log_density = perturb(points, center, vertex_std, com_std, count, rng)
+    indices = np.arange(first, first + count)
+    vertices, centers, log_density = perturb(points, center, vertex_std, com_std, indices, seed)
     # Densities share one constant across chunks and sets, so the weights add up.
     weights = np.exp(log_density) if weighting == "density" else np.ones(count)
     wins = np.zeros(len(grasps))
@@ -484,9 +491,9 @@ def local_evaluator(
 ) -> Evaluator:
     """Every chunk in this process."""
 
-    def evaluate(grasps: Candidates, set_index: int, count: int) -> tuple[np.ndarray, float, int]:
+    def evaluate(grasps: Candidates, start: int, count: int) -> tuple[np.ndarray, float, int]:
         wins, total = np.zeros(len(grasps)), 0.0
-        for chunk_seed, size in chunk_seeds(seed, set_index, count):
+        for first, size in chunks(start, count):
             chunk_wins, weight = evaluate_chunk(
                 points,
                 center,
@@ -495,8 +502,9 @@ def local_evaluator(
                 com_std,
                 width,
                 friction,
+                first,
                 size,
-                chunk_seed,
+                seed,
                 weighting,
             )
             wins += chunk_wins
@@ -520,9 +528,11 @@ def analyze(
     wins = np.zeros(len(grasps))
     weights_seen = np.zeros(len(grasps))
     evaluations = used = 0
-    ties = np.random.default_rng([seed, len(schedule), 2**31])
+    ties = np.random.default_rng([seed, 2**31])
+    start = 0
     for m, count in enumerate(schedule):
-        set_wins, weight, done = evaluate(grasps.subset(alive), m, count)
+        set_wins, weight, done = evaluate(grasps.subset(alive), start, count)
+        start += count
         wins[alive] += set_wins
         weights_seen[alive] += weight
         evaluations += done * len(alive)

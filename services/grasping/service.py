@@ -31,7 +31,7 @@ from brass import (
 )
 from brass.errors import InputError
 
-Grasp = Record("Grasp", point=Float[2], edge=Int, angle=Float, quality=Float)
+Grasp = Record("Grasp", point=Float[2], edge=Int, angle=Float, quality=Float, eliminated=Bool)
 PoseGraspRecord = Record(
     "PoseGrasp", direction=Float[2], point=Float[2], offset=Float, quality=Float
 )
@@ -39,6 +39,7 @@ WEIGHTINGS = ("density", "mean")
 POSE_BATCH = 100  # simulated samples per pymunk space (and per sub-call chunk)
 MAX_CANDIDATES = 20000
 MAX_SAMPLES = 200000
+SPARE_OFFSET = 10**9  # perturbation numbers of spare jobs, beyond any schedule
 
 
 def _part(
@@ -117,7 +118,11 @@ class Grasping(Service):
     vertices in part units (either orientation; not self-intersecting); angles are degrees."""
 
     @_shape_inputs
-    @output(List[Grasp], "grasps", doc="every candidate with its Q")
+    @output(
+        List[Grasp],
+        "grasps",
+        doc="every candidate with its Q (an eliminated one's over the sets it saw)",
+    )
     @output(Grasp, "best", doc="the candidate with the highest Q")
     @output(Int, "evaluations", doc="grasp-perturbation evaluations done (eta)")
     @output(Int, "perturbations_used", doc="perturbations that entered Q")
@@ -215,19 +220,24 @@ class Grasping(Service):
             "seed": seed,
         }
         evaluate = self._fanned_evaluator(common, workers, spare)
-        quality, evaluations, _, used = analysis.analyze(
+        quality, evaluations, alive, used = analysis.analyze(
             grasps, list(perturbations), elimination, evaluate, seed
         )
+        surviving = np.zeros(len(grasps), dtype=bool)
+        surviving[alive] = True
         records = [
             {
                 "point": grasps.points[i],
                 "edge": int(grasps.edges[i]),
                 "angle": float(np.degrees(grasps.angles[i])),
                 "quality": float(quality[i]),
+                "eliminated": not surviving[i],
             }
             for i in range(len(grasps))
         ]
-        best = int(np.argmax(quality))
+        # The best of the candidates that saw every perturbation (an eliminated one's Q is
+        # over the sets it saw).
+        best = int(alive[np.argmax(quality[alive])])
         result = {
             "grasps": records,
             "best": records[best],
@@ -247,14 +257,13 @@ class Grasping(Service):
         """Each perturbation set's chunks, grouped into ``workers`` jobs (plus ``spare``
         extra jobs of fresh chunks), run by ``fanout.run_jobs``."""
 
-        def evaluate(
-            grasps: Candidates, set_index: int, count: int
-        ) -> tuple[np.ndarray, float, int]:
-            chunks = analysis.chunk_seeds(common["seed"], set_index, count)
+        def evaluate(grasps: Candidates, start: int, count: int) -> tuple[np.ndarray, float, int]:
+            chunks = analysis.chunks(start, count)
             groups = [
                 list(range(j, len(chunks), workers)) for j in range(min(workers, len(chunks)))
             ]
-            extra = analysis.chunk_seeds(common["seed"], set_index + 10_000, spare * analysis.CHUNK)
+            # Spare chunks draw perturbations no set of the schedule uses.
+            extra = analysis.chunks(SPARE_OFFSET + start, spare * analysis.CHUNK)
             jobs, keys = [], []
             for group in groups:
                 jobs.append(self._job(common, grasps, [chunks[j] for j in group]))
@@ -289,14 +298,14 @@ class Grasping(Service):
 
     @staticmethod
     def _job(
-        common: dict[str, Any], grasps: Candidates, chunks: list[tuple[list[int], int]]
+        common: dict[str, Any], grasps: Candidates, chunks: list[tuple[int, int]]
     ) -> dict[str, Any]:
         return {
             **common,
             "points": grasps.points,
             "directions": grasps.directions,
             "angles": grasps.angles,
-            "chunk_seeds": np.array([seed for seed, _ in chunks], dtype=np.int64),
+            "chunk_starts": np.array([first for first, _ in chunks], dtype=np.int64),
             "chunk_sizes": np.array([size for _, size in chunks], dtype=np.int64),
         }
 
@@ -315,7 +324,7 @@ class Grasping(Service):
     @input(Float[None, 2], "points", doc="candidates' nominal contact points")
     @input(Float[None, 2], "directions", doc="candidates' approach directions")
     @input(Float[...], "angles", doc="candidates' approach angles (radians)")
-    @input(Array("int64", (None, 3)), "chunk_seeds", doc="seed sequences of the chunks")
+    @input(Array("int64", (None,)), "chunk_starts", doc="first perturbation of each chunk")
     @input(Array("int64", (None,)), "chunk_sizes", doc="perturbations per chunk")
     @output(Float[None, None], "wins", doc="per chunk, weighted successes per candidate")
     @output(Float[...], "weights", doc="per chunk, the total weight of its perturbations")
@@ -332,7 +341,7 @@ class Grasping(Service):
         points: np.ndarray,
         directions: np.ndarray,
         angles: np.ndarray,
-        chunk_seeds: np.ndarray,
+        chunk_starts: np.ndarray,
         chunk_sizes: np.ndarray,
     ) -> dict[str, Any]:
         """A share of a perturbation set (the fan-out's sub-call): chunks of perturbations,
@@ -340,7 +349,7 @@ class Grasping(Service):
         grasps = Candidates(points, directions, angles, np.zeros(len(angles), dtype=int), polygon)
         wins = np.zeros((len(chunk_sizes), len(angles)))
         weights = np.zeros(len(chunk_sizes))
-        for row, (chunk_seed, size) in enumerate(zip(chunk_seeds, chunk_sizes, strict=True)):
+        for row, (first, size) in enumerate(zip(chunk_starts, chunk_sizes, strict=True)):
             wins[row], weights[row] = analysis.evaluate_chunk(
                 polygon,
                 center_of_mass,
@@ -349,8 +358,9 @@ class Grasping(Service):
                 com_std,
                 gripper_width,
                 friction,
+                int(first),
                 int(size),
-                [int(v) for v in chunk_seed],
+                seed,
                 weighting,
             )
         return {"wins": wins, "weights": weights}

@@ -149,3 +149,14 @@ def test_near_edge_tolerance_matters_more_on_the_rectangle():
         evaluate = analysis.local_evaluator(part, center, stds, None, width, 0.7, 1, "mean")
         raised[name] = analysis.analyze(best, [200], 0.0, evaluate, 1)[0][0]
     assert raised["near"] < raised["others"] < quality.max()
+
+
+def test_perturbations_are_the_same_whatever_the_schedule():
+    grasps = analysis.candidates(RECTANGLE, 0.0, 2, np.radians([-10.0, 0.0, 10.0]))
+    center = RECTANGLE.mean(axis=0)
+    evaluate = analysis.local_evaluator(RECTANGLE, center, 0.05, 0.1, 1.0, 0.7, 5)
+    whole = analysis.analyze(grasps, [100], 0.0, evaluate, 5)[0]
+    split = analysis.analyze(grasps, [25, 75], 0.0, evaluate, 5)[0]
+    assert np.allclose(whole, split, rtol=1e-12, atol=1e-12)
+    other_seed = analysis.local_evaluator(RECTANGLE, center, 0.05, 0.1, 1.0, 0.7, 6)
+    assert not np.allclose(whole, analysis.analyze(grasps, [100], 0.0, other_seed, 6)[0])
