@@ -7,8 +7,10 @@
   N = 100 perturbations, vertex std 0.2 r and centre-of-mass std 0.7 r (r the part's maximum
   radius; d_C in units of r too), gripper width 25% of the diameter, mu 0.7; one worker.
   Whisker diagrams of C2 go to bench/whiskers/.
-- elimination: for every part, 20 seeds: non-adaptive (one set of 100) against adaptive
-  (schedule [5, 5, 10, 20, 60], R = 0.8) on C2: evaluations saved and Q*_adaptive / Q*.
+- elimination: the paper's study (d_C 0.06, rho 6, 5 angles, N = 70): for every part and 20
+  seeds, one set of 70 against the schedule [2, 3, 5, 60] with R = 0.7, on the same
+  perturbations: evaluations saved and Q*_adaptive / Q*, at the default tolerances and at
+  tighter ones (0.05r / 0.15r), with both weightings.
 - speedup: C3 on every part with the perturbations split over 1 and over ``--workers``
   workers (``bench/grasping_scaling.py`` measures the curve for any number).
 - pose: 10,000 simulated poses of one grasp on the tape-dispenser-like part over the
@@ -82,35 +84,51 @@ def bench_parts(proxy: Any) -> None:
         print(f"{c}: mean {np.mean(values):.3f} s, max {np.max(values):.3f} s per part")
 
 
-def bench_elimination(proxy: Any, seeds: int = 20, weighting: str = "density") -> None:
-    print(f"\n## Adaptive elimination (C2, {seeds} seeds per part, {weighting} weighting)")
-    saved, ratios = [], []
-    for name, part in parts().items():
-        for seed in range(seeds):
-            common = {
-                **part_args(part),
-                **SHAPE,
-                **config("C2"),
-                "seed": seed,
-                "weighting": weighting,
-            }
-            full = proxy.analyzeShapeUncertainty(**common, perturbations=[100])
-            adaptive = proxy.analyzeShapeUncertainty(
-                **common, perturbations=[5, 5, 10, 20, 60], elimination=0.8
+#: The paper's adaptive-elimination study (section 3.5): d_C 0.06, rho 6, 5 angles, N = 70.
+ADAPTIVE = {"filter_distance": 0.06, "density": 6.0, "approach_angles": [-15, -7.5, 0, 7.5, 15]}
+SCHEDULE, ELIMINATION = [2, 3, 5, 60], 0.7
+TOLERANCES = {"0.2r/0.7r": (0.2, 0.7), "0.05r/0.15r": (0.05, 0.15)}
+
+
+def bench_elimination(proxy: Any, seeds: int = 20) -> None:
+    print(
+        f"\n## Adaptive elimination: schedule {SCHEDULE}, R = {ELIMINATION} against one set "
+        f"of {sum(SCHEDULE)}; d_C 0.06, rho 6, 5 angles; {seeds} seeds per part"
+    )
+    print(
+        "| tolerances (vertex/com std) | weighting | evaluations saved | Q*_adaptive / Q* "
+        "| worst | best grasp kept |"
+    )
+    print("|---|---|---|---|---|---|")
+    for label, (vertex, com) in TOLERANCES.items():
+        for weighting in ("density", "mean"):
+            saved, ratios = [], []
+            for part in parts().values():
+                for seed in range(seeds):
+                    common = {
+                        **part_args(part),
+                        **ADAPTIVE,
+                        "vertex_std": vertex,
+                        "com_std": com,
+                        "relative": True,
+                        "friction": 0.7,
+                        "seed": seed,
+                        "weighting": weighting,
+                    }
+                    full = proxy.analyzeShapeUncertainty(**common, perturbations=[sum(SCHEDULE)])
+                    adaptive = proxy.analyzeShapeUncertainty(
+                        **common, perturbations=SCHEDULE, elimination=ELIMINATION
+                    )
+                    saved.append(1 - adaptive.evaluations / full.evaluations)
+                    if full.best["quality"] > 0:
+                        # The same perturbations: the survivors' Q are the non-adaptive ones.
+                        ratios.append(adaptive.best["quality"] / full.best["quality"])
+            kept = np.mean(np.isclose(ratios, 1.0))
+            print(
+                f"| {label} | {weighting} | {np.mean(saved):.1%} | {np.mean(ratios):.1%} "
+                f"| {np.min(ratios):.1%} | {kept:.0%} |",
+                flush=True,
             )
-            saved.append(1 - adaptive.evaluations / full.evaluations)
-            if full.best["quality"] > 0:
-                ratios.append(adaptive.best["quality"] / full.best["quality"])
-        print(f"  {name}: saved {np.mean(saved[-seeds:]):.1%}", flush=True)
-    print(f"evaluations saved: {np.mean(saved):.1%} (mean over parts and seeds)")
-    print(
-        f"Q*_adaptive / Q*_non-adaptive: {np.mean(ratios):.1%} (mean of {len(ratios)}; the "
-        "same 100 perturbations, so the survivors' Q are the non-adaptive ones)"
-    )
-    print(
-        f"worst: {np.min(ratios):.1%}; the overall best grasp kept: "
-        f"{np.mean(np.isclose(ratios, 1.0)):.0%} of runs"
-    )
 
 
 def bench_speedup(proxy: Any, workers: int) -> None:
@@ -164,10 +182,15 @@ def bench_pose(proxy: Any, workers: int) -> None:
     print("       " + " ".join(f"{o:5.0f}" for o in orientations))
     for i, position in enumerate(positions):
         print(f"{position / diameter:6.3f} " + " ".join(f"{q:5.2f}" for q in grid[i]))
-    rises = sum(
-        int(np.any(np.diff(grid[i]) > 0.05)) for i in range(10)
-    )  # a rise of 5 points or more along a row
-    print(f"rows where quality rises with orientation std (non-monotone): {rises} of 10")
+    # A rise along a row (more orientation uncertainty, better quality) counts when it
+    # exceeds twice the standard error of the difference of two 100-sample estimates.
+    error = np.sqrt(grid * (1 - grid) / 100 + 1e-12)
+    noise = 2 * np.sqrt(error[:, 1:] ** 2 + error[:, :-1] ** 2)
+    rises = np.argwhere(np.diff(grid, axis=1) > noise)
+    print(
+        f"rises with orientation std beyond noise: {len(rises)} (row, column) pairs "
+        f"{[(int(i), int(j)) for i, j in rises]}"
+    )
     (ROOT / "bench" / "grasping_pose_sweep.svg").write_text(
         sweep_svg(grid, positions / diameter, orientations)
     )
@@ -227,8 +250,7 @@ def main() -> None:
         if "parts" in wanted:
             bench_parts(proxy)
         if "elimination" in wanted:
-            bench_elimination(proxy, args.seeds, "density")
-            bench_elimination(proxy, args.seeds, "mean")
+            bench_elimination(proxy, args.seeds)
         if "speedup" in wanted:
             bench_speedup(proxy, args.workers)
         if "pose" in wanted:

@@ -36,9 +36,11 @@ def test_shape_uncertainty_on_a_rectangle(cluster: Cluster, grasping: str):
         RECTANGLE, vertex_std=0.001, com_std=0.001, gripper_width=2.0, perturbations=[50]
     )
     assert result.best["quality"] >= 0.99
-    assert result.evaluations == 50 * len(result.grasps)
+    assert result.evaluations == 50 * len(result.grasps["quality"])
     assert result.perturbations_used == 50
-    assert {g["edge"] for g in result.grasps} == {0, 1, 2, 3}
+    assert set(result.grasps["edges"]) == {0, 1, 2, 3}
+    assert result.grasps["points"].shape == (len(result.grasps["quality"]), 2)
+    assert not result.grasps["eliminated"].any()
 
 
 def test_fan_out_gives_the_same_answer_as_one_worker(cluster: Cluster, grasping: str):
@@ -54,7 +56,7 @@ def test_fan_out_gives_the_same_answer_as_one_worker(cluster: Cluster, grasping:
     }
     alone = proxy.analyzeShapeUncertainty(**args, workers=1)
     spread = proxy.analyzeShapeUncertainty(**args, workers=2)
-    assert [g["quality"] for g in alone.grasps] == [g["quality"] for g in spread.grasps]
+    assert np.array_equal(alone.grasps["quality"], spread.grasps["quality"])
     assert alone.evaluations == spread.evaluations
     # Launching spare jobs: the first to come back are used, at least the schedule's count.
     spare = proxy.analyzeShapeUncertainty(**args, workers=2, spare=2)

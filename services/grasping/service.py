@@ -32,6 +32,15 @@ from brass import (
 from brass.errors import InputError
 
 Grasp = Record("Grasp", point=Float[2], edge=Int, angle=Float, quality=Float, eliminated=Bool)
+#: Every candidate, as columns (row i is candidate i): compact in every format.
+Grasps = Record(
+    "Grasps",
+    points=Float[None, 2],
+    edges=Array("int64", (None,)),
+    angles=Float[...],
+    quality=Float[...],
+    eliminated=Array("bool", (None,)),
+)
 PoseGraspRecord = Record(
     "PoseGrasp", direction=Float[2], point=Float[2], offset=Float, quality=Float
 )
@@ -119,9 +128,10 @@ class Grasping(Service):
 
     @_shape_inputs
     @output(
-        List[Grasp],
+        Grasps,
         "grasps",
-        doc="every candidate with its Q (an eliminated one's over the sets it saw)",
+        doc="every candidate as columns (row i: candidate i) with its Q (an eliminated "
+        "one's over the sets it saw)",
     )
     @output(Grasp, "best", doc="the candidate with the highest Q")
     @output(Int, "evaluations", doc="grasp-perturbation evaluations done (eta)")
@@ -225,22 +235,26 @@ class Grasping(Service):
         )
         surviving = np.zeros(len(grasps), dtype=bool)
         surviving[alive] = True
-        records = [
-            {
-                "point": grasps.points[i],
-                "edge": int(grasps.edges[i]),
-                "angle": float(np.degrees(grasps.angles[i])),
-                "quality": float(quality[i]),
-                "eliminated": not surviving[i],
-            }
-            for i in range(len(grasps))
-        ]
         # The best of the candidates that saw every perturbation (an eliminated one's Q is
         # over the sets it saw).
         best = int(alive[np.argmax(quality[alive])])
+        columns = {
+            "points": grasps.points,
+            "edges": grasps.edges.astype(np.int64),
+            "angles": np.degrees(grasps.angles),
+            "quality": quality,
+            "eliminated": ~surviving,
+        }
+        chosen = {
+            "point": grasps.points[best],
+            "edge": int(grasps.edges[best]),
+            "angle": float(np.degrees(grasps.angles[best])),
+            "quality": float(quality[best]),
+            "eliminated": False,
+        }
         result = {
-            "grasps": records,
-            "best": records[best],
+            "grasps": columns,
+            "best": chosen,
             "evaluations": int(evaluations),
             "perturbations_used": int(used),
             "filtered": grasps.filtered,
