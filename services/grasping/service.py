@@ -11,7 +11,20 @@ import analysis
 import numpy as np
 from analysis import Candidates
 from fanout import run_jobs
-from shapely.geometry import Polygon as ShapelyPolygon
+from inputs import (
+    MAX_CANDIDATES,
+    MAX_SAMPLES,
+    POSE_BATCH,
+    SPARE_OFFSET,
+    WEIGHTINGS,
+    Grasp,
+    Grasps,
+    PoseGraspRecord,
+    diameter_of,
+    non_negative,
+    part,
+    shape_inputs,
+)
 from simulation import PoseGrasp, simulate
 from whiskers import whisker_svg
 
@@ -23,7 +36,6 @@ from brass import (
     List,
     Optional,
     Polygon,
-    Record,
     Service,
     String,
     input,
@@ -31,102 +43,12 @@ from brass import (
 )
 from brass.errors import InputError
 
-Grasp = Record("Grasp", point=Float[2], edge=Int, angle=Float, quality=Float, eliminated=Bool)
-#: Every candidate, as columns (row i is candidate i): compact in every format.
-Grasps = Record(
-    "Grasps",
-    points=Float[None, 2],
-    edges=Array("int64", (None,)),
-    angles=Float[...],
-    quality=Float[...],
-    eliminated=Array("bool", (None,)),
-)
-PoseGraspRecord = Record(
-    "PoseGrasp", direction=Float[2], point=Float[2], offset=Float, quality=Float
-)
-WEIGHTINGS = ("density", "mean")
-POSE_BATCH = 100  # simulated samples per pymunk space (and per sub-call chunk)
-MAX_CANDIDATES = 20000
-MAX_SAMPLES = 200000
-SPARE_OFFSET = 10**9  # perturbation numbers of spare jobs, beyond any schedule
-
-
-def _part(
-    polygon: np.ndarray, center_of_mass: np.ndarray | None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Counter-clockwise vertices, the centre of mass, and the input index of each vertex."""
-    try:
-        points, order = analysis.vertices_in_order(polygon)
-    except ValueError as exc:
-        field, reason = exc.args
-        raise InputError(field, reason) from None
-    if center_of_mass is None:
-        centroid = ShapelyPolygon(points).centroid
-        return points, np.array([centroid.x, centroid.y]), order
-    if not np.isfinite(center_of_mass).all():
-        raise InputError("center_of_mass", "must be finite")
-    return points, np.asarray(center_of_mass, dtype=float), order
-
-
-def _non_negative(value: float, field: str) -> float:
-    if not (math.isfinite(value) and value >= 0):
-        raise InputError(field, f"must be a non-negative number, got {value}")
-    return float(value)
-
-
-def _diameter(points: np.ndarray) -> float:
-    return float(np.max(np.linalg.norm(points[:, None] - points[None], axis=2)))
-
-
-def _shape_inputs(fn: Any) -> Any:
-    """The inputs of the shape-uncertainty methods (one list for both)."""
-    for decorator in reversed(_SHAPE_INPUTS):
-        fn = decorator(fn)
-    return fn
-
-
-_SHAPE_INPUTS = [
-    input(Polygon, "polygon", doc="the nominal part, N x 2 vertices"),
-    input(Optional[Float[2]], "center_of_mass", doc="default: the centroid", default=None),
-    input(Float, "vertex_std", doc="std of every vertex (isotropic Gaussian)", default=0.0),
-    input(
-        Optional[Float[...]],
-        "vertex_stds",
-        doc="one std per vertex (overrides vertex_std)",
-        default=None,
-    ),
-    input(Float, "com_std", doc="std of the centre of mass", default=0.0),
-    input(
-        Bool,
-        "relative",
-        doc="stds and filter_distance as fractions of the part's "
-        "maximum radius, gripper_width of its maximum diameter",
-        default=False,
-    ),
-    input(Optional[Float], "gripper_width", doc="default: 25% of the diameter", default=None),
-    input(Float, "friction", doc="jaw-part friction coefficient mu", default=0.7),
-    input(Float, "filter_distance", doc="d_C of the polygon filter", default=0.0),
-    input(Float, "density", doc="rho: candidate points per mean edge length", default=1.5),
-    input(
-        Optional[Float[...]],
-        "approach_angles",
-        doc="Phi, degrees (default 5 in [-15, 15])",
-        default=None,
-    ),
-    input(List[Int], "perturbations", doc="the schedule M, e.g. [19, 81]", default=[100]),
-    input(Float, "elimination", doc="R: fraction dropped after each set but the last", default=0.0),
-    input(String, "weighting", doc="'density' (the paper's) or 'mean'", default="density"),
-    input(Int, "seed", default=0),
-    input(Int, "workers", doc="jobs per perturbation set, spread over workers", default=1),
-    input(Int, "spare", doc="extra jobs launched; the first to finish are used", default=0),
-]
-
 
 class Grasping(Service):
     """Parallel-jaw push grasps of extruded polygonal parts seen from above. Polygons are N x 2
     vertices in part units (either orientation; not self-intersecting); angles are degrees."""
 
-    @_shape_inputs
+    @shape_inputs
     @output(
         Grasps,
         "grasps",
@@ -146,7 +68,7 @@ class Grasping(Service):
             for k in ("grasps", "best", "evaluations", "perturbations_used", "filtered")
         }
 
-    @_shape_inputs
+    @shape_inputs
     @output(String, "svg", doc="an SVG picture")
     def whiskerDiagram(self, **inputs: Any) -> str:
         """The part with every candidate as a whisker along its approach line, length
@@ -174,19 +96,19 @@ class Grasping(Service):
         workers: int,
         spare: int,
     ) -> tuple[dict[str, Any], Candidates, float]:
-        points, center, order = _part(polygon, center_of_mass)
+        points, center, order = part(polygon, center_of_mass)
         radius = analysis.max_radius(points, center)
-        diameter = _diameter(points)
-        stds: float | np.ndarray = _non_negative(vertex_std, "vertex_std")
+        diameter = diameter_of(points)
+        stds: float | np.ndarray = non_negative(vertex_std, "vertex_std")
         if vertex_stds is not None:
             if len(vertex_stds) != len(polygon):
                 raise InputError("vertex_stds", f"needs one per vertex ({len(polygon)})")
             if not (np.isfinite(vertex_stds).all() and (vertex_stds >= 0).all()):
                 raise InputError("vertex_stds", "must be non-negative numbers")
             stds = np.asarray(vertex_stds, dtype=float)[order]
-        com_std = _non_negative(com_std, "com_std")
-        friction = _non_negative(friction, "friction")
-        filter_distance = _non_negative(filter_distance, "filter_distance")
+        com_std = non_negative(com_std, "com_std")
+        friction = non_negative(friction, "friction")
+        filter_distance = non_negative(filter_distance, "filter_distance")
         if relative:
             stds, com_std, filter_distance = (
                 stds * radius,
@@ -427,11 +349,11 @@ class Grasping(Service):
     ) -> dict[str, Any]:
         """Quality of one pre-grasp under Gaussian pose uncertainty, by quasi-static
         simulation of each sampled pose (section 3.8)."""
-        points, center, _ = _part(polygon, center_of_mass)
+        points, center, _ = part(polygon, center_of_mass)
         grasp = self._pose_grasp(points, approach_direction, offset, gripper_width, opening)
-        position_std = _non_negative(position_std, "position_std")
-        orientation_std = _non_negative(orientation_std, "orientation_std")
-        friction = _non_negative(friction, "friction")
+        position_std = non_negative(position_std, "position_std")
+        orientation_std = non_negative(orientation_std, "orientation_std")
+        friction = non_negative(friction, "friction")
         if not 1 <= samples <= MAX_SAMPLES:
             raise InputError("samples", f"must be in [1, {MAX_SAMPLES}]")
         if not 1 <= workers <= 256:
@@ -462,7 +384,7 @@ class Grasping(Service):
         gripper_width: float | None,
         opening: float | None,
     ) -> PoseGrasp:
-        diameter = _diameter(points)
+        diameter = diameter_of(points)
         norm = float(np.linalg.norm(direction))
         if not (norm > 0 and math.isfinite(norm)):
             raise InputError("approach_direction", "must be a non-zero vector")
@@ -546,9 +468,15 @@ class Grasping(Service):
         grasp = PoseGrasp(tuple(approach_direction), offset, gripper_width, opening)  # type: ignore[arg-type]
         out = np.zeros(len(lateral), dtype=bool)
         for start in range(0, len(lateral), POSE_BATCH):
-            part = slice(start, start + POSE_BATCH)
-            out[part] = simulate(
-                polygon, center_of_mass, grasp, lateral[part], rotation[part], friction, iterations
+            batch = slice(start, start + POSE_BATCH)
+            out[batch] = simulate(
+                polygon,
+                center_of_mass,
+                grasp,
+                lateral[batch],
+                rotation[batch],
+                friction,
+                iterations,
             )
         return out
 
@@ -581,7 +509,7 @@ class Grasping(Service):
         """``count`` grasps for the part at ``pose``, each with its probability of force
         closure under the pose uncertainty (the original example/Grasping's interface):
         candidates square to the edges, each scored by simulation."""
-        points, center, _ = _part(polygon, None)
+        points, center, _ = part(polygon, None)
         if not 1 <= count <= 1000:
             raise InputError("count", "must be in [1, 1000]")
         if not 1 <= samples <= 10000:
@@ -590,7 +518,7 @@ class Grasping(Service):
             raise InputError("pose_std", "must be non-negative")
         if not 0 < density <= 50:
             raise InputError("density", "must be in (0, 50]")
-        diameter = _diameter(points)
+        diameter = diameter_of(points)
         width = 0.25 * diameter if gripper_width is None else gripper_width
         grasps = analysis.candidates(points, 0.0, density, np.array([0.0]))
         u = np.stack([-grasps.directions[:, 1], grasps.directions[:, 0]], axis=1)
