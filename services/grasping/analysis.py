@@ -20,16 +20,22 @@ isotropic Gaussians) a grasp succeeds when:
 3. ``f_beta``, force closure with the second jaw closing parallel to the first over the same
    lateral span, on every aligned position the push can end in: convex-vertex closure (the
    second jaw's first contact is a convex vertex whose projection falls inside the first
-   jaw's contact segment) or friction closure (its corner meets an edge, and some line
-   between the two contacts lies in both friction cones: Nguyen's condition).
+   jaw's contact segment), friction closure (its corner meets an edge, and some line
+   between the two contacts lies in both friction cones: Nguyen's condition), or slip
+   closure (outside that cone the corner slides down the edge into the concave corner it
+   makes with the next edge, the part shifting along the jaws by as much, and friction
+   closure holds there with the first jaw still flush over the centre of mass).
 
-Slip of the second jaw into an adjacent edge (the paper's slip closure) is not credited: a
-grasp that only it would save counts as a failure, so Q stays a lower bound.
+Where this reading is stricter than the paper's (a first contact of a part vertex on the
+jaw's face, a slip past a convex corner), the grasp counts as a failure, so Q stays a lower
+bound on the probability of force closure.
 
 Q(g) is the fraction of perturbations on which g succeeds, each perturbation weighted by its
 probability density (the paper's estimator; ``weighting="mean"`` gives the plain Monte Carlo
 mean, an unbiased estimate of the success probability, where the density weighting favours
-the perturbations nearest the nominal part).
+the perturbations nearest the nominal part; with a Gaussian in 2N + 2 dimensions a few
+perturbations carry most of the weight, so a density-weighted Q from few perturbations is
+close to a single verdict: see the adaptive-elimination figures in bench/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -359,6 +365,75 @@ def success(
     return result
 
 
+@dataclass(frozen=True)
+class _Jaw:
+    """The first jaw flush on an edge, per candidate: the edge's start point, tangent and
+    inward normal, its length, and the jaw's span [a, b] in arc length along the edge."""
+
+    starts: np.ndarray
+    tangent: np.ndarray
+    normal: np.ndarray
+    lengths: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+
+    def shifted(self, by: np.ndarray) -> _Jaw:
+        return _Jaw(self.starts, self.tangent, self.normal, self.lengths, self.a + by, self.b + by)
+
+    def holds(self, vertices: np.ndarray, center: np.ndarray) -> np.ndarray:
+        """Whether the jaw lies flush on the edge (no vertex within its span beyond the
+        edge's line) and its contact segment holds the centre of mass's foot."""
+        seg_a, seg_b = self.segment()
+        s_foot = np.einsum("ij,ij->i", center - self.starts, self.tangent)
+        ok = (seg_b > seg_a + 1e-9) & (s_foot > seg_a) & (s_foot < seg_b)
+        rel = vertices[None, :, :] - self.starts[:, None, :]  # G x N x 2
+        s_v = np.einsum("gnk,gk->gn", rel, self.tangent)
+        h_v = np.einsum("gnk,gk->gn", rel, self.normal)
+        within = (s_v > self.a[:, None] + 1e-9) & (s_v < self.b[:, None] - 1e-9)
+        return ok & ~(within & (h_v < -1e-9)).any(axis=1)
+
+    def segment(self) -> tuple[np.ndarray, np.ndarray]:
+        """The contact segment: the jaw's span on the edge."""
+        return np.maximum(self.a, 0.0), np.minimum(self.b, self.lengths)
+
+    def coordinates(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Arc length along the edge and height above its line (into the part)."""
+        rel = points - self.starts
+        return np.einsum("ij,ij->i", rel, self.tangent), np.einsum("ij,ij->i", rel, self.normal)
+
+
+def _edge_normals(vertices: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    starts, ends = vertices[edges], vertices[(edges + 1) % len(vertices)]
+    tangent = (ends - starts) / np.linalg.norm(ends - starts, axis=1)[:, None]
+    return np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+
+
+def _friction_closure(
+    jaw: _Jaw, q_s: np.ndarray, q_h: np.ndarray, far_normal: np.ndarray, alpha: float
+) -> np.ndarray:
+    """Nguyen's test: some point a of the first jaw's contact segment with the line a-q
+    inside the cone at a (the jaw's normal) and inside the cone at q (``far_normal``, the
+    inward normal of the edge the second jaw's corner touches)."""
+    seg_a, seg_b = jaw.segment()
+    mu = math.tan(alpha)
+    lo1, hi1 = q_s - mu * q_h, q_s + mu * q_h  # the cone at the first jaw
+    # Rays from q along the far normal turned by +-alpha, to the first jaw's line (h = 0).
+    hits = []
+    for turn in (alpha, -alpha):
+        ray = _rotate(far_normal, turn)
+        ray_h = np.einsum("ij,ij->i", ray, jaw.normal)
+        ray_s = np.einsum("ij,ij->i", ray, jaw.tangent)
+        reach = np.where(ray_h < -1e-12, q_h / np.maximum(-ray_h, 1e-12), np.inf)
+        hit = q_s + reach * ray_s
+        hits.append(np.where(np.isfinite(reach), hit, np.where(ray_s > 0, np.inf, -np.inf)))
+    cone_lo, cone_hi = np.minimum(hits[0], hits[1]), np.maximum(hits[0], hits[1])
+    # The far normal must point back toward the first jaw for its cone to reach the line.
+    facing = np.einsum("ij,ij->i", far_normal, jaw.normal) < 0
+    low = np.maximum.reduce([seg_a, lo1, cone_lo])
+    high = np.minimum.reduce([seg_b, hi1, cone_hi])
+    return np.asarray(facing & (high > low + 1e-12))
+
+
 def _aligned_closure(
     vertices: np.ndarray,
     center: np.ndarray,
@@ -373,69 +448,70 @@ def _aligned_closure(
     alpha: float,
 ) -> np.ndarray:
     """The first jaw flush on ``edge`` with its corner at arc length ``corner``, extending
-    ``along_jaw`` (+-1 along the edge) by ``width``: does the jaw lie flush (nothing of the
-    part beyond the edge's line within its span), does its contact segment hold the centre
-    of mass, and does the second jaw close in force closure?"""
-    jaw_a = np.minimum(corner, corner + along_jaw * width)
-    jaw_b = np.maximum(corner, corner + along_jaw * width)
-    seg_a = np.maximum(jaw_a, 0.0)
-    seg_b = np.minimum(jaw_b, lengths)
-    ok = seg_b > seg_a + 1e-9
-    s_foot = np.einsum("ij,ij->i", center - starts, tangent)
-    ok &= (s_foot > seg_a) & (s_foot < seg_b)
-    # Flush: every vertex within the jaw's span lies on the inner side of the edge's line.
-    rel = vertices[None, :, :] - starts[:, None, :]  # G x N x 2
-    s_v = np.einsum("gnk,gk->gn", rel, tangent)
-    h_v = np.einsum("gnk,gk->gn", rel, normal)
-    within = (s_v > jaw_a[:, None] + 1e-9) & (s_v < jaw_b[:, None] - 1e-9)
-    ok &= ~(within & (h_v < -1e-9)).any(axis=1)
-    # The second jaw: sweeping from deep inside back toward the edge's line, over the same
-    # lateral span; its first contact is the deepest point of the part in the strip.
-    origin_lateral = np.einsum("ij,ij->i", starts, tangent)
-    depth, point, far_edge, on_edge = _first_contact(
-        vertices, -normal, tangent, origin_lateral + jaw_a, origin_lateral + jaw_b
+    ``along_jaw`` (+-1 along the edge) by ``width``: does it hold (flush, over the centre of
+    mass), and does the second jaw, closing parallel to it over the same span, reach force
+    closure: on a convex vertex over the contact segment, by friction (Nguyen) where its
+    corner meets an edge, or by slip closure, its corner slipping down that edge to the
+    next one (a concave corner), where friction closure holds with the jaws shifted along
+    by the slip?"""
+    del edge
+    jaw = _Jaw(
+        starts,
+        tangent,
+        normal,
+        lengths,
+        np.minimum(corner, corner + along_jaw * width),
+        np.maximum(corner, corner + along_jaw * width),
     )
-    q_s = np.einsum("ij,ij->i", point - starts, tangent)
-    q_h = np.einsum("ij,ij->i", point - starts, normal)
+    ok = jaw.holds(vertices, center)
+    # The second jaw sweeps from deep inside back toward the edge's line over the same span:
+    # its first contact is the part's deepest point in the strip.
+    origin = np.einsum("ij,ij->i", starts, tangent)
+    depth, point, far_edge, on_edge = _first_contact(
+        vertices, -normal, tangent, origin + jaw.a, origin + jaw.b
+    )
+    q_s, q_h = jaw.coordinates(point)
     ok &= np.isfinite(depth) & (q_h > 1e-9)
-    # Convex-vertex closure: a vertex (convex: the polygon is counter-clockwise) projecting
-    # inside the contact segment.
     n = len(vertices)
-    prev_v = vertices[(far_edge - 1) % n]
-    next_v = vertices[(far_edge + 2) % n]
-    at_vertex = ~on_edge
-    vertex = point
-    # The vertex touched is an end of far_edge; convexity from its two neighbours.
+    seg_a, seg_b = jaw.segment()
+    # Convex-vertex closure: a convex vertex (the polygon is counter-clockwise) projecting
+    # inside the contact segment.
     at_start = np.linalg.norm(point - vertices[far_edge], axis=1) < 1e-7
-    before = np.where(at_start[:, None], prev_v, vertices[far_edge])
-    after = np.where(at_start[:, None], vertices[(far_edge + 1) % n], next_v)
-    convex = _cross(vertex - before, after - vertex) > 0
-    vertex_closure = at_vertex & convex & (q_s > seg_a) & (q_s < seg_b)
-    # Friction closure (Nguyen): some a in [seg_a, seg_b] on the first jaw's line with the
-    # line a-q inside the cone at a (normal `normal`) and the cone at q (the edge's normal).
-    mu = math.tan(alpha)
-    lo1, hi1 = q_s - mu * q_h, q_s + mu * q_h  # cone at the first jaw
-    far_start = vertices[far_edge]
-    far_end = vertices[(far_edge + 1) % n]
-    far_tangent = (far_end - far_start) / np.linalg.norm(far_end - far_start, axis=1)[:, None]
-    far_normal = np.stack([-far_tangent[:, 1], far_tangent[:, 0]], axis=1)
-    # Rays from q along the far edge's inward normal turned by +-alpha, to the edge line h=0.
-    lows = []
-    for turn in (alpha, -alpha):
-        ray = _rotate(far_normal, turn)
-        ray_h = np.einsum("ij,ij->i", ray, normal)
-        ray_s = np.einsum("ij,ij->i", ray, tangent)
-        reach = np.where(ray_h < -1e-12, q_h / np.maximum(-ray_h, 1e-12), np.inf)
-        hit = q_s + reach * ray_s
-        lows.append(np.where(np.isfinite(reach), hit, np.where(ray_s > 0, np.inf, -np.inf)))
-    cone_lo = np.minimum(lows[0], lows[1])
-    cone_hi = np.maximum(lows[0], lows[1])
-    # The far normal must point back toward the first jaw for the cone to reach its line.
-    facing = np.einsum("ij,ij->i", far_normal, normal) < 0
-    low = np.maximum.reduce([seg_a, lo1, cone_lo])
-    high = np.minimum.reduce([seg_b, hi1, cone_hi])
-    friction_closure = on_edge & facing & (high > low + 1e-12)
-    return ok & (vertex_closure | friction_closure)
+    before = np.where(at_start[:, None], vertices[(far_edge - 1) % n], vertices[far_edge])
+    after = np.where(at_start[:, None], vertices[(far_edge + 1) % n], vertices[(far_edge + 2) % n])
+    convex = _cross(point - before, after - point) > 0
+    vertex_closure = ~on_edge & convex & (q_s > seg_a) & (q_s < seg_b)
+    friction = on_edge & _friction_closure(jaw, q_s, q_h, _edge_normals(vertices, far_edge), alpha)
+    # Slip closure: the corner slides down the far edge (toward the first jaw) to the
+    # vertex v at its lower end, the part shifting along the jaws by as much; there, in the
+    # concave corner, it meets the adjacent edge, and friction closure must hold on that
+    # edge with the jaws at their shifted span (which must still hold the part flush over
+    # the centre of mass).
+    slipping = on_edge & ~friction & ~vertex_closure
+    if slipping.any():
+        ends = np.stack([vertices[far_edge], vertices[(far_edge + 1) % n]], axis=1)
+        heights = np.stack([jaw.coordinates(ends[:, 0])[1], jaw.coordinates(ends[:, 1])[1]], 1)
+        lower = np.argmin(heights, axis=1)  # 0: the far edge's start, 1: its end
+        v = ends[np.arange(len(lower)), lower]
+        v_s, v_h = jaw.coordinates(v)
+        adjacent = np.where(lower == 0, (far_edge - 1) % n, (far_edge + 1) % n)
+        v_before = np.where((lower == 0)[:, None], vertices[(far_edge - 1) % n], ends[:, 0])
+        v_after = np.where((lower == 0)[:, None], ends[:, 1], vertices[(far_edge + 2) % n])
+        # The corner lodges where the far edge meets the adjacent one: a concave corner
+        # (past a convex one it would leave the part's edge).
+        v_concave = _cross(v - v_before, v_after - v) < 0
+        moved = jaw.shifted(v_s - q_s)
+        slip = (
+            slipping
+            & v_concave
+            & (v_h > 1e-9)
+            & (v_h < q_h)
+            & moved.holds(vertices, center)
+            & _friction_closure(moved, v_s, v_h, _edge_normals(vertices, adjacent), alpha)
+        )
+    else:
+        slip = slipping
+    return ok & (vertex_closure | friction | slip)
 
 
 #: Perturbations are evaluated in chunks of this many consecutive indices (the unit of work

@@ -160,3 +160,17 @@ def test_perturbations_are_the_same_whatever_the_schedule():
     assert np.allclose(whole, split, rtol=1e-12, atol=1e-12)
     other_seed = analysis.local_evaluator(RECTANGLE, center, 0.05, 0.1, 1.0, 0.7, 6)
     assert not np.allclose(whole, analysis.analyze(grasps, [100], 0.0, other_seed, 6)[0])
+
+
+def test_slip_closure_credits_a_corner_that_slides_onto_a_flat_edge():
+    # The second jaw's corner first meets a steep edge (59 degrees, outside the cone of
+    # mu = 0.7); it slides down to the vertex (2.6, 1.5), where the flat edge beside it
+    # closes with the first jaw, shifted 0.1 along.
+    part = np.array([[0, 0], [4, 0], [4, 1.5], [2.6, 1.5], [2.0, 2.5], [0, 2.5]], dtype=float)
+    grasp = _one((3.5, 0.0), (0.0, 1.0))  # jaws over x in [2.5, 3.5]
+    center = np.array([3.05, 0.7])
+    assert analysis.success(grasp, part, center, 1.0, 0.7)[0]
+    # Make the edge beside the vertex steep as well: no closure anywhere.
+    steep = part.copy()
+    steep[2] = [4, 0.3]
+    assert not analysis.success(grasp, steep, center, 1.0, 0.7)[0]
