@@ -346,22 +346,22 @@ def success(
     far = np.where(sticks, s_contact, s_foot)
     result = ok.copy()
     for fraction in (0.0, 0.5, 1.0):
-        corner = s_contact + fraction * (far - s_contact)
-        result &= _aligned_closure(
+        rows = np.flatnonzero(result)  # only the candidates still in the running
+        if not len(rows):
+            break
+        corner = s_contact[rows] + fraction * (far[rows] - s_contact[rows])
+        result[rows] = _aligned_closure(
             vertices,
             center,
-            edge,
-            starts,
-            tangent,
-            normal,
-            lengths,
+            starts[rows],
+            tangent[rows],
+            normal[rows],
+            lengths[rows],
             corner,
-            along_jaw,
+            along_jaw[rows],
             width,
             alpha,
         )
-        if not result.any():
-            break
     return result
 
 
@@ -376,6 +376,11 @@ class _Jaw:
     lengths: np.ndarray
     a: np.ndarray
     b: np.ndarray
+
+    def take(self, rows: np.ndarray) -> _Jaw:
+        return _Jaw(
+            *(getattr(self, f)[rows] for f in ("starts", "tangent", "normal", "lengths", "a", "b"))
+        )
 
     def shifted(self, by: np.ndarray) -> _Jaw:
         return _Jaw(self.starts, self.tangent, self.normal, self.lengths, self.a + by, self.b + by)
@@ -437,7 +442,6 @@ def _friction_closure(
 def _aligned_closure(
     vertices: np.ndarray,
     center: np.ndarray,
-    edge: np.ndarray,
     starts: np.ndarray,
     tangent: np.ndarray,
     normal: np.ndarray,
@@ -454,7 +458,6 @@ def _aligned_closure(
     corner meets an edge, or by slip closure, its corner slipping down that edge to the
     next one (a concave corner), where friction closure holds with the jaws shifted along
     by the slip?"""
-    del edge
     jaw = _Jaw(
         starts,
         tangent,
@@ -487,30 +490,30 @@ def _aligned_closure(
     # concave corner, it meets the adjacent edge, and friction closure must hold on that
     # edge with the jaws at their shifted span (which must still hold the part flush over
     # the centre of mass).
-    slipping = on_edge & ~friction & ~vertex_closure
-    if slipping.any():
-        ends = np.stack([vertices[far_edge], vertices[(far_edge + 1) % n]], axis=1)
-        heights = np.stack([jaw.coordinates(ends[:, 0])[1], jaw.coordinates(ends[:, 1])[1]], 1)
+    slipping = on_edge & ~friction & ~vertex_closure & ok
+    slip = np.zeros_like(slipping)
+    rows = np.flatnonzero(slipping)
+    if len(rows):  # only where it can matter: the arrays below are per slipping candidate
+        sub, edges, qs, qh = jaw.take(rows), far_edge[rows], q_s[rows], q_h[rows]
+        ends = np.stack([vertices[edges], vertices[(edges + 1) % n]], axis=1)
+        heights = np.stack([sub.coordinates(ends[:, 0])[1], sub.coordinates(ends[:, 1])[1]], 1)
         lower = np.argmin(heights, axis=1)  # 0: the far edge's start, 1: its end
-        v = ends[np.arange(len(lower)), lower]
-        v_s, v_h = jaw.coordinates(v)
-        adjacent = np.where(lower == 0, (far_edge - 1) % n, (far_edge + 1) % n)
-        v_before = np.where((lower == 0)[:, None], vertices[(far_edge - 1) % n], ends[:, 0])
-        v_after = np.where((lower == 0)[:, None], ends[:, 1], vertices[(far_edge + 2) % n])
+        v = ends[np.arange(len(rows)), lower]
+        v_s, v_h = sub.coordinates(v)
+        adjacent = np.where(lower == 0, (edges - 1) % n, (edges + 1) % n)
+        v_before = np.where((lower == 0)[:, None], vertices[(edges - 1) % n], ends[:, 0])
+        v_after = np.where((lower == 0)[:, None], ends[:, 1], vertices[(edges + 2) % n])
         # The corner lodges where the far edge meets the adjacent one: a concave corner
         # (past a convex one it would leave the part's edge).
         v_concave = _cross(v - v_before, v_after - v) < 0
-        moved = jaw.shifted(v_s - q_s)
-        slip = (
-            slipping
-            & v_concave
+        moved = sub.shifted(v_s - qs)
+        slip[rows] = (
+            v_concave
             & (v_h > 1e-9)
-            & (v_h < q_h)
+            & (v_h < qh)
             & moved.holds(vertices, center)
             & _friction_closure(moved, v_s, v_h, _edge_normals(vertices, adjacent), alpha)
         )
-    else:
-        slip = slipping
     return ok & (vertex_closure | friction | slip)
 
 
