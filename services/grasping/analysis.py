@@ -45,7 +45,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from shapely.geometry import LinearRing, LineString, Point, Polygon
+from shapely.geometry import LinearRing, LineString, Polygon
 
 __all__ = [
     "CHUNK",
@@ -179,19 +179,17 @@ def candidates(
     starts, ends = filtered, np.roll(filtered, -1, axis=0)
     lengths = np.linalg.norm(ends - starts, axis=1)
     mean = lengths.mean()
-    boundary = LinearRing(points)
-    contacts, normals, edges = [], [], []
+    nominal, normals, edges = [], [], []
     for e, (a, b, length) in enumerate(zip(starts, ends, lengths, strict=True)):
         count = max(1, round(density * length / mean))
         tangent = (b - a) / length
         inward = np.array([-tangent[1], tangent[0]])  # counter-clockwise: left is inside
         for s in (np.arange(count) + 0.5) / count:
-            nominal = a + s * (b - a)
-            mapped = boundary.interpolate(boundary.project(Point(nominal)))
-            contacts.append((mapped.x, mapped.y))
+            nominal.append(a + s * (b - a))
             normals.append(inward)
             edges.append(e)
-    contacts_a, normals_a, edges_a = np.array(contacts), np.array(normals), np.array(edges)
+    contacts = _nearest_on_boundary(points, np.array(nominal))
+    contacts_a, normals_a, edges_a = contacts, np.array(normals), np.array(edges)
     g = len(contacts_a)
     angles = np.repeat(np.asarray(approach_angles, dtype=float)[None, :], g, axis=0).reshape(-1)
     point = np.repeat(contacts_a, len(approach_angles), axis=0)
@@ -202,6 +200,18 @@ def candidates(
         [cos * normal[:, 0] + sin * normal[:, 1], -sin * normal[:, 0] + cos * normal[:, 1]], axis=1
     )
     return Candidates(point, direction, angles, np.repeat(edges_a, len(approach_angles)), filtered)
+
+
+def _nearest_on_boundary(polygon: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """The nearest point of the polygon's boundary to each point (M x 2), vectorised."""
+    a, b = polygon, np.roll(polygon, -1, axis=0)
+    ab = b - a
+    rel = points[:, None, :] - a[None, :, :]  # M x E x 2
+    t = np.clip(np.einsum("mek,ek->me", rel, ab) / np.einsum("ek,ek->e", ab, ab), 0.0, 1.0)
+    nearest = a[None] + t[..., None] * ab[None]
+    distance = np.linalg.norm(points[:, None, :] - nearest, axis=2)
+    pick = np.argmin(distance, axis=1)
+    return np.asarray(nearest[np.arange(len(points)), pick])
 
 
 def perturb(
