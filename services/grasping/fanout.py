@@ -12,6 +12,7 @@ needed, finish with the first). Outside a worker (no ``service_ref``) every job 
 from __future__ import annotations
 
 import concurrent.futures
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -21,6 +22,18 @@ import brass
 __all__ = ["run_jobs"]
 
 _SUBCALL_TIMEOUT_S = 120.0
+# Proxies by service reference: a version's description never changes, and building a proxy
+# (reading the description, making its methods) costs milliseconds per call.
+_proxies: dict[str, Any] = {}
+_lock = threading.Lock()
+
+
+def _proxy(service_ref: str) -> Any:
+    with _lock:
+        proxy = _proxies.get(service_ref)
+        if proxy is None:
+            proxy = _proxies[service_ref] = brass.connect(service_ref)
+    return proxy
 
 
 def run_jobs(
@@ -38,7 +51,7 @@ def run_jobs(
         for index in range(needed):
             results[index] = local(jobs[index])
         return results
-    remote = getattr(brass.connect(service_ref), method)
+    remote = getattr(_proxy(service_ref), method)
     futures = {
         remote.submit(**job, _timeout_s=_SUBCALL_TIMEOUT_S): index
         for index, job in enumerate(jobs)
