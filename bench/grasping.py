@@ -10,7 +10,8 @@
 - elimination: the paper's study (d_C 0.06, rho 6, 5 angles, N = 70): for every part and 20
   seeds, one set of 70 against the schedule [2, 3, 5, 60] with R = 0.7, on the same
   perturbations: evaluations saved and Q*_adaptive / Q*, at the default tolerances and at
-  tighter ones (0.05r / 0.15r), with both weightings.
+  tighter ones (0.05r / 0.15r), with both weightings; and the two runs' picks judged afresh
+  on 500 perturbations neither saw (the real quality given up, apart from selection noise).
 - speedup: C3 on every part with the perturbations split over 1 and over ``--workers``
   workers (``bench/grasping_scaling.py`` measures the curve for any number).
 - pose: 10,000 simulated poses of one grasp on the tape-dispenser-like part over the
@@ -23,12 +24,14 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from shapely.geometry import Polygon as ShapelyPolygon
 
 import brass
 from orchestrator.embedded import EmbeddedValkey
@@ -36,6 +39,9 @@ from orchestrator.local import LocalCluster
 
 ROOT = Path(__file__).resolve().parent.parent
 PARTS = ROOT / "datasets" / "parts" / "brackets"
+sys.path.insert(0, str(ROOT / "services" / "grasping"))
+import analysis  # noqa: E402
+
 CONFIGS = {"C1": (0.0, 1.5, 5), "C2": (0.03, 7.5, 9), "C3": (0.09, 20.0, 15)}
 SHAPE = {"vertex_std": 0.2, "com_std": 0.7, "relative": True, "friction": 0.7}
 
@@ -97,12 +103,12 @@ def bench_elimination(proxy: Any, seeds: int = 20) -> None:
     )
     print(
         "| tolerances (vertex/com std) | weighting | evaluations saved | Q*_adaptive / Q* "
-        "| worst | best grasp kept |"
+        f"| worst | best grasp kept | picks judged on {FRESH} fresh perturbations |"
     )
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     for label, (vertex, com) in TOLERANCES.items():
         for weighting in ("density", "mean"):
-            saved, ratios = [], []
+            saved, ratios, judged = [], [], []
             for part in parts().values():
                 for seed in range(seeds):
                     common = {
@@ -123,12 +129,49 @@ def bench_elimination(proxy: Any, seeds: int = 20) -> None:
                     if full.best["quality"] > 0:
                         # The same perturbations: the survivors' Q are the non-adaptive ones.
                         ratios.append(adaptive.best["quality"] / full.best["quality"])
+                        judged.append(judge(part, full, adaptive, vertex, com, seed))
             kept = np.mean(np.isclose(ratios, 1.0))
             print(
                 f"| {label} | {weighting} | {np.mean(saved):.1%} | {np.mean(ratios):.1%} "
-                f"| {np.min(ratios):.1%} | {kept:.0%} |",
+                f"| {np.min(ratios):.1%} | {kept:.0%} | {np.mean(judged):.1%} |",
                 flush=True,
             )
+
+
+FRESH = 500  # perturbations on which the two picks are judged afresh
+
+
+def judge(
+    part: dict[str, Any], full: Any, adaptive: Any, vertex: float, com: float, seed: int
+) -> float:
+    """The adaptive pick's success rate over the non-adaptive pick's, on FRESH perturbations
+    neither run saw (plain mean): how much real quality the elimination gave up, apart from
+    the noise in picking the top of many close Monte Carlo estimates."""
+    points = analysis.validate_polygon(np.array(part["polygon"], dtype=float))
+    centroid = ShapelyPolygon(points).centroid
+    center = np.array(part.get("center_of_mass") or [centroid.x, centroid.y], dtype=float)
+    radius = analysis.max_radius(points, center)
+    width = 0.25 * float(np.max(np.linalg.norm(points[:, None] - points[None], axis=2)))
+    grasps = analysis.candidates(
+        points,
+        ADAPTIVE["filter_distance"] * radius,
+        ADAPTIVE["density"],
+        np.radians(ADAPTIVE["approach_angles"]),
+    )
+
+    def index(best: dict[str, Any]) -> int:
+        match = np.flatnonzero(
+            np.all(np.isclose(grasps.points, best["point"]), axis=1)
+            & np.isclose(np.degrees(grasps.angles), best["angle"])
+        )
+        return int(match[0])
+
+    picks = grasps.subset(np.array([index(full.best), index(adaptive.best)]))
+    evaluate = analysis.local_evaluator(
+        points, center, vertex * radius, com * radius, width, 0.7, 10_000 + seed, "mean"
+    )
+    quality = analysis.analyze(picks, [FRESH], 0.0, evaluate, 0)[0]
+    return float(quality[1] / quality[0]) if quality[0] > 0 else 1.0
 
 
 def bench_speedup(proxy: Any, workers: int) -> None:
