@@ -211,19 +211,24 @@ class Planner:
         status = "converged"
         growths = 0
         terms = self._terms(x, extra)
+        proof: _Proof | None = None  # of the current x
         while True:
             x, trust, status = self._penalty_round(x, terms, extra, penalty, trust)
+            proof = None
             terms = self._terms(x, extra)
             if status in ("time limit", "iteration limit"):
                 break
             violation = self._violation(x, terms)
             if violation <= CONSTRAINT_TOLERANCE:
                 # The penalties hold at the sampled points: prove the segments between.
-                failing = self._certify(x, extra)
-                if not failing:
+                proof = self._prove(x)
+                if not proof.contacts:
                     status = "converged"
                     break
-                self.swept.update(failing)
+                # Where contact is possible, sample that place and sweep the segment.
+                for t, places in proof.contacts.items():
+                    extra[t].update(min(max(s, 1e-3), 1 - 1e-3) for s in places[:8])
+                self.swept.update(proof.contacts)
                 terms = self._terms(x, extra)
                 last_violation = math.inf
                 trust = max(trust, INITIAL_TRUST)
@@ -236,7 +241,9 @@ class Planner:
             growths += 1
             penalty *= PENALTY_GROWTH
             trust = max(trust, INITIAL_TRUST)
-        free, clearance = self._proven(x)
+        if proof is None:
+            proof = self._prove(x)
+        free = not proof.contacts
         goal_error = self._goal_error(x[-1])
         if not free and status == "converged":
             status = "no proof of a collision-free path"
@@ -245,7 +252,7 @@ class Planner:
             free,
             goal_error <= GOAL_TOLERANCE,
             self._smoothness(x),
-            clearance,
+            proof.clearance,
             self.iterations,
             time.perf_counter() - began,
             status,
@@ -491,25 +498,23 @@ class Planner:
 
     # --- proofs -------------------------------------------------------------------------
 
-    def _certify(self, x: np.ndarray, extra: dict[int, set[float]]) -> list[int]:
-        """Check every segment; where contact is possible, sample that place from now on.
-        Returns the segments that failed the proof (none: the path is collision-free)."""
-        failing = []
+    def _prove(self, x: np.ndarray) -> _Proof:
+        """Check every segment (``Scene.check_segment``): where contact may be, and the
+        smallest clearance seen. No contacts: the path is proven collision-free."""
+        contacts: dict[int, list[float]] = {}
+        smallest = math.inf
         for t in range(self.steps - 1):
-            free, _, contacts = self.scene.check_segment(x[t], x[t + 1])
-            if not free:
-                failing.append(t)
-                extra[t].update(min(max(s, 1e-3), 1 - 1e-3) for s in contacts[:8])
-        return failing
-
-    def _proven(self, x: np.ndarray) -> tuple[bool, float]:
-        """Whether the whole path is proven collision-free, and the smallest clearance seen."""
-        free, smallest = True, math.inf
-        for t in range(self.steps - 1):
-            ok, clearance, _ = self.scene.check_segment(x[t], x[t + 1])
-            free &= ok
+            free, clearance, places = self.scene.check_segment(x[t], x[t + 1])
             smallest = min(smallest, clearance)
-        return free, smallest
+            if not free:
+                contacts[t] = places
+        return _Proof(contacts, smallest)
+
+
+@dataclass(frozen=True)
+class _Proof:
+    contacts: dict[int, list[float]]  # segment -> where along it contact may be
+    clearance: float
 
 
 def _rank(result: PlanResult) -> tuple[bool, bool, float]:
