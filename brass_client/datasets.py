@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import IO, Any
 
 from brass.datasets import clean_path
+from brass.errors import DatasetNotFound
 from brass.names import check_name
 from brass_client.transport import HTTPTransport
 
@@ -54,6 +56,23 @@ class DatasetClient:
         """Snapshot the draft as a new immutable version (an unchanged draft returns the
         newest version, with ``created: False``)."""
         return self._http.request("POST", f"{self._base}/versions")
+
+    def publish(self, files: Mapping[str, bytes | str | Path], if_missing: bool = False) -> str:
+        """Create the dataset, upload ``files`` (dataset path -> bytes or local file) and
+        snapshot a version; with ``if_missing``, do nothing if it already has a version.
+        Returns a one-line account, for recipes to print."""
+        if if_missing:
+            try:
+                if self.info()["latest"]:
+                    return f"{self.name}: exists"
+            except DatasetNotFound:
+                pass
+        self.create()
+        for path, source in files.items():
+            self.put(path, source)
+        version = self.create_version()
+        state = "created" if version["created"] else "unchanged"
+        return f"{self.name}@{version['version']}: {state}, {version['files']} files"
 
     def __repr__(self) -> str:
         return f"<brass dataset {self.name} at {self._http.base_url}>"

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 import brass
-from brass.errors import BrassError, DatasetNotFound
+from brass.errors import BrassError
 
 HERE = Path(__file__).resolve().parent
 NAME = "parts/brackets"
@@ -27,19 +27,7 @@ def files() -> dict[str, Path]:
 
 
 def build(url: str | None, if_missing: bool) -> str:
-    dataset = brass.connect_to_dataset(NAME, url=url)
-    if if_missing:
-        try:
-            if dataset.info()["latest"]:
-                return f"{NAME}: exists"
-        except DatasetNotFound:
-            pass
-    dataset.create()
-    for path, source in files().items():
-        dataset.put(path, source)
-    version = dataset.create_version()
-    state = "created" if version["created"] else "unchanged"
-    return f"{NAME}@{version['version']}: {state}, {version['files']} files"
+    return brass.connect_to_dataset(NAME, url=url).publish(files(), if_missing)
 
 
 def main(argv: list[str] | None = None) -> int:

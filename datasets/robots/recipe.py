@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import brass
-from brass.errors import BrassError, DatasetNotFound
+from brass.errors import BrassError
 
 #: The known robots: URDF and SRDF paths inside the wheel's ``robots/`` folder.
 ROBOTS: dict[str, dict[str, Any]] = {
@@ -87,18 +87,7 @@ def files_of(robot: dict[str, Any], root: Path) -> dict[str, Path | bytes]:
 
 def build(name: str, robot: dict[str, Any], url: str | None, if_missing: bool) -> str:
     dataset = brass.connect_to_dataset(f"robots/{name}", url=url)
-    if if_missing:
-        try:
-            if dataset.info()["latest"]:
-                return f"robots/{name}: exists"
-        except DatasetNotFound:
-            pass
-    dataset.create()
-    for path, source in files_of(robot, robots_root()).items():
-        dataset.put(path, source)
-    version = dataset.create_version()
-    state = "created" if version["created"] else "unchanged"
-    return f"robots/{name}@{version['version']}: {state}, {version['files']} files"
+    return dataset.publish(files_of(robot, robots_root()), if_missing)
 
 
 def main(argv: list[str] | None = None) -> int:
