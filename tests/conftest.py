@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -18,6 +20,7 @@ from orchestrator.local import LocalCluster
 ROOT = Path(__file__).resolve().parent.parent
 ECHO = ROOT / "services" / "echo" / "service.py"
 KINEMATICS = ROOT / "services" / "kinematics" / "service.py"
+ROBOT_RECIPE = ROOT / "datasets" / "robots" / "recipe.py"
 
 
 @pytest.fixture(scope="session")
@@ -87,6 +90,17 @@ def echo(cluster: Cluster) -> str:
     service = cluster.load(ECHO)
     cluster.worker(service)
     return service
+
+
+@pytest.fixture(scope="session")
+def robot_datasets(cluster: Cluster) -> None:
+    """The robot recipe's datasets (robots/PR2, Panda, UR5, PlanarArm, PointRobot) at @1."""
+    subprocess.run(
+        [sys.executable, str(ROBOT_RECIPE), "--url", cluster.url, "--if-missing"],
+        env=cluster.env,
+        check=True,
+        capture_output=True,
+    )
 
 
 def decode(response: httpx.Response) -> Any:

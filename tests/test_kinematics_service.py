@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,19 +10,11 @@ import pytest
 
 import brass
 from brass import codecs
-from tests.conftest import KINEMATICS, ROOT, Cluster
-
-RECIPE = ROOT / "datasets" / "robots" / "recipe.py"
+from tests.conftest import KINEMATICS, Cluster
 
 
 @pytest.fixture(scope="module")
-def kinematics(cluster: Cluster) -> str:
-    subprocess.run(
-        [sys.executable, str(RECIPE), "--url", cluster.url, "--if-missing"],
-        env=cluster.env,
-        check=True,
-        capture_output=True,
-    )
+def kinematics(cluster: Cluster, robot_datasets: None) -> str:
     service = cluster.load(KINEMATICS)
     cluster.worker(service, "robot=robots/PR2@1")
     cluster.worker(service, "robot=robots/Panda@1")

@@ -3,9 +3,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 
@@ -13,18 +10,11 @@ import brass
 from brass import codecs
 from tests.conftest import KINEMATICS, ROOT, Cluster
 
-RECIPE = ROOT / "datasets" / "robots" / "recipe.py"
 TRAJOPT = ROOT / "services" / "trajopt" / "service.py"
 
 
 @pytest.fixture(scope="module")
-def trajopt(cluster: Cluster) -> str:
-    subprocess.run(
-        [sys.executable, str(RECIPE), "--url", cluster.url, "--if-missing"],
-        env=cluster.env,
-        check=True,
-        capture_output=True,
-    )
+def trajopt(cluster: Cluster, robot_datasets: None) -> str:
     service = cluster.load(TRAJOPT)
     for robot in ("Panda", "PlanarArm", "PointRobot"):
         cluster.worker(service, f"robot=robots/{robot}@1")
