@@ -22,11 +22,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import shutil
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -274,6 +276,26 @@ def sweep_svg(grid: np.ndarray, positions: np.ndarray, orientations: np.ndarray)
     return "\n".join(parts)
 
 
+@contextlib.contextmanager
+def grasping_cluster(workers: int) -> Iterator[Any]:
+    """A real Valkey, gateway and ``workers`` workers of example/Grasping; yields a warmed-up
+    proxy, and takes it all down after."""
+    tmp = Path(tempfile.mkdtemp(prefix="brass-bench-"))
+    valkey = EmbeddedValkey(persist=False).start()
+    cluster = LocalCluster(valkey.url, tmp / "data", call_timeout_s=900)
+    try:
+        service = cluster.load(ROOT / "services" / "grasping" / "service.py")
+        for _ in range(workers):
+            cluster.worker(service)
+        proxy = brass.connect(f"{cluster.url}/services/{service}", timeout_s=900)
+        proxy.analyzeShapeUncertainty([[0, 0], [1, 0], [0, 1]], perturbations=[10])  # warm up
+        yield proxy
+    finally:
+        cluster.close()
+        valkey.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--only", default="parts,elimination,speedup,pose")
@@ -281,15 +303,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=20)
     args = parser.parse_args()
     wanted = set(args.only.split(","))
-    tmp = Path(tempfile.mkdtemp(prefix="brass-bench-"))
-    valkey = EmbeddedValkey(persist=False).start()
-    cluster = LocalCluster(valkey.url, tmp / "data", call_timeout_s=900)
-    try:
-        service = cluster.load(ROOT / "services" / "grasping" / "service.py")
-        for _ in range(args.workers):
-            cluster.worker(service)
-        proxy = brass.connect(f"{cluster.url}/services/{service}", timeout_s=900)
-        proxy.analyzeShapeUncertainty([[0, 0], [1, 0], [0, 1]], perturbations=[10])  # warm up
+    with grasping_cluster(args.workers) as proxy:
         if "parts" in wanted:
             bench_parts(proxy)
         if "elimination" in wanted:
@@ -298,10 +312,6 @@ def main() -> None:
             bench_speedup(proxy, args.workers)
         if "pose" in wanted:
             bench_pose(proxy, args.workers)
-    finally:
-        cluster.close()
-        valkey.stop()
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -10,18 +10,9 @@ workers the curve flattens at the core count. Prints time and speedup per worker
 from __future__ import annotations
 
 import argparse
-import shutil
-import tempfile
 import time
-from pathlib import Path
 
 import grasping  # bench/grasping.py: the parts and configurations
-
-import brass
-from orchestrator.embedded import EmbeddedValkey
-from orchestrator.local import LocalCluster
-
-ROOT = Path(__file__).resolve().parent.parent
 
 
 def main() -> None:
@@ -31,15 +22,7 @@ def main() -> None:
     parser.add_argument("--pose", action="store_true", help="time 10,000 poses instead")
     args = parser.parse_args()
     counts = sorted({int(w) for w in args.workers.split(",")})
-    tmp = Path(tempfile.mkdtemp(prefix="brass-bench-"))
-    valkey = EmbeddedValkey(persist=False).start()
-    cluster = LocalCluster(valkey.url, tmp / "data", call_timeout_s=900)
-    try:
-        service = cluster.load(ROOT / "services" / "grasping" / "service.py")
-        for _ in range(max(counts)):
-            cluster.worker(service)
-        proxy = brass.connect(f"{cluster.url}/services/{service}", timeout_s=900)
-        proxy.analyzeShapeUncertainty([[0, 0], [1, 0], [0, 1]], perturbations=[10])
+    with grasping.grasping_cluster(max(counts)) as proxy:
         part = grasping.parts()["tape_dispenser"]
         times = {}
         for workers in counts:
@@ -68,10 +51,6 @@ def main() -> None:
                 f"speedup {times[counts[0]] / times[workers]:.2f}x",
                 flush=True,
             )
-    finally:
-        cluster.close()
-        valkey.stop()
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":
