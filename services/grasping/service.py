@@ -211,7 +211,7 @@ class Grasping(Service):
                 self.service_ref,
                 "evaluatePerturbations",
                 jobs,
-                self._run_job,
+                lambda job: self.evaluatePerturbations(**job),
                 needed=len(groups) if spare else None,
             )
             # Sum chunk by chunk in chunk order: the same floating-point sums however the
@@ -244,10 +244,6 @@ class Grasping(Service):
             "chunk_starts": np.array([first for first, _ in chunks], dtype=np.int64),
             "chunk_sizes": np.array([size for _, size in chunks], dtype=np.int64),
         }
-
-    def _run_job(self, job: dict[str, Any]) -> dict[str, Any]:
-        result = self.evaluatePerturbations(**job)
-        return dict(result)
 
     @input(Polygon, "polygon")
     @input(Float[2], "center_of_mass")
@@ -423,21 +419,15 @@ class Grasping(Service):
             "friction": friction,
             "iterations": iterations,
         }
-        jobs = []
-        for group in groups:
-            index = np.concatenate([np.arange(len(lateral))[b] for b in group])
-            jobs.append(
-                {**common, "lateral": lateral[index], "rotation": rotation[index], "_index": index}
-            )
-        sent = [{k: v for k, v in job.items() if k != "_index"} for job in jobs]
-        results = run_jobs(self.service_ref, "simulatePoses", sent, self._simulate_job)
+        rows = [np.concatenate([np.arange(len(lateral))[b] for b in group]) for group in groups]
+        jobs = [{**common, "lateral": lateral[r], "rotation": rotation[r]} for r in rows]
+        results = run_jobs(
+            self.service_ref, "simulatePoses", jobs, lambda job: self.simulatePoses(**job)
+        )
         success = np.zeros(len(lateral), dtype=bool)
         for j, result in results.items():
-            success[jobs[j]["_index"]] = np.asarray(result, dtype=bool)
+            success[rows[j]] = np.asarray(result, dtype=bool)
         return success
-
-    def _simulate_job(self, job: dict[str, Any]) -> np.ndarray:
-        return np.asarray(self.simulatePoses(**job))
 
     @input(Polygon, "polygon")
     @input(Float[2], "center_of_mass")

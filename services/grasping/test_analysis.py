@@ -34,10 +34,14 @@ def test_rectangle_with_tiny_uncertainty_and_square_jaws_has_q_near_one():
     assert evaluations == 100 * len(grasps)
     best = int(np.argmax(quality))
     assert quality[best] >= 0.99
-    # The best grasps push square onto a long edge, with the jaw over the centre of mass.
-    assert (grasps.edges[best] in (0, 2) and grasps.angles[best] == 0.0) or quality[best] >= 0.99
+    # Pushing square onto a long edge with the jaw over the centre of mass succeeds ...
     square_long = (np.isin(grasps.edges, [0, 2])) & (grasps.angles == 0)
     assert quality[square_long].max() >= 0.99
+    # ... and with the jaw beside it (x in [0, 0.5]; the centre of mass is at x = 1) fails.
+    beside = np.flatnonzero(
+        np.all(np.isclose(grasps.points, [0.5, 0.0]), axis=1) & (grasps.angles == 0)
+    )
+    assert len(beside) == 1 and quality[beside[0]] == 0
 
 
 def test_a_push_that_turns_the_part_away_from_the_jaw_fails():
@@ -94,7 +98,9 @@ def test_density_weighting_and_the_plain_mean_differ_but_agree_on_certain_grasps
     }
     assert np.all((runs["density"] >= 0) & (runs["density"] <= 1))
     certain = (runs["mean"] == 1) | (runs["mean"] == 0)
+    assert certain.any() and not certain.all()
     assert np.allclose(runs["density"][certain], runs["mean"][certain])
+    assert not np.allclose(runs["density"][~certain], runs["mean"][~certain])
 
 
 def test_polygon_filter_removes_a_small_notch():
