@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 import brass
+from brass.service import DataResource
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path[:0] = [str(ROOT / "services" / "trajopt"), str(ROOT / "services" / "kinematics")]
@@ -247,8 +248,8 @@ def in_process_planner() -> Any:
         if name not in planners:
             root = recipe.robots_root()
             spec = recipe.ROBOTS[name]
-            service = trajopt_service.Trajopt.__new__(trajopt_service.Trajopt)
-            service.data_resources = {"robot": _LocalDataset(root, spec)}
+            tree = _recipe_tree(root, spec)
+            service = trajopt_service.Trajopt({"robot": DataResource("robot", tree)})
             service.load_robot()
             planners[name] = service
         args = {k: v for k, v in problem.items() if k not in ("robot", "scene")}
@@ -266,22 +267,17 @@ def in_process_planner() -> Any:
     return call
 
 
-class _LocalDataset:
-    """The recipe's files in place, shaped like a mounted dataset (for --in-process)."""
-
-    def __init__(self, root: Path, spec: dict[str, Any]) -> None:
-        self.tmp = Path(tempfile.mkdtemp(prefix="brass-robot-"))
-        for path, source in recipe.files_of(spec, root).items():
-            target = self.tmp / path.lstrip("/")
-            target.parent.mkdir(parents=True, exist_ok=True)
-            if isinstance(source, bytes):
-                target.write_bytes(source)
-            else:
-                target.symlink_to(source)
-        self.root = self.tmp
-
-    def get_file_path_for(self, path: str) -> str:
-        return str(self.root / path.lstrip("/"))
+def _recipe_tree(root: Path, spec: dict[str, Any]) -> Path:
+    """The recipe's files laid out as a mounted dataset would be (for --in-process)."""
+    tree = Path(tempfile.mkdtemp(prefix="brass-robot-"))
+    for path, source in recipe.files_of(spec, root).items():
+        target = tree / path.lstrip("/")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if isinstance(source, bytes):
+            target.write_bytes(source)
+        else:
+            target.symlink_to(source)
+    return tree
 
 
 def _coerced(obstacles: list[dict[str, Any]]) -> list[dict[str, Any]]:
