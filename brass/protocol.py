@@ -9,7 +9,7 @@ The state of a call lives in its call record (a hash), whose ``status`` moves
 ``queued -> running -> done | failed | cancelled`` only through the scripts below, so a
 withdrawal (no worker came), a cancellation and a worker's start never race. A fast call may
 go from ``queued`` straight to ``done``: a worker marks a first delivery ``running`` only once
-it has run for a tick (``brass_worker.worker``), which keeps that round trip off the fast
+it has run for a tick (``brass_worker.supervisor``), which keeps that round trip off the fast
 path. Services keep no state, so a call that was withdrawn in that window and ran anyway
 did no harm; its result is not stored over the withdrawal's.
 """
@@ -20,8 +20,8 @@ import json
 import os
 import secrets
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
-from typing import Any
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any, ClassVar, Self
 
 from brass import codecs
 
@@ -43,11 +43,25 @@ REPLY_FIELD = b"r"
 QUEUED, RUNNING, DONE, FAILED, CANCELLED = "queued", "running", "done", "failed", "cancelled"
 FINAL_STATUSES = (DONE, FAILED, CANCELLED)
 
-# Time constants that are protocol, not tuning.
+# Time and size constants that are protocol, not tuning.
 HEARTBEAT_INTERVAL_S = 1.0
 HEARTBEAT_TTL_S = 5
 REPLY_STREAM_TTL_S = 3600
 REPLY_STREAM_MAXLEN = 100_000
+#: A worker extends the lease of its running call this many times per lease period.
+LEASE_EXTENDS_PER_LEASE = 3
+#: An idle worker looks for lapsed leases to reclaim this many times per lease period.
+RECLAIM_CHECKS_PER_LEASE = 2
+#: A call record outlives its call's deadline by this much (for late lookups and redeliveries).
+RECORD_TTL_PAST_DEADLINE_S = 60
+#: The longest deadline a caller may ask for.
+MAX_CALL_TIMEOUT_S = 86_400
+#: Dead letters kept per queue (approximately: the oldest are trimmed).
+DEAD_LETTER_MAXLEN = 10_000
+#: A caller re-stamps the registration of a queue it uses at most this often.
+QUEUE_REFRESH_S = 300
+#: A queue whose registration is older than this, with nothing in its stream, is pruned.
+QUEUE_PRUNE_AFTER_S = 86_400
 #: Pub/sub channel on which a change to a service or a dataset is announced, so gateways drop
 #: what they cached about it. Messages: ``"service <name>"`` or ``"dataset <name>"``.
 REGISTRY_CHANNEL = f"{PREFIX}:registry"
@@ -104,7 +118,7 @@ def dead_letter_stream(queue: str) -> str:
     return f"{PREFIX}:dlq:{{{queue}}}"
 
 
-QUEUES_KEY = f"{PREFIX}:queues"  # hash: queue name -> QueueInfo (JSON)
+QUEUES_KEY = f"{PREFIX}:queues"  # hash: queue name -> QueueInfo (JSON), pruned when unused
 
 
 def reply_stream(owner: str) -> str:
@@ -143,11 +157,47 @@ def dataset_key(name: str) -> str:
 # --- messages ---------------------------------------------------------------------------
 
 
+class _Message:
+    """``pack``/``unpack`` generated from the dataclass fields. ``unpack`` ignores fields it
+    does not know, so a newer sender never breaks an older reader during an upgrade; a field
+    renamed since is read under its old name too (``_renamed``). New information that old
+    readers need not understand goes in the open ``meta`` mapping."""
+
+    _wire_fields: ClassVar[tuple[str, ...]] = ()
+    _known: ClassVar[frozenset[str]] = frozenset()
+    _renamed: ClassVar[Mapping[str, str]] = {}
+
+    def __init_subclass__(cls, **kw: Any) -> None:
+        super().__init_subclass__(**kw)
+        # The dataclass decorator runs after this hook: the field names are read lazily.
+        cls._wire_fields = ()
+
+    @classmethod
+    def _names(cls) -> tuple[str, ...]:
+        if not cls._wire_fields:
+            cls._wire_fields = tuple(f.name for f in fields(cls))  # type: ignore[arg-type]
+            cls._known = frozenset(cls._wire_fields)
+        return cls._wire_fields
+
+    def pack(self) -> bytes:
+        return codecs.encode({n: getattr(self, n) for n in self._names()}, codecs.MSGPACK)
+
+    @classmethod
+    def unpack(cls, data: bytes) -> Self:
+        decoded = codecs.decode(data, codecs.MSGPACK)
+        cls._names()
+        known = cls._known
+        values = {cls._renamed.get(k, k): v for k, v in decoded.items()}
+        return cls(**{k: v for k, v in values.items() if k in known})
+
+
 @dataclass
-class CallEnvelope:
+class CallEnvelope(_Message):
     """One call on a queue. ``bindings`` map data resources to ``dataset@version``.
 
     ``inputs`` stays msgpack-encoded: the worker hands it to the service process untouched.
+    ``is_async``: the caller polls ``GET /calls/{id}`` (no reply stream); the worker records
+    progress. ``meta``: open, for what later features carry (principal, trace id, ...).
     """
 
     id: str
@@ -159,28 +209,10 @@ class CallEnvelope:
     reply: str
     deadline_ms: int
     attempt: int = 1
-    tracked: bool = False  # asynchronous calls: the worker records progress
+    is_async: bool = False
+    meta: dict[str, Any] = field(default_factory=dict)
 
-    def pack(self) -> bytes:
-        return codecs.encode(
-            {
-                "id": self.id,
-                "service": self.service,
-                "version": self.version,
-                "method": self.method,
-                "inputs": self.inputs,
-                "bindings": self.bindings,
-                "reply": self.reply,
-                "deadline_ms": self.deadline_ms,
-                "attempt": self.attempt,
-                "tracked": self.tracked,
-            },
-            codecs.MSGPACK,
-        )
-
-    @classmethod
-    def unpack(cls, data: bytes) -> CallEnvelope:
-        return cls(**codecs.decode(data, codecs.MSGPACK))
+    _renamed: ClassVar[Mapping[str, str]] = {"tracked": "is_async"}
 
     @property
     def queue(self) -> str:
@@ -188,7 +220,7 @@ class CallEnvelope:
 
 
 @dataclass
-class CallResult:
+class CallResult(_Message):
     """The outcome of a call. ``outputs`` stays msgpack-encoded so it can pass through."""
 
     id: str
@@ -199,25 +231,7 @@ class CallResult:
     worker: str = ""
     attempt: int = 1
     elapsed_ms: float = 0.0
-
-    def pack(self) -> bytes:
-        return codecs.encode(
-            {
-                "id": self.id,
-                "ok": self.ok,
-                "outputs": self.outputs,
-                "error": self.error,
-                "status": self.status,
-                "worker": self.worker,
-                "attempt": self.attempt,
-                "elapsed_ms": self.elapsed_ms,
-            },
-            codecs.MSGPACK,
-        )
-
-    @classmethod
-    def unpack(cls, data: bytes) -> CallResult:
-        return cls(**codecs.decode(data, codecs.MSGPACK))
+    meta: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
     def failure(cls, call_id: str, error: Any, **kw: Any) -> CallResult:
@@ -226,9 +240,22 @@ class CallResult:
 
 @dataclass
 class QueueInfo:
+    """A queue's entry in ``brass:queues``: what it serves and when a caller last registered
+    it (``seen_ms``), so the orchestrator can prune queues nobody has used for long."""
+
     service: str
     version: int
     bindings: dict[str, str] = field(default_factory=dict)
+    seen_ms: int = 0
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+    @classmethod
+    def from_json(cls, raw: bytes | str) -> QueueInfo:
+        data = json.loads(raw)
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in known})
 
 
 def stage_submit(
@@ -236,11 +263,11 @@ def stage_submit(
     envelope: CallEnvelope,
     record_ttl_s: int,
     now_ms: int,
-    known_queues: set[str] | None = None,
+    register: bool = True,
 ) -> None:
     """Add the commands that queue a call to a pipeline (sync or asyncio): its record first,
-    so it can be looked up at once, then the queue entry, then the queue's registration
-    (for the orchestrator; skipped for queues in ``known_queues``, which it then joins)."""
+    so it can be looked up at once, then the queue entry, then (with ``register``) the
+    queue's registration for the orchestrator, stamped with the time."""
     queue = envelope.queue
     key = call_key(envelope.id)
     pipe.hset(
@@ -257,20 +284,9 @@ def stage_submit(
     )
     pipe.expire(key, record_ttl_s)
     pipe.xadd(queue_stream(queue), {ENTRY_FIELD: envelope.pack()})
-    if known_queues is not None and queue in known_queues:
-        return
-    info = QueueInfo(envelope.service, envelope.version, envelope.bindings)
-    pipe.hsetnx(QUEUES_KEY, queue, json.dumps(asdict(info)))
-    if known_queues is not None:
-        known_queues.add(queue)
-
-
-def record_ttl_s(
-    envelope: CallEnvelope, result_ttl_s: int, sync_result_ttl_s: int, now_ms: int
-) -> int:
-    """A call record lives at least until a minute after the call's deadline."""
-    ttl = result_ttl_s if envelope.tracked else sync_result_ttl_s
-    return max(ttl, (envelope.deadline_ms - now_ms) // 1000 + 60)
+    if register:
+        info = QueueInfo(envelope.service, envelope.version, envelope.bindings, now_ms)
+        pipe.hset(QUEUES_KEY, queue, info.to_json())
 
 
 # --- call-state scripts (each touches the keys of one call only) -------------------------
@@ -322,6 +338,23 @@ end
 redis.call('HSET', KEYS[1], 'status', ARGV[1], 'finished_ms', ARGV[4])
 redis.call('EXPIRE', KEYS[1], ARGV[3])
 redis.call('SET', KEYS[2], ARGV[2], 'EX', ARGV[3])
+return 1
+"""
+
+#: KEYS: queue registrations hash. ARGV: queue name, cutoff ms. Removes the queue's
+#: registration if nobody stamped it since the cutoff (atomically: a caller re-registering it
+#: at the same moment wins); returns 1 if removed.
+PRUNE_QUEUE_SCRIPT = """
+local raw = redis.call('HGET', KEYS[1], ARGV[1])
+if not raw then
+  return 0
+end
+local ok, info = pcall(cjson.decode, raw)
+local seen = ok and tonumber(info['seen_ms']) or 0
+if seen >= tonumber(ARGV[2]) then
+  return 0
+end
+redis.call('HDEL', KEYS[1], ARGV[1])
 return 1
 """
 

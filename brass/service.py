@@ -13,6 +13,7 @@ from pathlib import Path, PurePosixPath
 from typing import Any, TypeVar
 
 from brass.codecs import JSON, decode, encode
+from brass.context import current_call
 from brass.errors import FileNotFound, InputError
 from brass.types import Type
 
@@ -198,12 +199,13 @@ class Service:
 
     def __init__(self, data_resources: Mapping[str, DataResource] | None = None) -> None:
         self.data_resources = dict(data_resources or {})
-        self._progress: Callable[[float, str | None], None] | None = None
 
     def progress(self, fraction: float, message: str | None = None) -> None:
-        """Report progress of the running call (0..1); ``GET /calls/{id}`` shows it."""
-        if self._progress is not None:
-            self._progress(min(max(float(fraction), 0.0), 1.0), message)
+        """Report progress of the running call (0..1); ``GET /calls/{id}`` shows it for
+        asynchronous calls. Outside a call, and for synchronous calls, it does nothing."""
+        call = current_call()
+        if call is not None and call.report is not None:
+            call.report(min(max(float(fraction), 0.0), 1.0), message)
 
 
 def _hooks(cls: type, kind: str) -> list[str]:

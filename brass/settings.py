@@ -13,9 +13,11 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-__all__ = ["PREFIX", "Settings", "SettingsError"]
+__all__ = ["DEFAULT_URL", "PREFIX", "Settings", "SettingsError"]
 
 PREFIX = "BRASS_"
+#: Where clients and command-line tools look for a gateway when told nothing else.
+DEFAULT_URL = "http://127.0.0.1:8888"
 
 
 class SettingsError(ValueError):
@@ -34,7 +36,7 @@ class Settings:
     #: Redis/Valkey URL; empty means ``brass up`` starts an embedded Valkey.
     redis_url: str = ""
     #: The gateway URL clients and command-line tools talk to.
-    url: str = "http://127.0.0.1:8888"
+    url: str = DEFAULT_URL
     host: str = "127.0.0.1"
     port: int = 8888
     data_dir: Path = field(default_factory=_default_data_dir)
@@ -43,6 +45,8 @@ class Settings:
     max_body_bytes: int = 64 * 1024 * 1024
     #: Largest single dataset file upload.
     max_upload_bytes: int = 4 * 1024 * 1024 * 1024
+    #: Largest body of any other request (loading a service, creating a dataset).
+    max_request_bytes: int = 8 * 1024 * 1024
     #: Default deadline of a call when the caller gives no ``timeout_s``.
     call_timeout_s: float = 300.0
     #: How long a synchronous call waits for a worker to take it before answering 503.

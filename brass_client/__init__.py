@@ -9,16 +9,15 @@ cluster's Redis directly.
 
 from __future__ import annotations
 
-import os
 import threading
-from typing import Any
 
 from brass.context import current_cluster
 from brass.names import parse_ref
+from brass.settings import Settings
 from brass_client.cluster import ClusterTransport
 from brass_client.datasets import DatasetClient
 from brass_client.proxy import AsyncServiceProxy, ServiceProxy
-from brass_client.transport import AsyncHTTPTransport, HTTPTransport
+from brass_client.transport import AsyncHTTPTransport, HTTPTransport, Transport
 
 __all__ = [
     "AsyncServiceProxy",
@@ -29,13 +28,13 @@ __all__ = [
     "connect_to_dataset",
 ]
 
-DEFAULT_URL = "http://127.0.0.1:8888"
 _cluster: ClusterTransport | None = None
 _cluster_lock = threading.Lock()
 
 
 def _default_url(url: str | None) -> str:
-    return url or os.environ.get("BRASS_URL") or DEFAULT_URL
+    """``url``, else ``BRASS_URL`` (through the settings), else the local default."""
+    return url or Settings.from_env().url
 
 
 def _split(target: str, url: str | None) -> tuple[str | None, str]:
@@ -76,7 +75,7 @@ def connect(
     """
     base, service = _split(target, url)
     parse_ref(service, "service")
-    transport: Any = _cluster_transport() if base is None else None
+    transport: Transport | None = _cluster_transport() if base is None else None
     if transport is None:
         transport = HTTPTransport(_default_url(base), format)
     return ServiceProxy(transport, transport.describe(service), bindings, timeout_s)

@@ -17,16 +17,16 @@ from brass.errors import BrassError
 from brass.loading import load_class, resolve_target
 from brass.names import check_name
 from brass.service import spec_of
+from brass.settings import DEFAULT_URL, Settings
 from brass_client import connect, connect_to_dataset
 from brass_client.transport import HTTPTransport
 
 __all__ = ["create_dataset_main", "load_service_main", "main"]
 
-DEFAULT_URL = "http://127.0.0.1:8888"
-
 
 def _url(args: argparse.Namespace) -> str:
-    return str(args.url or os.environ.get("BRASS_URL") or DEFAULT_URL)
+    """``--url``, else ``BRASS_URL`` (through the settings), else the local default."""
+    return str(args.url or Settings.from_env().url)
 
 
 def _print(obj: Any) -> None:
@@ -59,11 +59,11 @@ def _default_target(name: str) -> str:
 
 def cmd_load(args: argparse.Namespace) -> int:
     target = args.target or _default_target(args.name)
-    start = resolve_target(target)
-    cls = load_class(start)
+    launch = resolve_target(target)
+    cls = load_class(launch)
     name = args.name or f"{args.namespace}/{cls.__name__}"
     check_name(name, "name")
-    body = {"spec": spec_of(cls), "start": start, "if_changed": args.if_changed}
+    body = {"spec": spec_of(cls), "launch": launch, "if_changed": args.if_changed}
     http = HTTPTransport(_url(args), "json")
     answer = http.request("POST", f"/services/{name}", json=body)
     word = "loaded" if answer["created"] else "unchanged:"
@@ -198,31 +198,24 @@ def cmd_services(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_up(args: argparse.Namespace) -> int:
-    """Hand over to the orchestrator's ``up`` in this same process (signals reach it)."""
-    argv = [sys.executable, "-m", "orchestrator", "up"]
-    for flag in ("host", "port", "data_dir"):
-        value = getattr(args, flag)
-        if value is not None:
-            argv += [f"--{flag.replace('_', '-')}", str(value)]
-    if args.no_examples:
-        argv.append("--no-examples")
+def cmd_up(argv: list[str]) -> int:
+    """Hand ``brass up ARGS`` to the orchestrator, which alone parses them, in this same
+    process (so signals reach it)."""
+    command = [sys.executable, "-m", "orchestrator", "up", *argv]
     sys.stdout.flush()
     if os.name == "posix":
-        os.execv(sys.executable, argv)
-    return subprocess.call(argv)
+        os.execv(sys.executable, command)
+    return subprocess.call(command)
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["up"]:
+        return cmd_up(argv[1:])
     parser = argparse.ArgumentParser(prog="brass", description="Brass command-line tool")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    up = sub.add_parser("up", help="start everything on this machine")
-    up.add_argument("--host")
-    up.add_argument("--port", type=int)
-    up.add_argument("--data-dir", type=Path)
-    up.add_argument("--no-examples", action="store_true")
-    up.set_defaults(run=cmd_up)
+    sub.add_parser("up", help="start everything on this machine (brass up --help)")
 
     call = sub.add_parser("call", help="call a method: brass call example/Echo echo value=3")
     call.add_argument("service")

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import contextlib
-import json
 import os
 import threading
 import time
@@ -18,20 +17,18 @@ from typing import Any
 
 import redis
 
-from brass import codecs
+from brass import core
 from brass import protocol as p
-from brass.errors import (
-    DatasetNotFound,
-    DeadlineExceeded,
-    ServiceNotFound,
-    VersionNotFound,
-    error_from_dict,
-)
+from brass.errors import DeadlineExceeded, error_from_dict
 from brass.names import parse_ref
 
 __all__ = ["ClusterTransport"]
 
-_GRACE_S = 5.0  # past a call's deadline, how long to wait for the worker's own answer
+#: Entries read off the reply stream at once, and how long one read blocks.
+_REPLY_BATCH = 1000
+_REPLY_BLOCK_MS = 1000
+#: Pause before reading again after Redis went away.
+_RETRY_S = 0.5
 
 
 class ClusterTransport:
@@ -47,30 +44,20 @@ class ClusterTransport:
         self._waiters: dict[str, Future[dict[str, Any]]] = {}
         self._lock = threading.Lock()
         self._reader: threading.Thread | None = None
+        self._registrations = core.QueueRegistrations()
 
     def describe(self, service: str) -> dict[str, Any]:
         name, version = parse_ref(service, "service")
-        raw = self.redis.hgetall(p.service_key(name))
-        if not raw:
-            raise ServiceNotFound(f"no service named {name!r} is loaded", service=name)
-        latest = int(raw.pop(b"latest"))
-        version = version or latest
-        record = raw.get(str(version).encode())
-        if record is None:
-            raise VersionNotFound(f"{name} has no version {version}", service=name)
-        return {"name": name, "version": version, "latest": latest, **json.loads(record)["spec"]}
+        entry = core.decode_service_hash(name, self.redis.hgetall(p.service_key(name)))
+        chosen = entry.version(version)
+        spec = entry.records[chosen].spec
+        return {"name": name, "version": chosen, "latest": entry.latest, **spec}
 
     def _resolve(self, resource: str, ref: str) -> str:
         name, version = parse_ref(ref, resource)
-        key = p.dataset_key(name)
-        if version is None:
-            latest = self.redis.hget(key, "latest")
-            if latest is None:
-                raise DatasetNotFound(f"dataset {name} does not exist or has no version")
-            version = int(latest)
-        elif not self.redis.hexists(key, f"v{version}"):
-            raise DatasetNotFound(f"dataset {name} has no version {version}")
-        return f"{name}@{version}"
+        return core.decode_dataset_hash(name, self.redis.hgetall(p.dataset_key(name))).resolve(
+            version
+        )
 
     def submit(
         self,
@@ -81,15 +68,14 @@ class ClusterTransport:
         timeout_s: float | None,
     ) -> Future[dict[str, Any]]:
         name, _, version = service.rpartition("@")
-        envelope = p.CallEnvelope(
-            id=p.new_call_id(),
+        envelope = core.new_envelope(
             service=name,
             version=int(version),
             method=method,
-            inputs=codecs.encode(inputs, codecs.MSGPACK),
+            inputs=inputs,
             bindings={k: self._resolve(k, v) for k, v in bindings.items()},
             reply=self.reply,
-            deadline_ms=int((time.time() + (timeout_s or self.call_timeout_s)) * 1000),
+            timeout_s=timeout_s or self.call_timeout_s,
         )
         future: Future[dict[str, Any]] = Future()
         with self._lock:
@@ -99,12 +85,18 @@ class ClusterTransport:
                     target=self._read, daemon=True, name="brass-replies"
                 )
                 self._reader.start()
-        now = int(time.time() * 1000)
+        now = core.now_ms()
+        ttl = core.record_ttl_s(envelope, self.result_ttl_s, self.result_ttl_s, now)
+        register = self._registrations.due(envelope.queue, now / 1000)
         pipe = self.redis.pipeline(transaction=False)
-        p.stage_submit(
-            pipe, envelope, p.record_ttl_s(envelope, self.result_ttl_s, self.result_ttl_s, now), now
-        )
-        pipe.execute()
+        p.stage_submit(pipe, envelope, ttl, now, register)
+        try:
+            pipe.execute()
+        except BaseException:
+            with self._lock:
+                self._waiters.pop(envelope.id, None)
+            self._registrations.forget(envelope.queue)
+            raise
         return future
 
     def call(
@@ -116,7 +108,7 @@ class ClusterTransport:
         timeout_s: float | None,
     ) -> dict[str, Any]:
         future = self.submit(service, method, inputs, bindings, timeout_s)
-        wait_s = (timeout_s or self.call_timeout_s) + _GRACE_S
+        wait_s = (timeout_s or self.call_timeout_s) + core.DEADLINE_GRACE_S
         try:
             return future.result(timeout=wait_s)
         except concurrent.futures.TimeoutError:
@@ -128,28 +120,25 @@ class ClusterTransport:
         last_id = "0-0"
         while True:
             try:
-                replies = self.reader_redis.xread({self.reply: last_id}, count=1000, block=1000)
+                replies = self.reader_redis.xread(
+                    {self.reply: last_id}, count=_REPLY_BATCH, block=_REPLY_BLOCK_MS
+                )
             except redis.RedisError:  # the server restarts: the calls wait, with deadlines
-                time.sleep(0.5)
+                time.sleep(_RETRY_S)
                 continue
             if not replies:
                 continue
             entries = replies[0][1]
-            for _, fields in entries:
-                result = p.CallResult.unpack(fields[p.REPLY_FIELD])
+            for result in core.results_from_entries(entries):
                 with self._lock:
                     future = self._waiters.pop(result.id, None)
                 if future is None:
                     continue
                 if result.ok:
-                    outputs = (
-                        codecs.decode(result.outputs, codecs.MSGPACK) if result.outputs else {}
-                    )
-                    future.set_result(outputs)
+                    future.set_result(core.decode_outputs(result))
                 else:
                     future.set_exception(error_from_dict(result.error or {}, result.status))
             last_id = entries[-1][0].decode()
-            millis, _, seq = last_id.partition("-")
             with contextlib.suppress(redis.RedisError):
-                self.reader_redis.xtrim(self.reply, minid=f"{millis}-{int(seq) + 1}")
+                self.reader_redis.xtrim(self.reply, minid=core.trim_minid(last_id))
                 self.reader_redis.expire(self.reply, p.REPLY_STREAM_TTL_S)

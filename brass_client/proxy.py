@@ -10,10 +10,11 @@ from __future__ import annotations
 import inspect
 from collections import namedtuple
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from typing import Any
 
 from brass.spec import MethodSpec, ServiceSpec
+from brass_client.transport import AsyncTransport, Transport
 
 __all__ = ["AsyncServiceProxy", "ServiceProxy"]
 
@@ -49,7 +50,7 @@ def _docstring(service: ServiceSpec, method: MethodSpec) -> str:
 class _Base:
     def __init__(
         self,
-        transport: Any,
+        transport: Any,  # a Transport or an AsyncTransport; each subclass names its own
         description: dict[str, Any],
         bindings: dict[str, str],
         timeout_s: float | None,
@@ -116,7 +117,16 @@ def _tuple_type(method: MethodSpec) -> type:
 class ServiceProxy(_Base):
     """A remote service; each method call blocks until its result."""
 
-    _pool: ThreadPoolExecutor | None = None
+    _transport: Transport
+
+    def __init__(
+        self,
+        transport: Transport,
+        description: dict[str, Any],
+        bindings: dict[str, str],
+        timeout_s: float | None,
+    ) -> None:
+        super().__init__(transport, description, bindings, timeout_s)
 
     def _make_method(self, method: MethodSpec) -> Callable[..., Any]:
         def call(*args: Any, **kwargs: Any) -> Any:
@@ -125,18 +135,13 @@ class ServiceProxy(_Base):
             return self._unpack(method, raw)
 
         def submit(*args: Any, **kwargs: Any) -> Future[Any]:
-            submit_native = getattr(self._transport, "submit", None)
-            if submit_native is not None:
-                inputs, timeout_s = self._prepare(method, args, kwargs)
-                future: Future[Any] = Future()
-                raw_future = submit_native(
-                    self._target, method.name, inputs, self._bindings, timeout_s
-                )
-                raw_future.add_done_callback(lambda f: _chain(f, future, method, self))
-                return future
-            if ServiceProxy._pool is None:
-                ServiceProxy._pool = ThreadPoolExecutor(32, thread_name_prefix="brass-call")
-            return ServiceProxy._pool.submit(call, *args, **kwargs)
+            inputs, timeout_s = self._prepare(method, args, kwargs)
+            future: Future[Any] = Future()
+            raw = self._transport.submit(
+                self._target, method.name, inputs, self._bindings, timeout_s
+            )
+            raw.add_done_callback(lambda f: _chain(f, future, method, self))
+            return future
 
         call.__name__ = call.__qualname__ = method.name
         call.__doc__ = _docstring(self._spec, method)
@@ -158,6 +163,17 @@ def _chain(raw: Future[Any], future: Future[Any], method: MethodSpec, proxy: _Ba
 
 class AsyncServiceProxy(_Base):
     """A remote service whose methods are coroutines: many calls can be in flight."""
+
+    _transport: AsyncTransport
+
+    def __init__(
+        self,
+        transport: AsyncTransport,
+        description: dict[str, Any],
+        bindings: dict[str, str],
+        timeout_s: float | None,
+    ) -> None:
+        super().__init__(transport, description, bindings, timeout_s)
 
     def _make_method(self, method: MethodSpec) -> Callable[..., Any]:
         async def call(*args: Any, **kwargs: Any) -> Any:

@@ -8,6 +8,7 @@ import atexit
 import contextlib
 import threading
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Protocol
 
 import httpx
@@ -15,12 +16,30 @@ import httpx
 from brass import codecs
 from brass.errors import BrassError, TransportError, error_from_dict
 
-__all__ = ["AsyncHTTPTransport", "HTTPTransport", "Transport", "raise_for_body"]
+__all__ = [
+    "AsyncHTTPTransport",
+    "AsyncTransport",
+    "HTTPTransport",
+    "Transport",
+    "raise_for_body",
+]
 
 FORMAT_NAMES = {"json": codecs.JSON, "msgpack": codecs.MSGPACK, "bson": codecs.BSON}
 
+#: Connections of the process-wide pool every synchronous proxy and dataset client shares.
+SYNC_MAX_CONNECTIONS = 256
+SYNC_KEEPALIVE_CONNECTIONS = 64
+#: Connections of one asyncio transport (many calls in flight on one event loop).
+ASYNC_MAX_CONNECTIONS = 1000
+ASYNC_KEEPALIVE_CONNECTIONS = 100
+#: Threads that run ``method.submit`` calls over HTTP (each waits on one call).
+SUBMIT_THREADS = 32
+
 
 class Transport(Protocol):
+    """What a ``ServiceProxy`` needs: describe a service, call a method (blocking), and
+    submit one (a future). Service names here carry their version (``ns/Name@3``)."""
+
     def describe(self, service: str) -> dict[str, Any]: ...
 
     def call(
@@ -31,6 +50,32 @@ class Transport(Protocol):
         bindings: dict[str, str],
         timeout_s: float | None,
     ) -> dict[str, Any]: ...
+
+    def submit(
+        self,
+        service: str,
+        method: str,
+        inputs: dict[str, Any],
+        bindings: dict[str, str],
+        timeout_s: float | None,
+    ) -> Future[dict[str, Any]]: ...
+
+
+class AsyncTransport(Protocol):
+    """What an ``AsyncServiceProxy`` needs: the same as ``Transport``, as coroutines."""
+
+    async def describe(self, service: str) -> dict[str, Any]: ...
+
+    async def call(
+        self,
+        service: str,
+        method: str,
+        inputs: dict[str, Any],
+        bindings: dict[str, str],
+        timeout_s: float | None,
+    ) -> dict[str, Any]: ...
+
+    async def aclose(self) -> None: ...
 
 
 def raise_for_body(response: httpx.Response) -> Any:
@@ -88,6 +133,7 @@ def _call_request(
 
 
 _shared: httpx.Client | None = None
+_pool: ThreadPoolExecutor | None = None
 _shared_lock = threading.Lock()
 
 
@@ -96,10 +142,21 @@ def shared_client() -> httpx.Client:
     global _shared
     with _shared_lock:
         if _shared is None:
-            limits = httpx.Limits(max_connections=256, max_keepalive_connections=64)
+            limits = httpx.Limits(
+                max_connections=SYNC_MAX_CONNECTIONS,
+                max_keepalive_connections=SYNC_KEEPALIVE_CONNECTIONS,
+            )
             _shared = httpx.Client(timeout=None, limits=limits)
             atexit.register(_shared.close)
         return _shared
+
+
+def _submit_pool() -> ThreadPoolExecutor:
+    global _pool
+    with _shared_lock:
+        if _pool is None:
+            _pool = ThreadPoolExecutor(SUBMIT_THREADS, thread_name_prefix="brass-call")
+        return _pool
 
 
 class HTTPTransport:
@@ -148,6 +205,17 @@ class HTTPTransport:
             )
         return raise_for_body(response)
 
+    def submit(
+        self,
+        service: str,
+        method: str,
+        inputs: dict[str, Any],
+        bindings: dict[str, str],
+        timeout_s: float | None,
+    ) -> Future[dict[str, Any]]:
+        """The call on a thread of a shared pool (HTTP has no call handle to wait on)."""
+        return _submit_pool().submit(self.call, service, method, inputs, bindings, timeout_s)
+
 
 class AsyncHTTPTransport:
     """The asyncio twin of ``HTTPTransport``."""
@@ -157,7 +225,10 @@ class AsyncHTTPTransport:
     ) -> None:
         self.base_url = base_url.rstrip("/")
         self.format = _format(fmt)
-        limits = httpx.Limits(max_connections=1000, max_keepalive_connections=100)
+        limits = httpx.Limits(
+            max_connections=ASYNC_MAX_CONNECTIONS,
+            max_keepalive_connections=ASYNC_KEEPALIVE_CONNECTIONS,
+        )
         self.client = client or httpx.AsyncClient(timeout=None, limits=limits)
 
     async def describe(self, service: str) -> dict[str, Any]:

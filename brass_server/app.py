@@ -22,6 +22,8 @@ from brass_server.handlers import (
     ServiceHandler,
     ServicesHandler,
 )
+from brass_server.middleware import Route, access_log
+from brass_server.pages import IndexHandler
 
 __all__ = ["make_app", "serve"]
 
@@ -29,23 +31,42 @@ log = logging.getLogger("brass.gateway")
 
 
 def make_app(gateway: Gateway) -> tornado.web.Application:
-    kw = {"gateway": gateway}
+    """The routes, each with what it needs declared (``Route``: scopes, body limit)."""
+
+    def kw(name: str, **needs: Any) -> dict[str, Any]:
+        return {"gateway": gateway, "route": Route(name, **needs)}
+
     segment = r"[^/]+"
     routes: list[Any] = [
-        (r"/healthz", HealthHandler, kw),
-        (r"/openapi.json", OpenAPIHandler, kw),
-        (r"/services/?", ServicesHandler, kw),
-        (rf"/services/({segment})/({segment})/?", ServiceHandler, kw),
-        (rf"/services/({segment})/({segment})/({segment})", CallHandler, kw),
-        (r"/calls/([0-9a-f]+)", CallStatusHandler, kw),
+        (r"/", IndexHandler, kw("index", page=True)),
+        (r"/healthz", HealthHandler, kw("health")),
+        (r"/openapi.json", OpenAPIHandler, kw("openapi")),
+        (r"/services/?", ServicesHandler, kw("services")),
+        (
+            rf"/services/({segment})/({segment})/?",
+            ServiceHandler,
+            kw("service", scopes={"POST": "services:load"}),
+        ),
+        (
+            rf"/services/({segment})/({segment})/({segment})",
+            CallHandler,
+            kw("call", scopes={"POST": "call"}, max_body_bytes=gateway.settings.max_body_bytes),
+        ),
+        (
+            r"/calls/([0-9a-f]+)",
+            CallStatusHandler,
+            kw("call_status", scopes={"GET": "call", "DELETE": "call"}),
+        ),
         *dataset_handlers.routes(gateway),
     ]
     return tornado.web.Application(
         routes,
         default_handler_class=NotFoundHandler,
-        default_handler_args=kw,
+        default_handler_args=kw("not_found"),
         compress_response=False,
         debug=False,
+        log_function=access_log,
+        brass_debug=gateway.settings.debug,
     )
 
 
@@ -53,10 +74,6 @@ async def serve(
     settings: Settings, ready: asyncio.Event | None = None, stop: asyncio.Event | None = None
 ) -> None:
     """Run the gateway until ``stop`` is set (or SIGTERM/SIGINT when run standalone)."""
-    if not settings.debug:
-        # One line per request is too much for a server meant to take thousands a second;
-        # errors (5xx) are still logged.
-        logging.getLogger("tornado.access").setLevel(logging.ERROR)
     gateway = Gateway.create(settings)
     await gateway.start()
     server = tornado.httpserver.HTTPServer(

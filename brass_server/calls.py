@@ -16,6 +16,7 @@ from typing import Any
 
 import redis.asyncio as aioredis
 
+from brass import core
 from brass import protocol as p
 from brass.errors import (
     BrassError,
@@ -30,11 +31,11 @@ __all__ = ["CallBroker"]
 
 log = logging.getLogger("brass.gateway")
 
-_DEADLINE_GRACE_S = 2.0
-
-
-def _now_ms() -> int:
-    return int(time.time() * 1000)
+#: Connections of the reply reader's own pool (it blocks in XREAD; the trimmer shares it).
+_READER_POOL_SIZE = 2
+#: Entries read off the reply stream at once.
+_REPLY_BATCH = 1000
+_REPLY_BLOCK_MS = 1000
 
 
 class CallBroker:
@@ -47,15 +48,15 @@ class CallBroker:
         self._reader: asyncio.Task[None] | None = None
         self._trimmer: asyncio.Task[None] | None = None
         self._trim_after = "0-0"
-        self._known_queues: set[str] = set()
+        self._registrations = core.QueueRegistrations()
         self._withdraw = redis.register_script(p.WITHDRAW_SCRIPT)
         self._cancel = redis.register_script(p.CANCEL_SCRIPT)
 
     async def start(self) -> None:
         # The reader gets a connection of its own: it blocks in XREAD most of the time.
-        self._reader_redis: Any = aioredis.Redis(
-            connection_pool=aioredis.ConnectionPool.from_url(
-                self.settings.redis_url, max_connections=2
+        self._reader_redis: Any = aioredis.Redis.from_pool(
+            aioredis.ConnectionPool.from_url(
+                self.settings.redis_url, max_connections=_READER_POOL_SIZE
             )
         )
         self._reader = asyncio.create_task(self._read_replies())
@@ -82,7 +83,7 @@ class CallBroker:
                     await self._reader_redis.expire(self.reply_stream, p.REPLY_STREAM_TTL_S)
                     last_expire = time.monotonic()
                 replies = await self._reader_redis.xread(
-                    {self.reply_stream: last_id}, count=1000, block=1000
+                    {self.reply_stream: last_id}, count=_REPLY_BATCH, block=_REPLY_BLOCK_MS
                 )
             except asyncio.CancelledError:
                 raise
@@ -93,11 +94,7 @@ class CallBroker:
             if not replies:
                 continue
             entries = replies[0][1]
-            for _, fields in entries:
-                raw = fields.get(p.REPLY_FIELD)
-                if raw is None:
-                    continue
-                result = p.CallResult.unpack(raw)
+            for result in core.results_from_entries(entries):
                 waiter = self._waiters.get(result.id)
                 if waiter is not None and not waiter.done():
                     waiter.set_result(result)
@@ -109,18 +106,21 @@ class CallBroker:
                 self._trimmer = asyncio.create_task(self._trim())
 
     async def _trim(self) -> None:
-        last_id = self._trim_after
-        millis, _, seq = last_id.partition("-")
         with contextlib.suppress(Exception):
-            await self.redis.xtrim(self.reply_stream, minid=f"{millis}-{int(seq) + 1}")
+            await self.redis.xtrim(self.reply_stream, minid=core.trim_minid(self._trim_after))
 
     async def submit(self, envelope: p.CallEnvelope) -> None:
-        now = _now_ms()
+        now = core.now_ms()
         s = self.settings
         pipe = self.redis.pipeline(transaction=False)
-        ttl = p.record_ttl_s(envelope, s.result_ttl_s, s.sync_result_ttl_s, now)
-        p.stage_submit(pipe, envelope, ttl, now, self._known_queues)
-        await pipe.execute()
+        ttl = core.record_ttl_s(envelope, s.result_ttl_s, s.sync_result_ttl_s, now)
+        register = self._registrations.due(envelope.queue, now / 1000)
+        p.stage_submit(pipe, envelope, ttl, now, register)
+        try:
+            await pipe.execute()
+        except BaseException:
+            self._registrations.forget(envelope.queue)
+            raise
 
     async def call(self, envelope: p.CallEnvelope) -> p.CallResult:
         """Submit a call and wait for its result, withdrawing it if no worker takes it."""
@@ -131,7 +131,7 @@ class CallBroker:
             await self.submit(envelope)
             remaining_s = envelope.deadline_ms / 1000 - time.time()
             with contextlib.suppress(TimeoutError):
-                wait_s = min(self.settings.queue_wait_s, remaining_s + _DEADLINE_GRACE_S)
+                wait_s = min(self.settings.queue_wait_s, remaining_s + core.DEADLINE_GRACE_S)
                 return await asyncio.wait_for(asyncio.shield(waiter), max(wait_s, 0.001))
             unserved = NoWorkerAvailable(
                 f"no worker took the call within {self.settings.queue_wait_s:g} s; the "
@@ -141,7 +141,7 @@ class CallBroker:
             withdrawn = await self._withdraw_with(envelope, unserved, notify=False)
             if withdrawn is not None:
                 return withdrawn
-            remaining_s = envelope.deadline_ms / 1000 - time.time() + _DEADLINE_GRACE_S
+            remaining_s = envelope.deadline_ms / 1000 - time.time() + core.DEADLINE_GRACE_S
             with contextlib.suppress(TimeoutError):
                 return await asyncio.wait_for(asyncio.shield(waiter), max(remaining_s, 0.001))
             return p.CallResult.failure(
@@ -161,7 +161,7 @@ class CallBroker:
         status = p.CANCELLED if isinstance(error, CallCancelled) else p.FAILED
         withdrawn = await self._withdraw(
             keys=[p.call_key(envelope.id), p.result_key(envelope.id)],
-            args=[status, packed, self.settings.result_ttl_s, _now_ms()],
+            args=[status, packed, self.settings.result_ttl_s, core.now_ms()],
         )
         if not withdrawn:
             return None
@@ -170,6 +170,7 @@ class CallBroker:
         return result
 
     async def status(self, call_id: str) -> tuple[dict[str, str], p.CallResult | None]:
+        """A call's record and, once it is final, its stored result."""
         raw = await self.redis.hgetall(p.call_key(call_id))
         if not raw:
             raise CallNotFound(

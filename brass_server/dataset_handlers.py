@@ -5,10 +5,10 @@ from __future__ import annotations
 import os
 from typing import IO, Any
 
-import tornado.web
-
-from brass.errors import DatasetNotFound, InputError, PayloadTooLarge
+from brass.errors import DatasetNotFound, InputError
+from brass_server.gateway import Gateway
 from brass_server.handlers import BaseHandler
+from brass_server.middleware import Route
 
 _READ_CHUNK = 1 << 20
 
@@ -25,7 +25,7 @@ class DatasetHandler(BaseHandler):
 
     async def post(self, name: str) -> None:
         """Create a dataset: ``{"kind": "binary"}`` (the default)."""
-        body = self.decode_body(self.request.body)
+        body = self.decode_body(self.body)
         kind = body.get("kind", "binary") if isinstance(body, dict) else "binary"
         info, created = await self.gateway.datasets.create(name, str(kind))
         self.send({**info, "created": created}, 201 if created else 200)
@@ -46,36 +46,35 @@ class FilesHandler(BaseHandler):
         self.send({"name": name, "version": _version_arg(self), "files": files})
 
 
-@tornado.web.stream_request_body
 class FileHandler(BaseHandler):
     """``PUT`` uploads into the draft (streamed to disk); ``GET`` downloads."""
 
     _upload: IO[bytes] | None = None
 
     async def prepare(self) -> None:
+        await super().prepare()  # the middleware chain: the size limit is checked there
         if self.request.method != "PUT":
             return
-        limit = self.gateway.settings.max_upload_bytes
-        length = self.request.headers.get("Content-Length")
-        if length and length.isdigit() and int(length) > limit:
-            raise PayloadTooLarge(f"the file is {length} bytes; the limit is {limit}")
-        connection: Any = self.request.connection
-        connection.set_max_body_size(limit)
         name = self.path_kwargs["name"]
         await self.gateway.datasets.info(name)  # 404 before reading a large body
         self._upload = self.gateway.datasets.new_upload(name)
-        self._size = 0
 
     def data_received(self, chunk: bytes) -> None:
-        if self._upload is not None:
-            self._size += len(chunk)
+        if self._upload is None:
+            return
+        self._size += len(chunk)
+        if self._size > self.body_limit_bytes:
+            self.body_too_large = True
+        elif not self.body_too_large:
             self._upload.write(chunk)
 
     def on_finish(self) -> None:
         self._discard()
+        super().on_finish()
 
     def on_connection_close(self) -> None:
         self._discard()
+        super().on_connection_close()
 
     def _discard(self) -> None:
         if self._upload is not None:
@@ -86,6 +85,7 @@ class FileHandler(BaseHandler):
 
     async def put(self, name: str, path: str) -> None:
         assert self._upload is not None
+        self.check_body_size()
         upload, self._upload = self._upload, None
         try:
             stored = await self.gateway.datasets.commit_upload(name, path, upload)
@@ -130,14 +130,23 @@ class VersionHandler(BaseHandler):
         raise DatasetNotFound(f"dataset {name} has no version {version}", dataset=name)
 
 
-def routes(gateway: Any) -> list[Any]:
+def routes(gateway: Gateway) -> list[Any]:
     name = r"(?P<name>[^/@]+/[^/@]+)"
-    kw = {"gateway": gateway}
+    write = {"POST": "datasets:write", "PUT": "datasets:write", "DELETE": "datasets:write"}
+
+    def kw(route: str, **needs: Any) -> dict[str, Any]:
+        return {"gateway": gateway, "route": Route(route, **needs)}
+
+    upload_limit = gateway.settings.max_upload_bytes
     return [
-        (r"/datasets/?", DatasetsHandler, kw),
-        (rf"/datasets/{name}/?", DatasetHandler, kw),
-        (rf"/datasets/{name}/files/?", FilesHandler, kw),
-        (rf"/datasets/{name}/files/(?P<path>.+)", FileHandler, kw),
-        (rf"/datasets/{name}/versions/?", VersionsHandler, kw),
-        (rf"/datasets/{name}/versions/(?P<version>[0-9]+)", VersionHandler, kw),
+        (r"/datasets/?", DatasetsHandler, kw("datasets")),
+        (rf"/datasets/{name}/?", DatasetHandler, kw("dataset", scopes=write)),
+        (rf"/datasets/{name}/files/?", FilesHandler, kw("dataset_files")),
+        (
+            rf"/datasets/{name}/files/(?P<path>.+)",
+            FileHandler,
+            kw("dataset_file", scopes=write, max_body_bytes=upload_limit),
+        ),
+        (rf"/datasets/{name}/versions/?", VersionsHandler, kw("dataset_versions", scopes=write)),
+        (rf"/datasets/{name}/versions/(?P<version>[0-9]+)", VersionHandler, kw("dataset_version")),
     ]

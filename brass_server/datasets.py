@@ -15,13 +15,13 @@ import os
 import shutil
 import stat
 import tempfile
-import time
 from pathlib import Path
 from typing import IO, Any
 
 import redis.asyncio as aioredis
 
 from brass import protocol as p
+from brass.core import DatasetEntry, decode_dataset_hash, now_ms
 from brass.datasets import (
     blob_dir,
     clean_path,
@@ -53,24 +53,22 @@ class DatasetStore:
         self.redis: Any = redis  # redis-py's reply types are unions of every shape
         self._version_script = redis.register_script(p.DATASET_VERSION_SCRIPT)
         self._locks: dict[str, asyncio.Lock] = {}
-        # name -> (latest version, every version): calls resolve bindings without Redis.
-        self._versions: dict[str, tuple[int | None, frozenset[int]]] = {}
+        # Calls resolve bindings from these, without Redis; dropped on announcements.
+        self._entries: dict[str, DatasetEntry] = {}
 
     def forget(self, name: str | None = None) -> None:
         """Drop what is cached about ``name`` (about every dataset if None)."""
         if name is None:
-            self._versions.clear()
+            self._entries.clear()
         else:
-            self._versions.pop(name, None)
+            self._entries.pop(name, None)
 
-    async def _known_versions(
-        self, name: str, refresh: bool = False
-    ) -> tuple[int | None, frozenset[int]]:
-        cached = None if refresh else self._versions.get(name)
+    async def _entry(self, name: str, refresh: bool = False) -> DatasetEntry:
+        cached = None if refresh else self._entries.get(name)
         if cached is None:
-            info = await self.info(name)
-            cached = (info["latest"], frozenset(v["version"] for v in info["versions"]))
-            self._versions[name] = cached
+            check_name(name, "dataset")
+            raw = await self.redis.hgetall(p.dataset_key(name))
+            cached = self._entries[name] = decode_dataset_hash(name, raw)
         return cached
 
     async def _announce(self, name: str) -> None:
@@ -85,7 +83,7 @@ class DatasetStore:
             raise InputError("kind", f"must be one of {', '.join(RESOURCE_KINDS)}, not {kind!r}")
         created = await self.redis.hsetnx(p.dataset_key(name), "kind", kind)
         if created:
-            await self.redis.hset(p.dataset_key(name), "created_ms", int(time.time() * 1000))
+            await self.redis.hset(p.dataset_key(name), "created_ms", now_ms())
             await self.redis.sadd(p.DATASETS_KEY, name)
             draft_dir(self.data_dir, name).mkdir(parents=True, exist_ok=True)
         info = await self.info(name)
@@ -94,21 +92,7 @@ class DatasetStore:
         return info, bool(created)
 
     async def info(self, name: str) -> dict[str, Any]:
-        check_name(name, "dataset")
-        raw = await self.redis.hgetall(p.dataset_key(name))
-        if not raw:
-            raise DatasetNotFound(f"no dataset named {name!r}", dataset=name)
-        fields = {k.decode(): v.decode() for k, v in raw.items()}
-        versions = sorted(
-            ({"version": int(k[1:]), **json.loads(v)} for k, v in fields.items() if k[:1] == "v"),
-            key=lambda v: v["version"],
-        )
-        return {
-            "name": name,
-            "kind": fields.get("kind", "binary"),
-            "latest": int(fields.get("latest", 0)) or None,
-            "versions": versions,
-        }
+        return (await self._entry(name, refresh=True)).describe()
 
     async def names(self) -> list[str]:
         return sorted(n.decode() for n in await self.redis.smembers(p.DATASETS_KEY))
@@ -116,21 +100,11 @@ class DatasetStore:
     async def resolve(self, ref: str, field: str) -> str:
         """``robots/PR2`` or ``robots/PR2@3`` -> the ``name@version`` a call binds."""
         name, version = parse_ref(ref, field)
-        latest, versions = await self._known_versions(name)
-        if version is not None and version not in versions:
+        entry = await self._entry(name)
+        if version is not None and version not in entry.numbers:
             # A version made a moment ago may not have reached this cache yet.
-            latest, versions = await self._known_versions(name, refresh=True)
-        if version is None:
-            if latest is None:
-                raise DatasetNotFound(
-                    f"dataset {name} has no version yet; create one with "
-                    f"POST /datasets/{name}/versions",
-                    dataset=name,
-                )
-            version = latest
-        elif version not in versions:
-            raise DatasetNotFound(f"dataset {name} has no version {version}", dataset=name)
-        return f"{name}@{version}"
+            entry = await self._entry(name, refresh=True)
+        return entry.resolve(version)
 
     # --- files ----------------------------------------------------------------------------
 
@@ -196,7 +170,7 @@ class DatasetStore:
                 "files": len(manifest["files"]),
                 "bytes": sum(f["bytes"] for f in manifest["files"].values()),
                 "digest": manifest["digest"],
-                "created_ms": int(time.time() * 1000),
+                "created_ms": now_ms(),
             }
             version, created = await self._version_script(
                 keys=[p.dataset_key(name)], args=[json.dumps(summary), manifest["digest"]]

@@ -13,11 +13,23 @@ from brass import protocol as p
 from brass.settings import Settings
 from brass_server.calls import CallBroker
 from brass_server.datasets import DatasetStore
+from brass_server.middleware import BodyLimit, Chain, Middleware, RequestStats
 from brass_server.registry import Registry
 
-__all__ = ["Gateway"]
+__all__ = ["Gateway", "default_middleware"]
 
+#: Redis connections per gateway process: a burst of calls queues for one of these.
 POOL_SIZE = 32
+#: How long a request waits for a free Redis connection before it fails.
+POOL_TIMEOUT_S = 30
+
+
+def default_middleware(settings: Settings) -> list[Middleware]:
+    """The chain every gateway runs, outermost first."""
+    return [
+        RequestStats(),
+        BodyLimit(settings.max_request_bytes, absurd_bytes=settings.max_upload_bytes),
+    ]
 
 
 @dataclass
@@ -27,29 +39,32 @@ class Gateway:
     registry: Registry
     broker: CallBroker
     datasets: DatasetStore
+    middleware: Chain
     _listener: asyncio.Task[None] = field(init=False)
+    _pubsub: Any = field(init=False)
 
     @classmethod
-    def create(cls, settings: Settings) -> Gateway:
+    def create(cls, settings: Settings, middleware: list[Middleware] | None = None) -> Gateway:
         # A bounded pool: a burst of calls queues for a connection instead of opening one
         # each; waiting for results needs none (one reader serves every waiting call).
         pool = aioredis.BlockingConnectionPool.from_url(
-            settings.redis_url, max_connections=POOL_SIZE, timeout=30
+            settings.redis_url, max_connections=POOL_SIZE, timeout=POOL_TIMEOUT_S
         )
-        redis = aioredis.Redis(connection_pool=pool)
+        redis = aioredis.Redis.from_pool(pool)  # owns the pool: closing it closes them
         return cls(
             settings=settings,
             redis=redis,
             registry=Registry(redis),
             broker=CallBroker(redis, settings),
             datasets=DatasetStore(settings.data_dir, redis),
+            middleware=Chain(default_middleware(settings) if middleware is None else middleware),
         )
 
     async def start(self) -> None:
         await self.redis.ping()
-        pubsub = self.redis.pubsub()
-        await pubsub.subscribe(p.REGISTRY_CHANNEL)
-        self._listener = asyncio.create_task(self._listen(pubsub))
+        self._pubsub = self.redis.pubsub()
+        await self._pubsub.subscribe(p.REGISTRY_CHANNEL)
+        self._listener = asyncio.create_task(self._listen(self._pubsub))
         await self.broker.start()
 
     async def stop(self) -> None:
@@ -57,6 +72,7 @@ class Gateway:
         self._listener.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await self._listener
+        await self._pubsub.aclose()
         await self.redis.aclose()
 
     async def _listen(self, pubsub: Any) -> None:

@@ -4,13 +4,12 @@ format; the gateway never runs service code and never answers with HTML or a tra
 from __future__ import annotations
 
 import logging
-import time
 import traceback
 from typing import Any
 
 import tornado.web
 
-from brass import codecs
+from brass import codecs, core
 from brass import protocol as p
 from brass.errors import (
     BrassError,
@@ -23,6 +22,7 @@ from brass.errors import (
 )
 from brass.names import parse_ref
 from brass_server.gateway import Gateway
+from brass_server.middleware import Route
 from brass_server.openapi import openapi_document
 
 log = logging.getLogger("brass.gateway")
@@ -31,14 +31,54 @@ log = logging.getLogger("brass.gateway")
 CALL_OPTIONS = ("async", "timeout_s")
 
 
+@tornado.web.stream_request_body
 class BaseHandler(tornado.web.RequestHandler):
-    gateway: Gateway
+    """Every route's base: the middleware chain around each request, the body streamed in
+    under the route's limit (``body``), formats by ``Content-Type``/``Accept``, and errors as
+    structured bodies."""
 
-    def initialize(self, gateway: Gateway) -> None:
+    gateway: Gateway
+    route: Route
+    #: Set by the ``BodyLimit`` middleware before the body is read.
+    body_limit_bytes: int
+    body_too_large: bool
+
+    def initialize(self, gateway: Gateway, route: Route) -> None:
         self.gateway = gateway
+        self.route = route
+        self.body_limit_bytes = route.max_body_bytes or gateway.settings.max_request_bytes
+        self.body_too_large = False
+        self._chunks: list[bytes] = []
+        self._size = 0
 
     def set_default_headers(self) -> None:
         self.set_header("Server", "brass")
+
+    async def prepare(self) -> None:
+        await self.gateway.middleware.before(self)
+
+    def on_finish(self) -> None:
+        self.gateway.middleware.after(self)
+
+    def data_received(self, chunk: bytes) -> None:
+        self._size += len(chunk)
+        if self._size > self.body_limit_bytes:
+            self.body_too_large = True
+            self._chunks = []
+        elif not self.body_too_large:
+            self._chunks.append(chunk)
+
+    def check_body_size(self) -> None:
+        """413 if the body was over the route's limit (it was read and dropped)."""
+        if self.body_too_large:
+            limit = self.body_limit_bytes
+            raise PayloadTooLarge(f"the body is over the limit of {limit} bytes", limit_bytes=limit)
+
+    @property
+    def body(self) -> bytes:
+        """The request body, read under the route's limit."""
+        self.check_body_size()
+        return b"".join(self._chunks)
 
     # --- formats ----------------------------------------------------------------------------
 
@@ -104,7 +144,8 @@ def _http_error(status: int, message: str) -> BrassError:
 
 
 class NotFoundHandler(BaseHandler):
-    def prepare(self) -> None:
+    async def prepare(self) -> None:
+        await super().prepare()
         raise NotFound(f"no route for {self.request.method} {self.request.path}")
 
 
@@ -133,17 +174,19 @@ class ServiceHandler(BaseHandler):
                 "name": service_name,
                 "version": found.version,
                 "latest": latest.version,
-                **found.record["spec"],
+                **found.record.spec,
             }
         )
 
     async def post(self, ns: str, name: str) -> None:
-        """Load a service: ``{"spec": ..., "start": ..., "if_changed": bool}``."""
-        body = self.decode_body(self.request.body)
-        if not isinstance(body, dict) or "spec" not in body or "start" not in body:
-            raise MalformedBody("the body must be an object with 'spec' and 'start'")
+        """Load a service: ``{"spec": ..., "launch": ..., "if_changed": bool}`` (``start``
+        is the old name of ``launch``, still accepted)."""
+        body = self.decode_body(self.body)
+        launch = body.get("launch", body.get("start")) if isinstance(body, dict) else None
+        if not isinstance(body, dict) or "spec" not in body or launch is None:
+            raise MalformedBody("the body must be an object with 'spec' and 'launch'")
         version, created = await self.gateway.registry.register(
-            f"{ns}/{name}", body["spec"], body["start"], if_changed=bool(body.get("if_changed"))
+            f"{ns}/{name}", body["spec"], launch, if_changed=bool(body.get("if_changed"))
         )
         self.send(
             {"name": f"{ns}/{name}", "version": version, "created": created},
@@ -151,44 +194,12 @@ class ServiceHandler(BaseHandler):
         )
 
 
-@tornado.web.stream_request_body
 class CallHandler(BaseHandler):
     """``POST /services/{ns}/{name}[@{version}]/{method}``: one call."""
 
-    def prepare(self) -> None:
-        self._chunks: list[bytes] = []
-        self._size = 0
-        self._too_large = False
-        limit = self.gateway.settings.max_body_bytes
-        length = self.request.headers.get("Content-Length", "")
-        declared = int(length) if length.isdigit() else 0
-        if declared > limit:
-            waiting = self.request.headers.get("Expect", "").lower() == "100-continue"
-            if waiting or declared > self.gateway.settings.max_upload_bytes:
-                # The client has not sent the body (or it is absurd): answer at once.
-                raise PayloadTooLarge(
-                    f"the body is {declared} bytes; the limit is {limit}", limit_bytes=limit
-                )
-            # Read and drop the body first: closing on a client still sending resets the
-            # connection, and it would never see this answer.
-            self._too_large = True
-        connection: Any = self.request.connection
-        connection.set_max_body_size(max(declared, limit + 1))
-
-    def data_received(self, chunk: bytes) -> None:
-        self._size += len(chunk)
-        if self._size > self.gateway.settings.max_body_bytes:
-            self._too_large = True
-            self._chunks = []
-        elif not self._too_large:
-            self._chunks.append(chunk)
-
     async def post(self, ns: str, name: str, method: str) -> None:
-        if self._too_large:
-            limit = self.gateway.settings.max_body_bytes
-            raise PayloadTooLarge(f"the body is over the limit of {limit} bytes", limit_bytes=limit)
         fmt_out = self.response_format()
-        body = self.decode_body(b"".join(self._chunks))
+        body = self.decode_body(self.body)
         if not isinstance(body, dict):
             raise MalformedBody("the body must be an object of inputs by name")
         service_name, version = _service_ref(ns, name)
@@ -197,21 +208,19 @@ class CallHandler(BaseHandler):
         method_spec = spec.method(method)
         bindings = await self._bindings(spec.resource_names, body.pop("_datasets", None))
         inputs = method_spec.validate_inputs(body)
-        tracked = self.get_query_argument("async", "0") not in ("0", "false", "")
-        timeout_s = self._timeout_s()
-        envelope = p.CallEnvelope(
-            id=p.new_call_id(),
+        is_async = self.get_query_argument("async", "0") not in ("0", "false", "")
+        envelope = core.new_envelope(
             service=service_name,
             version=found.version,
             method=method,
-            inputs=codecs.encode(inputs, codecs.MSGPACK),
+            inputs=inputs,
             bindings=bindings,
-            reply="" if tracked else self.gateway.broker.reply_stream,
-            deadline_ms=int((time.time() + timeout_s) * 1000),
-            tracked=tracked,
+            reply="" if is_async else self.gateway.broker.reply_stream,
+            timeout_s=self._timeout_s(),
+            is_async=is_async,
         )
         self.set_header("X-Brass-Call-Id", envelope.id)
-        if tracked:
+        if is_async:
             await self.gateway.broker.submit(envelope)
             self.set_header("Location", f"/calls/{envelope.id}")
             self.send({"call_id": envelope.id, "status": p.QUEUED}, 202, fmt_out)
@@ -225,8 +234,7 @@ class CallHandler(BaseHandler):
         elif fmt == codecs.MSGPACK:
             self.send_encoded(result.outputs or codecs.encode({}, fmt), fmt)
         else:
-            outputs = codecs.decode(result.outputs, codecs.MSGPACK) if result.outputs else {}
-            self.send(outputs, 200, fmt)
+            self.send(core.decode_outputs(result), 200, fmt)
 
     def _timeout_s(self) -> float:
         text = self.get_query_argument("timeout_s", None)
@@ -234,11 +242,12 @@ class CallHandler(BaseHandler):
             return self.gateway.settings.call_timeout_s
         try:
             value = float(text)
-            if not 0 < value <= 86400:
+            if not 0 < value <= p.MAX_CALL_TIMEOUT_S:
                 raise ValueError
         except ValueError:
             raise InputError(
-                "timeout_s", f"must be a number of seconds in (0, 86400], not {text!r}"
+                "timeout_s",
+                f"must be a number of seconds in (0, {p.MAX_CALL_TIMEOUT_S}], not {text!r}",
             ) from None
         return value
 
@@ -275,25 +284,7 @@ class CallStatusHandler(BaseHandler):
 
     async def get(self, call_id: str) -> None:
         record, result = await self.gateway.broker.status(call_id)
-        body: dict[str, Any] = {"call_id": call_id, "status": record.get("status")}
-        for key in ("service", "method", "worker", "message"):
-            if record.get(key):
-                body[key] = record[key]
-        for key in ("created_ms", "started_ms", "finished_ms", "attempt"):
-            if record.get(key):
-                body[key] = int(record[key])
-        body["progress"] = (
-            float(record["progress"])
-            if record.get("progress")
-            else (1.0 if record.get("status") == p.DONE else 0.0)
-        )
-        if result is not None:
-            if result.ok:
-                outputs = codecs.decode(result.outputs, codecs.MSGPACK) if result.outputs else {}
-                body["outputs"] = outputs
-            else:
-                body["error"] = result.error
-        self.send(body)
+        self.send(core.describe_call(call_id, record, result))
 
     async def delete(self, call_id: str) -> None:
         status = await self.gateway.broker.cancel(call_id)

@@ -1,4 +1,4 @@
-"""The service registry: name -> versions -> (spec, how to start it), kept in Redis.
+"""The service registry: name -> versions -> (spec, how to launch it), kept in Redis.
 
 The gateway caches parsed specs in memory and drops a name from the cache when the registry
 announces a change on its pub/sub channel, so a call costs no registry round trip.
@@ -10,14 +10,14 @@ import contextlib
 import hashlib
 import json
 import logging
-import time
 from dataclasses import dataclass
 from typing import Any
 
 import redis.asyncio as aioredis
 
 from brass import protocol as p
-from brass.errors import InputError, ServiceNotFound, VersionNotFound
+from brass.core import ServiceEntry, ServiceRecord, decode_service_hash, now_ms
+from brass.errors import InputError, ServiceNotFound
 from brass.names import check_name
 from brass.spec import ServiceSpec
 
@@ -28,8 +28,10 @@ log = logging.getLogger("brass.gateway")
 
 @dataclass(frozen=True)
 class ServiceVersion:
+    """One version of a service with its spec parsed (types rebuilt from the schema)."""
+
     spec: ServiceSpec
-    record: dict[str, Any]
+    record: ServiceRecord
 
     @property
     def name(self) -> str:
@@ -40,15 +42,21 @@ class ServiceVersion:
         return self.spec.version
 
 
-def _digest(spec: dict[str, Any], start: dict[str, Any]) -> str:
-    text = json.dumps({"spec": spec, "start": start}, sort_keys=True)
+@dataclass(frozen=True)
+class _Cached:
+    entry: ServiceEntry
+    parsed: dict[int, ServiceVersion]
+
+
+def _digest(spec: dict[str, Any], launch: dict[str, Any]) -> str:
+    text = json.dumps({"spec": spec, "launch": launch}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
 class Registry:
     def __init__(self, redis: aioredis.Redis) -> None:
         self.redis: Any = redis  # redis-py's reply types are unions of every shape
-        self._cache: dict[str, dict[str, Any]] = {}
+        self._cache: dict[str, _Cached] = {}
         self._register = redis.register_script(p.REGISTER_SCRIPT)
 
     def forget(self, name: str | None = None) -> None:
@@ -58,39 +66,25 @@ class Registry:
         else:
             self._cache.pop(name, None)
 
-    async def _load(self, name: str) -> dict[str, Any]:
+    async def _load(self, name: str) -> _Cached:
         cached = self._cache.get(name)
         if cached is not None:
             return cached
-        raw = await self.redis.hgetall(p.service_key(name))
-        if not raw:
-            raise ServiceNotFound(f"no service named {name!r} is loaded", service=name)
-        entry: dict[str, Any] = {"latest": int(raw.pop(b"latest", 0)), "versions": {}}
-        for version, record_json in raw.items():
-            record = json.loads(record_json)
-            spec = ServiceSpec.parse(record["spec"], name, int(version))
-            entry["versions"][int(version)] = ServiceVersion(spec, record)
-        self._cache[name] = entry
-        return entry
+        entry = decode_service_hash(name, await self.redis.hgetall(p.service_key(name)))
+        parsed = {
+            version: ServiceVersion(ServiceSpec.parse(record.spec, name, version), record)
+            for version, record in entry.records.items()
+        }
+        cached = self._cache[name] = _Cached(entry, parsed)
+        return cached
 
     async def get(self, name: str, version: int | None = None) -> ServiceVersion:
-        entry = await self._load(name)
-        if version is None:
-            version = entry["latest"]
-        found = entry["versions"].get(version)
-        if found is None:
+        cached = await self._load(name)
+        if version is not None and version not in cached.parsed:
             # A version loaded a moment ago may not be in the cache yet.
             self._cache.pop(name, None)
-            entry = await self._load(name)
-            found = entry["versions"].get(version)
-        if found is None:
-            versions = ", ".join(str(v) for v in sorted(entry["versions"]))
-            raise VersionNotFound(
-                f"{name} has no version {version}; its versions are {versions}",
-                service=name,
-                version=version,
-            )
-        return found
+            cached = await self._load(name)
+        return cached.parsed[cached.entry.version(version)]
 
     async def names(self) -> list[str]:
         return sorted(n.decode() for n in await self.redis.smembers(p.SERVICES_KEY))
@@ -99,13 +93,13 @@ class Registry:
         described = []
         for name in await self.names():
             with contextlib.suppress(ServiceNotFound):
-                entry = await self._load(name)
-                latest: ServiceVersion = entry["versions"][entry["latest"]]
+                cached = await self._load(name)
+                latest = cached.parsed[cached.entry.version()]
                 described.append(
                     {
                         "name": name,
-                        "latest": entry["latest"],
-                        "versions": sorted(entry["versions"]),
+                        "latest": latest.version,
+                        "versions": sorted(cached.parsed),
                         "doc": latest.spec.doc,
                         "methods": list(latest.spec.methods),
                         "data_resources": list(latest.spec.data_resources),
@@ -114,7 +108,7 @@ class Registry:
         return described
 
     async def register(
-        self, name: str, spec: dict[str, Any], start: dict[str, Any], *, if_changed: bool = False
+        self, name: str, spec: dict[str, Any], launch: dict[str, Any], *, if_changed: bool = False
     ) -> tuple[int, bool]:
         """Add a version of ``name``; with ``if_changed``, reuse the latest if it is the same.
 
@@ -125,22 +119,18 @@ class Registry:
             ServiceSpec.parse(spec, name, 0)
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError("spec", f"not a valid service spec: {exc}") from None
-        if not isinstance(start, dict) or "kind" not in start:
-            raise InputError("start", "must say how to start the service, with a 'kind'")
-        digest = _digest(spec, start)
+        if not isinstance(launch, dict) or "kind" not in launch:
+            raise InputError("launch", "must say how to launch the service, with a 'kind'")
+        digest = _digest(spec, launch)
         if if_changed:
             with contextlib.suppress(ServiceNotFound):
                 latest = await self.get(name)
-                if latest.record.get("digest") == digest:
+                if latest.record.digest == digest:
                     return latest.version, False
-        record = {"spec": spec, "start": start, "digest": digest, "created_ms": _now_ms()}
-        version = int(await self._register(keys=[p.service_key(name)], args=[json.dumps(record)]))
+        record = ServiceRecord(spec, launch, digest, now_ms())
+        version = int(await self._register(keys=[p.service_key(name)], args=[record.to_json()]))
         await self.redis.sadd(p.SERVICES_KEY, name)
         await self.redis.publish(p.REGISTRY_CHANNEL, p.announcement("service", name))
         self._cache.pop(name, None)
         log.info("loaded %s version %d", name, version)
         return version, True
-
-
-def _now_ms() -> int:
-    return int(time.time() * 1000)

@@ -1,5 +1,6 @@
-"""The worker runtime: serves one queue with one service process (``python -m brass_worker``)."""
+"""The worker runtime: a supervisor and the service process it watches, serving one queue
+(``python -m brass_worker``)."""
 
-from brass_worker.worker import Worker
+from brass_worker.supervisor import Supervisor
 
-__all__ = ["Worker"]
+__all__ = ["Supervisor"]

@@ -8,7 +8,7 @@ import sys
 
 from brass.names import parse_ref
 from brass.settings import Settings, SettingsError
-from brass_worker.worker import Worker
+from brass_worker.supervisor import Supervisor
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
             bindings[resource] = ref
             if path:
                 mounts[resource] = path
-        worker = Worker(
+        worker = Supervisor(
             settings, name, version, bindings, mounts, burst=args.burst, worker_id=args.id
         )
         worker.run()

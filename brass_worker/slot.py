@@ -11,6 +11,8 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from brass_worker.queue import CallRef
+
 __all__ = ["CallSlot", "RunningCall"]
 
 _SIZE = 1024
@@ -24,9 +26,15 @@ class RunningCall:
     method: str
     reply: str
     attempt: int
-    tracked: bool
+    is_async: bool
     deadline_ms: int
     started: float  # time.monotonic() in the service process (the clock is system-wide)
+
+    @property
+    def ref(self) -> CallRef:
+        return CallRef(
+            self.entry_id, self.call_id, self.method, self.reply, self.attempt, self.is_async
+        )
 
 
 class CallSlot:
@@ -38,23 +46,14 @@ class CallSlot:
 
     # --- written by the service process -----------------------------------------------------
 
-    def begin(
-        self,
-        call_id: str,
-        entry_id: str,
-        method: str,
-        reply: str,
-        attempt: int,
-        tracked: bool,
-        deadline_ms: int,
-    ) -> None:
+    def begin(self, call: CallRef, deadline_ms: int) -> None:
         fields = (
-            call_id,
-            entry_id,
-            method,
-            reply,
-            str(attempt),
-            "1" if tracked else "",
+            call.call_id,
+            call.entry_id,
+            call.method,
+            call.reply,
+            str(call.attempt),
+            "1" if call.is_async else "",
             str(deadline_ms),
         )
         text = _SEP.join(fields).encode()[: _SIZE - 1]
@@ -88,7 +87,14 @@ class CallSlot:
                 break
         if not text:
             return None
-        call_id, entry_id, method, reply, attempt, tracked, deadline_ms = text.split(_SEP)
+        call_id, entry_id, method, reply, attempt, is_async, deadline_ms = text.split(_SEP)
         return RunningCall(
-            call_id, entry_id, method, reply, int(attempt), bool(tracked), int(deadline_ms), started
+            call_id,
+            entry_id,
+            method,
+            reply,
+            int(attempt),
+            bool(is_async),
+            int(deadline_ms),
+            started,
         )

@@ -18,7 +18,13 @@ from orchestrator.up import up
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="brass")
     sub = parser.add_subparsers(dest="command", required=True)
-    start = sub.add_parser("up", help="start Valkey, the gateway, the orchestrator, examples")
+    # The one parser of `brass up` (the `brass` command hands its arguments over unparsed).
+    start = sub.add_parser(
+        "up",
+        prog="brass up",
+        help="start Valkey, the gateway, the orchestrator, examples",
+        description="Start Valkey, the gateway, the orchestrator and the examples.",
+    )
     start.add_argument("--host", help="address to listen on (default 127.0.0.1)")
     start.add_argument("--port", type=int, help="port to listen on (default 8888)")
     start.add_argument(

@@ -1,45 +1,42 @@
-"""The orchestrator's control loop: read the queues, decide how many workers each needs, and
-ask a backend to start or stop them.
+"""The orchestrator's control loop: read the queues, ask the policy (``policy.decide``, a pure
+function) how many workers each needs, and ask a backend (``backend.Backend``) to start or
+stop them.
 
-Policy (per queue): at least ``min_workers`` for the latest version of a service that has no
-data resources, or for a queue that has been used; one more worker whenever calls wait with
-no free worker (up to ``max_workers``); one fewer after ``idle_timeout_s`` without calls.
-A worker that keeps failing to start is retried with a growing back-off.
+Each step reads the registry (which queues are warm) and ``brass:queues`` (which queues calls
+were sent to), then each queue's backlog and pending count. Queues nobody has registered for
+``QUEUE_PRUNE_AFTER_S``, with nothing waiting and no worker, are pruned from ``brass:queues``.
 """
 
 from __future__ import annotations
 
-import json
 import logging
+import os
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import redis
 
+from brass import core
 from brass import protocol as p
+from brass.errors import BrassError
 from brass.settings import Settings
+from orchestrator.backend import Backend, WorkerHandle, WorkerSpec, mounts_for
+from orchestrator.policy import Policy, QueueView, backoff_s, decide
 
-__all__ = ["Backend", "Orchestrator", "QueueState"]
+__all__ = ["Orchestrator", "QueueState"]
 
 log = logging.getLogger("brass.orchestrator")
 
-
-class Backend(Protocol):
-    def start(self, queue: p.QueueInfo) -> Any: ...
-
-    def stop(self, handle: Any) -> None: ...
-
-    def alive(self, handle: Any) -> bool: ...
-
-    def exit_code(self, handle: Any) -> int | None: ...
+#: How often the control loop looks at the queues.
+STEP_INTERVAL_S = 0.25
 
 
 @dataclass
 class QueueState:
     info: p.QueueInfo
-    workers: list[Any] = field(default_factory=list)
+    workers: list[WorkerHandle] = field(default_factory=list)
     last_busy: float = field(default_factory=time.monotonic)
     failures: int = 0
     retry_at: float = 0.0
@@ -47,13 +44,28 @@ class QueueState:
 
 
 class Orchestrator:
-    def __init__(self, settings: Settings, backend: Backend, interval_s: float = 0.25) -> None:
+    def __init__(
+        self, settings: Settings, backend: Backend, interval_s: float = STEP_INTERVAL_S
+    ) -> None:
         self.settings = settings
         self.backend = backend
+        self.policy = Policy.from_settings(settings)
         self.interval_s = interval_s
         # Typed Any: redis-py's reply types are unions of every possible shape.
         self.redis: Any = redis.Redis.from_url(settings.redis_url)
+        self._prune = self.redis.register_script(p.PRUNE_QUEUE_SCRIPT)
         self.queues: dict[str, QueueState] = {}
+        self._adopt()
+
+    def _adopt(self) -> None:
+        """Take over the workers the backend still runs (from an earlier orchestrator)."""
+        for handle in self.backend.list():
+            service, version, bindings = p.parse_queue_name(handle.queue)
+            state = self.queues.setdefault(
+                handle.queue, QueueState(p.QueueInfo(service, version, bindings))
+            )
+            state.workers.append(handle)
+            log.info("adopted worker %s of %s", handle.worker_id, handle.queue)
 
     # --- what exists ----------------------------------------------------------------------
 
@@ -66,15 +78,14 @@ class Orchestrator:
                 continue
             latest = int(raw)
             record = self.redis.hget(p.service_key(name), str(latest))
-            if record and not json.loads(record)["spec"].get("data_resources"):
+            if record and not core.ServiceRecord.from_json(record).data_resources:
                 queue = p.queue_name(name, latest, {})
                 seen.add(queue)
                 yield queue, p.QueueInfo(name, latest), True
         for queue, raw in self.redis.hgetall(p.QUEUES_KEY).items():
             name = queue.decode()
             if name not in seen:
-                info = p.QueueInfo(**json.loads(raw))
-                yield name, info, False
+                yield name, p.QueueInfo.from_json(raw), False
 
     def _load(self, queue: str) -> tuple[int, int]:
         """(calls waiting for a worker, calls being run) on a queue."""
@@ -93,34 +104,65 @@ class Orchestrator:
 
     def step(self) -> None:
         now = time.monotonic()
+        cutoff_ms = core.now_ms() - p.QUEUE_PRUNE_AFTER_S * 1000
         for queue, info, warm in self._wanted_queues():
             state = self.queues.setdefault(queue, QueueState(info))
             self._reap(queue, state, now)
             waiting, running = self._load(queue)
             if waiting or running:
                 state.last_busy = now
-            count = len(state.workers)
-            floor = self.settings.min_workers if (warm or waiting or running) else 0
-            # A worker just started takes a moment to reach the queue: give it that moment.
-            settling = now - state.started_at < 2.0
-            if count < floor or (waiting and not settling and count < self.settings.max_workers):
+            elif not warm and not state.workers and 0 < info.seen_ms < cutoff_ms:
+                self._prune_queue(queue, cutoff_ms)
+                continue
+            view = QueueView(
+                workers=len(state.workers),
+                waiting=waiting,
+                running=running,
+                warm=warm,
+                idle_s=now - state.last_busy,
+                since_start_s=now - state.started_at,
+                backing_off=now < state.retry_at,
+            )
+            change = decide(view, self.policy)
+            if change > 0:
                 self._start(queue, state, now)
-            elif (
-                count > floor
-                and not waiting
-                and not running
-                and now - state.last_busy > self.settings.idle_timeout_s
-            ):
+            elif change < 0:
                 log.info("stopping an idle worker of %s", queue)
                 self.backend.stop(state.workers.pop())
                 state.last_busy = now
 
+    def _prune_queue(self, queue: str, cutoff_ms: int) -> None:
+        if self._prune(keys=[p.QUEUES_KEY], args=[queue, cutoff_ms]):
+            log.info("pruned %s: unused for %d s", queue, p.QUEUE_PRUNE_AFTER_S)
+            self.queues.pop(queue, None)
+
+    def worker_spec(self, queue: str, info: p.QueueInfo) -> WorkerSpec:
+        """What the backend needs to start a worker of ``queue``."""
+        raw = self.redis.hgetall(p.service_key(info.service))
+        record = core.decode_service_hash(info.service, raw).record(info.version)
+        return WorkerSpec(
+            worker_id=f"w-{os.urandom(4).hex()}",
+            queue=queue,
+            info=info,
+            launch=record.launch,
+            mounts=mounts_for(self.settings.data_dir, info.bindings),
+        )
+
     def _start(self, queue: str, state: QueueState, now: float) -> None:
-        if now < state.retry_at:
-            return
-        log.info("starting a worker for %s", queue)
-        state.workers.append(self.backend.start(state.info))
         state.started_at = now
+        try:
+            spec = self.worker_spec(queue, state.info)
+        except (BrassError, ValueError) as exc:  # the version was removed, a bad binding
+            self._failed(queue, state, now, str(exc))
+            return
+        log.info("starting worker %s for %s", spec.worker_id, queue)
+        state.workers.append(self.backend.start(spec))
+
+    def _failed(self, queue: str, state: QueueState, now: float, reason: str) -> None:
+        state.failures += 1
+        delay = backoff_s(state.failures)
+        state.retry_at = now + delay
+        log.warning("a worker of %s failed (%s); retrying in %.0f s", queue, reason, delay)
 
     def _reap(self, queue: str, state: QueueState, now: float) -> None:
         for handle in list(state.workers):
@@ -129,12 +171,7 @@ class Orchestrator:
             state.workers.remove(handle)
             code = self.backend.exit_code(handle)
             if code:
-                state.failures += 1
-                delay = min(2.0**state.failures, 60.0)
-                state.retry_at = now + delay
-                log.warning(
-                    "a worker of %s exited with code %s; retrying in %.0f s", queue, code, delay
-                )
+                self._failed(queue, state, now, f"exit code {code}")
             else:
                 state.failures = 0
 
@@ -151,12 +188,8 @@ class Orchestrator:
             self.shutdown()
 
     def shutdown(self) -> None:
+        """Stop every worker at once (each drains its call)."""
         handles = [h for s in self.queues.values() for h in s.workers]
-        stop_all = getattr(self.backend, "stop_all", None)
-        if stop_all is not None:
-            stop_all(handles)  # all drain at once
-        else:
-            for handle in handles:
-                self.backend.stop(handle)
+        self.backend.stop_all(handles)
         for state in self.queues.values():
             state.workers.clear()

@@ -8,64 +8,73 @@ import signal
 import subprocess
 import sys
 import time
-from typing import Any
 
-from brass import protocol as p
 from brass.lifecycle import die_with_parent
 from brass.settings import Settings
+from orchestrator.backend import WorkerHandle, WorkerSpec
 
 __all__ = ["ProcessBackend"]
 
 log = logging.getLogger("brass.orchestrator")
 
+#: How long a stopped worker may take to finish its call before it is killed.
+DRAIN_TIMEOUT_S = 60.0
+
 
 class ProcessBackend:
-    def __init__(self, settings: Settings, drain_timeout_s: float = 60.0) -> None:
+    """Workers as child processes. They die with the orchestrator's process (``list`` finds
+    only this backend's own), and run the service's code from the host's Python: for a
+    developer's own machine, not for code from others."""
+
+    def __init__(self, settings: Settings, drain_timeout_s: float = DRAIN_TIMEOUT_S) -> None:
         self.settings = settings
         self.drain_timeout_s = drain_timeout_s
         self.env = {**_inherited_env(), **settings.to_env()}
+        self._started: list[WorkerHandle] = []
 
-    def start(self, queue: p.QueueInfo) -> subprocess.Popen[bytes]:
-        args = [sys.executable, "-m", "brass_worker", f"{queue.service}@{queue.version}"]
-        for resource, ref in sorted(queue.bindings.items()):
-            args += ["--bind", f"{resource}={ref}"]
+    def start(self, spec: WorkerSpec) -> WorkerHandle:
+        args = [sys.executable, "-m", "brass_worker", spec.service_ref, "--id", spec.worker_id]
+        for mount in spec.mounts:
+            args += ["--bind", f"{mount.resource}={mount.dataset}={mount.source}"]
         # A session of its own: a Ctrl-C at the terminal reaches `brass up` alone, which then
         # stops everything in order (workers drain before Valkey stops).
-        return subprocess.Popen(
+        process = subprocess.Popen(
             args, env=self.env, preexec_fn=die_with_parent, start_new_session=True
         )
+        handle = WorkerHandle(spec.worker_id, spec.queue, process)
+        self._started = [h for h in self._started if self.alive(h)] + [handle]
+        return handle
 
-    def stop(self, handle: subprocess.Popen[bytes]) -> None:
+    def stop(self, handle: WorkerHandle) -> None:
         """SIGTERM (the worker drains its call), then SIGKILL if it outlives the drain."""
-        if handle.poll() is not None:
-            return
-        handle.send_signal(signal.SIGTERM)
-        try:
-            handle.wait(self.drain_timeout_s)
-        except subprocess.TimeoutExpired:
-            log.warning(
-                "worker %d did not drain in %.0f s: killing it", handle.pid, self.drain_timeout_s
-            )
-            handle.kill()
-            handle.wait()
+        self.stop_all([handle])
 
-    def stop_all(self, handles: list[Any]) -> None:
-        for handle in handles:
-            if handle.poll() is None:
-                handle.send_signal(signal.SIGTERM)
+    def stop_all(self, handles: list[WorkerHandle]) -> None:
+        processes = [h.ref for h in handles if h.ref.poll() is None]
+        for process in processes:
+            process.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + self.drain_timeout_s
-        for handle in handles:
+        for process in processes:
             try:
-                handle.wait(max(deadline - time.monotonic(), 0.1))
+                process.wait(max(deadline - time.monotonic(), 0.1))
             except subprocess.TimeoutExpired:
-                handle.kill()
-                handle.wait()
+                log.warning(
+                    "worker %d did not drain in %.0f s: killing it",
+                    process.pid,
+                    self.drain_timeout_s,
+                )
+                process.kill()
+                process.wait()
 
-    def alive(self, handle: subprocess.Popen[bytes]) -> bool:
-        return handle.poll() is None
+    def alive(self, handle: WorkerHandle) -> bool:
+        return bool(handle.ref.poll() is None)
 
-    def exit_code(self, handle: subprocess.Popen[bytes]) -> int | None:
-        return handle.returncode
+    def exit_code(self, handle: WorkerHandle) -> int | None:
+        code = handle.ref.returncode
+        return None if code is None else int(code)
+
+    def list(self) -> list[WorkerHandle]:
+        return [h for h in self._started if self.alive(h)]
 
 
 def _inherited_env() -> dict[str, str]:

@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 import brass
+from brass import protocol as p
 from brass.errors import (
+    Conflict,
     DeadlineExceeded,
     InputError,
     MethodNotFound,
@@ -17,7 +19,7 @@ from brass.errors import (
     ServiceNotFound,
     TransportError,
 )
-from tests.conftest import ROOT, Cluster
+from tests.conftest import ROOT, Cluster, wait_for
 
 CALLER = ROOT / "tests" / "services" / "caller" / "service.py"
 SPLIT = ROOT / "tests" / "services" / "split" / "service.py"
@@ -55,6 +57,26 @@ def test_several_outputs_come_back_as_a_named_tuple(cluster: Cluster):
     assert result == (6.0, 1.5) and result.double == 6.0 and result.half == 1.5
     pose = split.identity()
     assert isinstance(pose, np.ndarray) and pose.shape == (4, 4)
+
+
+def test_a_services_own_conflict_fails_the_call_not_cancels_it(cluster: Cluster):
+    service_name = cluster.load(SPLIT)
+    cluster.worker(service_name)
+    split = brass.connect(f"{cluster.url}/services/{service_name}")
+    with pytest.raises(Conflict, match="bolt is taken"):
+        split.claim("bolt")
+    started = cluster.http.post(
+        f"/services/{service_name}/claim", json={"name": "nut"}, params={"async": "1"}
+    )
+    call_id = started.json()["call_id"]
+    final = wait_for(
+        lambda: (
+            (s := cluster.http.get(f"/calls/{call_id}").json())["status"] in p.FINAL_STATUSES and s
+        ),
+        what="the call to finish",
+    )
+    assert final["status"] == "failed", final  # "cancelled" is for cancellations only
+    assert final["error"]["type"] == "Conflict" and final["error"]["name"] == "nut"
 
 
 def test_remote_errors_raise_the_matching_types(cluster: Cluster, echo: str):

@@ -1,13 +1,18 @@
-"""The orchestrator with the process backend: warm workers, on-demand workers, scaling up
-under backlog and down when idle. It gets a Valkey of its own (it manages every queue)."""
+"""The orchestrator with the process backend (warm workers, on-demand workers, scaling up
+under backlog and down when idle) and over a fake backend (adoption, what a worker is started
+with, back-off, pruning). Each test gets a Valkey of its own (it manages every queue)."""
 
 from __future__ import annotations
 
 import threading
 
+import redis
+
 import brass
+from brass import core
 from brass import protocol as p
 from brass.settings import Settings
+from orchestrator.backend import WorkerHandle, WorkerSpec
 from orchestrator.control import Orchestrator
 from orchestrator.embedded import EmbeddedValkey
 from orchestrator.process import ProcessBackend
@@ -73,3 +78,98 @@ class _Empty:
 
 
 _empty = _Empty()
+
+
+class FakeBackend:
+    """Starts nothing: records what the orchestrator asked for (the ``Backend`` seam)."""
+
+    def __init__(self, running: list[WorkerHandle] | None = None) -> None:
+        self.specs: list[WorkerSpec] = []
+        self.dead: dict[str, int] = {}
+        self.stopped: list[str] = []
+        self._running = running or []
+
+    def start(self, spec: WorkerSpec) -> WorkerHandle:
+        self.specs.append(spec)
+        return WorkerHandle(spec.worker_id, spec.queue, None)
+
+    def stop(self, handle: WorkerHandle) -> None:
+        self.stopped.append(handle.worker_id)
+
+    def stop_all(self, handles: list[WorkerHandle]) -> None:
+        for handle in handles:
+            self.stop(handle)
+
+    def alive(self, handle: WorkerHandle) -> bool:
+        return handle.worker_id not in self.dead
+
+    def exit_code(self, handle: WorkerHandle) -> int | None:
+        return self.dead.get(handle.worker_id)
+
+    def list(self) -> list[WorkerHandle]:
+        return list(self._running)
+
+
+def _register(r: redis.Redis, name: str, launch: dict, resources: list[str]) -> int:
+    spec = {
+        "class": "X",
+        "doc": "",
+        "methods": {},
+        "data_resources": [{"name": n} for n in resources],
+    }
+    record = core.ServiceRecord(spec, launch, "digest", 0)
+    version = int(r.eval(p.REGISTER_SCRIPT, 1, p.service_key(name), record.to_json()))
+    r.sadd(p.SERVICES_KEY, name)
+    return version
+
+
+def test_the_control_loop_over_a_fake_backend(tmp_path):
+    valkey = EmbeddedValkey(persist=False).start()
+    try:
+        r = redis.Redis.from_url(valkey.url)
+        settings = Settings.from_env(
+            {}, redis_url=valkey.url, data_dir=tmp_path, min_workers=1, max_workers=2
+        )
+        launch = {"kind": "module", "path": "/x", "module": "service", "class": "X"}
+        warm = p.queue_name("t/Warm", _register(r, "t/Warm", launch, []), {})
+        adopted = WorkerHandle("w-old", warm, None)
+        backend = FakeBackend(running=[adopted])
+        orchestrator = Orchestrator(settings, backend)
+        # A worker an earlier orchestrator started is adopted, not duplicated.
+        orchestrator.step()
+        assert orchestrator.queues[warm].workers == [adopted] and backend.specs == []
+
+        # A bound queue that calls were sent to: its worker is started with what a container
+        # backend needs, the launch description and the dataset version's folder.
+        version = _register(r, "t/Bound", launch, ["robot"])
+        bound = p.queue_name("t/Bound", version, {"robot": "robots/PR2@3"})
+        info = p.QueueInfo("t/Bound", version, {"robot": "robots/PR2@3"}, core.now_ms())
+        r.hset(p.QUEUES_KEY, bound, info.to_json())
+        r.xadd(p.queue_stream(bound), {p.ENTRY_FIELD: b"x"})
+        orchestrator.step()
+        (spec,) = backend.specs
+        assert spec.queue == bound and spec.launch == launch
+        assert spec.service_ref == f"t/Bound@{version}"
+        (mount,) = spec.mounts
+        assert mount.resource == "robot" and mount.dataset == "robots/PR2@3"
+        assert mount.source == tmp_path / "datasets" / "robots" / "PR2" / "versions" / "3"
+
+        # A worker that exits with an error is not restarted at once (back-off).
+        backend.dead[spec.worker_id] = 1
+        orchestrator.step()
+        assert orchestrator.queues[bound].workers == [] and len(backend.specs) == 1
+        assert orchestrator.queues[bound].retry_at > 0
+
+        # A registration nobody stamped for the prune age, with nothing queued, is pruned;
+        # a fresh one is kept.
+        stale = p.queue_name("t/Bound", version, {"robot": "robots/PR2@1"})
+        old_ms = core.now_ms() - (p.QUEUE_PRUNE_AFTER_S + 60) * 1000
+        r.hset(p.QUEUES_KEY, stale, p.QueueInfo("t/Bound", version, {}, old_ms).to_json())
+        orchestrator.step()
+        assert r.hexists(p.QUEUES_KEY, stale) is False and stale not in orchestrator.queues
+        assert r.hexists(p.QUEUES_KEY, bound)
+
+        orchestrator.shutdown()
+        assert set(backend.stopped) == {"w-old"}
+    finally:
+        valkey.stop()

@@ -9,6 +9,7 @@ import redis
 
 from brass import protocol as p
 from brass.settings import Settings, SettingsError
+from brass_worker.queue import QueueOps
 
 
 def _tag(key: str) -> str:
@@ -38,7 +39,7 @@ def test_envelopes_round_trip():
         {"r": "d/x@1"},
         "brass:replies:{gw}",
         123,
-        tracked=True,
+        is_async=True,
     )
     assert p.CallEnvelope.unpack(envelope.pack()) == envelope
     result = p.CallResult("abc", True, outputs=b"\x80", worker="w", attempt=2)
@@ -80,3 +81,24 @@ def test_settings_reject_unknown_variables_and_bad_values():
         Settings.from_env({"BRASS_PORT": "many"})
     round_trip = Settings.from_env(settings.to_env())
     assert round_trip == settings
+
+
+def test_dead_letters_are_capped(r: redis.Redis, monkeypatch: pytest.MonkeyPatch):
+    monkeypatch.setattr(p, "DEAD_LETTER_MAXLEN", 100)
+    ops = QueueOps(r, Settings.from_env({}), "tests/Capped@1", "w1")
+    for i in range(1000):
+        ops.dead_letter(b"entry %d" % i, "died")
+    kept = r.xlen(p.dead_letter_stream("tests/Capped@1"))
+    assert 100 <= kept < 300  # trimmed approximately, by whole nodes of the stream
+    assert r.xrevrange(p.dead_letter_stream("tests/Capped@1"), count=1)[0][1][b"e"] == b"entry 999"
+
+
+def test_a_queue_registration_is_pruned_only_if_nobody_stamped_it_since(r: redis.Redis):
+    prune = r.register_script(p.PRUNE_QUEUE_SCRIPT)
+    r.hset(p.QUEUES_KEY, "t/Old@1", p.QueueInfo("t/Old", 1, {}, seen_ms=1_000).to_json())
+    r.hset(p.QUEUES_KEY, "t/New@1", p.QueueInfo("t/New", 1, {}, seen_ms=9_000).to_json())
+    assert prune(keys=[p.QUEUES_KEY], args=["t/New@1", 5_000]) == 0
+    assert prune(keys=[p.QUEUES_KEY], args=["t/Old@1", 5_000]) == 1
+    assert prune(keys=[p.QUEUES_KEY], args=["t/Gone@1", 5_000]) == 0
+    assert r.hexists(p.QUEUES_KEY, "t/New@1") and not r.hexists(p.QUEUES_KEY, "t/Old@1")
+    r.hdel(p.QUEUES_KEY, "t/New@1")

@@ -1,9 +1,10 @@
 """The worker: serves one queue with one service process, and supervises it.
 
 One worker serves one queue (service, version, dataset bindings). Its service process
-(``runner.py``) reads and runs the calls itself; this supervisor reads the call the process
-is running from shared memory every ``TICK_S`` and, off the fast path:
+(``service_process.py``) reads and runs the calls itself; this supervisor reads the call the
+process is running from shared memory every ``TICK_S`` and, off the fast path:
 
+- marks a first delivery ``running`` once it has run ``MARK_AFTER_S`` (the start script);
 - extends the call's lease (``XCLAIM ... JUSTID`` resets its idle time) every lease/3, so a
   long call is never reclaimed by another worker merely for being long;
 - beats the worker's heartbeat (its queue and current call, with a TTL);
@@ -14,11 +15,13 @@ is running from shared memory every ``TICK_S`` and, off the fast path:
 SIGTERM or SIGINT: the service process finishes its current call, takes no more, runs
 ``@shutdown`` and exits; then the worker exits. A worker killed outright takes its service
 process with it, and other workers reclaim the call when its lease lapses.
+
+Everything the supervisor knows of the call in the slot lives in one ``Watch`` record,
+replaced when the slot shows another call.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import multiprocessing
 import os
@@ -26,43 +29,62 @@ import signal
 import socket
 import time
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
 from typing import Any
 
 import redis
 
+from brass import core
 from brass import protocol as p
 from brass.datasets import version_dir
-from brass.errors import (
-    BrassError,
-    CallCancelled,
-    DeadlineExceeded,
-    ServiceError,
-    ServiceNotFound,
-    VersionNotFound,
-)
+from brass.errors import BrassError, CallCancelled, DeadlineExceeded, ServiceError
 from brass.names import parse_ref
 from brass.settings import Settings
-from brass_worker.queue import finish_call, now_ms, skip_call
-from brass_worker.runner import runner_main
+from brass_worker.queue import QueueOps, Verdict
+from brass_worker.service_process import service_process_main
 from brass_worker.slot import CallSlot, RunningCall
 
-__all__ = ["StartupFailed", "Worker"]
+__all__ = ["StartupFailed", "Supervisor"]
 
 log = logging.getLogger("brass.worker")
 
 TICK_S = 0.1
+#: A first delivery is marked running once it has run this long (shorter calls never are).
 MARK_AFTER_S = 0.05
+#: A service process that dies sooner than this after its start counts as a quick death...
 QUICK_DEATH_S = 5.0
+#: ... and is restarted after 2^n s (n quick deaths in a row), at most this long.
+RESTART_BACKOFF_CAP_S = 30.0
 STARTUP_TIMEOUT_S = 600.0
+#: How long to wait for a service process to let go of a call that just stored its result.
+_SLOT_CLEAR_S = 0.2
 
 
 class StartupFailed(Exception):
     pass
 
 
-class Worker:
+@dataclass
+class Watch:
+    """What the supervisor knows of the call in the slot."""
+
+    call: RunningCall
+    #: Marked running in its call record (a redelivery is: its service process started it).
+    marked: bool
+    #: ``time.monotonic()`` of the last lease extension (or of the call's start).
+    extended_at: float
+
+    @classmethod
+    def of(cls, call: RunningCall) -> Watch:
+        return cls(call, marked=call.attempt > 1, extended_at=call.started)
+
+    def is_for(self, call: RunningCall) -> bool:
+        return self.call.call_id == call.call_id and self.call.attempt == call.attempt
+
+
+class Supervisor:
     def __init__(
         self,
         settings: Settings,
@@ -79,22 +101,20 @@ class Worker:
         self.version = version
         self.bindings = dict(bindings)
         self.queue = p.queue_name(service, version, self.bindings)
-        self.stream = p.queue_stream(self.queue)
         self.burst = burst
         self.id = worker_id or f"{socket.gethostname()}-{os.getpid()}-{os.urandom(2).hex()}"
         # Typed Any: redis-py's reply types are unions of every possible shape.
         self.redis: Any = redis.Redis.from_url(settings.redis_url)
-        self._finish = self.redis.register_script(p.FINISH_SCRIPT)
-        self._finish.sha = self.redis.script_load(p.FINISH_SCRIPT)
-        self._start = self.redis.register_script(p.START_SCRIPT)
+        self.ops = QueueOps(self.redis, settings, self.queue, self.id)
         self.mounts = self._mounts(mounts or {})
         self.stopping = False
         self._ctx = multiprocessing.get_context("spawn")
         self.slot = CallSlot(self._ctx)
         self.process: Any = None
+        self.launch: dict[str, Any] = {}
         self._last_beat = 0.0
-        self._extended: dict[str, float] = {}
-        self._started: set[str] = set()
+        self._watch: Watch | None = None
+        self._extend_every_s = settings.lease_ms / 1000 / p.LEASE_EXTENDS_PER_LEASE
         self._spawned_at = 0.0
         self._quick_deaths = 0
 
@@ -112,32 +132,20 @@ class Worker:
             mounts[resource] = {"path": path, "mode": "r", "dataset": ref}
         return mounts
 
-    def _record(self) -> dict[str, Any]:
-        raw = self.redis.hget(p.service_key(self.service), str(self.version))
-        if raw is None:
-            if not self.redis.exists(p.service_key(self.service)):
-                raise ServiceNotFound(f"no service {self.service!r} is loaded")
-            raise VersionNotFound(f"{self.service} has no version {self.version}")
-        record: dict[str, Any] = json.loads(raw)
-        return record
-
-    def _ensure_group(self) -> None:
-        try:
-            self.redis.xgroup_create(self.stream, p.GROUP, id="0", mkstream=True)
-        except redis.ResponseError as exc:
-            if "BUSYGROUP" not in str(exc):
-                raise
+    def _launch(self) -> dict[str, Any]:
+        raw = self.redis.hgetall(p.service_key(self.service))
+        return core.decode_service_hash(self.service, raw).record(self.version).launch
 
     def _spawn(self) -> None:
         parent, child = self._ctx.Pipe(duplex=False)
         began = time.monotonic()
         self.process = self._ctx.Process(
-            target=runner_main,
+            target=service_process_main,
             args=(
                 self.settings,
                 self.id,
                 self.queue,
-                self.start_info,
+                self.launch,
                 self.mounts,
                 self.slot,
                 child,
@@ -173,8 +181,8 @@ class Worker:
     # --- supervision ----------------------------------------------------------------------
 
     def run(self) -> None:
-        self.start_info = self._record()["start"]
-        self._ensure_group()
+        self.launch = self._launch()
+        self.ops.ensure_group()
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
         try:
             self._spawn()
@@ -182,7 +190,7 @@ class Worker:
             self._supervise()
         finally:
             self._kill()
-            self.redis.delete(p.worker_key(self.id))
+            self.ops.leave()
             for s, handler in previous.items():
                 signal.signal(s, handler)
             log.info("worker %s stopped", self.id)
@@ -204,25 +212,28 @@ class Worker:
                     return
                 continue
             if running is not None:
-                self._watch(running)
+                self._watch_call(running)
 
-    def _watch(self, call: RunningCall) -> None:
+    def _watch_call(self, call: RunningCall) -> None:
+        watch = self._watch
+        if watch is None or not watch.is_for(call):
+            watch = self._watch = Watch.of(call)
         now = time.monotonic()
         # Calls shorter than MARK_AFTER_S are never marked: no round trip, and no stale read
         # of a call that has just finished.
-        fresh = call.attempt == 1 and call.call_id not in self._started
-        if fresh and now - call.started >= MARK_AFTER_S and not self._mark(call):
-            return
-        last = self._extended.get(call.call_id, call.started)
-        if now - last >= self.settings.lease_ms / 3000:
-            self.redis.xclaim(self.stream, p.GROUP, self.id, 0, [call.entry_id], justid=True)
-            self._extended = {call.call_id: now}
+        if not watch.marked and now - call.started >= MARK_AFTER_S:
+            watch.marked = True
+            if not self._mark(call):
+                return
+        if now - watch.extended_at >= self._extend_every_s:
+            self.ops.extend_lease(call.entry_id)
+            watch.extended_at = now
         error: BrassError | None = None
-        if time.time() * 1000 >= call.deadline_ms:
+        if core.now_ms() >= call.deadline_ms:
             error = DeadlineExceeded(
                 f"{call.method} did not finish before its deadline", method=call.method
             )
-        elif now - call.started >= TICK_S and self.redis.hget(p.call_key(call.call_id), "cancel"):
+        elif now - call.started >= TICK_S and self.ops.cancel_requested(call.call_id):
             error = CallCancelled(f"{call.method} was cancelled", method=call.method)
         if error is not None:
             self._stop_call(call, error)
@@ -230,26 +241,26 @@ class Worker:
     def _mark(self, call: RunningCall) -> bool:
         """Mark a first delivery running (so it is no longer withdrawn or cancelled as a
         queued call). If it was withdrawn or cancelled meanwhile, stop it: False."""
-        self._started = {call.call_id}
-        verdict = self._start(keys=[p.call_key(call.call_id)], args=[self.id, 1, now_ms()])
-        verdict = verdict.decode() if isinstance(verdict, bytes) else str(verdict)
-        if verdict == "run":
+        verdict = self.ops.start(call.call_id, 1)
+        if verdict is Verdict.RUN:
             return True
         current = self.slot.read()
         if current is None or current.call_id != call.call_id:
             return False  # it finished meanwhile (its record says so): nothing to stop
-        if verdict in (p.DONE, p.FAILED) and self._slot_clears(call.call_id):
+        if verdict in (Verdict.DONE, Verdict.FAILED) and self._slot_clears(call.call_id):
             return False  # this very run just stored its result: let it hand the slot back
         self._kill()
-        log.info("stopped %s of %s: it is %s", call.call_id, call.method, verdict)
-        if verdict == p.CANCELLED:
-            self._fail(call, CallCancelled(f"{call.method} was cancelled", method=call.method))
+        log.info("stopped %s of %s: it is %s", call.call_id, call.method, verdict.value)
+        if verdict is Verdict.CANCELLED:
+            self.ops.fail(
+                call.ref, CallCancelled(f"{call.method} was cancelled", method=call.method)
+            )
         else:
-            skip_call(self.redis, self.stream, call.entry_id, call.call_id, call.reply)
+            self.ops.skip(call.ref)
         self._restart()
         return False
 
-    def _slot_clears(self, call_id: str, within_s: float = 0.2) -> bool:
+    def _slot_clears(self, call_id: str, within_s: float = _SLOT_CLEAR_S) -> bool:
         """Whether the service process lets go of ``call_id`` within ``within_s`` (it
         stores a result just before it clears the slot)."""
         deadline = time.monotonic() + within_s
@@ -264,7 +275,7 @@ class Worker:
         """Kill the service process running ``call``, store ``error`` for it, start afresh."""
         self._kill()
         log.info("stopped %s of %s: %s", call.call_id, call.method, type(error).__name__)
-        self._fail(call, error)
+        self.ops.fail(call.ref, error)
         self._restart()
 
     def _died(self, running: RunningCall | None) -> None:
@@ -272,8 +283,8 @@ class Worker:
         reason = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
         log.error("the service process died (%s)", reason)
         if running is not None:
-            self._fail(
-                running,
+            self.ops.fail(
+                running.ref,
                 ServiceError(
                     f"the service process died ({reason}) while running {running.method}",
                     exception="ProcessDied",
@@ -284,28 +295,13 @@ class Worker:
         quick = time.monotonic() - self._spawned_at < QUICK_DEATH_S
         self._quick_deaths = self._quick_deaths + 1 if quick else 0
         if self._quick_deaths:
-            time.sleep(min(2.0**self._quick_deaths, 30.0))
+            time.sleep(min(2.0**self._quick_deaths, RESTART_BACKOFF_CAP_S))
         self._restart()
 
     def _restart(self) -> None:
         self.slot.end()
         if not self.stopping:
             self._spawn()
-
-    def _fail(self, call: RunningCall, error: BrassError) -> None:
-        finish_call(
-            self.redis,
-            self._finish,
-            self.settings,
-            self.stream,
-            call.entry_id,
-            call.call_id,
-            call.reply,
-            call.tracked,
-            call.attempt,
-            (False, error.to_dict(), error.status),
-            self.id,
-        )
 
     def _beat(self, running: RunningCall | None) -> None:
         now = time.monotonic()
@@ -318,4 +314,4 @@ class Worker:
             "pid": os.getpid(),
             "stopping": self.stopping,
         }
-        self.redis.set(p.worker_key(self.id), json.dumps(state), ex=p.HEARTBEAT_TTL_S)
+        self.ops.beat(state)

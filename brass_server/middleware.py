@@ -1,0 +1,168 @@
+"""The gateway's middleware chain and the routes' declared needs.
+
+Every request passes the chain: ``before_request`` hooks run in order from
+``BaseHandler.prepare`` (before the body is read: every route streams its body), and
+``after_request`` hooks run in reverse from ``on_finish``, for errors as for successes. A
+hook that raises a ``BrassError`` answers the request with that error. Cross-cutting features
+(authentication, ``Host``/``Origin`` checks, rate limits, request metrics) are middleware, not
+edits to the handlers; what a route needs of them (its scope per HTTP method, its body limit)
+is declared once, on its ``Route``, in ``make_app``::
+
+    request -> [BodyLimit] -> [RequestStats] -> ... -> handler
+    response <- [RequestStats] <- [BodyLimit] <- ... <-
+
+Only hooks a middleware overrides are called, so an empty hook costs nothing per request.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter, defaultdict
+from collections.abc import Awaitable, Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+from brass.errors import PayloadTooLarge
+
+if TYPE_CHECKING:  # the handlers import this module
+    from brass_server.handlers import BaseHandler
+
+__all__ = [
+    "BodyLimit",
+    "Chain",
+    "Middleware",
+    "RequestStats",
+    "Route",
+    "access_log",
+]
+
+log = logging.getLogger("brass.gateway")
+
+#: Scope names a route may require (enforced by the authentication middleware).
+SCOPES = ("call", "datasets:write", "services:load", "admin")
+
+
+@dataclass(frozen=True)
+class Route:
+    """What one route is and needs.
+
+    ``scopes`` maps an HTTP method to the key scope it requires (a method not listed needs
+    none: anyone may read). ``max_body_bytes`` bounds the body; ``None`` means the gateway's
+    ``max_request_bytes`` setting. ``page``: an HTML page (errors are pages too).
+    """
+
+    name: str
+    scopes: Mapping[str, str] = field(default_factory=dict)
+    max_body_bytes: int | None = None
+    page: bool = False
+
+    def __post_init__(self) -> None:
+        unknown = set(self.scopes.values()) - set(SCOPES)
+        if unknown:
+            raise ValueError(f"route {self.name}: unknown scopes {sorted(unknown)}")
+
+    def scope(self, method: str) -> str | None:
+        return self.scopes.get(method.upper())
+
+
+class Middleware:
+    """No-op hooks; a middleware overrides the ones its feature needs."""
+
+    async def before_request(self, handler: BaseHandler) -> None:
+        """Called before the body is read; raise a ``BrassError`` to answer with it."""
+
+    def after_request(self, handler: BaseHandler) -> None:
+        """Called once the response is finished (also after errors)."""
+
+
+class Chain:
+    """Runs ``before_request`` forward and ``after_request`` in reverse."""
+
+    def __init__(self, middlewares: Iterable[Middleware]) -> None:
+        self.middlewares = tuple(middlewares)
+        self._before: tuple[Callable[[BaseHandler], Awaitable[None]], ...] = tuple(
+            m.before_request for m in self.middlewares if _overrides(m, "before_request")
+        )
+        self._after: tuple[Callable[[BaseHandler], None], ...] = tuple(
+            m.after_request for m in reversed(self.middlewares) if _overrides(m, "after_request")
+        )
+
+    async def before(self, handler: BaseHandler) -> None:
+        for hook in self._before:
+            await hook(handler)
+
+    def after(self, handler: BaseHandler) -> None:
+        for hook in self._after:
+            try:
+                hook(handler)
+            except Exception:  # the response is gone: a broken hook must not hide others
+                log.exception("middleware %s failed after a request", hook)
+
+    def find(self, kind: type[Middleware]) -> Middleware | None:
+        return next((m for m in self.middlewares if isinstance(m, kind)), None)
+
+
+def _overrides(middleware: Middleware, hook: str) -> bool:
+    return getattr(type(middleware), hook) is not getattr(Middleware, hook)
+
+
+class BodyLimit(Middleware):
+    """Bounds every request body by its route's limit, before reading it.
+
+    A declared ``Content-Length`` over the limit is answered 413 at once when the client waits
+    for ``100-continue`` or the length is absurd; otherwise the body is read and dropped first
+    (closing on a client that is still sending resets the connection, and it would never see
+    the answer). Bodies without a length are counted as they stream in."""
+
+    def __init__(self, default_bytes: int, absurd_bytes: int) -> None:
+        self.default_bytes = default_bytes
+        self.absurd_bytes = absurd_bytes
+
+    async def before_request(self, handler: BaseHandler) -> None:
+        limit = handler.route.max_body_bytes or self.default_bytes
+        handler.body_limit_bytes = limit
+        length = handler.request.headers.get("Content-Length", "")
+        declared = int(length) if length.isdigit() else 0
+        if declared > limit:
+            waiting = handler.request.headers.get("Expect", "").lower() == "100-continue"
+            if waiting or declared > max(self.absurd_bytes, limit):
+                raise PayloadTooLarge(
+                    f"the body is {declared} bytes; the limit is {limit}", limit_bytes=limit
+                )
+            handler.body_too_large = True
+        connection: Any = handler.request.connection
+        if connection is not None and hasattr(connection, "set_max_body_size"):
+            connection.set_max_body_size(max(declared, limit + 1))
+
+
+class RequestStats(Middleware):
+    """Counts requests and their time by route, method and status (for ``/metrics``)."""
+
+    def __init__(self) -> None:
+        self.count: Counter[tuple[str, str, int]] = Counter()
+        self.seconds: defaultdict[tuple[str, str, int], float] = defaultdict(float)
+
+    def after_request(self, handler: BaseHandler) -> None:
+        key = (handler.route.name, handler.request.method or "", handler.get_status())
+        self.count[key] += 1
+        self.seconds[key] += handler.request.request_time()
+
+
+#: A request other than a call (whose time is the service's) slower than this is logged.
+_SLOW_REQUEST_S = 1.0
+
+
+def access_log(handler: Any) -> None:
+    """Tornado's ``log_function``: server errors always, slow requests as warnings, and
+    every request in debug mode. One line per request at thousands a second is too much."""
+    status = handler.get_status()
+    seconds = handler.request.request_time()
+    route = getattr(getattr(handler, "route", None), "name", "-")
+    line = "%d %s %s (%s) %.1f ms"
+    args = (status, handler.request.method, handler.request.uri, route, seconds * 1000)
+    if status >= 500:
+        log.error(line, *args)
+    elif seconds > _SLOW_REQUEST_S and route != "call":
+        log.warning("slow: " + line, *args)
+    elif handler.application.settings.get("brass_debug"):
+        log.info(line, *args)

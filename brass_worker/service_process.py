@@ -1,0 +1,252 @@
+"""The service process: holds the ``Service`` instance and serves the queue itself.
+
+It reads calls (``XREADGROUP``), starts them (the start script), runs them and stores their
+results, so a call costs no hop through another process. Its supervisor (``supervisor.py``)
+watches the shared ``CallSlot``: it extends leases, beats the heartbeat, and kills this
+process when a call passes its deadline or is cancelled.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import time
+import traceback
+from collections.abc import Mapping
+from typing import Any
+
+import redis
+
+from brass import codecs, core
+from brass import protocol as p
+from brass.context import ClusterContext, CurrentCall, set_cluster, set_current_call
+from brass.errors import (
+    BrassError,
+    CallCancelled,
+    DeadlineExceeded,
+    InputError,
+    ServiceError,
+    WorkerLost,
+)
+from brass.lifecycle import die_with_parent
+from brass.loading import load_class
+from brass.service import DataResource, Service, shutdown_hooks, spec_of, startup_hooks
+from brass.settings import Settings
+from brass.spec import ServiceSpec
+from brass_worker.queue import CallRef, Outcome, QueueOps, Verdict
+from brass_worker.slot import CallSlot
+
+__all__ = ["ServiceHost", "ServiceProcess", "service_process_main"]
+
+log = logging.getLogger("brass.worker")
+
+#: How long an idle service process blocks in XREADGROUP before it looks around again.
+_IDLE_BLOCK_MS = 500
+#: Entries this consumer left pending in a previous life, taken up at start.
+_OWN_PENDING_BATCH = 100
+
+
+def service_error(exc: BaseException, debug: bool) -> ServiceError:
+    details: dict[str, Any] = {"exception": type(exc).__name__}
+    if debug:
+        details["traceback"] = traceback.format_exc()
+    return ServiceError(f"{type(exc).__name__}: {exc}", **details)
+
+
+class ServiceHost:
+    """The service instance and how to run one of its methods on encoded inputs."""
+
+    def __init__(self, launch: Mapping[str, Any], mounts: Mapping[str, Any], debug: bool) -> None:
+        self.debug = debug
+        self.cls = load_class(launch)
+        self.spec = ServiceSpec.parse(spec_of(self.cls))
+        resources = {
+            name: DataResource(name, m["path"], m.get("mode", "r"), m.get("dataset", ""))
+            for name, m in mounts.items()
+        }
+        self.instance: Service = self.cls(resources)
+
+    def run_hooks(self, hooks: list[str]) -> None:
+        for name in hooks:
+            getattr(self.instance, name)()
+
+    def call(self, method_name: str, raw_inputs: bytes) -> Outcome:
+        try:
+            method = self.spec.method(method_name)
+            inputs = method.validate_inputs(codecs.decode(raw_inputs, codecs.MSGPACK))
+        except BrassError as exc:
+            return Outcome.failure(exc)
+        try:
+            returned = getattr(self.instance, method_name)(**inputs)
+        except BrassError as exc:  # a service may raise Brass errors on purpose (400, 404)
+            return Outcome.failure(exc)
+        except Exception as exc:
+            return Outcome.failure(service_error(exc, self.debug))
+        try:
+            outputs = method.outputs_from_return(returned)
+            return Outcome.success(codecs.encode(outputs, codecs.MSGPACK))
+        except InputError as exc:
+            return Outcome.failure(ServiceError(f"the service returned a bad {exc.message}"))
+        except Exception as exc:
+            return Outcome.failure(service_error(exc, self.debug))
+
+
+class ServiceProcess:
+    def __init__(
+        self,
+        settings: Settings,
+        worker_id: str,
+        queue: str,
+        host: ServiceHost,
+        slot: CallSlot,
+        burst: bool,
+    ) -> None:
+        self.settings = settings
+        self.id = worker_id
+        self.queue = queue
+        self.host = host
+        self.slot = slot
+        self.burst = burst
+        self.redis: Any = redis.Redis.from_url(settings.redis_url)
+        self.ops = QueueOps(self.redis, settings, queue, worker_id)
+        self._last_reclaim = 0.0
+        self._reclaim_every_s = settings.lease_ms / 1000 / p.RECLAIM_CHECKS_PER_LEASE
+
+    # --- the loop -----------------------------------------------------------------------
+
+    def serve(self) -> None:
+        # Calls this consumer took but did not finish (its previous process was killed while
+        # running them, e.g. just after finishing a call that then passed its deadline).
+        own = self.ops.read("0", count=_OWN_PENDING_BATCH)
+        for entry_id, fields in own[0][1] if own else []:
+            if fields:
+                self._take(entry_id, fields, self.ops.deliveries(entry_id), read_next=False)
+        pending: Any = None
+        while not self.slot.stopping:
+            if not pending or not pending[0][1]:
+                if self._reclaim():
+                    continue
+                pending = self.ops.read(">", block_ms=_IDLE_BLOCK_MS)
+                if not pending:
+                    if self.burst and not self.ops.has_pending():
+                        return
+                    continue
+            entry_id, fields = pending[0][1][0]
+            pending = self._take(entry_id, fields, 1)
+
+    def _reclaim(self) -> bool:
+        """Take over one call whose worker stopped extending its lease; True if one ran."""
+        now = time.monotonic()
+        if now - self._last_reclaim < self._reclaim_every_s:
+            return False
+        self._last_reclaim = now
+        for entry_id, fields in self.ops.reclaim(count=1):
+            attempt = self.ops.deliveries(entry_id)
+            log.warning("reclaimed %s (delivery %d)", entry_id, attempt)
+            self._take(entry_id, fields, attempt, read_next=False)
+            return True
+        return False
+
+    # --- one call -------------------------------------------------------------------------
+
+    def _take(
+        self, entry_id: bytes, fields: Mapping[bytes, bytes], attempt: int, read_next: bool = True
+    ) -> Any:
+        """Run one entry; returns the next entry if the finishing round trip fetched one."""
+        envelope = p.CallEnvelope.unpack(fields[p.ENTRY_FIELD])
+        envelope.attempt = attempt
+        call = CallRef.of(entry_id, envelope)
+        next_too = read_next and not self.slot.stopping
+        if attempt > self.settings.max_deliveries:
+            return self._dead_letter(call, fields[p.ENTRY_FIELD], next_too)
+        if attempt > 1:
+            # A redelivery: its call may have finished, or be cancelled, already. (A first
+            # delivery is marked running by the supervisor once it has run for a tick.)
+            verdict = self.ops.start(call.call_id, attempt)
+            if verdict is not Verdict.RUN:
+                return self._skip(call, verdict, next_too)
+        if core.now_ms() >= envelope.deadline_ms:
+            err = DeadlineExceeded(f"{envelope.method} reached its deadline before it started")
+            return self.ops.fail(call, err, read_next=next_too)
+        self.slot.begin(call, envelope.deadline_ms)
+        set_current_call(CurrentCall(call.call_id, call.method, attempt, self._reporter(call)))
+        began = time.perf_counter()
+        try:
+            outcome = self.host.call(envelope.method, envelope.inputs)
+        finally:
+            set_current_call(None)
+        elapsed_ms = (time.perf_counter() - began) * 1000
+        if self.slot.stopping:  # draining: take no next call with this one's result
+            next_too = False
+        following = self.ops.finish(call, outcome, elapsed_ms, read_next=next_too)
+        self.slot.end()
+        return following
+
+    def _reporter(self, call: CallRef) -> Any:
+        """Progress reporting for an asynchronous call (None for a synchronous one)."""
+        if not call.is_async:
+            return None
+        marked = False
+
+        def report(fraction: float, message: str | None) -> None:
+            nonlocal marked
+            if not marked:
+                # A call that reports progress is visibly running: mark it now, not at the
+                # supervisor's next tick (starting twice is harmless).
+                self.ops.start(call.call_id, call.attempt)
+                marked = True
+            self.ops.report_progress(call.call_id, fraction, message)
+
+        return report
+
+    def _skip(self, call: CallRef, verdict: Verdict, read_next: bool) -> Any:
+        """A call this worker must not run: finished already, cancelled, or withdrawn."""
+        if verdict is Verdict.CANCELLED:  # cancel asked while a worker that since died ran it
+            err = CallCancelled(f"{call.method} was cancelled")
+            return self.ops.fail(call, err, read_next=read_next)
+        return self.ops.skip(call, read_next=read_next)
+
+    def _dead_letter(self, call: CallRef, entry: bytes, read_next: bool) -> Any:
+        deliveries = call.attempt - 1
+        reason = (
+            f"every worker that took this call died: delivered {deliveries} times "
+            f"(the limit is {self.settings.max_deliveries})"
+        )
+        log.error("dead-lettering %s: %s", call.call_id, reason)
+        self.ops.dead_letter(entry, reason)
+        return self.ops.fail(call, WorkerLost(reason, deliveries=deliveries), read_next=read_next)
+
+
+def service_process_main(
+    settings: Settings,
+    worker_id: str,
+    queue: str,
+    launch: Mapping[str, Any],
+    mounts: Mapping[str, Any],
+    slot: CallSlot,
+    ready: Any,
+    burst: bool,
+) -> None:
+    """Entry point of the service process (spawned by the supervisor)."""
+    # The supervisor handles SIGINT/SIGTERM (drain) and tells this process through the slot.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    die_with_parent(signal.SIGKILL)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    try:
+        host = ServiceHost(launch, mounts, settings.debug)
+        name, version, _ = p.parse_queue_name(queue)
+        host.instance.service_ref = f"{name}@{version}"
+        host.run_hooks(startup_hooks(host.cls))
+    except Exception as exc:
+        ready.send(("startup_failed", service_error(exc, True).to_dict()))
+        return
+    set_cluster(
+        ClusterContext(settings.redis_url, settings.call_timeout_s, settings.sync_result_ttl_s)
+    )
+    process = ServiceProcess(settings, worker_id, queue, host, slot, burst)
+    ready.send(("ready", None))
+    try:
+        process.serve()
+    finally:
+        host.run_hooks(shutdown_hooks(host.cls))

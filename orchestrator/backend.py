@@ -1,0 +1,86 @@
+"""The seam between the orchestrator and the places workers run (processes today; Docker,
+Swarm and Kubernetes next): a ``Backend`` starts a worker from a ``WorkerSpec`` (everything a
+container engine needs: what to launch and which dataset versions to mount), stops, watches and
+lists them. The orchestrator never looks inside a handle's ``ref``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+from brass import protocol as p
+from brass.datasets import version_dir
+from brass.names import parse_ref
+
+__all__ = ["Backend", "Mount", "WorkerHandle", "WorkerSpec", "mounts_for"]
+
+
+@dataclass(frozen=True)
+class Mount:
+    """A dataset version bound to a data resource, and the host folder that holds it
+    (mounted read-only where the backend can)."""
+
+    resource: str
+    dataset: str  # name@version
+    source: Path
+
+
+@dataclass(frozen=True)
+class WorkerSpec:
+    """One worker to start: its id, its queue, how its service launches, its mounts."""
+
+    worker_id: str
+    queue: str
+    info: p.QueueInfo
+    launch: dict[str, Any]
+    mounts: tuple[Mount, ...] = ()
+
+    @property
+    def service_ref(self) -> str:
+        return f"{self.info.service}@{self.info.version}"
+
+
+@dataclass
+class WorkerHandle:
+    """A started worker. ``ref`` is the backend's own (a process, a container id)."""
+
+    worker_id: str
+    queue: str
+    ref: Any
+
+
+class Backend(Protocol):
+    def start(self, spec: WorkerSpec) -> WorkerHandle:
+        """Start a worker; return at once (it reaches its queue when it is ready)."""
+        ...
+
+    def stop(self, handle: WorkerHandle) -> None:
+        """Ask a worker to drain its call and exit; force it after a grace period."""
+        ...
+
+    def stop_all(self, handles: list[WorkerHandle]) -> None:
+        """Stop several workers, letting them drain at the same time."""
+        ...
+
+    def alive(self, handle: WorkerHandle) -> bool: ...
+
+    def exit_code(self, handle: WorkerHandle) -> int | None:
+        """The exit code of a worker that is no longer alive (None if unknown)."""
+        ...
+
+    def list(self) -> list[WorkerHandle]:
+        """This backend's workers that are running, including ones an earlier orchestrator
+        started where they outlive it (the orchestrator adopts them at start)."""
+        ...
+
+
+def mounts_for(data_dir: Path, bindings: dict[str, str]) -> tuple[Mount, ...]:
+    """The mounts of a queue's bindings (``resource -> name@version``) under ``data_dir``."""
+    mounts = []
+    for resource, ref in sorted(bindings.items()):
+        name, version = parse_ref(ref, resource)
+        if version is None:
+            raise ValueError(f"binding {resource}={ref} must name a dataset version")
+        mounts.append(Mount(resource, ref, version_dir(data_dir, name, version)))
+    return tuple(mounts)
