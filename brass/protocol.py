@@ -180,15 +180,20 @@ class _Message:
         return cls._wire_fields
 
     def pack(self) -> bytes:
-        return codecs.encode({n: getattr(self, n) for n in self._names()}, codecs.MSGPACK)
+        names = self._wire_fields or self._names()
+        return codecs.encode({n: getattr(self, n) for n in names}, codecs.MSGPACK)
 
     @classmethod
     def unpack(cls, data: bytes) -> Self:
-        decoded = codecs.decode(data, codecs.MSGPACK)
-        cls._names()
-        known = cls._known
-        values = {cls._renamed.get(k, k): v for k, v in decoded.items()}
-        return cls(**{k: v for k, v in values.items() if k in known})
+        decoded: dict[str, Any] = codecs.decode(data, codecs.MSGPACK)
+        if not cls._wire_fields:
+            cls._names()
+        for old, new in cls._renamed.items():
+            if old in decoded:
+                decoded[new] = decoded.pop(old)
+        if decoded.keys() <= cls._known:  # the common case: same version on both sides
+            return cls(**decoded)
+        return cls(**{k: v for k, v in decoded.items() if k in cls._known})
 
 
 @dataclass

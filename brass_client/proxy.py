@@ -50,7 +50,7 @@ def _docstring(service: ServiceSpec, method: MethodSpec) -> str:
 class _Base:
     def __init__(
         self,
-        transport: Any,  # a Transport or an AsyncTransport; each subclass names its own
+        transport: Transport | AsyncTransport,  # each subclass narrows _transport
         description: dict[str, Any],
         bindings: dict[str, str],
         timeout_s: float | None,
@@ -119,15 +119,6 @@ class ServiceProxy(_Base):
 
     _transport: Transport
 
-    def __init__(
-        self,
-        transport: Transport,
-        description: dict[str, Any],
-        bindings: dict[str, str],
-        timeout_s: float | None,
-    ) -> None:
-        super().__init__(transport, description, bindings, timeout_s)
-
     def _make_method(self, method: MethodSpec) -> Callable[..., Any]:
         def call(*args: Any, **kwargs: Any) -> Any:
             inputs, timeout_s = self._prepare(method, args, kwargs)
@@ -165,15 +156,6 @@ class AsyncServiceProxy(_Base):
     """A remote service whose methods are coroutines: many calls can be in flight."""
 
     _transport: AsyncTransport
-
-    def __init__(
-        self,
-        transport: AsyncTransport,
-        description: dict[str, Any],
-        bindings: dict[str, str],
-        timeout_s: float | None,
-    ) -> None:
-        super().__init__(transport, description, bindings, timeout_s)
 
     def _make_method(self, method: MethodSpec) -> Callable[..., Any]:
         async def call(*args: Any, **kwargs: Any) -> Any:

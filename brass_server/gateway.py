@@ -25,10 +25,11 @@ POOL_TIMEOUT_S = 30
 
 
 def default_middleware(settings: Settings) -> list[Middleware]:
-    """The chain every gateway runs, outermost first."""
+    """The chain every gateway runs, outermost first (``settings`` for the middleware that
+    read them)."""
     return [
         RequestStats(),
-        BodyLimit(settings.max_request_bytes, absurd_bytes=settings.max_upload_bytes),
+        BodyLimit(),
     ]
 
 

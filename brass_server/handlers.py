@@ -39,7 +39,8 @@ class BaseHandler(tornado.web.RequestHandler):
 
     gateway: Gateway
     route: Route
-    #: Set by the ``BodyLimit`` middleware before the body is read.
+    #: The route's body limit (its own, else ``max_request_bytes``), and whether this
+    #: request's body went over it (set while it streams in, or by ``BodyLimit``).
     body_limit_bytes: int
     body_too_large: bool
 

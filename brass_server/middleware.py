@@ -107,25 +107,21 @@ def _overrides(middleware: Middleware, hook: str) -> bool:
 
 
 class BodyLimit(Middleware):
-    """Bounds every request body by its route's limit, before reading it.
+    """Refuses a body over its route's limit (``handler.body_limit_bytes``) before reading it.
 
     A declared ``Content-Length`` over the limit is answered 413 at once when the client waits
-    for ``100-continue`` or the length is absurd; otherwise the body is read and dropped first
-    (closing on a client that is still sending resets the connection, and it would never see
-    the answer). Bodies without a length are counted as they stream in."""
-
-    def __init__(self, default_bytes: int, absurd_bytes: int) -> None:
-        self.default_bytes = default_bytes
-        self.absurd_bytes = absurd_bytes
+    for ``100-continue`` or the length is past any route's limit; otherwise the body is read
+    and dropped first (closing on a client that is still sending resets the connection, and it
+    would never see the answer). Bodies without a length are counted as they stream in."""
 
     async def before_request(self, handler: BaseHandler) -> None:
-        limit = handler.route.max_body_bytes or self.default_bytes
-        handler.body_limit_bytes = limit
+        limit = handler.body_limit_bytes
         length = handler.request.headers.get("Content-Length", "")
         declared = int(length) if length.isdigit() else 0
         if declared > limit:
             waiting = handler.request.headers.get("Expect", "").lower() == "100-continue"
-            if waiting or declared > max(self.absurd_bytes, limit):
+            absurd = max(handler.gateway.settings.max_upload_bytes, limit)
+            if waiting or declared > absurd:
                 raise PayloadTooLarge(
                     f"the body is {declared} bytes; the limit is {limit}", limit_bytes=limit
                 )

@@ -5,14 +5,20 @@ declared needs, request statistics, and HTML pages whose errors are pages."""
 from __future__ import annotations
 
 import asyncio
+import json
 from pathlib import Path
 from typing import Any
 
 import httpx
+import redis
 import tornado.httpserver
 import tornado.testing
 
+from brass import core
+from brass import protocol as p
 from brass.errors import Conflict, NotFound
+from brass.loading import load_class, resolve_target
+from brass.service import spec_of
 from brass.settings import Settings
 from brass_server.app import make_app
 from brass_server.gateway import Gateway, default_middleware
@@ -20,6 +26,7 @@ from brass_server.handlers import BaseHandler
 from brass_server.middleware import Middleware, RequestStats, Route
 from brass_server.pages import PageHandler
 from orchestrator.embedded import EmbeddedValkey
+from tests.conftest import ECHO
 
 
 class Recorder(Middleware):
@@ -48,10 +55,14 @@ class MissingPage(PageHandler):
 
 
 async def _with_gateway(
-    valkey: EmbeddedValkey, data_dir: Path, middleware: list[Middleware], body: Any
+    valkey: EmbeddedValkey,
+    data_dir: Path,
+    middleware: list[Middleware],
+    body: Any,
+    **settings: Any,
 ) -> Any:
-    settings = Settings.from_env({}, redis_url=valkey.url, data_dir=data_dir, max_request_bytes=100)
-    gateway = Gateway.create(settings, middleware=middleware)
+    config = Settings.from_env({}, redis_url=valkey.url, data_dir=data_dir, **settings)
+    gateway = Gateway.create(config, middleware=middleware)
     await gateway.start()
     app = make_app(gateway)
     page = {"gateway": gateway, "route": Route("missing_page", page=True)}
@@ -103,8 +114,7 @@ def test_hooks_run_forward_then_in_reverse_and_a_hook_can_answer(valkey, tmp_pat
 
 
 def test_default_chain_counts_requests_and_bounds_bodies_by_route(valkey, tmp_path):
-    settings = Settings.from_env({}, redis_url=valkey.url, max_request_bytes=100)
-    chain = default_middleware(settings)
+    chain = default_middleware(Settings())
     stats = next(m for m in chain if isinstance(m, RequestStats))
 
     async def requests(client: httpx.AsyncClient) -> list[httpx.Response]:
@@ -117,7 +127,9 @@ def test_default_chain_counts_requests_and_bounds_bodies_by_route(valkey, tmp_pa
             await client.post("/datasets/t/small", content=b'{"kind": "binary"}', headers=headers),
         ]
 
-    health, big, small = asyncio.run(_with_gateway(valkey, tmp_path, chain, requests))
+    health, big, small = asyncio.run(
+        _with_gateway(valkey, tmp_path, chain, requests, max_request_bytes=100)
+    )
     assert health.status_code == 200
     assert big.status_code == 413 and big.json()["error"]["limit_bytes"] == 100
     assert small.status_code == 201
@@ -158,3 +170,24 @@ def test_every_route_declares_its_needs(valkey, tmp_path):
     for name, route in routes.items():
         if name.startswith("dataset"):
             assert all(route.scope(m) in (None, "datasets:write") for m in writes), name
+
+
+def test_a_service_loads_with_launch_and_with_its_old_name_start(valkey, tmp_path):
+    launch = resolve_target(str(ECHO))
+    spec = spec_of(load_class(launch))
+
+    async def requests(client: httpx.AsyncClient) -> list[Any]:
+        new = await client.post("/services/t/Launch", json={"spec": spec, "launch": launch})
+        old = await client.post("/services/t/Start", json={"spec": spec, "start": launch})
+        neither = await client.post("/services/t/None", json={"spec": spec})
+        return [new, old, neither]
+
+    new, old, neither = asyncio.run(
+        _with_gateway(valkey, tmp_path, default_middleware(Settings()), requests)
+    )
+    assert new.status_code == 201 and old.status_code == 201
+    assert neither.status_code == 400 and "launch" in neither.json()["error"]["message"]
+    r = redis.Redis.from_url(valkey.url)
+    stored = core.decode_service_hash("t/Start", r.hgetall(p.service_key("t/Start"))).record()
+    assert stored.launch == launch
+    assert json.loads(r.hget(p.service_key("t/Start"), "1"))["launch"] == launch
