@@ -80,7 +80,7 @@ def through_service() -> dict[str, float]:
             ],
             check=True,
             capture_output=True,
-            env=cluster.env,
+            env=cluster.client_env,
         )
         service = cluster.load(ROOT / "services/kinematics/service.py", "bench/Kinematics")
         cluster.worker(service, "robot=robots/Panda@1")

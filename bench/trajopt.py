@@ -217,7 +217,7 @@ def main() -> None:
             subprocess.run(
                 [sys.executable, str(ROOT / "datasets/robots/recipe.py"), "--url", cluster.url]
                 + [f"--robot={r}" for r in robots],
-                env=cluster.env,
+                env=cluster.client_env,
                 check=True,
                 capture_output=True,
             )

@@ -118,9 +118,8 @@ class ServiceEntry:
 
 
 def decode_service_hash(name: str, raw: Mapping[bytes, bytes]) -> ServiceEntry:
-    """A service hash (``latest`` and ``<N>`` -> record JSON) as a ``ServiceEntry``."""
-    if not raw:
-        raise ServiceNotFound(f"no service named {name!r} is loaded", service=name)
+    """A service hash (``latest``, ``counter`` and ``<N>`` -> record JSON) as a
+    ``ServiceEntry``."""
     latest = 0
     records: dict[int, ServiceRecord] = {}
     for key, value in raw.items():
@@ -129,6 +128,8 @@ def decode_service_hash(name: str, raw: Mapping[bytes, bytes]) -> ServiceEntry:
             latest = int(value)
         elif text.isdigit():
             records[int(text)] = ServiceRecord.from_json(value)
+    if not records:  # never loaded, or every version removed (the counter stays)
+        raise ServiceNotFound(f"no service named {name!r} is loaded", service=name)
     return ServiceEntry(name, latest, records)
 
 

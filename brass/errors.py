@@ -10,7 +10,10 @@ and the client raises the same type back from the structured body
     │   ├── MalformedBody           400   the body cannot be decoded
     │   ├── MethodNotAllowed        405   an HTTP method the route does not have
     │   ├── PayloadTooLarge         413
-    │   └── UnsupportedFormat       415   unknown Content-Type
+    │   ├── UnsupportedFormat       415   unknown Content-Type
+    │   └── TooManyRequests         429   over the key's call rate (``retry_after_s`` says when)
+    ├── Unauthorized                401   the route needs an API key, or the key is not valid
+    ├── Forbidden                   403   the key lacks the scope or does not own the namespace
     ├── NotFound                    404   something named in the request does not exist
     │   ├── ServiceNotFound, VersionNotFound, MethodNotFound
     │   ├── DatasetNotFound, FileNotFound, CallNotFound
@@ -38,6 +41,7 @@ __all__ = [
     "DatasetNotFound",
     "DeadlineExceeded",
     "FileNotFound",
+    "Forbidden",
     "InputError",
     "MalformedBody",
     "MethodNotAllowed",
@@ -48,7 +52,9 @@ __all__ = [
     "RequestError",
     "ServiceError",
     "ServiceNotFound",
+    "TooManyRequests",
     "TransportError",
+    "Unauthorized",
     "UnsupportedFormat",
     "VersionNotFound",
     "WorkerLost",
@@ -100,6 +106,18 @@ class PayloadTooLarge(RequestError):
 
 class UnsupportedFormat(RequestError):
     status = 415
+
+
+class TooManyRequests(RequestError):
+    status = 429
+
+
+class Unauthorized(BrassError):
+    status = 401
+
+
+class Forbidden(BrassError):
+    status = 403
 
 
 class NotFound(BrassError):
@@ -176,9 +194,16 @@ def error_from_dict(body: dict[str, Any], status: int | None = None) -> BrassErr
     details = {k: v for k, v in body.items() if k not in ("type", "message")}
     cls = _all_subclasses(BrassError).get(name)
     if cls is None:
-        cls = {400: RequestError, 404: NotFound, 409: Conflict, 413: PayloadTooLarge}.get(
-            status or 500, BrassError
-        )
+        by_status: dict[int, type[BrassError]] = {
+            400: RequestError,
+            401: Unauthorized,
+            403: Forbidden,
+            404: NotFound,
+            409: Conflict,
+            413: PayloadTooLarge,
+            429: TooManyRequests,
+        }
+        cls = by_status.get(status or 500, BrassError)
     err = cls.__new__(cls)
     BrassError.__init__(err, message, **details)
     if isinstance(err, InputError):

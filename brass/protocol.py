@@ -62,8 +62,9 @@ DEAD_LETTER_MAXLEN = 10_000
 QUEUE_REFRESH_S = 300
 #: A queue whose registration is older than this, with nothing in its stream, is pruned.
 QUEUE_PRUNE_AFTER_S = 86_400
-#: Pub/sub channel on which a change to a service or a dataset is announced, so gateways drop
-#: what they cached about it. Messages: ``"service <name>"`` or ``"dataset <name>"``.
+#: Pub/sub channel on which a change to a service, a dataset or an API key is announced, so
+#: gateways drop what they cached about it. Messages: ``"service <name>"``, ``"dataset
+#: <name>"``, ``"key <id>"``.
 REGISTRY_CHANNEL = f"{PREFIX}:registry"
 
 
@@ -147,6 +148,17 @@ def service_key(name: str) -> str:
 
 
 DATASETS_KEY = f"{PREFIX}:datasets"  # set of dataset names
+KEYS_KEY = f"{PREFIX}:keys"  # set of API key ids
+
+
+def api_key_key(key_id: str) -> str:
+    """Hash: an API key's name, secret hash, scopes, namespaces (``brass.keys.KeyRecord``)."""
+    return f"{PREFIX}:key:{{{key_id}}}"
+
+
+def rate_key(principal: str) -> str:
+    """Hash: the token bucket of one caller (``tokens``, ``at_ms``), with a TTL."""
+    return f"{PREFIX}:rate:{{{principal}}}"
 
 
 def dataset_key(name: str) -> str:
@@ -285,6 +297,7 @@ def stage_submit(
             "reply": envelope.reply,
             "created_ms": now_ms,
             "deadline_ms": envelope.deadline_ms,
+            "principal": envelope.meta.get("principal", ""),
         },
     )
     pipe.expire(key, record_ttl_s)
@@ -363,6 +376,26 @@ redis.call('HDEL', KEYS[1], ARGV[1])
 return 1
 """
 
+#: KEYS: a caller's bucket. ARGV: rate per s, burst, now_ms. Takes one token if there is one;
+#: returns 0 if taken, else the milliseconds until one is there.
+TOKEN_BUCKET_SCRIPT = """
+local rate = tonumber(ARGV[1])
+local burst = tonumber(ARGV[2])
+local now = tonumber(ARGV[3])
+local tokens = tonumber(redis.call('HGET', KEYS[1], 'tokens') or burst)
+local at = tonumber(redis.call('HGET', KEYS[1], 'at_ms') or now)
+tokens = math.min(burst, tokens + math.max(0, now - at) * rate / 1000)
+local wait = 0
+if tokens >= 1 then
+  tokens = tokens - 1
+else
+  wait = math.ceil((1 - tokens) * 1000 / rate)
+end
+redis.call('HSET', KEYS[1], 'tokens', tostring(tokens), 'at_ms', now)
+redis.call('PEXPIRE', KEYS[1], math.ceil(burst * 1000 / rate) + 1000)
+return wait
+"""
+
 #: KEYS: call record. Asks a running call to stop; returns its status.
 CANCEL_SCRIPT = """
 local st = redis.call('HGET', KEYS[1], 'status')
@@ -375,10 +408,36 @@ return st
 # --- registry scripts ----------------------------------------------------------------------
 
 #: KEYS: service hash. ARGV: record JSON. Adds the next version; returns its number.
+#: ``counter`` is the highest version ever given (removed versions' numbers are not reused);
+#: ``latest`` the newest one still there.
 REGISTER_SCRIPT = """
-local v = redis.call('HINCRBY', KEYS[1], 'latest', 1)
-redis.call('HSET', KEYS[1], tostring(v), ARGV[1])
+local v = math.max(tonumber(redis.call('HGET', KEYS[1], 'counter') or '0'),
+                   tonumber(redis.call('HGET', KEYS[1], 'latest') or '0')) + 1
+redis.call('HSET', KEYS[1], tostring(v), ARGV[1], 'counter', v, 'latest', v)
 return v
+"""
+
+#: KEYS: service hash. ARGV: a version, or '' for every version. Removes them and points
+#: ``latest`` at the newest left (0 if none: the hash stays, keeping ``counter``); returns
+#: {removed versions...}.
+REMOVE_SCRIPT = """
+local counter = math.max(tonumber(redis.call('HGET', KEYS[1], 'counter') or '0'),
+                         tonumber(redis.call('HGET', KEYS[1], 'latest') or '0'))
+local removed = {}
+local newest = 0
+for _, f in ipairs(redis.call('HKEYS', KEYS[1])) do
+  local v = tonumber(f)
+  if v and string.match(f, '^%d+$') then
+    if ARGV[1] == '' or f == ARGV[1] then
+      redis.call('HDEL', KEYS[1], f)
+      table.insert(removed, v)
+    elseif v > newest then
+      newest = v
+    end
+  end
+end
+redis.call('HSET', KEYS[1], 'counter', counter, 'latest', newest)
+return removed
 """
 
 #: KEYS: dataset hash. ARGV: summary JSON, digest. Adds a version unless the newest has

@@ -18,6 +18,7 @@ __all__ = ["DEFAULT_URL", "PREFIX", "Settings", "SettingsError"]
 PREFIX = "BRASS_"
 #: Where clients and command-line tools look for a gateway when told nothing else.
 DEFAULT_URL = "http://127.0.0.1:8888"
+LOOPBACK_HOSTS = ("127.0.0.1", "::1", "localhost")
 
 
 class SettingsError(ValueError):
@@ -59,6 +60,28 @@ class Settings:
     result_ttl_s: int = 3600
     #: How long results of synchronous calls are kept (for retried deliveries and late lookups).
     sync_result_ttl_s: int = 120
+    #: The API key clients and command-line tools send (``Authorization: Bearer``).
+    api_key: str = ""
+    #: Whether anonymous callers may call services: ``auto`` (yes when the gateway listens on
+    #: a loopback address only), ``yes`` or ``no``. Every write needs a key regardless.
+    public_calls: str = "auto"
+    #: ``Host`` names the gateway answers to, comma-separated; empty: loopback names and
+    #: ``host``; ``*``: any (behind a proxy that checks them).
+    allowed_hosts: str = ""
+    #: Origins whose pages may send non-GET requests (CORS), comma-separated.
+    cors_origins: str = ""
+    #: A connection that sends no complete request headers for this long is closed (idle
+    #: keep-alive connections and slow clients alike).
+    idle_connection_timeout_s: float = 30.0
+    #: The longest a request body may take to arrive.
+    body_timeout_s: float = 600.0
+    #: Open connections one gateway process keeps; more are answered 503 and closed.
+    max_connections: int = 10_000
+    #: The listen backlog (connections the kernel queues before the gateway accepts them).
+    listen_backlog: int = 1024
+    #: Calls per second one key (or one anonymous address) may make; 0: unlimited. A key's own
+    #: ``rate_per_s`` overrides it. Bursts of twice the rate (at least 1) pass.
+    call_rate_per_s: float = 0.0
     #: Orchestrator: workers per queue, and how long an idle worker is kept.
     min_workers: int = 1
     max_workers: int = 4
@@ -96,8 +119,45 @@ class Settings:
             env[PREFIX + f.name.upper()] = str(value)
         return env
 
+    def __post_init__(self) -> None:
+        if self.public_calls not in ("auto", "yes", "no"):
+            raise SettingsError(
+                f"BRASS_PUBLIC_CALLS={self.public_calls!r}: must be auto, yes or no"
+            )
+
     def replace(self, **changes: Any) -> Settings:
         return dataclasses.replace(self, **changes)
+
+    @property
+    def admin_key_file(self) -> Path:
+        """Where ``brass up`` keeps the operator's admin key (mode 0600)."""
+        return self.data_dir / "admin.key"
+
+    @property
+    def loopback_only(self) -> bool:
+        """Whether the gateway listens on a loopback address only."""
+        return self.host in LOOPBACK_HOSTS
+
+    @property
+    def calls_are_public(self) -> bool:
+        if self.public_calls == "auto":
+            return self.loopback_only
+        return self.public_calls == "yes"
+
+    def host_names(self) -> frozenset[str] | None:
+        """The ``Host`` names to answer to; None: any."""
+        if self.allowed_hosts.strip() == "*":
+            return None
+        given = {h.strip().lower() for h in self.allowed_hosts.split(",") if h.strip()}
+        if given:
+            return frozenset(given)
+        names = set(LOOPBACK_HOSTS) | {"localhost"}
+        if self.host not in ("0.0.0.0", "::", ""):
+            names.add(self.host.lower())
+        return frozenset(names)
+
+    def origins(self) -> frozenset[str]:
+        return frozenset(o.strip().rstrip("/") for o in self.cors_origins.split(",") if o.strip())
 
 
 def _parse(f: dataclasses.Field[Any], text: str, key: str) -> Any:

@@ -37,6 +37,11 @@ def _default_url(url: str | None) -> str:
     return url or Settings.from_env().url
 
 
+def _default_key(api_key: str | None) -> str | None:
+    """``api_key``, else ``BRASS_API_KEY`` (through the settings), else none (anonymous)."""
+    return api_key or Settings.from_env().api_key or None
+
+
 def _split(target: str, url: str | None) -> tuple[str | None, str]:
     """``http://h:p/services/ns/name[@v]`` -> (base URL, service); a bare name -> (None, name)."""
     if target.startswith(("http://", "https://")):
@@ -66,18 +71,21 @@ def connect(
     format: str = "msgpack",
     timeout_s: float | None = None,
     url: str | None = None,
+    api_key: str | None = None,
     **bindings: str,
 ) -> ServiceProxy:
     """A proxy for the service at ``target`` (a URL, or a name such as ``example/Echo``).
 
     ``bindings`` bind data resources to datasets (``robot='robots/PR2'``); ``format`` is
-    ``'msgpack'`` (default), ``'json'`` or ``'bson'``; ``timeout_s`` is the default deadline.
+    ``'msgpack'`` (default), ``'json'`` or ``'bson'``; ``timeout_s`` is the default deadline;
+    ``api_key`` (default ``BRASS_API_KEY``) is needed where the gateway does not allow
+    anonymous calls.
     """
     base, service = _split(target, url)
     parse_ref(service, "service")
     transport: Transport | None = _cluster_transport() if base is None else None
     if transport is None:
-        transport = HTTPTransport(_default_url(base), format)
+        transport = HTTPTransport(_default_url(base), format, api_key=_default_key(api_key))
     return ServiceProxy(transport, transport.describe(service), bindings, timeout_s)
 
 
@@ -87,18 +95,23 @@ async def connect_async(
     format: str = "msgpack",
     timeout_s: float | None = None,
     url: str | None = None,
+    api_key: str | None = None,
     **bindings: str,
 ) -> AsyncServiceProxy:
     """Like ``connect``, but the proxy's methods are coroutines (many calls in flight)."""
     base, service = _split(target, url)
     parse_ref(service, "service")
-    transport = AsyncHTTPTransport(_default_url(base), format)
+    transport = AsyncHTTPTransport(_default_url(base), format, api_key=_default_key(api_key))
     return AsyncServiceProxy(transport, await transport.describe(service), bindings, timeout_s)
 
 
-def connect_to_dataset(name: str, *, url: str | None = None, create: bool = False) -> DatasetClient:
-    """A client for the dataset ``name`` (``'robots/PR2'``); ``create`` makes it if missing."""
-    client = DatasetClient(name, HTTPTransport(_default_url(url)))
+def connect_to_dataset(
+    name: str, *, url: str | None = None, create: bool = False, api_key: str | None = None
+) -> DatasetClient:
+    """A client for the dataset ``name`` (``'robots/PR2'``); ``create`` makes it if missing.
+    Writes need ``api_key`` (default ``BRASS_API_KEY``) with ``datasets:write`` on the
+    dataset's namespace."""
+    client = DatasetClient(name, HTTPTransport(_default_url(url), api_key=_default_key(api_key)))
     if create:
         client.create()
     return client

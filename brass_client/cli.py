@@ -11,14 +11,16 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 from brass import codecs
 from brass.errors import BrassError
+from brass.keys import SCOPES
 from brass.loading import load_class, resolve_target
 from brass.names import check_name
 from brass.service import spec_of
-from brass.settings import DEFAULT_URL, Settings
-from brass_client import connect, connect_to_dataset
+from brass.settings import DEFAULT_URL, LOOPBACK_HOSTS, Settings
+from brass_client import DatasetClient, connect, connect_to_dataset
 from brass_client.transport import HTTPTransport
 
 __all__ = ["create_dataset_main", "load_service_main", "main"]
@@ -27,6 +29,28 @@ __all__ = ["create_dataset_main", "load_service_main", "main"]
 def _url(args: argparse.Namespace) -> str:
     """``--url``, else ``BRASS_URL`` (through the settings), else the local default."""
     return str(args.url or Settings.from_env().url)
+
+
+def _key(args: argparse.Namespace) -> str | None:
+    """``--api-key``, else ``BRASS_API_KEY``, else, for a gateway on this machine, the admin
+    key ``brass up`` keeps in its data folder (if this user may read it)."""
+    settings = Settings.from_env()
+    given = getattr(args, "api_key", None) or settings.api_key
+    if given:
+        return str(given)
+    host = (urlsplit(_url(args)).hostname or "").lower()
+    local = settings.admin_key_file
+    if host in LOOPBACK_HOSTS and os.access(local, os.R_OK):
+        return local.read_text().strip() or None
+    return None
+
+
+def _http(args: argparse.Namespace) -> HTTPTransport:
+    return HTTPTransport(_url(args), "json", api_key=_key(args))
+
+
+def _dataset(args: argparse.Namespace, name: str | None = None) -> DatasetClient:
+    return connect_to_dataset(name or args.name, url=_url(args), api_key=_key(args))
 
 
 def _print(obj: Any) -> None:
@@ -64,8 +88,7 @@ def cmd_load(args: argparse.Namespace) -> int:
     name = args.name or f"{args.namespace}/{cls.__name__}"
     check_name(name, "name")
     body = {"spec": spec_of(cls), "launch": launch, "if_changed": args.if_changed}
-    http = HTTPTransport(_url(args), "json")
-    answer = http.request("POST", f"/services/{name}", json=body)
+    answer = _http(args).request("POST", f"/services/{name}", json=body)
     word = "loaded" if answer["created"] else "unchanged:"
     print(f"{word} {answer['name']} version {answer['version']}")
     return 0
@@ -88,7 +111,15 @@ def _load_parser(parser: argparse.ArgumentParser, name_optional: bool) -> None:
         action="store_true",
         help="make a new version only if the spec or code changed",
     )
+    _client_flags(parser)
+
+
+def _client_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--url", help=f"gateway URL (default $BRASS_URL or {DEFAULT_URL})")
+    parser.add_argument(
+        "--api-key",
+        help="API key (default $BRASS_API_KEY, or the local admin key of `brass up`)",
+    )
 
 
 def load_service_main(argv: list[str] | None = None) -> int:
@@ -105,7 +136,7 @@ def load_service_main(argv: list[str] | None = None) -> int:
 
 
 def cmd_create_dataset(args: argparse.Namespace) -> int:
-    answer = connect_to_dataset(args.name, url=_url(args)).create(args.kind)
+    answer = _dataset(args).create(args.kind)
     print(("created" if answer["created"] else "exists:") + f" dataset {args.name}")
     return 0
 
@@ -121,23 +152,23 @@ def create_dataset_main(argv: list[str] | None = None) -> int:
         help="a dataset of files (the default)",
     )
     parser.add_argument("name", help="dataset name, as robots/PR2")
-    parser.add_argument("--url", help=f"gateway URL (default $BRASS_URL or {DEFAULT_URL})")
+    _client_flags(parser)
     return _guarded(cmd_create_dataset)(parser.parse_args(argv))
 
 
 def cmd_datasets(args: argparse.Namespace) -> int:
-    http = HTTPTransport(_url(args), "json")
+    http = _http(args)
     if args.action == "list":
         for info in http.get("/datasets")["datasets"]:
             latest = info["latest"] or "-"
             print(f"{info['name']:32} latest {latest:>4}  {len(info['versions'])} versions")
     elif args.action == "show":
         _print(http.get(f"/datasets/{args.name}"))
-        _print(connect_to_dataset(args.name, url=_url(args)).list(args.version))
+        _print(_dataset(args).list(args.version))
     elif args.action == "create":
-        return cmd_create_dataset(argparse.Namespace(name=args.name, kind="binary", url=args.url))
+        return cmd_create_dataset(args)
     elif args.action == "put":
-        client = connect_to_dataset(args.name, url=_url(args))
+        client = _dataset(args)
         for file in args.files:
             local = Path(file)
             if local.is_dir():
@@ -147,7 +178,7 @@ def cmd_datasets(args: argparse.Namespace) -> int:
                 client.put(f"{args.prefix}/{local.name}" if args.prefix else local.name, local)
         print(f"uploaded to the draft of {args.name}")
     elif args.action == "version":
-        _print(connect_to_dataset(args.name, url=_url(args)).create_version())
+        _print(_dataset(args).create_version())
     return 0
 
 
@@ -176,7 +207,11 @@ def _parse_inputs(items: list[str]) -> dict[str, Any]:
 def cmd_call(args: argparse.Namespace) -> int:
     bindings = dict(b.split("=", 1) for b in args.bind)
     service = connect(
-        f"{_url(args)}/services/{args.service}", format="json", timeout_s=args.timeout_s, **bindings
+        f"{_url(args)}/services/{args.service}",
+        format="json",
+        timeout_s=args.timeout_s,
+        api_key=_key(args),
+        **bindings,
     )
     method = getattr(service, args.method, None)
     if method is None:
@@ -189,12 +224,50 @@ def cmd_call(args: argparse.Namespace) -> int:
 
 
 def cmd_services(args: argparse.Namespace) -> int:
-    http = HTTPTransport(_url(args), "json")
+    http = _http(args)
+    if args.remove:
+        if not args.name:
+            raise ValueError("name the service (or service@version) to remove")
+        answer = http.request("DELETE", f"/services/{args.name}")
+        versions = ", ".join(str(v) for v in answer["removed_versions"])
+        print(f"removed {answer['name']} version{'s' if ',' in versions else ''} {versions}")
+        return 0
     if args.name:
         _print(http.get(f"/services/{args.name}"))
         return 0
     for info in http.get("/services")["services"]:
         print(f"{info['name']:32} v{info['latest']:<4} {', '.join(info['methods'])}")
+    return 0
+
+
+def cmd_keys(args: argparse.Namespace) -> int:
+    """``brass keys create|list|revoke`` (an admin key is needed)."""
+    http = _http(args)
+    if args.action == "list":
+        for key in http.get("/keys")["keys"]:
+            spaces = ",".join(key["namespaces"]) or "-"
+            print(f"{key['id']}  {key['name']:20} {','.join(key['scopes']):32} {spaces}")
+    elif args.action == "create":
+        if not args.name:
+            raise ValueError("name the key: brass keys create NAME --scope ... --namespace ...")
+        body = {
+            "name": args.name,
+            "scopes": args.scope or ["call"],
+            "namespaces": args.namespace,
+            "rate_per_s": args.rate_per_s,
+        }
+        answer = http.request("POST", "/keys", json=body)
+        print(answer["key"])
+        print(
+            f"(key {answer['id']} '{answer['name']}': {', '.join(answer['scopes'])}; "
+            "shown this once: keep it)",
+            file=sys.stderr,
+        )
+    elif args.action == "revoke":
+        if not args.name:
+            raise ValueError("give the id of the key to revoke (brass keys list)")
+        http.request("DELETE", f"/keys/{args.name}")
+        print(f"revoked {args.name}")
     return 0
 
 
@@ -223,12 +296,15 @@ def main(argv: list[str] | None = None) -> int:
     call.add_argument("inputs", nargs="*", help="name=value pairs, or one JSON object")
     call.add_argument("--bind", action="append", default=[], metavar="RESOURCE=DATASET")
     call.add_argument("--timeout-s", type=float)
-    call.add_argument("--url")
+    _client_flags(call)
     call.set_defaults(run=_guarded(cmd_call))
 
-    services = sub.add_parser("services", help="list services, or describe one")
+    services = sub.add_parser("services", help="list services, describe or remove one")
     services.add_argument("name", nargs="?")
-    services.add_argument("--url")
+    services.add_argument(
+        "--remove", action="store_true", help="remove the service (or NAME@VERSION only)"
+    )
+    _client_flags(services)
     services.set_defaults(run=_guarded(cmd_services))
 
     load = sub.add_parser("load", help="load a service from FILE.py[:Class]")
@@ -243,11 +319,25 @@ def main(argv: list[str] | None = None) -> int:
     datasets.add_argument("files", nargs="*", help="for put: files or folders to upload")
     datasets.add_argument("--prefix", default="", help="for put: folder inside the dataset")
     datasets.add_argument("--version", type=int)
-    datasets.add_argument("--url")
+    datasets.add_argument("--kind", default="binary", help=argparse.SUPPRESS)
+    _client_flags(datasets)
     datasets.set_defaults(run=_guarded(cmd_datasets))
 
+    keys = sub.add_parser("keys", help="API keys (admin): list, create NAME, revoke ID")
+    keys.add_argument("action", choices=["list", "create", "revoke"])
+    keys.add_argument("name", nargs="?", help="create: the key's name; revoke: its id")
+    keys.add_argument(
+        "--scope", action="append", choices=list(SCOPES), help="repeat for several (default call)"
+    )
+    keys.add_argument(
+        "--namespace", action="append", default=[], help="a namespace the key owns (repeatable)"
+    )
+    keys.add_argument("--rate-per-s", type=float, default=0.0, help="calls per second (0: default)")
+    _client_flags(keys)
+    keys.set_defaults(run=_guarded(cmd_keys))
+
     args = parser.parse_args(argv)
-    if getattr(args, "action", "list") not in ("list",) and not getattr(args, "name", "x"):
+    if args.command == "datasets" and args.action != "list" and not args.name:
         parser.error(f"datasets {args.action} needs a dataset name")
     return int(args.run(args))
 

@@ -122,11 +122,12 @@ def _call_request(
     params = dict(bindings)
     if timeout_s is not None:
         params["timeout_s"] = str(timeout_s)
+    headers = {"Content-Type": transport.format, "Accept": transport.format}
     return {
         "url": f"{transport.base_url}/services/{service}/{method}",
         "content": codecs.encode(inputs, transport.format),
         "params": params,
-        "headers": {"Content-Type": transport.format, "Accept": transport.format},
+        "headers": {**transport.auth, **headers},
         # The server enforces the deadline; the socket waits a little longer for its answer.
         "timeout": httpx.Timeout(None if timeout_s is None else timeout_s + 10, connect=10),
     }
@@ -159,13 +160,25 @@ def _submit_pool() -> ThreadPoolExecutor:
         return _pool
 
 
-class HTTPTransport:
-    """Calls through a Brass gateway, msgpack by default."""
+def _auth(api_key: str | None) -> dict[str, str]:
+    return {"Authorization": f"Bearer {api_key}"} if api_key else {}
 
-    def __init__(self, base_url: str, fmt: str = "msgpack", client: httpx.Client | None = None):
+
+class HTTPTransport:
+    """Calls through a Brass gateway, msgpack by default; ``api_key`` is sent with every
+    request (``Authorization: Bearer``)."""
+
+    def __init__(
+        self,
+        base_url: str,
+        fmt: str = "msgpack",
+        client: httpx.Client | None = None,
+        api_key: str | None = None,
+    ) -> None:
         self.base_url = base_url.rstrip("/")
         self.format = _format(fmt)
         self.client = client or shared_client()
+        self.auth = _auth(api_key)
 
     def describe(self, service: str) -> dict[str, Any]:
         return self.get(f"/services/{service}")
@@ -173,20 +186,21 @@ class HTTPTransport:
     def get(self, path: str, **params: Any) -> Any:
         with _reaching(self.base_url):
             response = self.client.get(
-                self.base_url + path, params=params, headers={"Accept": codecs.JSON}
+                self.base_url + path, params=params, headers={**self.auth, "Accept": codecs.JSON}
             )
         return raise_for_body(response)
 
     def get_bytes(self, path: str, **params: Any) -> bytes:
         """A raw download (a dataset file); errors raise as usual."""
         with _reaching(self.base_url):
-            response = self.client.get(self.base_url + path, params=params)
+            response = self.client.get(self.base_url + path, params=params, headers=self.auth)
         if response.is_success:
             return response.content
         raise_for_body(response)
         return b""  # not reached: an error response always raises
 
     def request(self, method: str, path: str, **kw: Any) -> Any:
+        kw["headers"] = {**self.auth, **kw.get("headers", {})}
         with _reaching(self.base_url):
             response = self.client.request(method, self.base_url + path, **kw)
         return raise_for_body(response)
@@ -221,10 +235,15 @@ class AsyncHTTPTransport:
     """The asyncio twin of ``HTTPTransport``."""
 
     def __init__(
-        self, base_url: str, fmt: str = "msgpack", client: httpx.AsyncClient | None = None
+        self,
+        base_url: str,
+        fmt: str = "msgpack",
+        client: httpx.AsyncClient | None = None,
+        api_key: str | None = None,
     ) -> None:
         self.base_url = base_url.rstrip("/")
         self.format = _format(fmt)
+        self.auth = _auth(api_key)
         limits = httpx.Limits(
             max_connections=ASYNC_MAX_CONNECTIONS,
             max_keepalive_connections=ASYNC_KEEPALIVE_CONNECTIONS,
@@ -234,7 +253,7 @@ class AsyncHTTPTransport:
     async def describe(self, service: str) -> dict[str, Any]:
         with _reaching(self.base_url):
             response = await self.client.get(
-                f"{self.base_url}/services/{service}", headers={"Accept": codecs.JSON}
+                f"{self.base_url}/services/{service}", headers={**self.auth, "Accept": codecs.JSON}
             )
         return raise_for_body(response)
 

@@ -7,11 +7,11 @@ import logging
 import signal
 from typing import Any
 
-import tornado.httpserver
 import tornado.web
 
 from brass.settings import Settings
-from brass_server import dataset_handlers
+from brass_server import dataset_handlers, key_handlers
+from brass_server.edge import BoundedHTTPServer, raise_open_file_limit
 from brass_server.gateway import Gateway
 from brass_server.handlers import (
     CallHandler,
@@ -22,7 +22,7 @@ from brass_server.handlers import (
     ServiceHandler,
     ServicesHandler,
 )
-from brass_server.middleware import Route, access_log
+from brass_server.middleware import Route, access_log, namespace_is_first
 from brass_server.pages import IndexHandler
 
 __all__ = ["make_app", "serve"]
@@ -45,7 +45,11 @@ def make_app(gateway: Gateway) -> tornado.web.Application:
         (
             rf"/services/({segment})/({segment})/?",
             ServiceHandler,
-            kw("service", scopes={"POST": "services:load"}),
+            kw(
+                "service",
+                scopes={"POST": "services:load", "DELETE": "services:load"},
+                namespace=namespace_is_first,
+            ),
         ),
         (
             rf"/services/({segment})/({segment})/({segment})",
@@ -58,6 +62,7 @@ def make_app(gateway: Gateway) -> tornado.web.Application:
             kw("call_status", scopes={"GET": "call", "DELETE": "call"}),
         ),
         *dataset_handlers.routes(gateway),
+        *key_handlers.routes(gateway),
     ]
     return tornado.web.Application(
         routes,
@@ -76,11 +81,14 @@ async def serve(
     """Run the gateway until ``stop`` is set (or SIGTERM/SIGINT when run standalone)."""
     gateway = Gateway.create(settings)
     await gateway.start()
-    server = tornado.httpserver.HTTPServer(
+    server = BoundedHTTPServer(
         make_app(gateway),
         max_body_size=max(settings.max_body_bytes, settings.max_upload_bytes),
+        idle_connection_timeout=settings.idle_connection_timeout_s,
+        body_timeout=settings.body_timeout_s,
     )
-    server.listen(settings.port, settings.host)
+    server.max_connections = raise_open_file_limit(settings.max_connections)
+    server.listen(settings.port, settings.host, backlog=settings.listen_backlog)
     log.info("gateway listening on http://%s:%d", settings.host, settings.port)
     if stop is None:
         stop = asyncio.Event()

@@ -5,10 +5,10 @@ from __future__ import annotations
 import os
 from typing import IO, Any
 
-from brass.errors import DatasetNotFound, InputError
+from brass.errors import Conflict, DatasetNotFound, InputError
 from brass_server.gateway import Gateway
 from brass_server.handlers import BaseHandler
-from brass_server.middleware import Route
+from brass_server.middleware import Route, namespace_in_name
 
 _READ_CHUNK = 1 << 20
 
@@ -40,6 +40,16 @@ def _version_arg(handler: BaseHandler) -> int | None:
     return int(text)
 
 
+def _no_version(handler: BaseHandler, method: str) -> None:
+    """Writes go to the draft; a published version never changes."""
+    if _version_arg(handler) is not None:
+        raise Conflict(
+            f"version {_version_arg(handler)} of a dataset is published and never changes; "
+            f"{method} writes to the draft (leave out ?version), then publish a new version",
+            field="version",
+        )
+
+
 class FilesHandler(BaseHandler):
     async def get(self, name: str) -> None:
         files = await self.gateway.datasets.list_files(name, _version_arg(self))
@@ -52,7 +62,9 @@ class FileHandler(BaseHandler):
     _upload: IO[bytes] | None = None
 
     async def prepare(self) -> None:
-        await super().prepare()  # the middleware chain: the size limit is checked there
+        await super().prepare()  # the middleware chain: keys and the size limit
+        if self.request.method in ("PUT", "DELETE"):
+            _no_version(self, self.request.method)
         if self.request.method != "PUT":
             return
         name = self.path_kwargs["name"]
@@ -135,7 +147,7 @@ def routes(gateway: Gateway) -> list[Any]:
     write = {"POST": "datasets:write", "PUT": "datasets:write", "DELETE": "datasets:write"}
 
     def kw(route: str, **needs: Any) -> dict[str, Any]:
-        return {"gateway": gateway, "route": Route(route, **needs)}
+        return {"gateway": gateway, "route": Route(route, namespace=namespace_in_name, **needs)}
 
     upload_limit = gateway.settings.max_upload_bytes
     return [

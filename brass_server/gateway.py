@@ -11,8 +11,10 @@ import redis.asyncio as aioredis
 
 from brass import protocol as p
 from brass.settings import Settings
+from brass_server.auth import Authenticate, KeyStore, RateLimit
 from brass_server.calls import CallBroker
 from brass_server.datasets import DatasetStore
+from brass_server.edge import HostCheck, OriginCheck
 from brass_server.middleware import BodyLimit, Chain, Middleware, RequestStats
 from brass_server.registry import Registry
 
@@ -29,7 +31,11 @@ def default_middleware(settings: Settings) -> list[Middleware]:
     read them)."""
     return [
         RequestStats(),
+        HostCheck(),
+        OriginCheck(),
         BodyLimit(),
+        Authenticate(),
+        RateLimit(),
     ]
 
 
@@ -40,7 +46,11 @@ class Gateway:
     registry: Registry
     broker: CallBroker
     datasets: DatasetStore
+    keys: KeyStore
     middleware: Chain
+    #: ``Host`` names answered (None: any) and origins allowed, from the settings.
+    host_names: frozenset[str] | None
+    origins: frozenset[str]
     _listener: asyncio.Task[None] = field(init=False)
     _pubsub: Any = field(init=False)
 
@@ -58,6 +68,9 @@ class Gateway:
             registry=Registry(redis),
             broker=CallBroker(redis, settings),
             datasets=DatasetStore(settings.data_dir, redis),
+            keys=KeyStore(redis),
+            host_names=settings.host_names(),
+            origins=settings.origins(),
             middleware=Chain(default_middleware(settings) if middleware is None else middleware),
         )
 
@@ -84,8 +97,12 @@ class Gateway:
             except (aioredis.ConnectionError, OSError):  # missed announcements: forget all
                 self.registry.forget()
                 self.datasets.forget()
+                self.keys.forget()
                 await asyncio.sleep(0.5)
                 continue
             if message and message.get("type") == "message":
                 kind, name = p.parse_announcement(message["data"])
-                (self.registry if kind == "service" else self.datasets).forget(name)
+                if kind == "key":
+                    self.keys.forget(name)
+                else:
+                    (self.registry if kind == "service" else self.datasets).forget(name)

@@ -13,13 +13,16 @@ from brass import codecs, core
 from brass import protocol as p
 from brass.errors import (
     BrassError,
+    Forbidden,
     InputError,
     MalformedBody,
     MethodNotAllowed,
     NotFound,
     PayloadTooLarge,
+    TooManyRequests,
     UnsupportedFormat,
 )
+from brass.keys import ANONYMOUS, Principal
 from brass.names import parse_ref
 from brass_server.gateway import Gateway
 from brass_server.middleware import Route
@@ -39,6 +42,8 @@ class BaseHandler(tornado.web.RequestHandler):
 
     gateway: Gateway
     route: Route
+    #: Who sent the request (set by the ``Authenticate`` middleware).
+    principal: Principal = ANONYMOUS
     #: The route's body limit (its own, else ``max_request_bytes``), and whether this
     #: request's body went over it (set while it streams in, or by ``BodyLimit``).
     body_limit_bytes: int
@@ -54,6 +59,12 @@ class BaseHandler(tornado.web.RequestHandler):
 
     def set_default_headers(self) -> None:
         self.set_header("Server", "brass")
+        self.set_header("X-Content-Type-Options", "nosniff")
+
+    async def options(self, *args: Any, **kwargs: Any) -> None:
+        """CORS preflight: the origin check (middleware) has set what is allowed."""
+        self.set_status(204)
+        self.finish()
 
     async def prepare(self) -> None:
         await self.gateway.middleware.before(self)
@@ -123,9 +134,14 @@ class BaseHandler(tornado.web.RequestHandler):
         elif isinstance(exc, tornado.web.HTTPError):
             error = _http_error(exc.status_code, exc.log_message or self._reason)
         else:
-            error = BrassError("internal error in the gateway" + (f": {exc}" if exc else ""))
+            # The exception's text may name server paths or internals: it goes to the log
+            # (log_exception), and to the client only in debug mode.
+            error = BrassError("internal error in the gateway (see its log)")
             if self.gateway.settings.debug and exc is not None:
+                error = BrassError(f"internal error in the gateway: {exc}")
                 error.details["traceback"] = "".join(traceback.format_exception(exc))
+        if isinstance(error, TooManyRequests):
+            self.set_header("Retry-After", str(error.details.get("retry_after_s", 1)))
         self.send({"error": error.to_dict()}, error.status, self.response_format())
 
     def log_exception(self, typ: Any, value: Any, tb: Any) -> None:
@@ -186,6 +202,14 @@ class ServiceHandler(BaseHandler):
         launch = body.get("launch", body.get("start")) if isinstance(body, dict) else None
         if not isinstance(body, dict) or "spec" not in body or launch is None:
             raise MalformedBody("the body must be an object with 'spec' and 'launch'")
+        if isinstance(launch, dict) and launch.get("kind") == "module" and not self.principal.admin:
+            # Code from a path on this host runs with the server's rights: an admin's own
+            # development convenience. Everyone else ships an image.
+            raise Forbidden(
+                "loading code from a host path (launch kind 'module') needs an admin key; "
+                "load an image instead",
+                field="launch",
+            )
         version, created = await self.gateway.registry.register(
             f"{ns}/{name}", body["spec"], launch, if_changed=bool(body.get("if_changed"))
         )
@@ -193,6 +217,12 @@ class ServiceHandler(BaseHandler):
             {"name": f"{ns}/{name}", "version": version, "created": created},
             201 if created else 200,
         )
+
+    async def delete(self, ns: str, name: str) -> None:
+        """Remove one version (``{name}@{v}``) or the whole service; its workers stop."""
+        service_name, version = _service_ref(ns, name)
+        removed = await self.gateway.registry.remove(service_name, version)
+        self.send({"name": service_name, "removed_versions": removed})
 
 
 class CallHandler(BaseHandler):
@@ -219,6 +249,7 @@ class CallHandler(BaseHandler):
             reply="" if is_async else self.gateway.broker.reply_stream,
             timeout_s=self._timeout_s(),
             is_async=is_async,
+            meta={"principal": self.principal.key_id} if self.principal.key_id else None,
         )
         self.set_header("X-Brass-Call-Id", envelope.id)
         if is_async:
@@ -285,14 +316,24 @@ class CallStatusHandler(BaseHandler):
 
     async def get(self, call_id: str) -> None:
         record, result = await self.gateway.broker.status(call_id)
+        self._check_owner(call_id, record)
         self.send(core.describe_call(call_id, record, result))
 
     async def delete(self, call_id: str) -> None:
+        record, _ = await self.gateway.broker.status(call_id)
+        self._check_owner(call_id, record)
         status = await self.gateway.broker.cancel(call_id)
         if status == "running":
             self.send({"call_id": call_id, "status": "cancelling"}, 202)
         else:
             self.send({"call_id": call_id, "status": status})
+
+    def _check_owner(self, call_id: str, record: dict[str, str]) -> None:
+        """A call made with a key is the key's: others may not read or cancel it. An
+        anonymous call belongs to whoever holds its (unguessable) id."""
+        owner = record.get("principal", "")
+        if owner and owner != self.principal.key_id and not self.principal.admin:
+            raise Forbidden(f"the call {call_id} was made with another key", call=call_id)
 
 
 class OpenAPIHandler(BaseHandler):

@@ -18,11 +18,12 @@ from __future__ import annotations
 
 import logging
 from collections import Counter, defaultdict
-from collections.abc import Awaitable, Callable, Iterable, Mapping
+from collections.abc import Awaitable, Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from brass.errors import PayloadTooLarge
+from brass.keys import SCOPES
 
 if TYPE_CHECKING:  # the handlers import this module
     from brass_server.handlers import BaseHandler
@@ -34,12 +35,24 @@ __all__ = [
     "RequestStats",
     "Route",
     "access_log",
+    "namespace_in_name",
+    "namespace_is_first",
 ]
 
 log = logging.getLogger("brass.gateway")
 
-#: Scope names a route may require (enforced by the authentication middleware).
-SCOPES = ("call", "datasets:write", "services:load", "admin")
+NamespaceOf = Callable[[Sequence[str], Mapping[str, str]], "str | None"]
+
+
+def namespace_is_first(args: Sequence[str], kwargs: Mapping[str, str]) -> str | None:
+    """Routes like ``/services/{ns}/{name}``: the namespace is the first path argument."""
+    return args[0] if args else None
+
+
+def namespace_in_name(args: Sequence[str], kwargs: Mapping[str, str]) -> str | None:
+    """Routes like ``/datasets/{ns/name}``: the namespace heads the ``name`` argument."""
+    name = kwargs.get("name")
+    return name.split("/", 1)[0] if name else None
 
 
 @dataclass(frozen=True)
@@ -47,12 +60,14 @@ class Route:
     """What one route is and needs.
 
     ``scopes`` maps an HTTP method to the key scope it requires (a method not listed needs
-    none: anyone may read). ``max_body_bytes`` bounds the body; ``None`` means the gateway's
+    none: anyone may read). ``namespace`` finds the namespace a request writes into, which
+    its key must own. ``max_body_bytes`` bounds the body; ``None`` means the gateway's
     ``max_request_bytes`` setting. ``page``: an HTML page (errors are pages too).
     """
 
     name: str
     scopes: Mapping[str, str] = field(default_factory=dict)
+    namespace: NamespaceOf | None = None
     max_body_bytes: int | None = None
     page: bool = False
 
@@ -63,6 +78,9 @@ class Route:
 
     def scope(self, method: str) -> str | None:
         return self.scopes.get(method.upper())
+
+    def namespace_of(self, args: Sequence[str], kwargs: Mapping[str, str]) -> str | None:
+        return None if self.namespace is None else self.namespace(args, kwargs)
 
 
 class Middleware:

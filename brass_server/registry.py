@@ -58,6 +58,7 @@ class Registry:
         self.redis: Any = redis  # redis-py's reply types are unions of every shape
         self._cache: dict[str, _Cached] = {}
         self._register = redis.register_script(p.REGISTER_SCRIPT)
+        self._remove = redis.register_script(p.REMOVE_SCRIPT)
 
     def forget(self, name: str | None = None) -> None:
         """Drop the cached versions of ``name`` (of every service if None)."""
@@ -134,3 +135,29 @@ class Registry:
         self._cache.pop(name, None)
         log.info("loaded %s version %d", name, version)
         return version, True
+
+    async def remove(self, name: str, version: int | None = None) -> list[int]:
+        """Remove one version of ``name``, or all of them; returns the versions removed.
+        Their numbers are never given again. The orchestrator stops their workers."""
+        if version is not None:
+            await self.get(name, version)  # 404 naming the versions there are
+        removed = await self._remove(keys=[p.service_key(name)], args=[version or ""])
+        if not removed:
+            raise ServiceNotFound(f"no service named {name!r} is loaded", service=name)
+        if version is None:
+            await self.redis.srem(p.SERVICES_KEY, name)
+        else:
+            with contextlib.suppress(ServiceNotFound):
+                await self._reload(name)
+        await self.redis.publish(p.REGISTRY_CHANNEL, p.announcement("service", name))
+        self._cache.pop(name, None)
+        log.info("removed %s versions %s", name, removed)
+        return sorted(int(v) for v in removed)
+
+    async def _reload(self, name: str) -> None:
+        self._cache.pop(name, None)
+        try:
+            await self._load(name)
+        except ServiceNotFound:
+            await self.redis.srem(p.SERVICES_KEY, name)  # the last version went
+            raise

@@ -31,12 +31,22 @@ def main(argv: list[str] | None = None) -> int:
         "--data-dir", type=Path, help="where state lives (default ~/.local/share/brass)"
     )
     start.add_argument("--no-examples", action="store_true", help="do not load the examples")
+    start.add_argument(
+        "--public-calls",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="whether anyone may call services without a key (default: yes on a loopback "
+        "address, and a required choice on any other)",
+    )
     sub.add_parser("run", help="run the control loop against BRASS_REDIS_URL")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     try:
         if args.command == "up":
-            settings = Settings.from_env(host=args.host, port=args.port, data_dir=args.data_dir)
+            public = None if args.public_calls is None else ("yes" if args.public_calls else "no")
+            settings = Settings.from_env(
+                host=args.host, port=args.port, data_dir=args.data_dir, public_calls=public
+            )
             return up(settings, examples=not args.no_examples)
         settings = Settings.from_env()
     except SettingsError as exc:

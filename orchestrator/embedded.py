@@ -3,17 +3,20 @@
 
 from __future__ import annotations
 
+import os
+import secrets
 import shutil
 import socket
 import subprocess
 import time
 from pathlib import Path
+from urllib.parse import quote
 
 import redis
 
 from brass.lifecycle import die_with_parent
 
-__all__ = ["EmbeddedValkey", "find_valkey_server", "free_port"]
+__all__ = ["EmbeddedValkey", "find_valkey_server", "free_port", "stored_password"]
 
 
 def find_valkey_server() -> str:
@@ -32,6 +35,18 @@ def find_valkey_server() -> str:
     )
 
 
+def stored_password(path: Path) -> str:
+    """The password kept in ``path`` (mode 0600), made on first use."""
+    if path.is_file() and path.read_text().strip():
+        return path.read_text().strip()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    password = secrets.token_hex(24)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(password + "\n")
+    return password
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -39,19 +54,26 @@ def free_port() -> int:
 
 
 class EmbeddedValkey:
-    """A real valkey-server on a loopback port, persisting (AOF) under ``directory``."""
+    """A real valkey-server on a loopback port, persisting (AOF) under ``directory``. With
+    ``password``, its default user needs it (``brass up`` always sets one)."""
 
     def __init__(
-        self, directory: Path | None = None, port: int | None = None, persist: bool = True
+        self,
+        directory: Path | None = None,
+        port: int | None = None,
+        persist: bool = True,
+        password: str | None = None,
     ) -> None:
         self.directory = directory
         self.port = port or free_port()
         self.persist = persist
+        self.password = password
         self.process: subprocess.Popen[bytes] | None = None
 
     @property
     def url(self) -> str:
-        return f"redis://127.0.0.1:{self.port}/0"
+        auth = f":{quote(self.password, safe='')}@" if self.password else ""
+        return f"redis://{auth}127.0.0.1:{self.port}/0"
 
     def start(self, timeout_s: float = 10.0) -> EmbeddedValkey:
         args = [
@@ -72,9 +94,22 @@ class EmbeddedValkey:
             args += ["--dir", str(self.directory)]
         if self.persist and self.directory is not None:
             args += ["--appendonly", "yes"]
+        stdin = None
+        if self.password:
+            # A config file on standard input, not the command line (`ps` shows arguments to
+            # anyone); it must come first.
+            args.insert(1, "-")
+            stdin = subprocess.PIPE
         self.process = subprocess.Popen(
-            args, preexec_fn=die_with_parent, start_new_session=True, stdout=subprocess.DEVNULL
+            args,
+            preexec_fn=die_with_parent,
+            start_new_session=True,
+            stdout=subprocess.DEVNULL,
+            stdin=stdin,
         )
+        if self.process.stdin is not None:
+            self.process.stdin.write(f"requirepass {self.password}\n".encode())
+            self.process.stdin.close()
         client = redis.Redis.from_url(self.url)
         deadline = time.monotonic() + timeout_s
         while True:

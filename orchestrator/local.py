@@ -19,6 +19,7 @@ import redis
 
 from brass import protocol as p
 from brass.lifecycle import die_with_parent
+from orchestrator.admin import ensure_admin_key
 from orchestrator.embedded import free_port
 
 __all__ = ["LocalCluster"]
@@ -43,7 +44,11 @@ class LocalCluster:
         self.data_dir = Path(data_dir)
         values = {"redis_url": redis_url, "port": self.port, "data_dir": data_dir, **settings}
         clean = {k: v for k, v in os.environ.items() if not k.startswith("BRASS_")}
+        #: The gateway's and the workers' environment (no API key in it).
         self.env = {**clean, **{f"BRASS_{k.upper()}": str(v) for k, v in values.items()}}
+        #: An admin key, and the environment of command-line tools that use it.
+        self.admin_key = ensure_admin_key(self.redis, self.data_dir / "admin.key")
+        self.client_env = {**self.env, "BRASS_API_KEY": self.admin_key}
         self.workers: list[subprocess.Popen[bytes]] = []
         self.gateway = subprocess.Popen(
             [sys.executable, "-m", "brass_server"], env=self.env, preexec_fn=die_with_parent
@@ -73,7 +78,7 @@ class LocalCluster:
                 name,
                 str(target),
             ],
-            env=self.env,
+            env=self.client_env,
             capture_output=True,
             text=True,
             check=True,

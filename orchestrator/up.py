@@ -1,9 +1,11 @@
 """``brass up``: the whole system on one machine.
 
-Starts an embedded Valkey (unless ``BRASS_REDIS_URL`` names one), the gateway, and the
-orchestrator with the process backend; loads the example services under ``services/`` and
-creates the ``robots/*`` datasets if they are missing. Ctrl-C or SIGTERM stops everything:
-workers drain, then the gateway and Valkey stop. Every child also dies with this process.
+Starts an embedded Valkey with a password of its own (unless ``BRASS_REDIS_URL`` names a
+server), makes the operator's admin key on first start (``<data-dir>/admin.key``), starts the
+gateway and the orchestrator with the process backend; loads the example services under
+``services/`` and creates the ``robots/*`` and ``parts/*`` datasets if they are missing.
+Ctrl-C or SIGTERM stops everything: workers drain, then the gateway and Valkey stop. Every
+child also dies with this process.
 """
 
 from __future__ import annotations
@@ -18,11 +20,13 @@ from pathlib import Path
 from types import FrameType
 
 import httpx
+import redis
 
 from brass.lifecycle import die_with_parent
 from brass.settings import Settings
+from orchestrator.admin import ensure_admin_key
 from orchestrator.control import Orchestrator
-from orchestrator.embedded import EmbeddedValkey
+from orchestrator.embedded import EmbeddedValkey, stored_password
 from orchestrator.process import ProcessBackend
 
 __all__ = ["find_content_dir", "up"]
@@ -99,7 +103,31 @@ def create_datasets(url: str, datasets_dir: Path, env: dict[str, str]) -> None:
             print(result.stdout.strip(), flush=True)
 
 
+def _url_host(host: str) -> str:
+    """Where this machine's clients reach a gateway listening on ``host``."""
+    if host in ("0.0.0.0", "::", ""):
+        return "127.0.0.1"
+    return f"[{host}]" if ":" in host else host
+
+
+def check_exposure(settings: Settings) -> str | None:
+    """Why ``brass up`` must not start as configured (None: it may). A gateway reachable
+    from other machines must be told whether strangers may call services."""
+    if settings.loopback_only or settings.public_calls != "auto":
+        return None
+    return (
+        f"--host {settings.host} makes the gateway reachable from other machines: say "
+        "--public-calls to let anyone call services, or --no-public-calls to require an API "
+        "key for calls (brass keys create NAME --scope call). Loading services and writing "
+        "datasets always need a key."
+    )
+
+
 def up(settings: Settings, examples: bool = True) -> int:
+    refusal = check_exposure(settings)
+    if refusal is not None:
+        print(f"brass up: {refusal}", file=sys.stderr)
+        return 2
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     stop = threading.Event()
 
@@ -113,11 +141,22 @@ def up(settings: Settings, examples: bool = True) -> int:
     orchestrator = None
     try:
         if not settings.redis_url:
-            valkey = EmbeddedValkey(settings.data_dir / "valkey").start()
+            folder = settings.data_dir / "valkey"
+            password = stored_password(folder / "password")
+            valkey = EmbeddedValkey(folder, password=password).start()
             settings = settings.replace(redis_url=valkey.url)
-        url = f"http://{settings.host}:{settings.port}"
-        settings = settings.replace(url=url)
+        url = f"http://{_url_host(settings.host)}:{settings.port}"
+        settings = settings.replace(url=url, api_key="")
+        admin_key = ensure_admin_key(
+            redis.Redis.from_url(settings.redis_url), settings.admin_key_file
+        )
+        print(
+            f"Admin key: {settings.admin_key_file} (the brass command finds it there)",
+            flush=True,
+        )
         env = {**ProcessBackend(settings).env}
+        # Only the loaders get the admin key: never the gateway or a worker (service code).
+        loader_env = {**env, "BRASS_API_KEY": admin_key}
         gateway = subprocess.Popen(
             [sys.executable, "-m", "brass_server"],
             env=env,
@@ -132,9 +171,9 @@ def up(settings: Settings, examples: bool = True) -> int:
             services_dir = find_content_dir("services")
             datasets_dir = find_content_dir("datasets")
             if services_dir is not None:
-                load_examples(url, services_dir, env)
+                load_examples(url, services_dir, loader_env)
             if datasets_dir is not None:
-                create_datasets(url, datasets_dir, env)
+                create_datasets(url, datasets_dir, loader_env)
         print(f"Brass is up at {url}  (data in {settings.data_dir}; Ctrl-C stops)", flush=True)
         while not stop.is_set() and gateway.poll() is None:
             stop.wait(0.5)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import time
@@ -14,6 +15,7 @@ import pytest
 import redis
 
 from brass import codecs
+from orchestrator.admin import ensure_admin_key
 from orchestrator.embedded import EmbeddedValkey, find_valkey_server
 from orchestrator.local import LocalCluster
 
@@ -32,6 +34,23 @@ def valkey() -> Iterator[EmbeddedValkey]:
     server = EmbeddedValkey(persist=False).start()
     yield server
     server.stop()
+
+
+@pytest.fixture(scope="session", autouse=True)
+def admin_key(valkey: EmbeddedValkey, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """An admin key in the session's Valkey, used by this process's clients
+    (``BRASS_API_KEY``): every gateway on that Valkey accepts it. Tests of what anonymous
+    callers and lesser keys may do send their own headers."""
+    key = ensure_admin_key(
+        redis.Redis.from_url(valkey.url), tmp_path_factory.mktemp("keys") / "admin.key"
+    )
+    before = os.environ.get("BRASS_API_KEY")
+    os.environ["BRASS_API_KEY"] = key
+    yield key
+    if before is None:
+        os.environ.pop("BRASS_API_KEY", None)
+    else:
+        os.environ["BRASS_API_KEY"] = before
 
 
 @pytest.fixture
@@ -97,7 +116,7 @@ def robot_datasets(cluster: Cluster) -> None:
     """The robot recipe's datasets (robots/PR2, Panda, UR5, PlanarArm, PointRobot) at @1."""
     subprocess.run(
         [sys.executable, str(ROBOT_RECIPE), "--url", cluster.url, "--if-missing"],
-        env=cluster.env,
+        env=cluster.client_env,
         check=True,
         capture_output=True,
     )

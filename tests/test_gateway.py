@@ -113,13 +113,13 @@ def test_hooks_run_forward_then_in_reverse_and_a_hook_can_answer(valkey, tmp_pat
     ]
 
 
-def test_default_chain_counts_requests_and_bounds_bodies_by_route(valkey, tmp_path):
+def test_default_chain_counts_requests_and_bounds_bodies_by_route(valkey, tmp_path, admin_key):
     chain = default_middleware(Settings())
     stats = next(m for m in chain if isinstance(m, RequestStats))
 
     async def requests(client: httpx.AsyncClient) -> list[httpx.Response]:
         big = b'{"kind": "binary", "pad": "' + b"x" * 500 + b'"}'
-        headers = {"Content-Type": "application/json"}
+        headers = {"Content-Type": "application/json", "Authorization": f"Bearer {admin_key}"}
         return [
             await client.get("/healthz"),
             # Over the small limit of every route that is not a call or an upload.
@@ -172,11 +172,12 @@ def test_every_route_declares_its_needs(valkey, tmp_path):
             assert all(route.scope(m) in (None, "datasets:write") for m in writes), name
 
 
-def test_a_service_loads_with_launch_and_with_its_old_name_start(valkey, tmp_path):
+def test_a_service_loads_with_launch_and_with_its_old_name_start(valkey, tmp_path, admin_key):
     launch = resolve_target(str(ECHO))
     spec = spec_of(load_class(launch))
 
     async def requests(client: httpx.AsyncClient) -> list[Any]:
+        client.headers["Authorization"] = f"Bearer {admin_key}"
         new = await client.post("/services/t/Launch", json={"spec": spec, "launch": launch})
         old = await client.post("/services/t/Start", json={"spec": spec, "start": launch})
         neither = await client.post("/services/t/None", json={"spec": spec})

@@ -101,7 +101,7 @@ def test_plan_grasps_and_whiskers(cluster: Cluster, grasping: str):
 def test_parts_dataset_recipe(cluster: Cluster):
     subprocess.run(
         [sys.executable, str(PARTS / "recipe.py"), "--url", cluster.url],
-        env=cluster.env,
+        env=cluster.client_env,
         check=True,
         capture_output=True,
     )

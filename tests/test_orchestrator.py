@@ -41,21 +41,22 @@ def test_scaling_with_the_process_backend(tmp_path):
         echo = cluster.load(ECHO)
         # A service without data resources is kept warm: one worker, before any call.
         wait_for(lambda: len(orchestrator.queues.get(echo, _empty).workers) == 1, what="warm")
-        assert brass.connect(f"{cluster.url}/services/{echo}").echo(3) == 3
+        key = cluster.admin_key  # this Valkey's, not the session's
+        assert brass.connect(f"{cluster.url}/services/{echo}", api_key=key).echo(3) == 3
 
         # A queue with bindings gets a worker when its first call arrives.
-        dataset = brass.connect_to_dataset("tests/orch", url=cluster.url, create=True)
+        dataset = brass.connect_to_dataset("tests/orch", url=cluster.url, create=True, api_key=key)
         dataset.put("/greeting", b"hi")
         dataset.create_version()
         reader = cluster.load(READER)
-        read = brass.connect(f"{cluster.url}/services/{reader}", data="tests/orch")
+        read = brass.connect(f"{cluster.url}/services/{reader}", data="tests/orch", api_key=key)
         assert read.read("/greeting") == "hi"
         bound = p.queue_name(reader.split("@")[0], 1, {"data": "tests/orch@1"})
         assert len(orchestrator.queues[bound].workers) == 1
 
         # A backlog brings a second worker (the maximum), then idleness takes both away
         # from the bound queue, while the warm queue keeps its one.
-        sleeper = brass.connect(f"{cluster.url}/services/{echo}")
+        sleeper = brass.connect(f"{cluster.url}/services/{echo}", api_key=key)
         futures = [sleeper.sleep.submit(1.5) for _ in range(6)]
         wait_for(lambda: len(orchestrator.queues[echo].workers) == 2, what="a second worker")
         assert all(f.result(60) >= 1.5 for f in futures)

@@ -70,9 +70,19 @@ def test_brass_up_serves_the_paper_example_and_stops_cleanly(tmp_path):
         text = "".join(lines)
         assert f"Brass is up at {url}" in text, text
         assert "robots/PR2@1" in text
+        # Secure by default: Valkey has a password, the operator an admin key (0600) made on
+        # first start, and nothing anonymous writes.
+        key_file = data_dir / "admin.key"
+        assert f"Admin key: {key_file}" in text
+        assert oct(key_file.stat().st_mode & 0o777) == "0o600"
+        key = key_file.read_text().strip()
+        anonymous = httpx.post(f"{url}/datasets/tests/anon", json={"kind": "binary"}, timeout=10)
+        assert anonymous.status_code == 401, anonymous.text
 
-        # The end user's side, as in the paper.
-        service = brass.connect(f"{url}/services/example/Kinematics", robot="robots/PR2")
+        # The end user's side, as in the paper (calls on a loopback gateway are public).
+        service = brass.connect(
+            f"{url}/services/example/Kinematics", robot="robots/PR2", api_key=key
+        )
         joints = np.array([0.1, 0.2, -0.3, -0.5, 0.4, -0.2, 0.3])
         pose = service.forwardKinematics("rightarm", joints)
         assert pose.shape == (4, 4)
@@ -94,10 +104,10 @@ def test_brass_up_serves_the_paper_example_and_stops_cleanly(tmp_path):
             timeout=60,
         )
         assert wrong.status_code == 400 and wrong.json()["error"]["field"] == "joints"
-        assert brass.connect(f"{url}/services/example/Echo").echo(5) == 5
+        assert brass.connect(f"{url}/services/example/Echo", api_key=key).echo(5) == 5
 
         # A dataset upload, then a call bound to it.
-        dataset = brass.connect_to_dataset("tests/upload", url=url, create=True)
+        dataset = brass.connect_to_dataset("tests/upload", url=url, create=True, api_key=key)
         dataset.put("/note.txt", b"hello")
         assert dataset.create_version()["version"] == 1
         assert _processes_with(str(data_dir)), "expected gateway, Valkey and workers running"

@@ -1,0 +1,157 @@
+"""Who may do what: API keys checked against each route's declared scope and namespace, and
+per-caller call rates. The gateway's I/O shell over ``brass.keys``.
+
+``Authenticate`` runs for every request: a request with ``Authorization: Bearer <key>`` gets
+that key's ``Principal`` (401 if the key is unknown or revoked), one without gets
+``ANONYMOUS``; then the route's scope for the method is checked (401 without a key where one
+is needed, 403 for a key without the scope), and, where the route names a namespace, that the
+key owns it (403). Anonymous callers may call services when ``Settings.calls_are_public``.
+
+Verified keys are cached for ``KEY_CACHE_S``; a revocation is announced on the registry
+channel and drops the key from every gateway's cache at once, the TTL bounding it otherwise.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING, Any
+
+import redis.asyncio as aioredis
+
+from brass import core
+from brass import protocol as p
+from brass.errors import Forbidden, NotFound, TooManyRequests, Unauthorized
+from brass.keys import ANONYMOUS, KeyRecord, Principal, new_key, parse_token
+from brass_server.middleware import Middleware
+
+if TYPE_CHECKING:
+    from brass_server.handlers import BaseHandler
+
+__all__ = ["Authenticate", "KeyStore", "RateLimit"]
+
+#: How long a verified key is trusted without asking Redis again.
+KEY_CACHE_S = 1.0
+
+
+class KeyStore:
+    def __init__(self, redis: aioredis.Redis) -> None:
+        self.redis: Any = redis
+        self._cache: dict[str, tuple[Principal, float]] = {}
+
+    def forget(self, key_id: str | None = None) -> None:
+        if key_id is None:
+            self._cache.clear()
+        else:
+            for token in [t for t, (pr, _) in self._cache.items() if pr.key_id == key_id]:
+                self._cache.pop(token, None)
+
+    async def principal(self, token: str) -> Principal:
+        """The principal a bearer token stands for; 401 if it is not a valid key."""
+        now = time.monotonic()
+        cached = self._cache.get(token)
+        if cached is not None and cached[1] > now:
+            return cached[0]
+        parsed = parse_token(token)
+        if parsed is None:
+            raise Unauthorized("the API key is malformed: keys look like brass_<id>_<secret>")
+        key_id, secret = parsed
+        raw = await self.redis.hgetall(p.api_key_key(key_id))
+        if not raw or not KeyRecord.from_mapping(key_id, raw).matches(secret):
+            self._cache.pop(token, None)
+            raise Unauthorized("the API key is not valid (unknown, mistyped or revoked)")
+        principal = KeyRecord.from_mapping(key_id, raw).principal()
+        self._cache[token] = (principal, now + KEY_CACHE_S)
+        return principal
+
+    async def create(
+        self, name: str, scopes: Any, namespaces: Any, rate_per_s: float = 0.0
+    ) -> tuple[str, KeyRecord]:
+        token, record = new_key(
+            name, scopes, namespaces, created_ms=core.now_ms(), rate_per_s=rate_per_s
+        )
+        pipe = self.redis.pipeline(transaction=True)
+        pipe.hset(p.api_key_key(record.key_id), mapping=record.to_mapping())
+        pipe.sadd(p.KEYS_KEY, record.key_id)
+        await pipe.execute()
+        return token, record
+
+    async def records(self) -> list[KeyRecord]:
+        found = []
+        for raw_id in sorted(await self.redis.smembers(p.KEYS_KEY)):
+            key_id = raw_id.decode()
+            raw = await self.redis.hgetall(p.api_key_key(key_id))
+            if raw:
+                found.append(KeyRecord.from_mapping(key_id, raw))
+        return found
+
+    async def revoke(self, key_id: str) -> None:
+        pipe = self.redis.pipeline(transaction=True)
+        pipe.delete(p.api_key_key(key_id))
+        pipe.srem(p.KEYS_KEY, key_id)
+        deleted, _ = await pipe.execute()
+        if not deleted:
+            raise NotFound(f"no API key {key_id!r}", key=key_id)
+        self.forget(key_id)
+        await self.redis.publish(p.REGISTRY_CHANNEL, p.announcement("key", key_id))
+
+
+class Authenticate(Middleware):
+    async def before_request(self, handler: BaseHandler) -> None:
+        gateway = handler.gateway
+        token = _bearer(handler.request.headers.get("Authorization"))
+        principal = ANONYMOUS if token is None else await gateway.keys.principal(token)
+        handler.principal = principal
+        scope = handler.route.scope(handler.request.method or "")
+        if scope is None:
+            return
+        if scope == "call" and gateway.settings.calls_are_public:
+            return
+        if principal.anonymous:
+            raise Unauthorized(
+                f"{handler.request.method} {handler.request.path} needs an API key with the "
+                f"scope {scope!r}: send 'Authorization: Bearer <key>'",
+                scope=scope,
+            )
+        if not principal.can(scope):
+            raise Forbidden(f"the key {principal.name!r} lacks the scope {scope!r}", scope=scope)
+        namespace = handler.route.namespace_of(handler.path_args, handler.path_kwargs)
+        if namespace is not None and not principal.owns(namespace):
+            raise Forbidden(
+                f"the key {principal.name!r} does not own the namespace {namespace!r}",
+                namespace=namespace,
+            )
+
+
+class RateLimit(Middleware):
+    """A token bucket in Redis per key (per address for anonymous callers), on calls only;
+    over it, 429 with ``Retry-After``. Off (no round trip) where no rate applies."""
+
+    _bucket: Any = None
+
+    async def before_request(self, handler: BaseHandler) -> None:
+        if handler.route.scope(handler.request.method or "") != "call":
+            return
+        principal = handler.principal
+        rate = principal.rate_per_s or handler.gateway.settings.call_rate_per_s
+        if rate <= 0:
+            return
+        who = principal.key_id or f"ip:{handler.request.remote_ip}"
+        burst = max(1.0, 2 * rate)
+        if self._bucket is None:
+            self._bucket = handler.gateway.redis.register_script(p.TOKEN_BUCKET_SCRIPT)
+        wait_ms = int(await self._bucket(keys=[p.rate_key(who)], args=[rate, burst, core.now_ms()]))
+        if wait_ms > 0:
+            retry_s = max(1, -(-wait_ms // 1000))
+            raise TooManyRequests(
+                f"over the call rate of {rate:g}/s for {principal.name}; retry in {retry_s} s",
+                retry_after_s=retry_s,
+            )
+
+
+def _bearer(header: str | None) -> str | None:
+    if header is None:
+        return None
+    scheme, _, token = header.strip().partition(" ")
+    if scheme.lower() != "bearer" or not token.strip():
+        raise Unauthorized("the Authorization header must be 'Bearer <key>'")
+    return token.strip()
