@@ -63,6 +63,8 @@ class FileHandler(BaseHandler):
 
     async def prepare(self) -> None:
         await super().prepare()  # the middleware chain: keys and the size limit
+        if self.refused is not None:
+            return
         if self.request.method in ("PUT", "DELETE"):
             _no_version(self, self.request.method)
         if self.request.method != "PUT":

@@ -129,11 +129,20 @@ class DatasetStore:
     async def commit_upload(self, name: str, path: str, upload: IO[bytes]) -> dict[str, Any]:
         """Move a finished upload to ``path`` in the draft (atomically replacing any file)."""
         await self.info(name)
-        target = draft_dir(self.data_dir, name) / clean_path(path)
+        draft = draft_dir(self.data_dir, name)
+        target = draft / clean_path(path)
         upload.close()
         if target.is_dir():
             os.unlink(upload.name)
             raise Conflict(f"{path!r} is a folder in dataset {name}", path=path)
+        for parent in target.relative_to(draft).parents:
+            if parent.parts and (draft / parent).is_file():
+                os.unlink(upload.name)
+                raise Conflict(
+                    f"{'/' + parent.as_posix()!r} is a file in dataset {name}: it cannot "
+                    f"hold {path!r}",
+                    path=path,
+                )
         target.parent.mkdir(parents=True, exist_ok=True)
         os.replace(upload.name, target)
         return {"path": "/" + clean_path(path), "bytes": target.stat().st_size}

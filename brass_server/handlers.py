@@ -3,6 +3,7 @@ format; the gateway never runs service code and never answers with HTML or a tra
 
 from __future__ import annotations
 
+import functools
 import logging
 import traceback
 from typing import Any
@@ -63,16 +64,44 @@ class BaseHandler(tornado.web.RequestHandler):
 
     async def options(self, *args: Any, **kwargs: Any) -> None:
         """CORS preflight: the origin check (middleware) has set what is allowed."""
+        if self.refused is not None:
+            raise self.refused
         self.set_status(204)
         self.finish()
 
+    #: A middleware's refusal, answered once the body is read (see ``prepare``).
+    refused: BrassError | None = None
+
+    def __init_subclass__(cls, **kw: Any) -> None:
+        super().__init_subclass__(**kw)
+        for name in _HTTP_METHODS:
+            method = cls.__dict__.get(name)
+            if method is not None and not getattr(method, "_checks_refusal", False):
+                setattr(cls, name, _answer_refusal_first(method))
+
     async def prepare(self) -> None:
-        await self.gateway.middleware.before(self)
+        try:
+            await self.gateway.middleware.before(self)
+        except BrassError as exc:
+            if not self._body_affordable():
+                raise
+            # Answering now would close a socket that still holds the body, and the client
+            # would see a reset instead of this answer: read the body, drop it, then answer.
+            self.refused = exc
+
+    def _body_affordable(self) -> bool:
+        length = self.request.headers.get("Content-Length", "")
+        chunked = "chunked" in self.request.headers.get("Transfer-Encoding", "").lower()
+        if not length.isdigit() and not chunked:
+            return False
+        return chunked or 0 < int(length) <= self.body_limit_bytes
 
     def on_finish(self) -> None:
         self.gateway.middleware.after(self)
 
     def data_received(self, chunk: bytes) -> None:
+        if self.refused is not None:
+            return
         self._size += len(chunk)
         if self._size > self.body_limit_bytes:
             self.body_too_large = True
@@ -148,6 +177,22 @@ class BaseHandler(tornado.web.RequestHandler):
         if isinstance(value, BrassError):
             return  # a client's mistake, answered in the body; not a server fault
         super().log_exception(typ, value, tb)
+
+
+_HTTP_METHODS = ("get", "head", "post", "put", "delete", "patch", "options")
+
+
+def _answer_refusal_first(method: Any) -> Any:
+    """Wrap a handler method so a refusal a middleware made is answered instead of running it."""
+
+    @functools.wraps(method)
+    async def checked(self: BaseHandler, *args: Any, **kwargs: Any) -> Any:
+        if self.refused is not None:
+            raise self.refused
+        return await method(self, *args, **kwargs)
+
+    checked._checks_refusal = True  # type: ignore[attr-defined]
+    return checked
 
 
 def _http_error(status: int, message: str) -> BrassError:

@@ -82,10 +82,19 @@ class Orchestrator:
                 queue = p.queue_name(name, latest, {})
                 seen.add(queue)
                 yield queue, p.QueueInfo(name, latest), True
-        for queue, raw in self.redis.hgetall(p.QUEUES_KEY).items():
-            name = queue.decode()
-            if name not in seen:
-                yield name, p.QueueInfo.from_json(raw), False
+        registered = [
+            (queue.decode(), p.QueueInfo.from_json(raw))
+            for queue, raw in self.redis.hgetall(p.QUEUES_KEY).items()
+            if queue.decode() not in seen
+        ]
+        pipe = self.redis.pipeline(transaction=False)
+        for _, info in registered:
+            pipe.hexists(p.service_key(info.service), str(info.version))
+        for (queue, info), exists in zip(registered, pipe.execute(), strict=True):
+            if exists:
+                yield queue, info, False
+            else:  # the version was removed: its queue goes, and its workers with it
+                self.redis.hdel(p.QUEUES_KEY, queue)
 
     def _load(self, queue: str) -> tuple[int, int]:
         """(calls waiting for a worker, calls being run) on a queue."""
@@ -105,7 +114,9 @@ class Orchestrator:
     def step(self) -> None:
         now = time.monotonic()
         cutoff_ms = core.now_ms() - p.QUEUE_PRUNE_AFTER_S * 1000
+        wanted = set()
         for queue, info, warm in self._wanted_queues():
+            wanted.add(queue)
             state = self.queues.setdefault(queue, QueueState(info))
             self._reap(queue, state, now)
             waiting, running = self._load(queue)
@@ -130,6 +141,12 @@ class Orchestrator:
                 log.info("stopping an idle worker of %s", queue)
                 self.backend.stop(state.workers.pop())
                 state.last_busy = now
+        for queue in [q for q in self.queues if q not in wanted]:
+            # An older version nobody calls any more, or a removed one.
+            state = self.queues.pop(queue)
+            if state.workers:
+                log.info("stopping %d workers of %s: not wanted", len(state.workers), queue)
+                self.backend.stop_all(state.workers)
 
     def _prune_queue(self, queue: str, cutoff_ms: int) -> None:
         if self._prune(keys=[p.QUEUES_KEY], args=[queue, cutoff_ms]):
