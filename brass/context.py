@@ -26,6 +26,9 @@ class ClusterContext:
     redis_url: str
     call_timeout_s: float = 300.0
     result_ttl_s: int = 120
+    #: Reply streams of calls made from here are named after this (a worker's Valkey user
+    #: may read only its own).
+    reply_prefix: str = "svc"
 
 
 @dataclass(frozen=True)

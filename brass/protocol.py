@@ -16,6 +16,7 @@ did no harm; its result is not stored over the withdrawal's.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import secrets
@@ -164,6 +165,55 @@ def rate_key(principal: str) -> str:
 def dataset_key(name: str) -> str:
     """Hash: ``kind``, ``created_ms``, ``latest``, and ``v<N>`` -> version summary JSON."""
     return f"{PREFIX}:dataset:{{{name}}}"
+
+
+# --- who may touch which keys -----------------------------------------------------------
+
+
+def worker_user(queue: str) -> str:
+    """The Valkey ACL user of the workers of ``queue``."""
+    return "brass-w-" + hashlib.sha256(queue.encode()).hexdigest()[:20]
+
+
+def worker_acl_rules(queue: str, user: str) -> list[str]:
+    """``ACL SETUSER`` rules (without the password) for the workers of ``queue``: a worker
+    holds these credentials, and so does the service code it runs.
+
+    It may read and consume its own queue; add calls to other queues (calling services) but
+    not read them; read and write call records and results (ids are unguessable, and it cannot
+    list keys or read others' queues, replies or heartbeats); send replies but read only its
+    own reply streams (``brass:replies:{<user>-...}``); read the registry and datasets, never
+    write them; stamp queue registrations. No admin or dangerous commands, no pub/sub."""
+    return [
+        "reset",
+        "on",
+        "resetchannels",
+        "-@all",
+        "+@connection",
+        "+@read",
+        "+@write",
+        "+@stream",
+        "+@hash",
+        "+@string",
+        "+@keyspace",
+        "+@scripting",
+        "-@admin",
+        "-@dangerous",
+        "-@pubsub",
+        "-keys",
+        "-scan",
+        f"%RW~{queue_stream(queue)}",
+        f"%RW~{call_key('*')}",
+        f"%RW~{result_key('*')}",
+        f"%W~{reply_stream('*')}",
+        f"%RW~{PREFIX}:replies:{{{user}-*",
+        f"%W~{worker_key('*')}",
+        f"%W~{dead_letter_stream(queue)}",
+        f"%R~{service_key('*')}",
+        f"%R~{dataset_key('*')}",
+        f"%W~{QUEUES_KEY}",
+        f"(%W~{PREFIX}:q:* +xadd)",
+    ]
 
 
 # --- messages ---------------------------------------------------------------------------

@@ -60,7 +60,10 @@ def _cluster_transport() -> ClusterTransport | None:
     with _cluster_lock:
         if _cluster is None:
             _cluster = ClusterTransport(
-                context.redis_url, context.call_timeout_s, context.result_ttl_s
+                context.redis_url,
+                context.call_timeout_s,
+                context.result_ttl_s,
+                context.reply_prefix,
             )
     return _cluster
 

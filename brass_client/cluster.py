@@ -33,14 +33,18 @@ _RETRY_S = 0.5
 
 class ClusterTransport:
     def __init__(
-        self, redis_url: str, call_timeout_s: float = 300.0, result_ttl_s: int = 120
+        self,
+        redis_url: str,
+        call_timeout_s: float = 300.0,
+        result_ttl_s: int = 120,
+        reply_prefix: str = "svc",
     ) -> None:
         # Typed Any: redis-py's reply types are unions of every possible shape.
         self.redis: Any = redis.Redis.from_url(redis_url)
         self.reader_redis: Any = redis.Redis.from_url(redis_url)
         self.call_timeout_s = call_timeout_s
         self.result_ttl_s = result_ttl_s
-        self.reply = p.reply_stream(f"svc-{os.getpid()}-{os.urandom(4).hex()}")
+        self.reply = p.reply_stream(f"{reply_prefix}-{os.getpid()}-{os.urandom(4).hex()}")
         self._waiters: dict[str, Future[dict[str, Any]]] = {}
         self._lock = threading.Lock()
         self._reader: threading.Thread | None = None

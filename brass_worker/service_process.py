@@ -14,6 +14,7 @@ import time
 import traceback
 from collections.abc import Mapping
 from typing import Any
+from urllib.parse import unquote, urlsplit
 
 import redis
 
@@ -242,7 +243,12 @@ def service_process_main(
         ready.send(("startup_failed", service_error(exc, True).to_dict()))
         return
     set_cluster(
-        ClusterContext(settings.redis_url, settings.call_timeout_s, settings.sync_result_ttl_s)
+        ClusterContext(
+            settings.redis_url,
+            settings.call_timeout_s,
+            settings.sync_result_ttl_s,
+            reply_prefix=unquote(urlsplit(settings.redis_url).username or "") or "svc",
+        )
     )
     process = ServiceProcess(settings, worker_id, queue, host, slot, burst)
     ready.send(("ready", None))

@@ -28,13 +28,15 @@ class Mount:
 
 @dataclass(frozen=True)
 class WorkerSpec:
-    """One worker to start: its id, its queue, how its service launches, its mounts."""
+    """One worker to start: its id, its queue, how its service launches, its mounts, and the
+    Valkey URL it connects with (its queue's ACL user; empty: the backend's own)."""
 
     worker_id: str
     queue: str
     info: p.QueueInfo
     launch: dict[str, Any]
     mounts: tuple[Mount, ...] = ()
+    redis_url: str = ""
 
     @property
     def service_ref(self) -> str:

@@ -22,6 +22,7 @@ from brass import core
 from brass import protocol as p
 from brass.errors import BrassError
 from brass.settings import Settings
+from orchestrator.acl import ensure_worker_user
 from orchestrator.backend import Backend, WorkerHandle, WorkerSpec, mounts_for
 from orchestrator.policy import Policy, QueueView, backoff_s, decide
 
@@ -163,6 +164,7 @@ class Orchestrator:
             info=info,
             launch=record.launch,
             mounts=mounts_for(self.settings.data_dir, info.bindings),
+            redis_url=ensure_worker_user(self.redis, self.settings.redis_url, queue),
         )
 
     def _start(self, queue: str, state: QueueState, now: float) -> None:

@@ -19,6 +19,7 @@ import redis
 
 from brass import protocol as p
 from brass.lifecycle import die_with_parent
+from orchestrator.acl import ensure_worker_user
 from orchestrator.admin import ensure_admin_key
 from orchestrator.embedded import free_port
 
@@ -88,8 +89,17 @@ class LocalCluster:
     def worker(
         self, service: str, *binds: str, wait: bool = True, **settings: Any
     ) -> subprocess.Popen[bytes]:
-        """Start a worker for ``service`` (``name@version``); ``binds`` as ``res=ds@v``."""
-        env = {**self.env, **{f"BRASS_{k.upper()}": str(v) for k, v in settings.items()}}
+        """Start a worker for ``service`` (``name@version``); ``binds`` as ``res=ds@v``. It
+        connects as its queue's Valkey user, as under the orchestrator."""
+        name, _, version = service.rpartition("@")
+        bindings = dict(b.split("=")[:2] for b in binds)
+        queue = p.queue_name(name, int(version), bindings)
+        url = ensure_worker_user(self.redis, self.redis_url, queue)
+        env = {
+            **self.env,
+            **{f"BRASS_{k.upper()}": str(v) for k, v in settings.items()},
+            "BRASS_REDIS_URL": url,
+        }
         worker_id = f"local-{uuid.uuid4().hex[:8]}"
         args = [sys.executable, "-m", "brass_worker", service, "--id", worker_id]
         for bind in binds:

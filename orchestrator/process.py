@@ -38,8 +38,9 @@ class ProcessBackend:
             args += ["--bind", f"{mount.resource}={mount.dataset}={mount.source}"]
         # A session of its own: a Ctrl-C at the terminal reaches `brass up` alone, which then
         # stops everything in order (workers drain before Valkey stops).
+        env = {**self.env, "BRASS_REDIS_URL": spec.redis_url} if spec.redis_url else self.env
         process = subprocess.Popen(
-            args, env=self.env, preexec_fn=die_with_parent, start_new_session=True
+            args, env=env, preexec_fn=die_with_parent, start_new_session=True
         )
         handle = WorkerHandle(spec.worker_id, spec.queue, process)
         self._started = [h for h in self._started if self.alive(h)] + [handle]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import secrets
 import subprocess
 import sys
 import time
@@ -31,7 +32,9 @@ def valkey() -> Iterator[EmbeddedValkey]:
         find_valkey_server()
     except FileNotFoundError as exc:
         pytest.fail(f"the tests need a real Valkey/Redis server: {exc}")
-    server = EmbeddedValkey(persist=False).start()
+    # A password, as `brass up` sets one: then every worker runs as its queue's ACL user, and
+    # the whole suite checks that those users may do all a worker needs.
+    server = EmbeddedValkey(persist=False, password=secrets.token_hex(8)).start()
     yield server
     server.stop()
 

@@ -9,8 +9,11 @@ import sys
 import time
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 import httpx
+import pytest
+import redis
 import tornado.web
 
 from brass import protocol as p
@@ -316,3 +319,34 @@ def test_removing_a_service_version_answers_404_for_it(cluster: Cluster, admin_k
         lambda: cluster.http.get(f"/services/{name}").status_code == 404, what="the service gone"
     )
     assert name.encode() not in cluster.redis.smembers(p.SERVICES_KEY)
+
+
+def test_a_workers_valkey_user_cannot_touch_the_registry_or_other_services(
+    cluster: Cluster, echo: str
+):
+    """What a service's code could do with the credentials its worker holds."""
+    name, version = echo.split("@")
+    queue = p.queue_name(name, int(version), {})
+    worker = cluster.worker(echo)
+    environ = Path(f"/proc/{worker.pid}/environ").read_bytes().split(b"\0")
+    url = next(e for e in environ if e.startswith(b"BRASS_REDIS_URL=")).decode().split("=", 1)[1]
+    assert urlsplit(url).username == p.worker_user(queue)  # not the operator's credentials
+    own = redis.Redis.from_url(url)
+    with pytest.raises(redis.exceptions.NoPermissionError):
+        own.hset(p.service_key(name), version, "{}")  # rewrite the registry
+    with pytest.raises(redis.exceptions.NoPermissionError):
+        own.hset(p.api_key_key("0" * 16), "scopes", '["admin"]')  # mint a key
+    with pytest.raises(redis.exceptions.NoPermissionError):
+        own.hset(p.dataset_key("robots/PR2"), "latest", "9")  # repoint a dataset
+    other = p.queue_name("tests/Other", 1, {})
+    with pytest.raises(redis.exceptions.NoPermissionError):
+        own.xrange(p.queue_stream(other))  # read, or steal, another service's calls
+    with pytest.raises(redis.exceptions.NoPermissionError):
+        own.xrange(p.reply_stream("gw-1"))  # read other callers' results
+    with pytest.raises(redis.exceptions.NoPermissionError):
+        own.keys("*")
+    with pytest.raises(redis.exceptions.NoPermissionError):
+        own.publish(p.REGISTRY_CHANNEL, "service example/Echo")
+    assert own.hgetall(p.service_key(name))  # but it may read the registry
+    assert own.xadd(p.queue_stream(other), {p.ENTRY_FIELD: b"x"})  # and call other services
+    cluster.redis.delete(p.queue_stream(other))

@@ -1,0 +1,49 @@
+"""Valkey credentials for workers: one ACL user per queue (``protocol.worker_acl_rules``),
+made or refreshed by whoever starts the workers, with a password derived from the operator's
+own (HMAC), so it is the same after every restart and is stored nowhere.
+
+Without a password on the operator's connection there is nothing to protect (anyone on the
+machine may connect as the default user), and workers get the operator's URL, with a warning.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import logging
+from typing import Any
+from urllib.parse import quote, unquote, urlsplit, urlunsplit
+
+from brass import protocol as p
+
+__all__ = ["ensure_worker_user", "with_user"]
+
+log = logging.getLogger("brass.orchestrator")
+_warned = False
+
+
+def with_user(url: str, user: str, password: str) -> str:
+    """``url`` with its credentials replaced by ``user``'s."""
+    parts = urlsplit(url)
+    host = parts.hostname or ""
+    if ":" in host:
+        host = f"[{host}]"
+    netloc = f"{quote(user, safe='')}:{quote(password, safe='')}@{host}"
+    if parts.port:
+        netloc += f":{parts.port}"
+    return urlunsplit((parts.scheme, netloc, parts.path, parts.query, parts.fragment))
+
+
+def ensure_worker_user(redis: Any, admin_url: str, queue: str) -> str:
+    """Make (or refresh) the ACL user of ``queue``'s workers; return the URL they use."""
+    global _warned
+    secret = unquote(urlsplit(admin_url).password or "")
+    if not secret:
+        if not _warned:
+            log.warning("Valkey has no password: workers get full access to it")
+            _warned = True
+        return admin_url
+    user = p.worker_user(queue)
+    password = hmac.new(secret.encode(), user.encode(), hashlib.sha256).hexdigest()
+    redis.execute_command("ACL", "SETUSER", user, *p.worker_acl_rules(queue, user), f">{password}")
+    return with_user(admin_url, user, password)
