@@ -216,6 +216,24 @@ def worker_acl_rules(queue: str, user: str) -> list[str]:
     ]
 
 
+GATEWAY_USER = "brass-gateway"
+
+
+def gateway_acl_rules() -> list[str]:
+    """``ACL SETUSER`` rules for gateways: every Brass key and channel, no admin or dangerous
+    commands (so not ``ACL``: only the operator's connection makes users)."""
+    return [
+        "reset",
+        "on",
+        "resetchannels",
+        f"~{PREFIX}:*",
+        f"&{PREFIX}:*",
+        "+@all",
+        "-@admin",
+        "-@dangerous",
+    ]
+
+
 # --- messages ---------------------------------------------------------------------------
 
 

@@ -22,9 +22,22 @@ td,th{{text-align:left;padding:.2rem 1rem .2rem 0}}</style></head>
 """
 
 
+_CSP = (
+    "default-src 'self'; style-src 'self' 'unsafe-inline'; script-src 'self'; "
+    "frame-ancestors 'none'; base-uri 'none'; form-action 'self'"
+)
+
+
 class PageHandler(BaseHandler):
     """Base of HTML pages: ``render_page`` wraps content in the site's frame, and an error
     is answered as a page with its status, type and message (escaped)."""
+
+    def set_default_headers(self) -> None:
+        super().set_default_headers()
+        # The pages run no script from anywhere, are framed by no one, and leak no referrer.
+        self.set_header("Content-Security-Policy", _CSP)
+        self.set_header("X-Frame-Options", "DENY")
+        self.set_header("Referrer-Policy", "no-referrer")
 
     def render_page(self, title: str, content: str, status: int = 200) -> None:
         self.set_status(status)

@@ -16,7 +16,7 @@ from urllib.parse import quote, unquote, urlsplit, urlunsplit
 
 from brass import protocol as p
 
-__all__ = ["ensure_worker_user", "with_user"]
+__all__ = ["ensure_gateway_user", "ensure_worker_user", "with_user"]
 
 log = logging.getLogger("brass.orchestrator")
 _warned = False
@@ -34,16 +34,25 @@ def with_user(url: str, user: str, password: str) -> str:
     return urlunsplit((parts.scheme, netloc, parts.path, parts.query, parts.fragment))
 
 
-def ensure_worker_user(redis: Any, admin_url: str, queue: str) -> str:
-    """Make (or refresh) the ACL user of ``queue``'s workers; return the URL they use."""
+def _ensure_user(redis: Any, admin_url: str, user: str, rules: list[str]) -> str:
     global _warned
     secret = unquote(urlsplit(admin_url).password or "")
     if not secret:
         if not _warned:
-            log.warning("Valkey has no password: workers get full access to it")
+            log.warning("Valkey has no password: gateways and workers get full access to it")
             _warned = True
         return admin_url
-    user = p.worker_user(queue)
     password = hmac.new(secret.encode(), user.encode(), hashlib.sha256).hexdigest()
-    redis.execute_command("ACL", "SETUSER", user, *p.worker_acl_rules(queue, user), f">{password}")
+    redis.execute_command("ACL", "SETUSER", user, *rules, f">{password}")
     return with_user(admin_url, user, password)
+
+
+def ensure_worker_user(redis: Any, admin_url: str, queue: str) -> str:
+    """Make (or refresh) the ACL user of ``queue``'s workers; return the URL they use."""
+    user = p.worker_user(queue)
+    return _ensure_user(redis, admin_url, user, p.worker_acl_rules(queue, user))
+
+
+def ensure_gateway_user(redis: Any, admin_url: str) -> str:
+    """Make (or refresh) the gateways' ACL user; return the URL they use."""
+    return _ensure_user(redis, admin_url, p.GATEWAY_USER, p.gateway_acl_rules())

@@ -19,7 +19,7 @@ import redis
 
 from brass import protocol as p
 from brass.lifecycle import die_with_parent
-from orchestrator.acl import ensure_worker_user
+from orchestrator.acl import ensure_gateway_user, ensure_worker_user
 from orchestrator.admin import ensure_admin_key
 from orchestrator.embedded import free_port
 
@@ -51,8 +51,9 @@ class LocalCluster:
         self.admin_key = ensure_admin_key(self.redis, self.data_dir / "admin.key")
         self.client_env = {**self.env, "BRASS_API_KEY": self.admin_key}
         self.workers: list[subprocess.Popen[bytes]] = []
+        gateway_env = {**self.env, "BRASS_REDIS_URL": ensure_gateway_user(self.redis, redis_url)}
         self.gateway = subprocess.Popen(
-            [sys.executable, "-m", "brass_server"], env=self.env, preexec_fn=die_with_parent
+            [sys.executable, "-m", "brass_server"], env=gateway_env, preexec_fn=die_with_parent
         )
         _wait(self._healthy, 30, "the gateway")
 

@@ -24,6 +24,7 @@ import redis
 
 from brass.lifecycle import die_with_parent
 from brass.settings import Settings
+from orchestrator.acl import ensure_gateway_user
 from orchestrator.admin import ensure_admin_key
 from orchestrator.control import Orchestrator
 from orchestrator.embedded import EmbeddedValkey, stored_password
@@ -157,9 +158,12 @@ def up(settings: Settings, examples: bool = True) -> int:
         env = {**ProcessBackend(settings).env}
         # Only the loaders get the admin key: never the gateway or a worker (service code).
         loader_env = {**env, "BRASS_API_KEY": admin_key}
+        gateway_url = ensure_gateway_user(
+            redis.Redis.from_url(settings.redis_url), settings.redis_url
+        )
         gateway = subprocess.Popen(
             [sys.executable, "-m", "brass_server"],
-            env=env,
+            env={**env, "BRASS_REDIS_URL": gateway_url},
             start_new_session=True,
             preexec_fn=die_with_parent,
         )

@@ -145,6 +145,8 @@ def test_pages_answer_errors_as_pages(valkey, tmp_path):
     index, missing = asyncio.run(_with_gateway(valkey, tmp_path, [], requests))
     assert index.status_code == 200 and index.headers["Content-Type"].startswith("text/html")
     assert "/openapi.json" in index.text
+    assert "frame-ancestors 'none'" in index.headers["Content-Security-Policy"]
+    assert index.headers["X-Frame-Options"] == "DENY"
     assert missing.status_code == 404 and missing.headers["Content-Type"].startswith("text/html")
     # The message is shown, escaped: a page never echoes markup it was given.
     assert (

@@ -170,7 +170,18 @@ def test_the_control_loop_over_a_fake_backend(tmp_path):
         assert r.hexists(p.QUEUES_KEY, stale) is False and stale not in orchestrator.queues
         assert r.hexists(p.QUEUES_KEY, bound)
 
+        # A version removed from the registry loses its queue and its workers.
+        backend.dead.clear()
+        r.xadd(p.queue_stream(bound), {p.ENTRY_FIELD: b"y"})
+        orchestrator.queues[bound].retry_at = 0
+        orchestrator.step()
+        started = orchestrator.queues[bound].workers[0].worker_id
+        r.eval(p.REMOVE_SCRIPT, 1, p.service_key("t/Bound"), str(version))
+        orchestrator.step()
+        assert started in backend.stopped and bound not in orchestrator.queues
+        assert not r.hexists(p.QUEUES_KEY, bound)
+
         orchestrator.shutdown()
-        assert set(backend.stopped) == {"w-old"}
+        assert set(backend.stopped) == {"w-old", started}
     finally:
         valkey.stop()
