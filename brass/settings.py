@@ -46,8 +46,9 @@ class Settings:
     max_body_bytes: int = 64 * 1024 * 1024
     #: Largest single dataset file upload.
     max_upload_bytes: int = 4 * 1024 * 1024 * 1024
-    #: Largest body of any other request (loading a service, creating a dataset).
-    max_request_bytes: int = 8 * 1024 * 1024
+    #: Largest body of any other request (loading a service, creating a dataset, a key):
+    #: refused before it is read. The largest example spec is ~21 KB.
+    max_request_bytes: int = 1024 * 1024
     #: Default deadline of a call when the caller gives no ``timeout_s``.
     call_timeout_s: float = 300.0
     #: How long a synchronous call waits for a worker to take it before answering 503.

@@ -78,6 +78,14 @@ def test_brass_up_serves_the_paper_example_and_stops_cleanly(tmp_path):
         key = key_file.read_text().strip()
         anonymous = httpx.post(f"{url}/datasets/tests/anon", json={"kind": "binary"}, timeout=10)
         assert anonymous.status_code == 401, anonymous.text
+        # The brass command finds the admin key of a local `brass up` by itself.
+        listed = subprocess.run(
+            [sys.executable, "-m", "brass_client.cli", "keys", "list", "--url", url],
+            env={**env, "BRASS_DATA_DIR": str(data_dir)},
+            capture_output=True,
+            text=True,
+        )
+        assert listed.returncode == 0 and " admin " in listed.stdout, listed.stderr
 
         # The end user's side, as in the paper (calls on a loopback gateway are public).
         service = brass.connect(
