@@ -15,9 +15,9 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from brass.service import Service
+from brass.service import Service, spec_of
 
-__all__ = ["load_class", "resolve_target"]
+__all__ = ["IMAGE_SERVICE_DIR", "describe_target", "load_class", "resolve_target"]
 
 
 def resolve_target(target: str) -> dict[str, Any]:
@@ -37,11 +37,19 @@ def resolve_target(target: str) -> dict[str, Any]:
     return start
 
 
+#: Where a service's code lives inside its image.
+IMAGE_SERVICE_DIR = "/opt/service"
+
+
 def load_class(start: Mapping[str, Any]) -> type[Service]:
-    """Import the service class a start description names."""
-    if start.get("kind") != "module":
-        raise ValueError(f"cannot load a service of kind {start.get('kind')!r} in this process")
-    path = str(start.get("path") or "")
+    """Import the service class a launch description names: ``module`` (code on this
+    host's ``path``) or ``image`` (run inside the service's image, code in
+    ``IMAGE_SERVICE_DIR``)."""
+    kind = start.get("kind")
+    if kind not in ("module", "image"):
+        raise ValueError(f"cannot load a service of kind {kind!r} in this process")
+    default = IMAGE_SERVICE_DIR if kind == "image" else ""
+    path = str(start.get("path") or default)
     if path and path not in sys.path:
         sys.path.insert(0, path)
     module = importlib.import_module(str(start["module"]))
@@ -66,3 +74,14 @@ def load_class(start: Mapping[str, Any]) -> type[Service]:
             "name one as FILE.py:Class"
         )
     return found[0]
+
+
+def describe_target(target: str) -> dict[str, Any]:
+    """What ``brass images build`` reads from an image: the spec of its service class, and
+    how to launch it from the image (``{"kind": "image", "module", "class", "path"}``)."""
+    start = resolve_target(target)
+    cls = load_class(start)
+    launch = {"kind": "image", "module": start["module"], "class": cls.__name__}
+    if start.get("path"):
+        launch["path"] = start["path"]
+    return {"spec": spec_of(cls), "launch": launch, "digest": start.get("digest", "")}

@@ -83,6 +83,16 @@ class Settings:
     #: Calls per second one key (or one anonymous address) may make; 0: unlimited. A key's own
     #: ``rate_per_s`` overrides it. Bursts of twice the rate (at least 1) pass.
     call_rate_per_s: float = 0.0
+    #: Where workers run: ``process`` (local processes; code from host paths) or ``docker``
+    #: (one hardened container per worker; services loaded as images).
+    backend: str = "process"
+    #: Valkey's Unix socket, the only way into Valkey from a container (``brass up --backend
+    #: docker`` sets it); its folder is mounted into every worker container.
+    valkey_socket: str = ""
+    #: Limits of one worker container.
+    worker_cpus: float = 1.0
+    worker_memory_mb: int = 2048
+    worker_pids: int = 512
     #: Orchestrator: workers per queue, and how long an idle worker is kept.
     min_workers: int = 1
     max_workers: int = 4
@@ -125,6 +135,8 @@ class Settings:
             raise SettingsError(
                 f"BRASS_PUBLIC_CALLS={self.public_calls!r}: must be auto, yes or no"
             )
+        if self.backend not in ("process", "docker"):
+            raise SettingsError(f"BRASS_BACKEND={self.backend!r}: must be process or docker")
 
     def replace(self, **changes: Any) -> Settings:
         return dataclasses.replace(self, **changes)

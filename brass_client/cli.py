@@ -16,14 +16,14 @@ from urllib.parse import urlsplit
 from brass import codecs
 from brass.errors import BrassError
 from brass.keys import SCOPES
-from brass.loading import load_class, resolve_target
+from brass.loading import IMAGE_SERVICE_DIR, load_class, resolve_target
 from brass.names import check_name
 from brass.service import spec_of
 from brass.settings import DEFAULT_URL, LOOPBACK_HOSTS, Settings
 from brass_client import DatasetClient, connect, connect_to_dataset
 from brass_client.transport import HTTPTransport
 
-__all__ = ["create_dataset_main", "load_service_main", "main"]
+__all__ = ["build_docker_main", "create_dataset_main", "load_service_main", "main"]
 
 
 def _url(args: argparse.Namespace) -> str:
@@ -82,6 +82,8 @@ def _default_target(name: str) -> str:
 
 
 def cmd_load(args: argparse.Namespace) -> int:
+    if getattr(args, "image", None):
+        return _load_image(args, args.name, args.image)
     target = args.target or _default_target(args.name)
     launch = resolve_target(target)
     cls = load_class(launch)
@@ -92,6 +94,68 @@ def cmd_load(args: argparse.Namespace) -> int:
     word = "loaded" if answer["created"] else "unchanged:"
     print(f"{word} {answer['name']} version {answer['version']}")
     return 0
+
+
+def _load_image(args: argparse.Namespace, name: str | None, ref: str) -> int:
+    """Register the service an image holds (its spec read from the image itself)."""
+    from brass_client.images import describe_image, docker_client
+
+    if not name:
+        raise ValueError("name the service to load the image as, as example/Kinematics")
+    check_name(name, "name")
+    client = docker_client()
+    image = client.images.get(ref)
+    described = describe_image(client, image.id, f"{IMAGE_SERVICE_DIR}/service.py")
+    launch = {**described["launch"], "image": image.id, "tag": ref}
+    body = {"spec": described["spec"], "launch": launch, "if_changed": args.if_changed}
+    answer = _http(args).request("POST", f"/services/{name}", json=body)
+    word = "loaded" if answer["created"] else "unchanged:"
+    print(f"{word} {answer['name']} version {answer['version']} ({ref})")
+    return 0
+
+
+def cmd_images(args: argparse.Namespace) -> int:
+    """``brass images base | build NAME [DIR] [--load] | load NAME REF``."""
+    from brass_client import images
+
+    client = images.docker_client()
+    cache = Settings.from_env().data_dir / "image-cache"
+    cache.mkdir(parents=True, exist_ok=True)
+    if args.action == "base":
+        print(images.ensure_base(client, cache, rebuild=args.rebuild))
+        return 0
+    if not args.name:
+        raise ValueError(f"images {args.action} needs a service name, as example/Kinematics")
+    if args.action == "load":
+        if not args.folder:
+            raise ValueError("images load NAME REF: give the image to load")
+        return _load_image(args, args.name, args.folder)
+    folder = Path(args.folder or Path("services") / args.name.split("/", 1)[1].lower())
+    built = images.build_service(client, args.name, folder, cache, dockerfile=args.dockerfile)
+    print(built.tag)
+    if args.load:
+        return _load_image(args, args.name, built.tag)
+    return 0
+
+
+def build_docker_main(argv: list[str] | None = None) -> int:
+    """The classic ``brass_build_docker NAME DOCKERFILE [--context DIR]``."""
+    parser = argparse.ArgumentParser(
+        prog="brass_build_docker", description="Build a service image (offline, on our base)."
+    )
+    parser.add_argument("name", help="service name, as example/Kinematics")
+    parser.add_argument("dockerfile", type=Path)
+    parser.add_argument("--context", type=Path, help="build context (default: its folder)")
+    parser.add_argument("--load", action="store_true", help="load it into Brass too")
+    parser.add_argument("--if-changed", action="store_true")
+    _client_flags(parser)
+    args = parser.parse_args(argv)
+    args.action, args.folder, args.rebuild = (
+        "build",
+        str(args.context or args.dockerfile.parent),
+        False,
+    )
+    return _guarded(cmd_images)(args)
 
 
 def _load_parser(parser: argparse.ArgumentParser, name_optional: bool) -> None:
@@ -111,6 +175,7 @@ def _load_parser(parser: argparse.ArgumentParser, name_optional: bool) -> None:
         action="store_true",
         help="make a new version only if the spec or code changed",
     )
+    parser.add_argument("--image", help="load the service this image holds (built by brass images)")
     _client_flags(parser)
 
 
@@ -322,6 +387,17 @@ def main(argv: list[str] | None = None) -> int:
     datasets.add_argument("--kind", default="binary", help=argparse.SUPPRESS)
     _client_flags(datasets)
     datasets.set_defaults(run=_guarded(cmd_datasets))
+
+    imgs = sub.add_parser("images", help="service images: base, build NAME [DIR], load NAME REF")
+    imgs.add_argument("action", choices=["base", "build", "load"])
+    imgs.add_argument("name", nargs="?", help="the service, as example/Kinematics")
+    imgs.add_argument("folder", nargs="?", help="build: its folder; load: the image")
+    imgs.add_argument("--load", action="store_true", help="build: load it into Brass too")
+    imgs.add_argument("--rebuild", action="store_true", help="base: build it again")
+    imgs.add_argument("--dockerfile", type=Path, help="build: a Dockerfile (default DIR's)")
+    imgs.add_argument("--if-changed", action="store_true")
+    _client_flags(imgs)
+    imgs.set_defaults(run=_guarded(cmd_images))
 
     keys = sub.add_parser("keys", help="API keys (admin): list, create NAME, revoke ID")
     keys.add_argument("action", choices=["list", "create", "revoke"])

@@ -32,6 +32,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     start.add_argument("--no-examples", action="store_true", help="do not load the examples")
     start.add_argument(
+        "--backend",
+        choices=["process", "docker"],
+        help="where workers run (default process; docker builds and loads the example images)",
+    )
+    start.add_argument(
         "--public-calls",
         action=argparse.BooleanOptionalAction,
         default=None,
@@ -45,7 +50,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "up":
             public = None if args.public_calls is None else ("yes" if args.public_calls else "no")
             settings = Settings.from_env(
-                host=args.host, port=args.port, data_dir=args.data_dir, public_calls=public
+                host=args.host,
+                port=args.port,
+                data_dir=args.data_dir,
+                public_calls=public,
+                backend=args.backend,
             )
             return up(settings, examples=not args.no_examples)
         settings = Settings.from_env()

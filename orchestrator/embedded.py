@@ -63,11 +63,14 @@ class EmbeddedValkey:
         port: int | None = None,
         persist: bool = True,
         password: str | None = None,
+        unix_socket: Path | None = None,
     ) -> None:
         self.directory = directory
         self.port = port or free_port()
         self.persist = persist
         self.password = password
+        #: Also listen on this Unix socket (for containers: the only way in, with a password).
+        self.unix_socket = unix_socket
         self.process: subprocess.Popen[bytes] | None = None
 
     @property
@@ -94,6 +97,11 @@ class EmbeddedValkey:
             args += ["--dir", str(self.directory)]
         if self.persist and self.directory is not None:
             args += ["--appendonly", "yes"]
+        if self.unix_socket is not None:
+            self.unix_socket.parent.mkdir(parents=True, exist_ok=True)
+            self.unix_socket.unlink(missing_ok=True)
+            # Any local user may connect (a container's user is not ours); all need the password.
+            args += ["--unixsocket", str(self.unix_socket), "--unixsocketperm", "777"]
         stdin = None
         if self.password:
             # A config file on standard input, not the command line (`ps` shows arguments to

@@ -26,6 +26,7 @@ from brass.lifecycle import die_with_parent
 from brass.settings import Settings
 from orchestrator.acl import ensure_gateway_user
 from orchestrator.admin import ensure_admin_key
+from orchestrator.backend import Backend
 from orchestrator.control import Orchestrator
 from orchestrator.embedded import EmbeddedValkey, stored_password
 from orchestrator.process import ProcessBackend
@@ -83,6 +84,47 @@ def load_examples(url: str, services_dir: Path, env: dict[str, str]) -> None:
             log.error("could not load %s: %s", file, result.stderr.strip())
         else:
             print(result.stdout.strip(), flush=True)
+
+
+def make_backend(settings: Settings) -> Backend:
+    if settings.backend == "docker":
+        from orchestrator.docker_backend import DockerBackend
+
+        return DockerBackend(settings)
+    return ProcessBackend(settings)
+
+
+def load_example_images(url: str, services_dir: Path, settings: Settings, key: str) -> None:
+    """Build (if missing) and load the image of each example with a Dockerfile."""
+    import docker
+
+    from brass_client.images import ImageError, build_service
+    from brass_client.transport import HTTPTransport
+
+    client = docker.from_env()
+    cache = settings.data_dir / "image-cache"
+    cache.mkdir(parents=True, exist_ok=True)
+    http = HTTPTransport(url, "json", api_key=key)
+    for dockerfile in sorted(services_dir.glob("*/Dockerfile")):
+        folder = dockerfile.parent
+        try:
+            cls = _example_class(folder)
+            built = build_service(client, f"{EXAMPLE_NAMESPACE}/{cls}", folder, cache)
+        except (ImageError, OSError, ValueError) as exc:
+            log.error("could not build the image of %s: %s", folder.name, exc)
+            continue
+        body = {"spec": built.spec, "launch": built.launch, "if_changed": True}
+        answer = http.request("POST", f"/services/{EXAMPLE_NAMESPACE}/{cls}", json=body)
+        word = "loaded" if answer["created"] else "unchanged:"
+        print(f"{word} {answer['name']} version {answer['version']} ({built.tag})", flush=True)
+
+
+def _example_class(folder: Path) -> str:
+    """The example's class name, from the ``class X(Service)`` line of its service.py."""
+    for line in (folder / "service.py").read_text().splitlines():
+        if line.startswith("class ") and "(Service)" in line:
+            return line.split()[1].split("(")[0]
+    raise ValueError(f"{folder}/service.py defines no Service subclass")
 
 
 def create_datasets(url: str, datasets_dir: Path, env: dict[str, str]) -> None:
@@ -144,8 +186,12 @@ def up(settings: Settings, examples: bool = True) -> int:
         if not settings.redis_url:
             folder = settings.data_dir / "valkey"
             password = stored_password(folder / "password")
-            valkey = EmbeddedValkey(folder, password=password).start()
+            # The socket gets a folder of its own: that folder is what containers mount.
+            socket = folder / "socket" / "valkey.sock" if settings.backend == "docker" else None
+            valkey = EmbeddedValkey(folder, password=password, unix_socket=socket).start()
             settings = settings.replace(redis_url=valkey.url)
+            if socket is not None:
+                settings = settings.replace(valkey_socket=str(socket))
         url = f"http://{_url_host(settings.host)}:{settings.port}"
         settings = settings.replace(url=url, api_key="")
         admin_key = ensure_admin_key(
@@ -168,13 +214,15 @@ def up(settings: Settings, examples: bool = True) -> int:
             preexec_fn=die_with_parent,
         )
         _wait_healthy(url, gateway)
-        orchestrator = Orchestrator(settings, ProcessBackend(settings))
+        orchestrator = Orchestrator(settings, make_backend(settings))
         runner = threading.Thread(target=orchestrator.run, args=(stop,), name="orchestrator")
         runner.start()
         if examples:
             services_dir = find_content_dir("services")
             datasets_dir = find_content_dir("datasets")
-            if services_dir is not None:
+            if services_dir is not None and settings.backend == "docker":
+                load_example_images(url, services_dir, settings, admin_key)
+            elif services_dir is not None:
                 load_examples(url, services_dir, loader_env)
             if datasets_dir is not None:
                 create_datasets(url, datasets_dir, loader_env)

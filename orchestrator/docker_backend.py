@@ -1,0 +1,208 @@
+"""The Docker backend: each worker is one hardened container of its service's image.
+
+A container runs ``python -m brass_worker`` (the supervisor) behind ``--init`` (tini signals the
+supervisor only, never the service process), as user 10001, with a read-only root and a tmpfs
+``/tmp``, no capabilities, ``no-new-privileges``, memory, CPU and pids limits, and thread pools
+sized to its CPUs. Its datasets are bind-mounted read-only at ``/datasets/<resource>`` (one
+host folder per dataset version, shared by every worker of it). It has **no network**: it
+reaches Valkey through the Unix socket mounted at ``/run/brass`` (``Settings.valkey_socket``)
+as its queue's ACL user. A service that needs more network says so in its deployment (see
+``docs/architecture.md``), not here.
+
+Containers carry labels (service, version, queue, worker id, and this Brass's instance), and
+the worker id is the container's name; an orchestrator restarting finds its running containers
+by label (``list``) and adopts them. Stops run in threads: SIGTERM, then SIGKILL after the
+grace period (at least the longest call deadline), without blocking the control loop.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit
+
+from brass.settings import Settings
+from orchestrator.backend import WorkerHandle, WorkerSpec
+
+__all__ = ["DockerBackend"]
+
+log = logging.getLogger("brass.orchestrator")
+
+LABEL = "io.brass"
+SOCKET_DIR_IN_CONTAINER = "/run/brass"
+DATASETS_IN_CONTAINER = "/datasets"
+#: The settings a worker reads (its Valkey URL is given apart).
+WORKER_SETTINGS = (
+    "debug",
+    "call_timeout_s",
+    "lease_ms",
+    "max_deliveries",
+    "result_ttl_s",
+    "sync_result_ttl_s",
+)
+#: How long container states read from the engine are trusted (one listing per step).
+_STATE_TTL_S = 0.2
+
+
+def instance_of(settings: Settings) -> str:
+    """A name for this Brass (its data folder), so two on one engine keep apart."""
+    return hashlib.sha256(str(Path(settings.data_dir).resolve()).encode()).hexdigest()[:12]
+
+
+class DockerBackend:
+    def __init__(self, settings: Settings, client: Any = None) -> None:
+        import docker  # an optional dependency: only this backend needs it
+
+        if not settings.valkey_socket:
+            raise ValueError("the Docker backend needs BRASS_VALKEY_SOCKET (Valkey's Unix socket)")
+        self.settings = settings
+        self.client = client or docker.from_env()
+        self.instance = instance_of(settings)
+        self.socket = Path(settings.valkey_socket)
+        self.grace_s = settings.call_timeout_s + 10
+        self._states: dict[str, tuple[str, int | None]] = {}
+        self._read_at = 0.0
+        self._stopping: dict[str, threading.Thread] = {}
+
+    # --- start ----------------------------------------------------------------------------
+
+    def start(self, spec: WorkerSpec) -> WorkerHandle:
+        image = spec.launch.get("image")
+        if spec.launch.get("kind") != "image" or not image:
+            raise ValueError(
+                f"{spec.service_ref} was loaded from a host path (launch kind "
+                f"{spec.launch.get('kind')!r}): the Docker backend runs images (brass images build)"
+            )
+        command = ["python", "-m", "brass_worker", spec.service_ref, "--id", spec.worker_id]
+        volumes = {
+            str(self.socket.parent): {"bind": SOCKET_DIR_IN_CONTAINER, "mode": "ro"},
+        }
+        for mount in spec.mounts:
+            inside = f"{DATASETS_IN_CONTAINER}/{mount.resource}"
+            volumes[str(mount.source)] = {"bind": inside, "mode": "ro"}
+            command += ["--bind", f"{mount.resource}={mount.dataset}={inside}"]
+        cpus = self.settings.worker_cpus
+        threads = str(max(1, int(cpus)))
+        container = self.client.containers.run(
+            image,
+            command,
+            name=spec.worker_id,
+            detach=True,
+            init=True,
+            user="10001:10001",
+            read_only=True,
+            tmpfs={"/tmp": "rw,size=256m"},
+            cap_drop=["ALL"],
+            security_opt=["no-new-privileges"],
+            mem_limit=f"{self.settings.worker_memory_mb}m",
+            nano_cpus=int(cpus * 1e9),
+            pids_limit=self.settings.worker_pids,
+            network_mode="none",
+            environment={
+                **self._settings_env(),
+                "BRASS_REDIS_URL": self._socket_url(spec.redis_url or self.settings.redis_url),
+                "OMP_NUM_THREADS": threads,
+                "OPENBLAS_NUM_THREADS": threads,
+                "MKL_NUM_THREADS": threads,
+            },
+            labels={
+                LABEL: "worker",
+                f"{LABEL}.instance": self.instance,
+                f"{LABEL}.service": spec.info.service,
+                f"{LABEL}.version": str(spec.info.version),
+                f"{LABEL}.queue": spec.queue,
+                f"{LABEL}.worker": spec.worker_id,
+            },
+            volumes=volumes,
+        )
+        self._read_at = 0.0
+        return WorkerHandle(spec.worker_id, spec.queue, container.id)
+
+    def _settings_env(self) -> dict[str, str]:
+        """Only what a worker reads (an image of another Brass version may not know the
+        rest, and a worker refuses settings it does not know). Host paths mean nothing
+        inside: the worker is told its mounts explicitly."""
+        env = self.settings.to_env()
+        return {f"BRASS_{name.upper()}": env[f"BRASS_{name.upper()}"] for name in WORKER_SETTINGS}
+
+    def _socket_url(self, url: str) -> str:
+        """The worker's credentials, over the socket as it is seen inside the container."""
+        parts = urlsplit(url)
+        auth = ""
+        if parts.username or parts.password:
+            auth = f"{parts.username or ''}:{parts.password or ''}@"
+        inside = f"{SOCKET_DIR_IN_CONTAINER}/{self.socket.name}"
+        return f"unix://{auth}{inside}?db=0"
+
+    # --- watch ----------------------------------------------------------------------------
+
+    def _refresh(self) -> None:
+        if time.monotonic() - self._read_at < _STATE_TTL_S:
+            return
+        found = self.client.containers.list(
+            all=True, filters={"label": [f"{LABEL}.instance={self.instance}"]}
+        )
+        self._states = {c.id: (c.status, c.attrs["State"].get("ExitCode")) for c in found}
+        self._read_at = time.monotonic()
+
+    def alive(self, handle: WorkerHandle) -> bool:
+        self._refresh()
+        status, _ = self._states.get(handle.ref, ("gone", None))
+        return status in ("created", "running", "restarting")
+
+    def exit_code(self, handle: WorkerHandle) -> int | None:
+        self._refresh()
+        _, code = self._states.get(handle.ref, ("gone", None))
+        self._remove(handle.ref)
+        return None if code is None else int(code)
+
+    # --- stop -----------------------------------------------------------------------------
+
+    def stop(self, handle: WorkerHandle) -> None:
+        """SIGTERM now (the worker drains), SIGKILL after the grace period, in a thread."""
+        thread = threading.Thread(
+            target=self._stop, args=(handle.ref,), name=f"stop-{handle.worker_id}", daemon=True
+        )
+        self._stopping[handle.ref] = thread
+        thread.start()
+
+    def stop_all(self, handles: list[WorkerHandle]) -> None:
+        for handle in handles:
+            self.stop(handle)
+        for handle in handles:
+            thread = self._stopping.get(handle.ref)
+            if thread is not None:
+                thread.join(self.grace_s + 10)
+
+    def _stop(self, ref: str) -> None:
+        import docker.errors
+
+        try:
+            self.client.containers.get(ref).stop(timeout=int(self.grace_s))
+        except docker.errors.NotFound:
+            pass
+        except docker.errors.APIError as exc:
+            log.warning("stopping container %s: %s", ref[:12], exc)
+        self._remove(ref)
+        self._stopping.pop(ref, None)
+
+    def _remove(self, ref: str) -> None:
+        import docker.errors
+
+        with contextlib.suppress(docker.errors.NotFound, docker.errors.APIError):
+            self.client.containers.get(ref).remove(force=False)
+
+    # Last: within the class, ``list`` names this method from here on.
+    def list(self) -> list[WorkerHandle]:
+        found = self.client.containers.list(
+            filters={"label": [f"{LABEL}.instance={self.instance}"], "status": "running"}
+        )
+        return [
+            WorkerHandle(c.labels[f"{LABEL}.worker"], c.labels[f"{LABEL}.queue"], c.id)
+            for c in found
+        ]

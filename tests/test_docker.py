@@ -1,0 +1,263 @@
+"""Docker workers on the real engine: images built offline, hardened containers with
+read-only datasets and no network but Valkey's socket, drain, redelivery, adoption.
+
+Needs a Docker engine: skipped without one, except under ``CI=true``, where a missing or
+unusable engine fails the run."""
+
+from __future__ import annotations
+
+import os
+import secrets
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import redis
+
+import brass
+from brass import protocol as p
+from brass.settings import Settings
+from orchestrator.control import Orchestrator
+from orchestrator.embedded import EmbeddedValkey
+from tests.conftest import ECHO, KINEMATICS, ROBOT_RECIPE, Cluster, wait_for
+
+pytestmark = [pytest.mark.docker, pytest.mark.slow]
+
+
+@pytest.fixture(scope="module")
+def engine(tmp_path_factory: pytest.TempPathFactory) -> Any:
+    from brass_client import images
+
+    try:
+        return images.docker_client()
+    except OSError as exc:
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"CI needs a Docker engine for the docker tests: {exc}")
+        pytest.skip(f"no Docker engine: {exc}")
+
+
+@pytest.fixture(scope="module")
+def built(engine: Any, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The Echo and Kinematics images, built once (offline, on our base)."""
+    from brass_client import images
+
+    cache = tmp_path_factory.mktemp("image-cache")  # build contexts; the engine keeps images
+    return {
+        name: images.build_service(engine, f"example/{name}", folder, cache, progress=print)
+        for name, folder in (("Echo", ECHO.parent), ("Kinematics", KINEMATICS.parent))
+    }
+
+
+class DockerCluster:
+    """A Valkey with a password and a Unix socket, a gateway, and an orchestrator over the
+    Docker backend that the test steps by hand."""
+
+    def __init__(self, root: Path, **settings: Any) -> None:
+        from orchestrator.docker_backend import DockerBackend
+
+        socket = root / "valkey" / "socket" / "valkey.sock"
+        self.valkey = EmbeddedValkey(
+            persist=False, password=secrets.token_hex(8), unix_socket=socket
+        ).start()
+        self.cluster = Cluster(self.valkey, root / "data")
+        self.settings = Settings.from_env(
+            {},
+            redis_url=self.valkey.url,
+            data_dir=root / "data",
+            valkey_socket=str(socket),
+            backend="docker",
+            lease_ms=1500,
+            call_timeout_s=60,
+            min_workers=1,
+            max_workers=2,
+            **settings,
+        )
+        self.backend = DockerBackend(self.settings)
+        self.orchestrator = Orchestrator(self.settings, self.backend)
+        self.key = self.cluster.admin_key
+
+    def load(self, name: str, image: Any) -> str:
+        body = {"spec": image.spec, "launch": image.launch}
+        answer = self.cluster.http.post(
+            f"/services/{name}", json=body, headers={"Authorization": f"Bearer {self.key}"}
+        )
+        assert answer.status_code == 201, answer.text
+        return f"{name}@{answer.json()['version']}"
+
+    def step_until(self, predicate: Any, what: str, timeout_s: float = 60) -> Any:
+        def stepped() -> Any:
+            self.orchestrator.step()
+            return predicate()
+
+        return wait_for(stepped, timeout_s, what)
+
+    def containers(self) -> list[Any]:
+        return self.backend.client.containers.list(
+            filters={"label": [f"io.brass.instance={self.backend.instance}"]}
+        )
+
+    def close(self) -> None:
+        self.orchestrator.shutdown()
+        for container in self.backend.client.containers.list(
+            all=True, filters={"label": [f"io.brass.instance={self.backend.instance}"]}
+        ):
+            container.remove(force=True)
+        self.cluster.close()
+        self.valkey.stop()
+
+
+@pytest.fixture
+def docker_cluster(built: dict[str, Any], tmp_path: Path) -> Iterator[DockerCluster]:
+    cluster = DockerCluster(tmp_path)
+    yield cluster
+    cluster.close()
+
+
+def _workers_of(cluster: DockerCluster, queue: str) -> list[Any]:
+    state = cluster.orchestrator.queues.get(queue)
+    return list(state.workers) if state else []
+
+
+def test_kinematics_in_a_container_answers_as_the_process_worker(
+    docker_cluster: DockerCluster, built: dict[str, Any]
+):
+    c = docker_cluster
+    subprocess.run(
+        [sys.executable, str(ROBOT_RECIPE), "--url", c.cluster.url, "--robot", "PR2"],
+        env=c.cluster.client_env,
+        check=True,
+        capture_output=True,
+    )
+    in_image = c.load("example/Kinematics", built["Kinematics"])
+    on_host = c.cluster.load(KINEMATICS, "tests/HostKinematics")
+    c.cluster.worker(on_host, "robot=robots/PR2@1")
+    joints = np.array([0.1, 0.2, -0.3, -0.5, 0.4, -0.2, 0.3])
+    url = c.cluster.url
+    host_pose = brass.connect(f"{url}/services/{on_host}", robot="robots/PR2", api_key=c.key)
+    expected = host_pose.forwardKinematics("rightarm", joints)
+
+    box: dict[str, Any] = {}
+    proxy = brass.connect(f"{url}/services/{in_image}", robot="robots/PR2", api_key=c.key)
+    thread = threading.Thread(
+        target=lambda: box.update(pose=proxy.forwardKinematics("rightarm", joints))
+    )
+    thread.start()  # the call registers its queue; the orchestrator starts a container for it
+    queue = p.queue_name(
+        "example/Kinematics", int(in_image.split("@")[1]), {"robot": "robots/PR2@1"}
+    )
+    c.step_until(lambda: _workers_of(c, queue), "a container for the bound queue")
+    thread.join(90)
+    assert np.allclose(box["pose"], expected, atol=1e-12)
+
+    # The container as the engine sees it: hardened, datasets read-only, no network.
+    (container,) = [x for x in c.containers() if x.labels["io.brass.queue"] == queue]
+    host = container.attrs["HostConfig"]
+    assert container.attrs["Config"]["User"] == "10001:10001"
+    assert host["ReadonlyRootfs"] is True and host["Init"] is True
+    assert host["CapDrop"] == ["ALL"] and "no-new-privileges" in host["SecurityOpt"]
+    assert host["Memory"] > 0 and host["NanoCpus"] > 0 and host["PidsLimit"] > 0
+    assert host["NetworkMode"] == "none"
+    mounts = {m["Destination"]: m for m in container.attrs["Mounts"]}
+    assert mounts["/datasets/robot"]["RW"] is False and mounts["/run/brass"]["RW"] is False
+    assert container.attrs["Config"]["Env"].count("OMP_NUM_THREADS=1") == 1
+    # An actual write to the dataset, from inside, fails.
+    code, output = container.exec_run(
+        ["python", "-c", "open('/datasets/robot/model.urdf', 'a').write('x')"]
+    )
+    assert code != 0 and b"Read-only file system" in output
+    code, output = container.exec_run(["python", "-c", "open('/opt/service/x', 'w')"])
+    assert code != 0
+
+
+def test_a_killed_container_s_call_is_answered_once_and_sigterm_drains(
+    docker_cluster: DockerCluster, built: dict[str, Any]
+):
+    c = docker_cluster
+    service = c.load("example/Echo", built["Echo"])
+    queue = service
+    c.step_until(lambda: _workers_of(c, queue), "a warm container")
+    echo = brass.connect(f"{c.cluster.url}/services/{service}", api_key=c.key)
+    assert echo.echo([1, 2]) == [1, 2]
+
+    # SIGKILL mid-call: the call is redelivered to another container and answered once.
+    future = echo.sleep.submit(2.0)
+    wait_for(
+        lambda: any(
+            b'"call": "' in (c.cluster.redis.get(p.worker_key(h.worker_id)) or b"")
+            and b'"call": null' not in (c.cluster.redis.get(p.worker_key(h.worker_id)) or b"")
+            for h in _workers_of(c, queue)
+        ),
+        what="the call to start",
+    )
+    (victim,) = _workers_of(c, queue)
+    c.backend.client.containers.get(victim.ref).kill()
+    c.step_until(
+        lambda: any(h.worker_id != victim.worker_id for h in _workers_of(c, queue)),
+        "a replacement container",
+    )
+    assert future.result(90) >= 2.0
+    records = [
+        c.cluster.redis.hgetall(k)
+        for k in c.cluster.redis.scan_iter("brass:call:*")
+        if c.cluster.redis.hget(k, "method") == b"sleep"
+    ]
+    assert len(records) == 1 and records[0][b"attempt"] == b"2"
+
+    # SIGTERM during a call: the container finishes it before it exits.
+    future = echo.sleep.submit(2.0)
+    time.sleep(0.8)
+    (worker,) = _workers_of(c, queue)
+    c.backend.stop(worker)
+    assert future.result(60) >= 2.0
+    wait_for(lambda: not c.backend.alive(worker), what="the drained container to exit")
+
+
+def test_an_orchestrator_restart_adopts_running_containers(
+    docker_cluster: DockerCluster, built: dict[str, Any]
+):
+    c = docker_cluster
+    service = c.load("example/Echo", built["Echo"])
+    c.step_until(lambda: _workers_of(c, service), "a warm container")
+    (before,) = [x.name for x in c.containers()]
+    again = Orchestrator(c.settings, c.backend)  # as after a restart
+    for _ in range(8):
+        again.step()
+    assert [x.name for x in c.containers()] == [before]  # adopted, not duplicated
+    assert [h.worker_id for h in again.queues[service].workers] == [before]
+    c.orchestrator = again
+
+
+def test_an_image_without_a_service_is_refused_clearly(engine: Any, built: dict[str, Any]):
+    from brass_client import images
+
+    with pytest.raises(images.ImageError, match="holds no loadable service"):
+        images.describe_image(engine, built["Echo"].tag, "/opt/service/missing.py")
+
+
+def test_the_worker_user_reaches_valkey_only_through_the_socket(
+    docker_cluster: DockerCluster, built: dict[str, Any]
+):
+    c = docker_cluster
+    service = c.load("example/Echo", built["Echo"])
+    c.step_until(lambda: _workers_of(c, service), "a warm container")
+    (container,) = c.containers()
+    env = dict(e.split("=", 1) for e in container.attrs["Config"]["Env"])
+    url = env["BRASS_REDIS_URL"]
+    assert url.startswith("unix://brass-w-") and "/run/brass/valkey.sock" in url
+    assert "BRASS_API_KEY" not in env and "BRASS_DATA_DIR" not in env
+    code, output = container.exec_run(
+        [
+            "python",
+            "-c",
+            "import redis, os; r = redis.Redis.from_url(os.environ['BRASS_REDIS_URL']);"
+            "r.hset('brass:service:{example/Echo}', '1', '{}')",
+        ]
+    )
+    assert code != 0 and b"NoPermission" in output
+    assert redis.Redis.from_url(c.valkey.url).hget(p.service_key("example/Echo"), "1") != b"{}"
