@@ -14,6 +14,7 @@ Progress goes to ``progress`` (a callable taking one line), build output include
 
 from __future__ import annotations
 
+import contextvars
 import hashlib
 import json
 import shutil
@@ -46,6 +47,8 @@ ROOTFS_PACKAGES = ("python3", "python3-venv", "ca-certificates", "libgomp1")
 DEBIAN_MIRROR = "http://deb.debian.org/debian"
 _DOCKER_DIR = Path(__file__).resolve().parent / "docker"
 Progress = Callable[[str], None]
+#: Set by benchmarks that time a build from scratch (Docker's layer cache off).
+_NO_CACHE: contextvars.ContextVar[bool] = contextvars.ContextVar("no_cache", default=False)
 #: What the image's Python (Debian's 3.11.2) needs beyond what the host's resolved: redis-py
 #: wants async-timeout before Python 3.11.3.
 _IMAGE_PYTHON_EXTRAS = ["async-timeout>=4.0.3"]
@@ -171,7 +174,13 @@ def _build(
         shutil.copyfile(dockerfile, target)
     image_id = ""
     for chunk in client.api.build(
-        path=str(context), tag=tag, buildargs=buildargs, rm=True, forcerm=True, decode=True
+        path=str(context),
+        tag=tag,
+        buildargs=buildargs,
+        rm=True,
+        forcerm=True,
+        decode=True,
+        nocache=_NO_CACHE.get(),
     ):
         if "stream" in chunk and chunk["stream"].strip():
             progress("  " + chunk["stream"].rstrip())
@@ -238,7 +247,9 @@ def build_service(
     with tempfile.TemporaryDirectory(dir=cache) as tmp:
         context = Path(tmp) / "context"
         shutil.copytree(
-            folder, context, ignore=shutil.ignore_patterns("__pycache__", "*.pyc", ".wheels")
+            folder,
+            context,
+            ignore=shutil.ignore_patterns("__pycache__", "*.pyc", ".wheels", "test_*.py"),
         )
         requirements = context / "requirements.txt"
         if requirements.is_file():
