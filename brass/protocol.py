@@ -170,6 +170,11 @@ def dataset_key(name: str) -> str:
 # --- who may touch which keys -----------------------------------------------------------
 
 
+def _glob_literal(text: str) -> str:
+    """``text`` as a literal in a Valkey glob pattern (queue names hold ``?``)."""
+    return "".join("\\" + c if c in "*?[]\\" else c for c in text)
+
+
 def worker_user(queue: str) -> str:
     """The Valkey ACL user of the workers of ``queue``."""
     return "brass-w-" + hashlib.sha256(queue.encode()).hexdigest()[:20]
@@ -202,13 +207,13 @@ def worker_acl_rules(queue: str, user: str) -> list[str]:
         "-@pubsub",
         "-keys",
         "-scan",
-        f"%RW~{queue_stream(queue)}",
+        f"%RW~{_glob_literal(queue_stream(queue))}",
         f"%RW~{call_key('*')}",
         f"%RW~{result_key('*')}",
         f"%W~{reply_stream('*')}",
         f"%RW~{PREFIX}:replies:{{{user}-*",
         f"%W~{worker_key('*')}",
-        f"%W~{dead_letter_stream(queue)}",
+        f"%W~{_glob_literal(dead_letter_stream(queue))}",
         f"%R~{service_key('*')}",
         f"%R~{dataset_key('*')}",
         f"%W~{QUEUES_KEY}",

@@ -87,7 +87,11 @@ class BaseHandler(tornado.web.RequestHandler):
                 raise
             # Answering now would close a socket that still holds the body, and the client
             # would see a reset instead of this answer: read the body, drop it, then answer.
+            # (A chunked body past the route's limit ends the connection instead.)
             self.refused = exc
+            connection: Any = self.request.connection
+            if connection is not None and hasattr(connection, "set_max_body_size"):
+                connection.set_max_body_size(self.body_limit_bytes)
 
     def _body_affordable(self) -> bool:
         length = self.request.headers.get("Content-Length", "")

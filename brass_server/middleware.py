@@ -157,7 +157,10 @@ class RequestStats(Middleware):
         self.seconds: defaultdict[tuple[str, str, int], float] = defaultdict(float)
 
     def after_request(self, handler: BaseHandler) -> None:
-        key = (handler.route.name, handler.request.method or "", handler.get_status())
+        method = handler.request.method or ""
+        if method not in handler.SUPPORTED_METHODS:
+            method = "OTHER"  # a client chooses the method: keep the key space bounded
+        key = (handler.route.name, method, handler.get_status())
         self.count[key] += 1
         self.seconds[key] += handler.request.request_time()
 

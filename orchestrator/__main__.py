@@ -11,8 +11,7 @@ from pathlib import Path
 
 from brass.settings import Settings, SettingsError
 from orchestrator.control import Orchestrator
-from orchestrator.process import ProcessBackend
-from orchestrator.up import up
+from orchestrator.up import make_backend, up
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -67,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    Orchestrator(settings, ProcessBackend(settings)).run(stop)
+    Orchestrator(settings, make_backend(settings)).run(stop)
     return 0
 
 

@@ -171,11 +171,11 @@ class Orchestrator:
         state.started_at = now
         try:
             spec = self.worker_spec(queue, state.info)
-        except (BrassError, ValueError) as exc:  # the version was removed, a bad binding
+            log.info("starting worker %s for %s", spec.worker_id, queue)
+            state.workers.append(self.backend.start(spec))
+        except (BrassError, ValueError) as exc:
+            # The version was removed, a bad binding, a launch this backend cannot run.
             self._failed(queue, state, now, str(exc))
-            return
-        log.info("starting worker %s for %s", spec.worker_id, queue)
-        state.workers.append(self.backend.start(spec))
 
     def _failed(self, queue: str, state: QueueState, now: float, reason: str) -> None:
         state.failures += 1

@@ -199,9 +199,13 @@ class DockerBackend:
 
     # Last: within the class, ``list`` names this method from here on.
     def list(self) -> list[WorkerHandle]:
-        found = self.client.containers.list(
-            filters={"label": [f"{LABEL}.instance={self.instance}"], "status": "running"}
-        )
+        """Running workers of this Brass (adopted after a restart); exited ones an earlier
+        orchestrator never reaped are removed on the way."""
+        mine = {"label": [f"{LABEL}.instance={self.instance}"]}
+        for status in ("exited", "dead"):
+            for gone in self.client.containers.list(all=True, filters={**mine, "status": status}):
+                self._remove(gone.id)
+        found = self.client.containers.list(filters={**mine, "status": "running"})
         return [
             WorkerHandle(c.labels[f"{LABEL}.worker"], c.labels[f"{LABEL}.queue"], c.id)
             for c in found

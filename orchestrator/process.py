@@ -33,6 +33,11 @@ class ProcessBackend:
         self._started: list[WorkerHandle] = []
 
     def start(self, spec: WorkerSpec) -> WorkerHandle:
+        if spec.launch.get("kind") != "module":
+            raise ValueError(
+                f"{spec.service_ref} is an image (launch kind {spec.launch.get('kind')!r}): "
+                "run it with the Docker backend (brass up --backend docker)"
+            )
         args = [sys.executable, "-m", "brass_worker", spec.service_ref, "--id", spec.worker_id]
         for mount in spec.mounts:
             args += ["--bind", f"{mount.resource}={mount.dataset}={mount.source}"]

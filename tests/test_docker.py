@@ -27,7 +27,9 @@ from orchestrator.control import Orchestrator
 from orchestrator.embedded import EmbeddedValkey
 from tests.conftest import ECHO, KINEMATICS, ROBOT_RECIPE, Cluster, wait_for
 
-pytestmark = [pytest.mark.docker, pytest.mark.slow]
+# The first test builds the images (on a fresh machine: debootstrap, base, Kinematics with
+# Pinocchio: a few minutes, once per run); the others reuse them.
+pytestmark = [pytest.mark.docker, pytest.mark.slow, pytest.mark.timeout(900)]
 
 
 @pytest.fixture(scope="module")
@@ -225,7 +227,14 @@ def test_an_orchestrator_restart_adopts_running_containers(
     service = c.load("example/Echo", built["Echo"])
     c.step_until(lambda: _workers_of(c, service), "a warm container")
     (before,) = [x.name for x in c.containers()]
+    # A container that exited while no orchestrator watched it is cleared away at start.
+    stale = c.backend.client.containers.create(
+        built["Echo"].tag, ["true"], labels={"io.brass.instance": c.backend.instance}
+    )
+    stale.start()
+    stale.wait(timeout=30)
     again = Orchestrator(c.settings, c.backend)  # as after a restart
+    assert stale.id not in [x.id for x in c.backend.client.containers.list(all=True)]
     for _ in range(8):
         again.step()
     assert [x.name for x in c.containers()] == [before]  # adopted, not duplicated
