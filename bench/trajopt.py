@@ -32,7 +32,7 @@ import brass
 from brass.service import DataResource
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path[:0] = [str(ROOT / "services" / "trajopt"), str(ROOT / "services" / "kinematics")]
+sys.path[:0] = [str(ROOT / "services" / "trajopt")]
 from collision import CollisionModel, Scene, convex_geometry, disabled_pairs  # noqa: E402
 from robot import Robot  # noqa: E402
 

@@ -3,15 +3,12 @@ sequential convex optimisation in the style of TrajOpt (see optimizer.py)."""
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-# The robot model loading is the kinematics service's (robot.py, chain.py).
-sys.path.append(str(Path(__file__).resolve().parent.parent / "kinematics"))
-
+# robot.py and chain.py (loading robot models) are the kinematics service's, shared here as
+# symbolic links: one source, and an image of this folder holds copies of them.
 from collision import CollisionModel, convex_geometry, disabled_pairs
 from optimizer import Goal, Planner
 from robot import Robot, load_overrides

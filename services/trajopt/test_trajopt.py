@@ -14,7 +14,7 @@ import pytest
 from brass.errors import InputError
 
 HERE = Path(__file__).resolve().parent
-sys.path[:0] = [str(HERE), str(HERE.parent / "kinematics")]
+sys.path[:0] = [str(HERE)]
 from collision import CollisionModel, Scene, convex_geometry, disabled_pairs  # noqa: E402
 from optimizer import Goal, Planner  # noqa: E402
 from robot import Robot  # noqa: E402
