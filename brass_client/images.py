@@ -196,12 +196,18 @@ def ensure_base(
 ) -> str:
     """``brass/base:<version>`` (made offline unless it exists)."""
     tag = base_tag()
-    if not rebuild and _has_image(client, tag):
-        return tag
+    if rebuild or not _has_image(client, tag):
+        _build_base(client, cache, tag, progress)
+    client.images.get(tag).tag("brass/base", "latest")  # what compose.yaml runs
+    return tag
+
+
+def _build_base(client: Any, cache: Path, tag: str, progress: Progress) -> None:
     ensure_rootfs(client, cache, progress)
     with tempfile.TemporaryDirectory(dir=cache) as tmp:
         context = Path(tmp)
-        _wheels(context / "wheels", [str(_project_root()), *_IMAGE_PYTHON_EXTRAS], progress)
+        project = f"{_project_root()}[docker]"  # the SDK: an orchestrator can run from the base
+        _wheels(context / "wheels", [project, *_IMAGE_PYTHON_EXTRAS], progress)
         progress(f"building {tag}")
         _build(
             client,
@@ -211,7 +217,6 @@ def ensure_base(
             {"BASE_IMAGE": ROOTFS_TAG, "OFFLINE": "1"},
             progress,
         )
-    return tag
 
 
 def docker_client() -> Any:

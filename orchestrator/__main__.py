@@ -8,10 +8,37 @@ import signal
 import sys
 import threading
 from pathlib import Path
+from urllib.parse import unquote, urlsplit
+
+import redis
 
 from brass.settings import Settings, SettingsError
+from orchestrator.admin import ensure_admin_key
 from orchestrator.control import Orchestrator
+from orchestrator.embedded import EmbeddedValkey
 from orchestrator.up import make_backend, up
+
+
+def run_valkey(settings: Settings, port: int) -> int:
+    """Valkey for compose: on all addresses of its container (the compose network), with the
+    password of ``BRASS_REDIS_URL``, persisting under the data folder, and on the Unix socket
+    ``BRASS_VALKEY_SOCKET`` for worker containers."""
+    password = unquote(urlsplit(settings.redis_url).password or "")
+    if not password:
+        print("brass: BRASS_REDIS_URL must carry a password", file=sys.stderr)
+        return 2
+    socket = Path(settings.valkey_socket) if settings.valkey_socket else None
+    valkey = EmbeddedValkey(
+        settings.data_dir / "valkey", port=port, password=password, unix_socket=socket,
+        bind="0.0.0.0",
+    ).start()  # fmt: skip
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    while not stop.is_set() and valkey.process is not None and valkey.process.poll() is None:
+        stop.wait(1)
+    valkey.stop()
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -43,6 +70,10 @@ def main(argv: list[str] | None = None) -> int:
         "address, and a required choice on any other)",
     )
     sub.add_parser("run", help="run the control loop against BRASS_REDIS_URL")
+    valkey = sub.add_parser(
+        "valkey", help="run Valkey in the foreground (compose): password from BRASS_REDIS_URL"
+    )
+    valkey.add_argument("--port", type=int, default=6379)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     try:
@@ -63,6 +94,10 @@ def main(argv: list[str] | None = None) -> int:
     if not settings.redis_url:
         print("brass: set BRASS_REDIS_URL", file=sys.stderr)
         return 2
+    if args.command == "valkey":
+        return run_valkey(settings, args.port)
+    # The operator's admin key, kept in the data folder (made on first start).
+    ensure_admin_key(redis.Redis.from_url(settings.redis_url), settings.admin_key_file)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())

@@ -64,7 +64,9 @@ class EmbeddedValkey:
         persist: bool = True,
         password: str | None = None,
         unix_socket: Path | None = None,
+        bind: str = "127.0.0.1",
     ) -> None:
+        self.bind = bind
         self.directory = directory
         self.port = port or free_port()
         self.persist = persist
@@ -84,7 +86,7 @@ class EmbeddedValkey:
             "--port",
             str(self.port),
             "--bind",
-            "127.0.0.1",
+            self.bind,
             "--save",
             "",
             "--loglevel",

@@ -16,6 +16,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
 import pytest
 import redis
@@ -25,7 +26,7 @@ from brass import protocol as p
 from brass.settings import Settings
 from orchestrator.control import Orchestrator
 from orchestrator.embedded import EmbeddedValkey
-from tests.conftest import ECHO, KINEMATICS, ROBOT_RECIPE, Cluster, wait_for
+from tests.conftest import ECHO, KINEMATICS, ROBOT_RECIPE, ROOT, Cluster, wait_for
 
 # The first test builds the images (on a fresh machine: debootstrap, base, Kinematics with
 # Pinocchio: a few minutes, once per run); the others reuse them.
@@ -270,3 +271,65 @@ def test_the_worker_user_reaches_valkey_only_through_the_socket(
     )
     assert code != 0 and b"NoPermission" in output
     assert redis.Redis.from_url(c.valkey.url).hget(p.service_key("example/Echo"), "1") != b"{}"
+
+
+def test_compose_serves_a_call_and_down_leaves_nothing(
+    engine: Any, built: dict[str, Any], tmp_path
+):
+    from brass_client import images
+    from orchestrator.docker_backend import instance_of
+    from orchestrator.embedded import free_port
+
+    home = tmp_path / "home"
+    home.mkdir()
+    port = free_port()
+    project = f"brasstest{secrets.token_hex(3)}"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("BRASS_")}
+    env.update(
+        BRASS_HOME=str(home),
+        BRASS_VALKEY_PASSWORD=secrets.token_hex(8),
+        BRASS_PORT=str(port),
+        BRASS_IMAGE=images.base_tag(),
+    )
+    compose = ["docker-compose", "-p", project, "-f", str(ROOT / "compose.yaml")]
+    up = subprocess.run([*compose, "up", "-d"], env=env, capture_output=True, text=True)
+    assert up.returncode == 0, up.stderr
+    url = f"http://127.0.0.1:{port}"
+    try:
+        wait_for(lambda: _healthy(url), 60, "the composed gateway")
+        key_file = home / "admin.key"
+        wait_for(key_file.exists, 60, "the admin key")
+        key = key_file.read_text().strip()
+        echo = built["Echo"]
+        loaded = httpx.post(
+            f"{url}/services/example/Echo",
+            json={"spec": echo.spec, "launch": echo.launch},
+            headers={"Authorization": f"Bearer {key}"},
+            timeout=30,
+        )
+        assert loaded.status_code == 201, loaded.text
+        # The orchestrator keeps Echo warm: a container; the call goes through it.
+        proxy = brass.connect(f"{url}/services/example/Echo", api_key=key, timeout_s=60)
+        assert proxy.echo({"composed": True}) == {"composed": True}
+        workers = engine.containers.list(
+            filters={"label": [f"io.brass.instance={instance_of(Settings(data_dir=home))}"]}
+        )
+        assert len(workers) == 1 and workers[0].attrs["HostConfig"]["NetworkMode"] == "none"
+    finally:
+        down = subprocess.run(
+            [*compose, "down", "-v", "--timeout", "60"], env=env, capture_output=True, text=True
+        )
+    assert down.returncode == 0, down.stderr
+    label = f"com.docker.compose.project={project}"
+    assert engine.containers.list(all=True, filters={"label": label}) == []
+    instance = f"io.brass.instance={instance_of(Settings(data_dir=home))}"
+    assert engine.containers.list(all=True, filters={"label": instance}) == []
+    assert engine.networks.list(filters={"label": label}) == []
+    assert engine.volumes.list(filters={"label": label}) == []
+
+
+def _healthy(url: str) -> bool:
+    try:
+        return httpx.get(f"{url}/healthz", timeout=2).status_code == 200
+    except httpx.HTTPError:
+        return False

@@ -16,7 +16,7 @@ RUN set -e; \
     if [ -n "$OFFLINE" ]; then set -- --no-index; fi; \
     python3 -m venv /opt/brass; \
     /opt/brass/bin/pip install --no-cache-dir --disable-pip-version-check "$@" \
-        --find-links /tmp/wheels brass; \
+        --find-links /tmp/wheels "brass[docker]"; \
     rm -rf /tmp/wheels; \
     getent passwd 10001 >/dev/null || useradd --uid 10001 --no-create-home \
         --home-dir /nonexistent --shell /usr/sbin/nologin brass
