@@ -89,6 +89,10 @@ class Settings:
     #: Valkey's Unix socket, the only way into Valkey from a container (``brass up --backend
     #: docker`` sets it); its folder is mounted into every worker container.
     valkey_socket: str = ""
+    #: Docker networks a service may ask its workers to join (``launch["network"]``, set by
+    #: ``brass load --network``), comma-separated. Workers of every other service have no
+    #: network at all: only Valkey's socket.
+    worker_networks: str = ""
     #: Limits of one worker container.
     worker_cpus: float = 1.0
     worker_memory_mb: int = 2048

@@ -107,6 +107,8 @@ def _load_image(args: argparse.Namespace, name: str | None, ref: str) -> int:
     image = client.images.get(ref)
     described = describe_image(client, image.id, f"{IMAGE_SERVICE_DIR}/service.py")
     launch = {**described["launch"], "image": image.id, "tag": ref}
+    if getattr(args, "network", None):
+        launch["network"] = args.network  # joined only where the operator allows it
     body = {"spec": described["spec"], "launch": launch, "if_changed": args.if_changed}
     answer = _http(args).request("POST", f"/services/{name}", json=body)
     word = "loaded" if answer["created"] else "unchanged:"
@@ -176,6 +178,10 @@ def _load_parser(parser: argparse.ArgumentParser, name_optional: bool) -> None:
         help="make a new version only if the spec or code changed",
     )
     parser.add_argument("--image", help="load the service this image holds (built by brass images)")
+    parser.add_argument(
+        "--network",
+        help="with --image: a Docker network its workers join (if BRASS_WORKER_NETWORKS allows)",
+    )
     _client_flags(parser)
 
 
@@ -396,6 +402,7 @@ def main(argv: list[str] | None = None) -> int:
     imgs.add_argument("--rebuild", action="store_true", help="base: build it again")
     imgs.add_argument("--dockerfile", type=Path, help="build: a Dockerfile (default DIR's)")
     imgs.add_argument("--if-changed", action="store_true")
+    imgs.add_argument("--network", help="load: a Docker network its workers may join")
     _client_flags(imgs)
     imgs.set_defaults(run=_guarded(cmd_images))
 

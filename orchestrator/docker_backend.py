@@ -6,8 +6,10 @@ supervisor only, never the service process), as user 10001, with a read-only roo
 sized to its CPUs. Its datasets are bind-mounted read-only at ``/datasets/<resource>`` (one
 host folder per dataset version, shared by every worker of it). It has **no network**: it
 reaches Valkey through the Unix socket mounted at ``/run/brass`` (``Settings.valkey_socket``)
-as its queue's ACL user. A service that needs more network says so in its deployment (see
-``docs/architecture.md``), not here.
+as its queue's ACL user. A service that needs a network (an outside API, a licence server)
+is loaded with ``brass load --network NAME``; its workers join that Docker network only if
+the operator lists it in ``BRASS_WORKER_NETWORKS``, else they are not started, with the
+reason in the orchestrator's log.
 
 Containers carry labels (service, version, queue, worker id, and this Brass's instance), and
 the worker id is the container's name; an orchestrator restarting finds its running containers
@@ -86,6 +88,7 @@ class DockerBackend:
             inside = f"{DATASETS_IN_CONTAINER}/{mount.resource}"
             volumes[str(mount.source)] = {"bind": inside, "mode": "ro"}
             command += ["--bind", f"{mount.resource}={mount.dataset}={inside}"]
+        network = self._network(spec)
         cpus = self.settings.worker_cpus
         threads = str(max(1, int(cpus)))
         container = self.client.containers.run(
@@ -102,7 +105,7 @@ class DockerBackend:
             mem_limit=f"{self.settings.worker_memory_mb}m",
             nano_cpus=int(cpus * 1e9),
             pids_limit=self.settings.worker_pids,
-            network_mode="none",
+            network_mode=network,
             environment={
                 **self._settings_env(),
                 "BRASS_REDIS_URL": self._socket_url(spec.redis_url or self.settings.redis_url),
@@ -122,6 +125,19 @@ class DockerBackend:
         )
         self._read_at = 0.0
         return WorkerHandle(spec.worker_id, spec.queue, container.id)
+
+    def _network(self, spec: WorkerSpec) -> str:
+        """``none``, unless the service asks for a network the operator allows."""
+        wanted = spec.launch.get("network")
+        if not wanted:
+            return "none"
+        allowed = {n.strip() for n in self.settings.worker_networks.split(",") if n.strip()}
+        if wanted not in allowed:
+            raise ValueError(
+                f"{spec.service_ref} asks for the network {wanted!r}, which the operator has "
+                "not allowed (BRASS_WORKER_NETWORKS)"
+            )
+        return str(wanted)
 
     def _settings_env(self) -> dict[str, str]:
         """Only what a worker reads (an image of another Brass version may not know the

@@ -333,3 +333,31 @@ def _healthy(url: str) -> bool:
         return httpx.get(f"{url}/healthz", timeout=2).status_code == 200
     except httpx.HTTPError:
         return False
+
+
+def test_a_service_joins_a_network_only_if_the_operator_allows_it(
+    engine: Any, built: dict[str, Any], tmp_path
+):
+    from orchestrator.backend import WorkerSpec
+    from orchestrator.docker_backend import DockerBackend
+
+    name = f"brass-test-{secrets.token_hex(3)}"
+    network = engine.networks.create(name, internal=True)
+    launch = {**built["Echo"].launch, "network": name}
+    spec = WorkerSpec(
+        f"w-{secrets.token_hex(4)}", "example/Echo@1", p.QueueInfo("example/Echo", 1), launch
+    )
+    socket = str(tmp_path / "socket" / "valkey.sock")
+    closed = DockerBackend(Settings(data_dir=tmp_path, valkey_socket=socket))
+    try:
+        with pytest.raises(ValueError, match="BRASS_WORKER_NETWORKS"):
+            closed.start(spec)
+        opened = DockerBackend(
+            Settings(data_dir=tmp_path, valkey_socket=socket, worker_networks=name)
+        )
+        handle = opened.start(spec)
+        container = engine.containers.get(handle.ref)
+        assert container.attrs["HostConfig"]["NetworkMode"] == name
+        container.remove(force=True)
+    finally:
+        network.remove()
