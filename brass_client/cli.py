@@ -124,7 +124,7 @@ def cmd_images(args: argparse.Namespace) -> int:
     cache = Settings.from_env().data_dir / "image-cache"
     cache.mkdir(parents=True, exist_ok=True)
     if args.action == "base":
-        print(images.ensure_base(client, cache, rebuild=args.rebuild))
+        print(images.ensure_base(client, cache, rebuild=args.rebuild, from_image=args.from_image))
         return 0
     if not args.name:
         raise ValueError(f"images {args.action} needs a service name, as example/Kinematics")
@@ -152,11 +152,8 @@ def build_docker_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--if-changed", action="store_true")
     _client_flags(parser)
     args = parser.parse_args(argv)
-    args.action, args.folder, args.rebuild = (
-        "build",
-        str(args.context or args.dockerfile.parent),
-        False,
-    )
+    args.action, args.folder = "build", str(args.context or args.dockerfile.parent)
+    args.rebuild, args.from_image = False, None
     return _guarded(cmd_images)(args)
 
 
@@ -400,6 +397,12 @@ def main(argv: list[str] | None = None) -> int:
     imgs.add_argument("folder", nargs="?", help="build: its folder; load: the image")
     imgs.add_argument("--load", action="store_true", help="build: load it into Brass too")
     imgs.add_argument("--rebuild", action="store_true", help="base: build it again")
+    imgs.add_argument(
+        "--from",
+        dest="from_image",
+        help="base: build FROM this image (python:3.11-slim, where a registry is reachable) "
+        "instead of a debootstrapped Debian",
+    )
     imgs.add_argument("--dockerfile", type=Path, help="build: a Dockerfile (default DIR's)")
     imgs.add_argument("--if-changed", action="store_true")
     imgs.add_argument("--network", help="load: a Docker network its workers may join")

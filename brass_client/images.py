@@ -192,18 +192,27 @@ def _build(
 
 
 def ensure_base(
-    client: Any, cache: Path, progress: Progress = _print, rebuild: bool = False
+    client: Any,
+    cache: Path,
+    progress: Progress = _print,
+    rebuild: bool = False,
+    from_image: str | None = None,
 ) -> str:
-    """``brass/base:<version>`` (made offline unless it exists)."""
+    """``brass/base:<version>-<digest>`` (made unless it exists): offline from our rootfs, or
+    ``from_image`` (e.g. ``python:3.11-slim`` where a registry is reachable; pip may then
+    fetch what the host's wheels lack)."""
     tag = base_tag()
     if rebuild or not _has_image(client, tag):
-        _build_base(client, cache, tag, progress)
+        _build_base(client, cache, tag, progress, from_image)
     client.images.get(tag).tag("brass/base", "latest")  # what compose.yaml runs
     return tag
 
 
-def _build_base(client: Any, cache: Path, tag: str, progress: Progress) -> None:
-    ensure_rootfs(client, cache, progress)
+def _build_base(
+    client: Any, cache: Path, tag: str, progress: Progress, from_image: str | None
+) -> None:
+    if from_image is None:
+        ensure_rootfs(client, cache, progress)
     with tempfile.TemporaryDirectory(dir=cache) as tmp:
         context = Path(tmp)
         project = f"{_project_root()}[docker]"  # the SDK: an orchestrator can run from the base
@@ -214,7 +223,7 @@ def _build_base(client: Any, cache: Path, tag: str, progress: Progress) -> None:
             context,
             _DOCKER_DIR / "base.Dockerfile",
             tag,
-            {"BASE_IMAGE": ROOTFS_TAG, "OFFLINE": "1"},
+            {"BASE_IMAGE": from_image or ROOTFS_TAG, "OFFLINE": "" if from_image else "1"},
             progress,
         )
 
