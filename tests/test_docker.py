@@ -6,6 +6,7 @@ unusable engine fails the run."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import secrets
 import subprocess
@@ -38,11 +39,13 @@ def engine(tmp_path_factory: pytest.TempPathFactory) -> Any:
     from brass_client import images
 
     try:
-        return images.docker_client()
+        client = images.docker_client()
     except OSError as exc:
         if os.environ.get("CI") == "true":
             pytest.fail(f"CI needs a Docker engine for the docker tests: {exc}")
         pytest.skip(f"no Docker engine: {exc}")
+    yield client
+    client.close()
 
 
 @pytest.fixture(scope="module")
@@ -106,13 +109,21 @@ class DockerCluster:
         )
 
     def close(self) -> None:
-        self.orchestrator.shutdown()
-        for container in self.backend.client.containers.list(
-            all=True, filters={"label": [f"io.brass.instance={self.backend.instance}"]}
-        ):
-            container.remove(force=True)
-        self.cluster.close()
-        self.valkey.stop()
+        import docker.errors
+
+        try:
+            self.orchestrator.shutdown()
+            for container in self.backend.client.containers.list(
+                all=True, filters={"label": [f"io.brass.instance={self.backend.instance}"]}
+            ):
+                # The backend's own stop threads may be removing it at the same moment.
+                with contextlib.suppress(docker.errors.NotFound, docker.errors.APIError):
+                    container.remove(force=True)
+        finally:
+            self.orchestrator.redis.close()
+            self.backend.client.close()
+            self.cluster.close()
+            self.valkey.stop()
 
 
 @pytest.fixture
@@ -240,6 +251,7 @@ def test_an_orchestrator_restart_adopts_running_containers(
         again.step()
     assert [x.name for x in c.containers()] == [before]  # adopted, not duplicated
     assert [h.worker_id for h in again.queues[service].workers] == [before]
+    c.orchestrator.redis.close()
     c.orchestrator = again
 
 
@@ -270,7 +282,8 @@ def test_the_worker_user_reaches_valkey_only_through_the_socket(
         ]
     )
     assert code != 0 and b"NoPermission" in output
-    assert redis.Redis.from_url(c.valkey.url).hget(p.service_key("example/Echo"), "1") != b"{}"
+    with redis.Redis.from_url(c.valkey.url) as operator:
+        assert operator.hget(p.service_key("example/Echo"), "1") != b"{}"
 
 
 def test_compose_serves_a_call_and_down_leaves_nothing(
@@ -349,15 +362,15 @@ def test_a_service_joins_a_network_only_if_the_operator_allows_it(
     )
     socket = str(tmp_path / "socket" / "valkey.sock")
     closed = DockerBackend(Settings(data_dir=tmp_path, valkey_socket=socket))
+    opened = DockerBackend(Settings(data_dir=tmp_path, valkey_socket=socket, worker_networks=name))
     try:
         with pytest.raises(ValueError, match="BRASS_WORKER_NETWORKS"):
             closed.start(spec)
-        opened = DockerBackend(
-            Settings(data_dir=tmp_path, valkey_socket=socket, worker_networks=name)
-        )
         handle = opened.start(spec)
         container = engine.containers.get(handle.ref)
         assert container.attrs["HostConfig"]["NetworkMode"] == name
         container.remove(force=True)
     finally:
         network.remove()
+        closed.client.close()
+        opened.client.close()

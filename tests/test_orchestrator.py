@@ -183,5 +183,7 @@ def test_the_control_loop_over_a_fake_backend(tmp_path):
 
         orchestrator.shutdown()
         assert set(backend.stopped) == {"w-old", started}
+        orchestrator.redis.close()
+        r.close()
     finally:
         valkey.stop()
