@@ -22,6 +22,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from brass import protocol as p
 from brass.errors import InputError
 
 __all__ = [
@@ -31,6 +32,7 @@ __all__ = [
     "Principal",
     "new_key",
     "parse_token",
+    "stage_store",
 ]
 
 SCOPES = ("call", "datasets:write", "services:load", "admin")
@@ -129,6 +131,12 @@ class KeyRecord:
             "created_ms": self.created_ms,
             "rate_per_s": self.rate_per_s,
         }
+
+
+def stage_store(pipe: Any, record: KeyRecord) -> None:
+    """Add the commands that store a key to a pipeline (sync or asyncio)."""
+    pipe.hset(p.api_key_key(record.key_id), mapping=record.to_mapping())
+    pipe.sadd(p.KEYS_KEY, record.key_id)
 
 
 def _sha256(secret: str) -> str:

@@ -21,7 +21,7 @@ import redis.asyncio as aioredis
 from brass import core
 from brass import protocol as p
 from brass.errors import Forbidden, NotFound, TooManyRequests, Unauthorized
-from brass.keys import ANONYMOUS, KeyRecord, Principal, new_key, parse_token
+from brass.keys import ANONYMOUS, KeyRecord, Principal, new_key, parse_token, stage_store
 from brass_server.middleware import Middleware
 
 if TYPE_CHECKING:
@@ -70,8 +70,7 @@ class KeyStore:
             name, scopes, namespaces, created_ms=core.now_ms(), rate_per_s=rate_per_s
         )
         pipe = self.redis.pipeline(transaction=True)
-        pipe.hset(p.api_key_key(record.key_id), mapping=record.to_mapping())
-        pipe.sadd(p.KEYS_KEY, record.key_id)
+        stage_store(pipe, record)
         await pipe.execute()
         return token, record
 

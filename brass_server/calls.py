@@ -183,9 +183,9 @@ class CallBroker:
             result = p.CallResult.unpack(stored) if stored else None
         return record, result
 
-    async def cancel(self, call_id: str) -> str:
-        """Cancel a call: at once if still queued, else ask its worker. Returns the status."""
-        record, _ = await self.status(call_id)
+    async def cancel(self, call_id: str, record: dict[str, str]) -> str:
+        """Cancel a call (its ``record`` from ``status``): at once if still queued, else ask
+        its worker. Returns the status."""
         envelope = p.CallEnvelope(
             call_id, "", 0, record.get("method", ""), b"", {}, record.get("reply", ""), 0
         )

@@ -371,7 +371,7 @@ class CallStatusHandler(BaseHandler):
     async def delete(self, call_id: str) -> None:
         record, _ = await self.gateway.broker.status(call_id)
         self._check_owner(call_id, record)
-        status = await self.gateway.broker.cancel(call_id)
+        status = await self.gateway.broker.cancel(call_id, record)
         if status == "running":
             self.send({"call_id": call_id, "status": "cancelling"}, 202)
         else:

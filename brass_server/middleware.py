@@ -116,9 +116,6 @@ class Chain:
             except Exception:  # the response is gone: a broken hook must not hide others
                 log.exception("middleware %s failed after a request", hook)
 
-    def find(self, kind: type[Middleware]) -> Middleware | None:
-        return next((m for m in self.middlewares if isinstance(m, kind)), None)
-
 
 def _overrides(middleware: Middleware, hook: str) -> bool:
     return getattr(type(middleware), hook) is not getattr(Middleware, hook)

@@ -144,20 +144,9 @@ class Registry:
         removed = await self._remove(keys=[p.service_key(name)], args=[version or ""])
         if not removed:
             raise ServiceNotFound(f"no service named {name!r} is loaded", service=name)
-        if version is None:
-            await self.redis.srem(p.SERVICES_KEY, name)
-        else:
-            with contextlib.suppress(ServiceNotFound):
-                await self._reload(name)
+        if int(await self.redis.hget(p.service_key(name), "latest") or 0) == 0:
+            await self.redis.srem(p.SERVICES_KEY, name)  # no version left
         await self.redis.publish(p.REGISTRY_CHANNEL, p.announcement("service", name))
         self._cache.pop(name, None)
         log.info("removed %s versions %s", name, removed)
         return sorted(int(v) for v in removed)
-
-    async def _reload(self, name: str) -> None:
-        self._cache.pop(name, None)
-        try:
-            await self._load(name)
-        except ServiceNotFound:
-            await self.redis.srem(p.SERVICES_KEY, name)  # the last version went
-            raise

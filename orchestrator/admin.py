@@ -11,15 +11,14 @@ from typing import Any
 
 from brass import core
 from brass import protocol as p
-from brass.keys import KeyRecord, new_key, parse_token
+from brass.keys import KeyRecord, new_key, parse_token, stage_store
 
 __all__ = ["ensure_admin_key", "store_key"]
 
 
 def store_key(redis: Any, record: KeyRecord) -> None:
     pipe = redis.pipeline(transaction=True)
-    pipe.hset(p.api_key_key(record.key_id), mapping=record.to_mapping())
-    pipe.sadd(p.KEYS_KEY, record.key_id)
+    stage_store(pipe, record)
     pipe.execute()
 
 
