@@ -15,7 +15,9 @@ once and tested without a server (``tests/test_core.py``):
   ``trim_minid`` says where to trim the stream once they are read;
 - **queue registrations**: ``QueueRegistrations`` says when a caller must stamp a queue's
   registration again, so the orchestrator can prune queues nobody uses;
-- **call records**: ``describe_call`` is what ``GET /calls/{id}`` shows of one.
+- **call records**: ``describe_call`` is what ``GET /calls/{id}`` shows of one;
+- **scaling limits**: ``Limits`` (a queue's min, max and target calls per worker) and
+  ``limits_for``, which picks a queue's own from the ``brass:scaling`` hash.
 """
 
 from __future__ import annotations
@@ -28,11 +30,12 @@ from typing import Any
 
 from brass import codecs
 from brass import protocol as p
-from brass.errors import DatasetNotFound, ServiceNotFound, VersionNotFound
+from brass.errors import DatasetNotFound, InputError, ServiceNotFound, VersionNotFound
 
 __all__ = [
     "DEADLINE_GRACE_S",
     "DatasetEntry",
+    "Limits",
     "QueueRegistrations",
     "ServiceEntry",
     "ServiceRecord",
@@ -40,6 +43,7 @@ __all__ = [
     "decode_outputs",
     "decode_service_hash",
     "describe_call",
+    "limits_for",
     "new_envelope",
     "now_ms",
     "record_ttl_s",
@@ -323,3 +327,65 @@ def describe_call(
         else:
             body["error"] = result.error
     return body
+
+
+# --- scaling limits ---------------------------------------------------------------------
+
+#: The most workers one queue may be given.
+MAX_WORKERS_CAP = 256
+
+
+@dataclass(frozen=True)
+class Limits:
+    """A queue's bounds, set per service or per version (``brass scale``)."""
+
+    min: int = 0
+    max: int = 8
+    target: float = 1.0  # calls (waiting or running) per worker
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.min <= MAX_WORKERS_CAP:
+            raise InputError("min", f"must be a whole number in [0, {MAX_WORKERS_CAP}]")
+        if not 1 <= self.max <= MAX_WORKERS_CAP:
+            raise InputError("max", f"must be a whole number in [1, {MAX_WORKERS_CAP}]")
+        if self.min > self.max:
+            raise InputError("min", f"must not exceed max ({self.max}), not {self.min}")
+        if not 0 < self.target <= 1000:
+            raise InputError("target", "must be a number of calls per worker in (0, 1000]")
+
+    def to_dict(self) -> dict[str, float]:
+        return {"min": self.min, "max": self.max, "target": self.target}
+
+    @classmethod
+    def parse(cls, given: object, base: Limits | None = None) -> Limits:
+        """Limits from a mapping (of a request or of the store); fields it lacks from ``base``."""
+        if not isinstance(given, dict):
+            raise InputError("scaling", "must be an object with min, max and/or target")
+        unknown = set(given) - {"min", "max", "target"}
+        if unknown:
+            raise InputError(sorted(unknown)[0], "is not a scaling limit (min, max, target)")
+        base = base or cls()
+        values = {**base.to_dict(), **given}
+        for name in ("min", "max"):
+            value = values[name]
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise InputError(name, f"must be a whole number, not {value!r}")
+        target = values["target"]
+        if isinstance(target, bool) or not isinstance(target, int | float):
+            raise InputError("target", f"must be a number, not {target!r}")
+        return cls(int(values["min"]), int(values["max"]), float(target))
+
+
+def limits_for(
+    raw: Mapping[bytes, bytes], service: str, version: int, default: Limits
+) -> tuple[Limits, str]:
+    """A queue's limits from the ``SCALING_KEY`` hash: the version's own, else its service's,
+    else ``default``; and which of these they are (``version``, ``service``, ``default``)."""
+    for field_, source in ((f"{service}@{version}", "version"), (service, "service")):
+        stored = raw.get(field_.encode())
+        if stored:
+            try:
+                return Limits.parse(json.loads(stored), default), source
+            except (ValueError, InputError):
+                continue  # written by a newer Brass, or by hand: ignore it
+    return default, "default"

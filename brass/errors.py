@@ -23,8 +23,11 @@ and the client raises the same type back from the structured body
     │   ├── DeadlineExceeded        504
     │   ├── CallCancelled           409
     │   ├── NoWorkerAvailable       503   no worker took the call within the bounded wait
+    │   ├── ServiceUnavailable      502   the service cannot start (its ``@startup`` or import
+    │   │                                 failed): names its error and where its log is
     │   └── WorkerLost              502   every worker that took the call died (dead-lettered)
     ├── Conflict                    409   e.g. a dataset version that already exists
+    ├── StoreUnavailable            503   the gateway cannot reach Valkey (restarting?)
     └── TransportError              503   the client could not reach the server
 """
 
@@ -52,6 +55,8 @@ __all__ = [
     "RequestError",
     "ServiceError",
     "ServiceNotFound",
+    "ServiceUnavailable",
+    "StoreUnavailable",
     "TooManyRequests",
     "TransportError",
     "Unauthorized",
@@ -168,12 +173,36 @@ class NoWorkerAvailable(CallFailed):
     status = 503
 
 
+class ServiceUnavailable(CallFailed):
+    """The service's workers cannot start; ``reason`` and ``exception`` say why, ``log``
+    where to read more. Calls fail at once until a start succeeds."""
+
+    status = 502
+
+    @classmethod
+    def of(cls, described: dict[str, Any]) -> ServiceUnavailable:
+        """From the orchestrator's description of the queue (``brass:unavailable``)."""
+        message = (
+            f"{described.get('service')} cannot start: {described.get('exception')}: "
+            f"{described.get('reason')} (see `{described.get('log')}`)"
+        )
+        details = {k: described[k] for k in ("service", "exception", "reason", "log", "since_ms")
+                   if k in described}  # fmt: skip
+        return cls(message, **details)
+
+
 class WorkerLost(CallFailed):
     status = 502
 
 
 class Conflict(BrassError):
     status = 409
+
+
+class StoreUnavailable(BrassError):
+    """The gateway cannot reach Valkey; retry in a moment (``retry_after_s``)."""
+
+    status = 503
 
 
 class TransportError(BrassError):

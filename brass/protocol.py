@@ -140,6 +140,25 @@ def worker_key(worker_id: str) -> str:
 
 
 WORKER_PATTERN = f"{PREFIX}:worker:*"
+#: A worker whose service could not start exits with this code, after writing why into its
+#: heartbeat key (``startup_failed``: the error), kept for ``STARTUP_FAILURE_TTL_S``.
+STARTUP_FAILED_EXIT = 3
+STARTUP_FAILURE_TTL_S = 300
+#: The consumer name under which the orchestrator fails the queued calls of a service that
+#: cannot start (a name no worker has: worker ids are ``w-...`` or ``host-pid-...``).
+ORCHESTRATOR_CONSUMER = "brass:orchestrator"
+#: Hash: ``<service>`` or ``<service>@<version>`` -> scaling limits JSON (``min``, ``max``,
+#: ``target``); a version's own limits win over its service's. Written by the gateway
+#: (``PUT /services/{ns}/{name}/_scaling``), read by the orchestrator every step.
+SCALING_KEY = f"{PREFIX}:scaling"
+#: Hash: queue name -> the error (JSON) of a queue whose service cannot start; calls to it
+#: fail at once (``ServiceUnavailable``). Written by the orchestrator, announced as
+#: ``"unavailable <queue>"`` on ``REGISTRY_CHANNEL``, cached by gateways.
+UNAVAILABLE_KEY = f"{PREFIX}:unavailable"
+#: String: the orchestrator's latest view and decisions (JSON, ``STATUS_TTL_S``), which the
+#: gateway serves as ``GET /status`` and exports in ``GET /metrics``.
+STATUS_KEY = f"{PREFIX}:orchestrator:status"
+STATUS_TTL_S = 10
 SERVICES_KEY = f"{PREFIX}:services"  # set of service names
 
 

@@ -89,6 +89,10 @@ class Settings:
     #: Valkey's Unix socket, the only way into Valkey from a container (``brass up --backend
     #: docker`` sets it); its folder is mounted into every worker container.
     valkey_socket: str = ""
+    #: When the embedded Valkey writes its append-only file to disk: ``everysec`` (a crash of
+    #: the machine or a SIGKILL of Valkey may lose the last second of accepted calls) or
+    #: ``always`` (nothing accepted is lost; each write waits for the disk, ~0.1-0.3 ms).
+    valkey_fsync: str = "everysec"
     #: Docker networks a service may ask its workers to join (``launch["network"]``, set by
     #: ``brass load --network``), comma-separated. Workers of every other service have no
     #: network at all: only Valkey's socket.
@@ -97,10 +101,19 @@ class Settings:
     worker_cpus: float = 1.0
     worker_memory_mb: int = 2048
     worker_pids: int = 512
-    #: Orchestrator: workers per queue, and how long an idle worker is kept.
-    min_workers: int = 1
-    max_workers: int = 4
-    idle_timeout_s: float = 300.0
+    #: Orchestrator: workers per queue unless a service was given its own (``brass scale``):
+    #: at least ``min_workers`` for the latest version of a service without data resources
+    #: (every other queue may go to zero), at most ``max_workers``.
+    min_workers: int = 0
+    max_workers: int = 8
+    #: Calls (waiting or running) per worker the orchestrator aims at.
+    target_per_worker: float = 1.0
+    #: Fewer workers only once the load has asked for fewer for this long...
+    downscale_delay_s: float = 30.0
+    #: ... and none only after this long without any work.
+    idle_to_zero_s: float = 300.0
+    #: More workers only once the load per worker exceeds the target by this fraction.
+    scale_tolerance: float = 0.1
 
     @classmethod
     def from_env(cls, environ: Mapping[str, str] | None = None, **overrides: Any) -> Settings:
@@ -139,6 +152,10 @@ class Settings:
             raise SettingsError(
                 f"BRASS_PUBLIC_CALLS={self.public_calls!r}: must be auto, yes or no"
             )
+        if self.valkey_fsync not in ("always", "everysec"):
+            raise SettingsError(
+                f"BRASS_VALKEY_FSYNC={self.valkey_fsync!r}: must be always or everysec"
+            )
         if self.backend not in ("process", "docker"):
             raise SettingsError(f"BRASS_BACKEND={self.backend!r}: must be process or docker")
 
@@ -149,6 +166,10 @@ class Settings:
     def admin_key_file(self) -> Path:
         """Where ``brass up`` keeps the operator's admin key (mode 0600)."""
         return self.data_dir / "admin.key"
+
+    def worker_log_dir(self, service: str) -> Path:
+        """Where the logs of ``service``'s workers are kept (``brass logs`` reads them)."""
+        return self.data_dir / "logs" / service
 
     @property
     def loopback_only(self) -> bool:

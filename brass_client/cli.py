@@ -1,4 +1,5 @@
-"""Command-line tools: ``brass`` (up, call, services, datasets, load), and the classic
+"""Command-line tools: ``brass`` (up, call, services, datasets, load, images, keys, and the
+operators' scale, status and logs of ``ops_cli``), and the classic
 ``brass_load_service`` and ``brass_create_dataset``. Errors print one line, never a traceback."""
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from brass.names import check_name
 from brass.service import spec_of
 from brass.settings import DEFAULT_URL, LOOPBACK_HOSTS, Settings
 from brass_client import DatasetClient, connect, connect_to_dataset
+from brass_client.ops_cli import add_commands
 from brass_client.transport import HTTPTransport
 
 __all__ = ["build_docker_main", "create_dataset_main", "load_service_main", "main"]
@@ -90,10 +92,17 @@ def cmd_load(args: argparse.Namespace) -> int:
     name = args.name or f"{args.namespace}/{cls.__name__}"
     check_name(name, "name")
     body = {"spec": spec_of(cls), "launch": launch, "if_changed": args.if_changed}
-    answer = _http(args).request("POST", f"/services/{name}", json=body)
+    answer = _http(args).request("POST", f"/services/{name}", json=_with_scaling(args, body))
     word = "loaded" if answer["created"] else "unchanged:"
     print(f"{word} {answer['name']} version {answer['version']}")
     return 0
+
+
+def _with_scaling(args: argparse.Namespace, body: dict[str, Any]) -> dict[str, Any]:
+    """``body`` with the worker limits ``--min``/``--max`` asked for (the service's own)."""
+    given = {k: getattr(args, k, None) for k in ("min", "max")}
+    scaling = {k: v for k, v in given.items() if v is not None}
+    return {**body, "scaling": scaling} if scaling else body
 
 
 def _load_image(args: argparse.Namespace, name: str | None, ref: str) -> int:
@@ -110,7 +119,7 @@ def _load_image(args: argparse.Namespace, name: str | None, ref: str) -> int:
     if getattr(args, "network", None):
         launch["network"] = args.network  # joined only where the operator allows it
     body = {"spec": described["spec"], "launch": launch, "if_changed": args.if_changed}
-    answer = _http(args).request("POST", f"/services/{name}", json=body)
+    answer = _http(args).request("POST", f"/services/{name}", json=_with_scaling(args, body))
     word = "loaded" if answer["created"] else "unchanged:"
     print(f"{word} {answer['name']} version {answer['version']} ({ref})")
     return 0
@@ -179,6 +188,8 @@ def _load_parser(parser: argparse.ArgumentParser, name_optional: bool) -> None:
         "--network",
         help="with --image: a Docker network its workers join (if BRASS_WORKER_NETWORKS allows)",
     )
+    parser.add_argument("--min", type=int, help="workers kept without calls (brass scale)")
+    parser.add_argument("--max", type=int, help="most workers at once (brass scale)")
     _client_flags(parser)
 
 
@@ -421,6 +432,8 @@ def main(argv: list[str] | None = None) -> int:
     keys.add_argument("--rate-per-s", type=float, default=0.0, help="calls per second (0: default)")
     _client_flags(keys)
     keys.set_defaults(run=_guarded(cmd_keys))
+
+    add_commands(sub, _client_flags, _guarded, _http)
 
     args = parser.parse_args(argv)
     if args.command == "datasets" and args.action != "list" and not args.name:

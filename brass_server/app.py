@@ -17,10 +17,13 @@ from brass_server.handlers import (
     CallHandler,
     CallStatusHandler,
     HealthHandler,
+    MetricsHandler,
     NotFoundHandler,
     OpenAPIHandler,
+    ScalingHandler,
     ServiceHandler,
     ServicesHandler,
+    StatusHandler,
 )
 from brass_server.middleware import Route, access_log, namespace_is_first
 from brass_server.pages import IndexHandler
@@ -41,6 +44,8 @@ def make_app(gateway: Gateway) -> tornado.web.Application:
         (r"/", IndexHandler, kw("index", page=True)),
         (r"/healthz", HealthHandler, kw("health")),
         (r"/openapi.json", OpenAPIHandler, kw("openapi")),
+        (r"/status", StatusHandler, kw("status")),
+        (r"/metrics", MetricsHandler, kw("metrics")),
         (r"/services/?", ServicesHandler, kw("services")),
         (
             rf"/services/({segment})/({segment})/?",
@@ -48,6 +53,16 @@ def make_app(gateway: Gateway) -> tornado.web.Application:
             kw(
                 "service",
                 scopes={"POST": "services:load", "DELETE": "services:load"},
+                namespace=namespace_is_first,
+            ),
+        ),
+        (
+            # Before the call route: a method name never starts with "_".
+            rf"/services/({segment})/({segment})/_scaling",
+            ScalingHandler,
+            kw(
+                "scaling",
+                scopes={"PUT": "services:load", "DELETE": "services:load"},
                 namespace=namespace_is_first,
             ),
         ),

@@ -49,6 +49,8 @@ class CallBroker:
         self._trimmer: asyncio.Task[None] | None = None
         self._trim_after = "0-0"
         self._registrations = core.QueueRegistrations()
+        #: Synchronous calls withdrawn because no worker took them in time (``/metrics``).
+        self.withdrawn = 0
         self._withdraw = redis.register_script(p.WITHDRAW_SCRIPT)
         self._cancel = redis.register_script(p.CANCEL_SCRIPT)
 
@@ -140,6 +142,7 @@ class CallBroker:
             )
             withdrawn = await self._withdraw_with(envelope, unserved, notify=False)
             if withdrawn is not None:
+                self.withdrawn += 1
                 return withdrawn
             remaining_s = envelope.deadline_ms / 1000 - time.time() + core.DEADLINE_GRACE_S
             with contextlib.suppress(TimeoutError):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -15,6 +16,7 @@ from brass_server.auth import Authenticate, KeyStore, RateLimit
 from brass_server.calls import CallBroker
 from brass_server.datasets import DatasetStore
 from brass_server.edge import HostCheck, OriginCheck
+from brass_server.metrics import GatewayMetrics
 from brass_server.middleware import BodyLimit, Chain, Middleware, RequestStats
 from brass_server.registry import Registry
 
@@ -51,6 +53,9 @@ class Gateway:
     #: ``Host`` names answered (None: any) and origins allowed, from the settings.
     host_names: frozenset[str] | None
     origins: frozenset[str]
+    metrics: GatewayMetrics = field(default_factory=GatewayMetrics)
+    #: Queues whose service cannot start (the orchestrator says so): their calls fail at once.
+    unavailable: dict[str, dict[str, Any]] = field(default_factory=dict)
     _listener: asyncio.Task[None] = field(init=False)
     _pubsub: Any = field(init=False)
 
@@ -78,6 +83,7 @@ class Gateway:
         await self.redis.ping()
         self._pubsub = self.redis.pubsub()
         await self._pubsub.subscribe(p.REGISTRY_CHANNEL)
+        await self._load_unavailable()
         self._listener = asyncio.create_task(self._listen(self._pubsub))
         await self.broker.start()
 
@@ -99,10 +105,30 @@ class Gateway:
                 self.datasets.forget()
                 self.keys.forget()
                 await asyncio.sleep(0.5)
+                with contextlib.suppress(aioredis.ConnectionError, OSError):
+                    await self._load_unavailable()
                 continue
             if message and message.get("type") == "message":
                 kind, name = p.parse_announcement(message["data"])
                 if kind == "key":
                     self.keys.forget(name)
+                elif kind == "unavailable":
+                    await self._load_unavailable(name)
                 else:
                     (self.registry if kind == "service" else self.datasets).forget(name)
+
+    async def _load_unavailable(self, queue: str | None = None) -> None:
+        """Read which queues cannot start: all of them, or ``queue`` only."""
+        found: dict[Any, Any]
+        if queue is None:
+            found = await self.redis.hgetall(p.UNAVAILABLE_KEY)
+            self.unavailable.clear()
+        else:
+            raw = await self.redis.hget(p.UNAVAILABLE_KEY, queue)
+            self.unavailable.pop(queue, None)
+            found = {queue: raw} if raw else {}
+        for name, raw in found.items():
+            with contextlib.suppress(ValueError, TypeError):
+                described = json.loads(raw)
+                if isinstance(described, dict):
+                    self.unavailable[name.decode() if isinstance(name, bytes) else name] = described

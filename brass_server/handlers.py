@@ -4,10 +4,13 @@ format; the gateway never runs service code and never answers with HTML or a tra
 from __future__ import annotations
 
 import functools
+import json
 import logging
+import time
 import traceback
 from typing import Any
 
+import redis.exceptions
 import tornado.web
 
 from brass import codecs, core
@@ -20,12 +23,15 @@ from brass.errors import (
     MethodNotAllowed,
     NotFound,
     PayloadTooLarge,
+    ServiceUnavailable,
+    StoreUnavailable,
     TooManyRequests,
     UnsupportedFormat,
 )
 from brass.keys import ANONYMOUS, Principal
 from brass.names import parse_ref
 from brass_server.gateway import Gateway
+from brass_server.metrics import CONTENT_TYPE as METRICS_TYPE
 from brass_server.middleware import Route
 from brass_server.openapi import openapi_document
 
@@ -164,6 +170,11 @@ class BaseHandler(tornado.web.RequestHandler):
         exc = kwargs.get("exc_info", (None, None, None))[1]
         if isinstance(exc, BrassError):
             error = exc
+        elif isinstance(exc, redis.exceptions.ConnectionError | redis.exceptions.TimeoutError):
+            error = StoreUnavailable(
+                "the gateway cannot reach Valkey (restarting?); try again in a moment",
+                retry_after_s=1,
+            )
         elif isinstance(exc, tornado.web.HTTPError):
             error = _http_error(exc.status_code, exc.log_message or self._reason)
         else:
@@ -173,13 +184,16 @@ class BaseHandler(tornado.web.RequestHandler):
             if self.gateway.settings.debug and exc is not None:
                 error = BrassError(f"internal error in the gateway: {exc}")
                 error.details["traceback"] = "".join(traceback.format_exception(exc))
-        if isinstance(error, TooManyRequests):
+        if isinstance(error, TooManyRequests | StoreUnavailable):
             self.set_header("Retry-After", str(error.details.get("retry_after_s", 1)))
         self.send({"error": error.to_dict()}, error.status, self.response_format())
 
     def log_exception(self, typ: Any, value: Any, tb: Any) -> None:
         if isinstance(value, BrassError):
             return  # a client's mistake, answered in the body; not a server fault
+        if isinstance(value, redis.exceptions.ConnectionError | redis.exceptions.TimeoutError):
+            log.warning("%s %s: Valkey is away: %s", self.request.method, self.request.path, value)
+            return
         super().log_exception(typ, value, tb)
 
 
@@ -259,9 +273,16 @@ class ServiceHandler(BaseHandler):
                 "load an image instead",
                 field="launch",
             )
+        limits = None
+        if body.get("scaling") is not None:
+            limits = core.Limits.parse(body["scaling"])  # checked before anything is written
         version, created = await self.gateway.registry.register(
             f"{ns}/{name}", body["spec"], launch, if_changed=bool(body.get("if_changed"))
         )
+        if limits is not None:
+            await self.gateway.redis.hset(
+                p.SCALING_KEY, f"{ns}/{name}", json.dumps(limits.to_dict())
+            )
         self.send(
             {"name": f"{ns}/{name}", "version": version, "created": created},
             201 if created else 200,
@@ -278,6 +299,22 @@ class CallHandler(BaseHandler):
     """``POST /services/{ns}/{name}[@{version}]/{method}``: one call."""
 
     async def post(self, ns: str, name: str, method: str) -> None:
+        began = time.perf_counter()
+        try:
+            result = await self._call(ns, name, method)
+        except BrassError as exc:
+            self._observe(ns, name, method, began, type(exc).__name__)
+            raise
+        if result is not None:
+            error = None if result.ok else str((result.error or {}).get("type", "BrassError"))
+            self._observe(ns, name, method, began, error)
+
+    def _observe(self, ns: str, name: str, method: str, began: float, error: str | None) -> None:
+        service = f"{ns}/{name}".partition("@")[0]
+        self.gateway.metrics.observe(service, method, time.perf_counter() - began, error)
+
+    async def _call(self, ns: str, name: str, method: str) -> p.CallResult | None:
+        """Run one call; its result (None for an asynchronous call, answered 202)."""
         fmt_out = self.response_format()
         body = self.decode_body(self.body)
         if not isinstance(body, dict):
@@ -300,14 +337,19 @@ class CallHandler(BaseHandler):
             is_async=is_async,
             meta={"principal": self.principal.key_id} if self.principal.key_id else None,
         )
+        if self.gateway.unavailable:
+            described = self.gateway.unavailable.get(envelope.queue)
+            if described is not None:  # its service cannot start: say so now, not in 30 s
+                raise ServiceUnavailable.of(described)
         self.set_header("X-Brass-Call-Id", envelope.id)
         if is_async:
             await self.gateway.broker.submit(envelope)
             self.set_header("Location", f"/calls/{envelope.id}")
             self.send({"call_id": envelope.id, "status": p.QUEUED}, 202, fmt_out)
-            return
+            return None
         result = await self.gateway.broker.call(envelope)
         self.send_result(result, fmt_out)
+        return result
 
     def send_result(self, result: p.CallResult, fmt: str) -> None:
         if not result.ok:
@@ -391,3 +433,77 @@ class OpenAPIHandler(BaseHandler):
         for name in await self.gateway.registry.names():
             services.append(await self.gateway.registry.get(name))
         self.send(openapi_document(services), fmt=codecs.JSON)
+
+
+class ScalingHandler(BaseHandler):
+    """``/services/{ns}/{name}[@{version}]/_scaling``: the queue limits the orchestrator keeps
+    (``_`` never starts a method name). ``GET`` shows them and where they come from; ``PUT``
+    ``{"min": .., "max": .., "target": ..}`` (any of them) sets them for the service, or for
+    one version when the name carries it; ``DELETE`` goes back to the defaults."""
+
+    async def get(self, ns: str, name: str) -> None:
+        service_name, version = _service_ref(ns, name)
+        found = await self.gateway.registry.get(service_name, version)
+        raw: Any = await self.gateway.redis.hgetall(p.SCALING_KEY)
+        default = core.Limits(
+            self.gateway.settings.min_workers,
+            self.gateway.settings.max_workers,
+            self.gateway.settings.target_per_worker,
+        )
+        limits, source = core.limits_for(raw, service_name, found.version, default)
+        self.send(
+            {"name": service_name, "version": found.version, "source": source,
+             **limits.to_dict()}
+        )  # fmt: skip
+
+    async def put(self, ns: str, name: str) -> None:
+        service_name, version = _service_ref(ns, name)
+        found = await self.gateway.registry.get(service_name, version)
+        field = service_name if version is None else f"{service_name}@{found.version}"
+        stored = await self.gateway.redis.hget(p.SCALING_KEY, field)
+        base = core.Limits.parse(json.loads(stored)) if stored else None
+        limits = core.Limits.parse(self.decode_body(self.body), base)
+        await self.gateway.redis.hset(p.SCALING_KEY, field, json.dumps(limits.to_dict()))
+        log.info("scaling of %s set to %s", field, limits.to_dict())
+        self.send({"name": field, **limits.to_dict()})
+
+    async def delete(self, ns: str, name: str) -> None:
+        service_name, version = _service_ref(ns, name)
+        found = await self.gateway.registry.get(service_name, version)
+        field = service_name if version is None else f"{service_name}@{found.version}"
+        await self.gateway.redis.hdel(p.SCALING_KEY, field)
+        self.send({"name": field, "source": "default"})
+
+
+async def _orchestrator_status(gateway: Gateway) -> dict[str, Any] | None:
+    raw = await gateway.redis.get(p.STATUS_KEY)
+    try:
+        status = json.loads(raw) if raw else None
+    except ValueError:
+        return None
+    return status if isinstance(status, dict) else None
+
+
+class StatusHandler(BaseHandler):
+    """``GET /status``: the orchestrator's latest view of every queue and worker (what
+    ``brass status`` shows); ``orchestrator: false`` when it has not reported lately."""
+
+    async def get(self) -> None:
+        status = await _orchestrator_status(self.gateway)
+        self.send(
+            {
+                "orchestrator": status is not None,
+                "gateway": {"in_flight": self.gateway.broker.in_flight},
+                **(status or {"queues": {}, "workers": []}),
+            }
+        )
+
+
+class MetricsHandler(BaseHandler):
+    """``GET /metrics``: Prometheus text (``brass_server.metrics``)."""
+
+    async def get(self) -> None:
+        status = await _orchestrator_status(self.gateway)
+        broker = self.gateway.broker
+        self.set_header("Content-Type", METRICS_TYPE)
+        self.finish(self.gateway.metrics.render(status, broker.withdrawn, broker.in_flight))

@@ -42,11 +42,10 @@ def main(argv: list[str] | None = None) -> int:
         worker = Supervisor(
             settings, name, version, bindings, mounts, burst=args.burst, worker_id=args.id
         )
-        worker.run()
+        return worker.run()
     except Exception as exc:  # a worker that cannot start says why in one line
         print(f"brass_worker: {exc}", file=sys.stderr)
         return 1
-    return 0
 
 
 if __name__ == "__main__":

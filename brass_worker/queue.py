@@ -235,5 +235,9 @@ class QueueOps:
     def beat(self, state: dict[str, Any]) -> None:
         self.redis.set(p.worker_key(self.worker_id), json.dumps(state), ex=p.HEARTBEAT_TTL_S)
 
+    def record_startup_failure(self, state: dict[str, Any]) -> None:
+        """Why this worker's service could not start, for the orchestrator to read."""
+        self.redis.set(p.worker_key(self.worker_id), json.dumps(state), ex=p.STARTUP_FAILURE_TTL_S)
+
     def leave(self) -> None:
         self.redis.delete(p.worker_key(self.worker_id))

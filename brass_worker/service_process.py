@@ -4,11 +4,16 @@ It reads calls (``XREADGROUP``), starts them (the start script), runs them and s
 results, so a call costs no hop through another process. Its supervisor (``supervisor.py``)
 watches the shared ``CallSlot``: it extends leases, beats the heartbeat, and kills this
 process when a call passes its deadline or is cancelled.
+
+When Valkey goes away (a restart), reading waits with a jittered back-off, and a finished
+call's result is kept and stored once Valkey is back (its entry stays pending meanwhile, so
+it is not lost if this process dies first).
 """
 
 from __future__ import annotations
 
 import logging
+import random
 import signal
 import time
 import traceback
@@ -45,6 +50,34 @@ log = logging.getLogger("brass.worker")
 _IDLE_BLOCK_MS = 500
 #: Entries this consumer left pending in a previous life, taken up at start.
 _OWN_PENDING_BATCH = 100
+#: Back-off while Valkey is away: from the first to the last, doubling, with jitter.
+_RECONNECT_FIRST_S = 0.05
+_RECONNECT_LAST_S = 1.0
+#: A finished call's result is kept this long for Valkey to come back (then the call is left
+#: to be redelivered: its entry is still pending).
+_STORE_PATIENCE_S = 120.0
+
+
+def retrying(action: Any, patience_s: float | None = None, until: Any = None) -> Any:
+    """``action()``, retried with a jittered back-off while Valkey is away; after
+    ``patience_s`` (None: forever) the ``ConnectionError`` is raised; once ``until()`` is
+    true, None is returned instead (a read a draining process no longer needs)."""
+    pause = _RECONNECT_FIRST_S
+    began = time.monotonic()
+    warned = False
+    while True:
+        try:
+            return action()
+        except redis.ConnectionError as exc:
+            if patience_s is not None and time.monotonic() - began > patience_s:
+                raise
+            if until is not None and until():
+                return None
+            if not warned:
+                log.warning("Valkey is away (%s); retrying", exc)
+                warned = True
+            time.sleep(pause * (0.5 + random.random()))
+            pause = min(pause * 2, _RECONNECT_LAST_S)
 
 
 def service_error(exc: BaseException, debug: bool) -> ServiceError:
@@ -118,18 +151,25 @@ class ServiceProcess:
     def serve(self) -> None:
         # Calls this consumer took but did not finish (its previous process was killed while
         # running them, e.g. just after finishing a call that then passed its deadline).
-        own = self.ops.read("0", count=_OWN_PENDING_BATCH)
+        own = retrying(lambda: self.ops.read("0", count=_OWN_PENDING_BATCH))
         for entry_id, fields in own[0][1] if own else []:
             if fields:
-                self._take(entry_id, fields, self.ops.deliveries(entry_id), read_next=False)
+                attempt = retrying(lambda e=entry_id: self.ops.deliveries(e))
+                self._take(entry_id, fields, attempt, read_next=False)
         pending: Any = None
+
+        def draining() -> bool:
+            return self.slot.stopping
+
         while not self.slot.stopping:
             if not pending or not pending[0][1]:
-                if self._reclaim():
+                if retrying(self._reclaim, until=draining):
                     continue
-                pending = self.ops.read(">", block_ms=_IDLE_BLOCK_MS)
+                pending = retrying(
+                    lambda: self.ops.read(">", block_ms=_IDLE_BLOCK_MS), until=draining
+                )
                 if not pending:
-                    if self.burst and not self.ops.has_pending():
+                    if self.burst and not retrying(self.ops.has_pending, until=draining):
                         return
                     continue
             entry_id, fields = pending[0][1][0]
@@ -163,12 +203,12 @@ class ServiceProcess:
         if attempt > 1:
             # A redelivery: its call may have finished, or be cancelled, already. (A first
             # delivery is marked running by the supervisor once it has run for a tick.)
-            verdict = self.ops.start(call.call_id, attempt)
+            verdict = retrying(lambda: self.ops.start(call.call_id, attempt))
             if verdict is not Verdict.RUN:
                 return self._skip(call, verdict, next_too)
         if core.now_ms() >= envelope.deadline_ms:
             err = DeadlineExceeded(f"{envelope.method} reached its deadline before it started")
-            return self.ops.fail(call, err, read_next=next_too)
+            return retrying(lambda: self.ops.fail(call, err, read_next=next_too))
         self.slot.begin(call, envelope.deadline_ms)
         set_current_call(CurrentCall(call.call_id, call.method, attempt, self._reporter(call)))
         began = time.perf_counter()
@@ -179,7 +219,10 @@ class ServiceProcess:
         elapsed_ms = (time.perf_counter() - began) * 1000
         if self.slot.stopping:  # draining: take no next call with this one's result
             next_too = False
-        following = self.ops.finish(call, outcome, elapsed_ms, read_next=next_too)
+        following = retrying(
+            lambda: self.ops.finish(call, outcome, elapsed_ms, read_next=next_too),
+            _STORE_PATIENCE_S,
+        )
         self.slot.end()
         return following
 
@@ -191,12 +234,15 @@ class ServiceProcess:
 
         def report(fraction: float, message: str | None) -> None:
             nonlocal marked
-            if not marked:
-                # A call that reports progress is visibly running: mark it now, not at the
-                # supervisor's next tick (starting twice is harmless).
-                self.ops.start(call.call_id, call.attempt)
-                marked = True
-            self.ops.report_progress(call.call_id, fraction, message)
+            try:
+                if not marked:
+                    # A call that reports progress is visibly running: mark it now, not at
+                    # the supervisor's next tick (starting twice is harmless).
+                    self.ops.start(call.call_id, call.attempt)
+                    marked = True
+                self.ops.report_progress(call.call_id, fraction, message)
+            except redis.ConnectionError:
+                pass  # progress is a courtesy: Valkey away (restarting) must not fail the call
 
         return report
 
@@ -204,8 +250,8 @@ class ServiceProcess:
         """A call this worker must not run: finished already, cancelled, or withdrawn."""
         if verdict is Verdict.CANCELLED:  # cancel asked while a worker that since died ran it
             err = CallCancelled(f"{call.method} was cancelled")
-            return self.ops.fail(call, err, read_next=read_next)
-        return self.ops.skip(call, read_next=read_next)
+            return retrying(lambda: self.ops.fail(call, err, read_next=read_next))
+        return retrying(lambda: self.ops.skip(call, read_next=read_next))
 
     def _dead_letter(self, call: CallRef, entry: bytes, read_next: bool) -> Any:
         deliveries = call.attempt - 1
@@ -214,8 +260,9 @@ class ServiceProcess:
             f"(the limit is {self.settings.max_deliveries})"
         )
         log.error("dead-lettering %s: %s", call.call_id, reason)
-        self.ops.dead_letter(entry, reason)
-        return self.ops.fail(call, WorkerLost(reason, deliveries=deliveries), read_next=read_next)
+        lost = WorkerLost(reason, deliveries=deliveries)
+        retrying(lambda: self.ops.dead_letter(entry, reason))
+        return retrying(lambda: self.ops.fail(call, lost, read_next=read_next))
 
 
 def service_process_main(

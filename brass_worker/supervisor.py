@@ -16,6 +16,11 @@ SIGTERM or SIGINT: the service process finishes its current call, takes no more,
 ``@shutdown`` and exits; then the worker exits. A worker killed outright takes its service
 process with it, and other workers reclaim the call when its lease lapses.
 
+A service that cannot start (its import or ``@startup`` raised) is not retried here: the
+worker writes the error into its heartbeat key (``startup_failed``) and exits with
+``STARTUP_FAILED_EXIT``; the orchestrator backs off and tells callers. Valkey going away
+(restarting) is waited out: the supervisor keeps its service process and retries.
+
 Everything the supervisor knows of the call in the slot lives in one ``Watch`` record,
 replaced when the slot shows another call.
 """
@@ -63,7 +68,9 @@ _SLOT_CLEAR_S = 0.2
 
 
 class StartupFailed(Exception):
-    pass
+    def __init__(self, message: str, detail: dict[str, Any] | None = None) -> None:
+        super().__init__(message)
+        self.detail = detail or {"type": "StartupFailed", "message": message}
 
 
 @dataclass
@@ -117,6 +124,9 @@ class Supervisor:
         self._extend_every_s = settings.lease_ms / 1000 / p.LEASE_EXTENDS_PER_LEASE
         self._spawned_at = 0.0
         self._quick_deaths = 0
+        #: Calls this worker took over from another (redeliveries), for the orchestrator.
+        self._reclaimed = 0
+        self._away_since = 0.0
 
     # --- setup ----------------------------------------------------------------------------
 
@@ -170,7 +180,7 @@ class Supervisor:
             parent.close()
         if kind != "ready":
             self._kill()
-            raise StartupFailed(detail.get("message", "startup failed"))
+            raise StartupFailed(detail.get("message", "startup failed"), detail)
         log.info("service process %d ready in %.2f s", self.process.pid, time.monotonic() - began)
 
     def _kill(self) -> None:
@@ -180,20 +190,33 @@ class Supervisor:
 
     # --- supervision ----------------------------------------------------------------------
 
-    def run(self) -> None:
-        self.launch = self._launch()
-        self.ops.ensure_group()
+    def run(self) -> int:
+        """Serve until told to stop; the exit code (``STARTUP_FAILED_EXIT``: see the log)."""
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
         try:
-            self._spawn()
+            try:
+                self.launch = self._launch()
+                self.ops.ensure_group()
+                self._spawn()
+            except StartupFailed as exc:
+                return self._startup_failed(exc.detail)
+            except BrassError as exc:  # its version was removed meanwhile
+                return self._startup_failed({"type": type(exc).__name__, "message": exc.message})
             log.info("worker %s serving %s", self.id, self.queue)
             self._supervise()
+            self.ops.leave()
+            return 0
         finally:
             self._kill()
-            self.ops.leave()
             for s, handler in previous.items():
                 signal.signal(s, handler)
             log.info("worker %s stopped", self.id)
+
+    def _startup_failed(self, detail: dict[str, Any]) -> int:
+        trace = detail.pop("traceback", "")
+        log.error("%s could not start: %s\n%s", self.queue, detail.get("message"), trace)
+        self.ops.record_startup_failure({"queue": self.queue, "startup_failed": detail})
+        return p.STARTUP_FAILED_EXIT
 
     def _on_signal(self, signum: int, frame: FrameType | None) -> None:
         self.stopping = True
@@ -203,21 +226,38 @@ class Supervisor:
         while True:
             self.process.join(TICK_S)
             running = self.slot.read()
-            self._beat(running)
-            if not self.process.is_alive():
-                if self.process.exitcode == 0 and (self.stopping or self.burst):
-                    return
-                self._died(running)
-                if self.stopping:
-                    return
+            try:
+                self._beat(running)
+                if not self.process.is_alive():
+                    if self.process.exitcode == 0 and (self.stopping or self.burst):
+                        return
+                    self._died(running)
+                    if self.stopping:
+                        return
+                    continue
+                if running is not None:
+                    self._watch_call(running)
+            except redis.ConnectionError as exc:
+                self._store_away(exc)
                 continue
-            if running is not None:
-                self._watch_call(running)
+            if self._away_since:
+                log.info("Valkey is back after %.1f s", time.monotonic() - self._away_since)
+                self._away_since = 0.0
+
+    def _store_away(self, exc: Exception) -> None:
+        """Valkey is away (restarting): keep the service process, try again next tick. A
+        call past its deadline meanwhile is still killed when its outcome can be stored."""
+        if not self._away_since:
+            self._away_since = time.monotonic()
+            log.warning("Valkey is away (%s); waiting for it", exc)
+        self._last_beat = 0.0  # beat at once when it is back
 
     def _watch_call(self, call: RunningCall) -> None:
         watch = self._watch
         if watch is None or not watch.is_for(call):
             watch = self._watch = Watch.of(call)
+            if call.attempt > 1:
+                self._reclaimed += 1
         now = time.monotonic()
         # Calls shorter than MARK_AFTER_S are never marked: no round trip, and no stale read
         # of a call that has just finished.
@@ -311,7 +351,9 @@ class Supervisor:
         state = {
             "queue": self.queue,
             "call": running.call_id if running else None,
+            "deadline_ms": running.deadline_ms if running else None,
             "pid": os.getpid(),
             "stopping": self.stopping,
+            "reclaimed": self._reclaimed,
         }
         self.ops.beat(state)

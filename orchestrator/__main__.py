@@ -30,7 +30,7 @@ def run_valkey(settings: Settings, port: int) -> int:
     socket = Path(settings.valkey_socket) if settings.valkey_socket else None
     valkey = EmbeddedValkey(
         settings.data_dir / "valkey", port=port, password=password, unix_socket=socket,
-        bind="0.0.0.0",
+        bind="0.0.0.0", fsync=settings.valkey_fsync,
     ).start()  # fmt: skip
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):

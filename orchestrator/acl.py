@@ -2,6 +2,9 @@
 made or refreshed by whoever starts the workers, with a password derived from the operator's
 own (HMAC), so it is the same after every restart and is stored nowhere.
 
+Users live in Valkey's memory: a restarted Valkey has none, so whoever made them makes them
+again (``AclUsers.restore``, from the orchestrator's loop).
+
 Without a password on the operator's connection there is nothing to protect (anyone on the
 machine may connect as the default user), and workers get the operator's URL, with a warning.
 """
@@ -16,7 +19,7 @@ from urllib.parse import quote, unquote, urlsplit, urlunsplit
 
 from brass import protocol as p
 
-__all__ = ["ensure_gateway_user", "ensure_worker_user", "with_user"]
+__all__ = ["AclUsers", "ensure_gateway_user", "ensure_worker_user", "with_user"]
 
 log = logging.getLogger("brass.orchestrator")
 _warned = False
@@ -56,3 +59,30 @@ def ensure_worker_user(redis: Any, admin_url: str, queue: str) -> str:
 def ensure_gateway_user(redis: Any, admin_url: str) -> str:
     """Make (or refresh) the gateways' ACL user; return the URL they use."""
     return _ensure_user(redis, admin_url, p.GATEWAY_USER, p.gateway_acl_rules())
+
+
+class AclUsers:
+    """The users one operator connection made, to make them again after a Valkey restart."""
+
+    def __init__(self, redis: Any, admin_url: str) -> None:
+        self.redis = redis
+        self.admin_url = admin_url
+        self._made: dict[str, list[str]] = {}
+
+    def _ensure(self, user: str, rules: list[str]) -> str:
+        url = _ensure_user(self.redis, self.admin_url, user, rules)
+        self._made[user] = rules
+        return url
+
+    def worker(self, queue: str) -> str:
+        """The URL ``queue``'s workers connect with (their user made or refreshed)."""
+        user = p.worker_user(queue)
+        return self._ensure(user, p.worker_acl_rules(queue, user))
+
+    def gateway(self) -> str:
+        """The URL gateways connect with (their user made or refreshed)."""
+        return self._ensure(p.GATEWAY_USER, p.gateway_acl_rules())
+
+    def restore(self) -> None:
+        for user, rules in self._made.items():
+            _ensure_user(self.redis, self.admin_url, user, rules)

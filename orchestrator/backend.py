@@ -57,12 +57,14 @@ class Backend(Protocol):
         """Start a worker; return at once (it reaches its queue when it is ready)."""
         ...
 
-    def stop(self, handle: WorkerHandle) -> None:
-        """Ask a worker to drain its call and exit; force it after a grace period."""
+    def stop(self, handle: WorkerHandle, grace_s: float) -> None:
+        """Ask a worker to drain its call and exit, and force it once ``grace_s`` has passed.
+        Returns at once: the orchestrator watches the drain through ``alive``."""
         ...
 
-    def stop_all(self, handles: list[WorkerHandle]) -> None:
-        """Stop several workers, letting them drain at the same time."""
+    def stop_all(self, handles: list[WorkerHandle], grace_s: float) -> None:
+        """Stop several workers, letting them drain at the same time; returns once all are
+        gone (at shutdown)."""
         ...
 
     def alive(self, handle: WorkerHandle) -> bool: ...

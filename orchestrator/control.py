@@ -2,16 +2,36 @@
 function) how many workers each needs, and ask a backend (``backend.Backend``) to start or
 stop them.
 
-Each step reads the registry (which queues are warm) and ``brass:queues`` (which queues calls
-were sent to), then each queue's backlog and pending count. Queues nobody has registered for
-``QUEUE_PRUNE_AFTER_S``, with nothing waiting and no worker, are pruned from ``brass:queues``.
+Each step (every ``STEP_INTERVAL_S``) reads the registry, the scaling limits and
+``brass:queues`` (which queues calls were sent to), each queue's backlog and pending count,
+and the heartbeats of its workers (a worker is *starting* until its first heartbeat, then
+*ready*). Then per queue:
+
+- dead workers are reaped: one that never became ready is a failed start (its reason is in
+  its heartbeat key), and the queue backs off (1, 2, 4 ... 60 s); when no worker of it is
+  ready, the queue is marked unavailable, its waiting calls fail with ``ServiceUnavailable``
+  and gateways refuse new ones at once, until a start succeeds. A ready worker that dies is
+  replaced in the same step, without a back-off;
+- workers are started or stopped to reach the policy's number. A stop never blocks the loop:
+  the worker drains (it finishes its call and takes no other), it no longer counts as
+  capacity, and the backend kills it only once what was left of its call's deadline has
+  passed;
+- consumers of workers that are gone leave the group once nothing is pending for them.
+
+The step's view and decisions go to ``brass:orchestrator:status`` (``GET /status``,
+``GET /metrics``, ``brass status``). A backend error backs off that queue and the loop goes on;
+Redis away (restarting) skips steps until it is back, and a restarted Redis gets its ACL users
+again. Queues nobody has registered for ``QUEUE_PRUNE_AFTER_S``, with nothing waiting and no
+worker, are pruned from ``brass:queues``.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import time
+from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
@@ -20,28 +40,58 @@ import redis
 
 from brass import core
 from brass import protocol as p
-from brass.errors import BrassError
+from brass.errors import ServiceNotFound, ServiceUnavailable
 from brass.settings import Settings
-from orchestrator.acl import ensure_worker_user
+from brass_worker.queue import CallRef, QueueOps
+from orchestrator.acl import AclUsers
 from orchestrator.backend import Backend, WorkerHandle, WorkerSpec, mounts_for
-from orchestrator.policy import Policy, QueueView, backoff_s, decide
+from orchestrator.policy import Decision, Policy, QueueView, backoff_s, decide, need
 
-__all__ = ["Orchestrator", "QueueState"]
+__all__ = ["Orchestrator", "QueueState", "Worker"]
 
 log = logging.getLogger("brass.orchestrator")
 
 #: How often the control loop looks at the queues.
-STEP_INTERVAL_S = 0.25
+STEP_INTERVAL_S = 0.1
+#: A draining worker is killed this long after its call's deadline (or at once when idle,
+#: after this long for its ``@shutdown``).
+STOP_MARGIN_S = 10.0
+#: How often consumers of departed workers are looked for.
+CONSUMER_SWEEP_S = 5.0
+
+
+@dataclass
+class Worker:
+    handle: WorkerHandle
+    started_at: float
+    ready: bool = False
+    #: What its last heartbeat said (its call, the call's deadline, counters).
+    beat: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def id(self) -> str:
+        return self.handle.worker_id
 
 
 @dataclass
 class QueueState:
     info: p.QueueInfo
-    workers: list[WorkerHandle] = field(default_factory=list)
+    workers: list[Worker] = field(default_factory=list)
+    draining: list[Worker] = field(default_factory=list)
     last_busy: float = field(default_factory=time.monotonic)
+    #: (time, need) of recent steps: the policy's stabilisation window.
+    needs: deque[tuple[float, int]] = field(default_factory=deque)
     failures: int = 0
     retry_at: float = 0.0
-    started_at: float = 0.0
+    #: Why the service cannot start (an error dict), while no worker of it is ready.
+    unavailable: dict[str, Any] | None = None
+    decision: Decision = field(default_factory=lambda: Decision(0, "new"))
+    view: QueueView | None = None
+    redeliveries: int = 0
+
+    @property
+    def ready(self) -> int:
+        return sum(w.ready for w in self.workers)
 
 
 class Orchestrator:
@@ -54,32 +104,56 @@ class Orchestrator:
         self.interval_s = interval_s
         # Typed Any: redis-py's reply types are unions of every possible shape.
         self.redis: Any = redis.Redis.from_url(settings.redis_url)
+        self.users = AclUsers(self.redis, settings.redis_url)
         self._prune = self.redis.register_script(p.PRUNE_QUEUE_SCRIPT)
         self.queues: dict[str, QueueState] = {}
+        self._run_id = ""
+        self._swept_at = 0.0
         self._adopt()
+        self._recall_unavailable()
 
     def _adopt(self) -> None:
         """Take over the workers the backend still runs (from an earlier orchestrator)."""
+        now = time.monotonic()
         for handle in self.backend.list():
             service, version, bindings = p.parse_queue_name(handle.queue)
             state = self.queues.setdefault(
                 handle.queue, QueueState(p.QueueInfo(service, version, bindings))
             )
-            state.workers.append(handle)
+            state.workers.append(Worker(handle, now))
             log.info("adopted worker %s of %s", handle.worker_id, handle.queue)
+
+    def _recall_unavailable(self) -> None:
+        """Queues an earlier orchestrator found unable to start stay so until a start works."""
+        for queue, raw in self.redis.hgetall(p.UNAVAILABLE_KEY).items():
+            described = _json(raw)
+            name = queue.decode()
+            try:
+                service, version, bindings = p.parse_queue_name(name)
+            except ValueError:
+                continue
+            state = self.queues.setdefault(
+                name, QueueState(p.QueueInfo(service, version, bindings))
+            )
+            state.unavailable, state.failures = described, 1
 
     # --- what exists ----------------------------------------------------------------------
 
     def _wanted_queues(self) -> Iterable[tuple[str, p.QueueInfo, bool]]:
-        """Every queue to manage, and whether it should be kept warm."""
+        """Every queue to manage, and whether its minimum applies (the unbound queue of a
+        service's latest version)."""
         seen = set()
-        for name in sorted(n.decode() for n in self.redis.smembers(p.SERVICES_KEY)):
-            raw = self.redis.hget(p.service_key(name), "latest")
-            if raw is None:
+        names = sorted(n.decode() for n in self.redis.smembers(p.SERVICES_KEY))
+        pipe = self.redis.pipeline(transaction=False)
+        for name in names:
+            pipe.hgetall(p.service_key(name))
+        for name, raw in zip(names, pipe.execute(), strict=True):
+            try:
+                entry = core.decode_service_hash(name, raw)
+            except ServiceNotFound:  # every version removed
                 continue
-            latest = int(raw)
-            record = self.redis.hget(p.service_key(name), str(latest))
-            if record and not core.ServiceRecord.from_json(record).data_resources:
+            latest = entry.version()
+            if not entry.records[latest].data_resources:
                 queue = p.queue_name(name, latest, {})
                 seen.add(queue)
                 yield queue, p.QueueInfo(name, latest), True
@@ -110,49 +184,133 @@ class Orchestrator:
         running = int(pending.get("pending", 0)) if pending else 0
         return max(int(length) - running, 0), running
 
+    def _read_beats(self) -> None:
+        """Every worker's heartbeat, in one round trip: who is ready, and with which call."""
+        everyone = [w for s in self.queues.values() for w in (*s.workers, *s.draining)]
+        if not everyone:
+            return
+        pipe = self.redis.pipeline(transaction=False)
+        for worker in everyone:
+            pipe.get(p.worker_key(worker.id))
+        for worker, raw in zip(everyone, pipe.execute(), strict=True):
+            beat = _json(raw)
+            if beat and "startup_failed" not in beat:
+                worker.ready = True
+                worker.beat = beat
+
+    def _check_server(self) -> None:
+        """A restarted Valkey lost its ACL users (they live in memory): make them again."""
+        run_id = str(self.redis.info("server").get("run_id", ""))
+        if self._run_id and run_id != self._run_id:
+            log.warning("Valkey restarted: restoring its users")
+            self.users.restore()
+        self._run_id = run_id
+
     # --- one step -------------------------------------------------------------------------
 
     def step(self) -> None:
+        self._check_server()
         now = time.monotonic()
         cutoff_ms = core.now_ms() - p.QUEUE_PRUNE_AFTER_S * 1000
+        scaling = self.redis.hgetall(p.SCALING_KEY)
+        self._read_beats()
         wanted = set()
-        for queue, info, warm in self._wanted_queues():
+        for queue, info, keeps_minimum in self._wanted_queues():
             wanted.add(queue)
             state = self.queues.setdefault(queue, QueueState(info))
-            self._reap(queue, state, now)
-            waiting, running = self._load(queue)
-            if waiting or running:
-                state.last_busy = now
-            elif not warm and not state.workers and 0 < info.seen_ms < cutoff_ms:
-                self._prune_queue(queue, cutoff_ms)
-                continue
-            view = QueueView(
-                workers=len(state.workers),
-                waiting=waiting,
-                running=running,
-                warm=warm,
-                idle_s=now - state.last_busy,
-                since_start_s=now - state.started_at,
-                backing_off=now < state.retry_at,
-            )
-            change = decide(view, self.policy)
-            if change > 0:
-                self._start(queue, state, now)
-            elif change < 0:
-                log.info("stopping an idle worker of %s", queue)
-                self.backend.stop(state.workers.pop())
-                state.last_busy = now
+            state.info = info
+            try:
+                self._step_queue(queue, state, now, scaling, keeps_minimum, cutoff_ms)
+            except redis.ConnectionError:
+                raise
+            except Exception as exc:  # a backend that failed: this queue backs off
+                log.exception("orchestrating %s", queue)
+                self._failed(queue, state, now, {"type": type(exc).__name__, "message": str(exc)})
         for queue in [q for q in self.queues if q not in wanted]:
             # An older version nobody calls any more, or a removed one.
-            state = self.queues.pop(queue)
+            state = self.queues[queue]
+            self._reap(queue, state, now)
             if state.workers:
                 log.info("stopping %d workers of %s: not wanted", len(state.workers), queue)
-                self.backend.stop_all(state.workers)
+                for worker in list(state.workers):
+                    self._stop(state, worker)
+            if state.unavailable is not None:
+                self._set_available(queue, state)
+            if not state.draining:
+                self.queues.pop(queue)
+        if now - self._swept_at >= CONSUMER_SWEEP_S:
+            self._swept_at = now
+            self._sweep_consumers()
+        self._publish()
+
+    def _step_queue(
+        self,
+        queue: str,
+        state: QueueState,
+        now: float,
+        scaling: dict[bytes, bytes],
+        keeps_minimum: bool,
+        cutoff_ms: int,
+    ) -> None:
+        self._reap(queue, state, now)
+        backlog, in_flight = self._load(queue)
+        if backlog or in_flight:
+            state.last_busy = now
+        elif (
+            not keeps_minimum
+            and not state.workers
+            and not state.draining
+            and 0 < state.info.seen_ms < cutoff_ms
+        ):
+            self._prune_queue(queue, cutoff_ms)
+            return
+        if state.unavailable is not None and state.ready:
+            self._set_available(queue, state)
+        limits, _ = core.limits_for(
+            scaling, state.info.service, state.info.version, self.policy.limits
+        )
+        state.needs.append((now, need(backlog, in_flight, limits)))
+        while state.needs and state.needs[0][0] < now - self.policy.downscale_delay_s:
+            state.needs.popleft()
+        ready = state.ready
+        view = QueueView(
+            backlog=backlog,
+            in_flight=in_flight,
+            ready=ready,
+            starting=len(state.workers) - ready,
+            limits=limits,
+            recent_need=max(n for _, n in state.needs),
+            idle_s=now - state.last_busy,
+            keeps_minimum=keeps_minimum,
+            backing_off=now < state.retry_at,
+        )
+        decision = decide(view, self.policy)
+        if state.unavailable is not None and not state.workers and now >= state.retry_at:
+            # Nothing reaches a queue that cannot start (gateways refuse its calls): try
+            # again after the back-off, with or without work, while it is the latest version
+            # or has callers.
+            decision = Decision(1, "retrying a service that could not start")
+        if decision.desired != state.decision.desired:
+            log.info(
+                "%s: %d -> %d workers (%s)", queue, view.current, decision.desired, decision.reason
+            )
+        state.decision, state.view = decision, view
+        change = decision.change(view.current)
+        for _ in range(change):
+            if not self._start(queue, state, now):
+                break
+        if change < 0:
+            # Stop workers that are starting first, then idle ones, then busy ones (they drain).
+            ranked = sorted(state.workers, key=lambda w: (w.ready, bool(w.beat.get("call"))))
+            for worker in ranked[:-change]:
+                self._stop(state, worker)
 
     def _prune_queue(self, queue: str, cutoff_ms: int) -> None:
         if self._prune(keys=[p.QUEUES_KEY], args=[queue, cutoff_ms]):
             log.info("pruned %s: unused for %d s", queue, p.QUEUE_PRUNE_AFTER_S)
             self.queues.pop(queue, None)
+
+    # --- starting and stopping ------------------------------------------------------------
 
     def worker_spec(self, queue: str, info: p.QueueInfo) -> WorkerSpec:
         """What the backend needs to start a worker of ``queue``."""
@@ -164,51 +322,239 @@ class Orchestrator:
             info=info,
             launch=record.launch,
             mounts=mounts_for(self.settings.data_dir, info.bindings),
-            redis_url=ensure_worker_user(self.redis, self.settings.redis_url, queue),
+            redis_url=self.users.worker(queue),
         )
 
-    def _start(self, queue: str, state: QueueState, now: float) -> None:
-        state.started_at = now
-        try:
-            spec = self.worker_spec(queue, state.info)
-            log.info("starting worker %s for %s", spec.worker_id, queue)
-            state.workers.append(self.backend.start(spec))
-        except (BrassError, ValueError) as exc:
-            # The version was removed, a bad binding, a launch this backend cannot run.
-            self._failed(queue, state, now, str(exc))
+    def _start(self, queue: str, state: QueueState, now: float) -> bool:
+        spec = self.worker_spec(queue, state.info)
+        log.info("starting worker %s for %s", spec.worker_id, queue)
+        state.workers.append(Worker(self.backend.start(spec), now))
+        return True
 
-    def _failed(self, queue: str, state: QueueState, now: float, reason: str) -> None:
+    def _stop(self, state: QueueState, worker: Worker) -> None:
+        """Drain ``worker``: it no longer counts as capacity; killed once its call's
+        deadline (and ``STOP_MARGIN_S``) has passed."""
+        deadline_ms = int(worker.beat.get("deadline_ms") or 0)
+        grace_s = max(deadline_ms - core.now_ms(), 0) / 1000 + STOP_MARGIN_S
+        state.workers.remove(worker)
+        state.draining.append(worker)
+        log.info("draining worker %s of %s (grace %.0f s)", worker.id, worker.handle.queue, grace_s)
+        self.backend.stop(worker.handle, grace_s)
+
+    # --- failures -------------------------------------------------------------------------
+
+    def _reap(self, queue: str, state: QueueState, now: float) -> None:
+        for worker in [w for w in state.draining if not self.backend.alive(w.handle)]:
+            state.draining.remove(worker)
+            self.backend.exit_code(worker.handle)  # lets the backend clean up
+            self._retire(state, worker)
+        for worker in [w for w in state.workers if not self.backend.alive(w.handle)]:
+            state.workers.remove(worker)
+            code = self.backend.exit_code(worker.handle)
+            self._retire(state, worker)
+            if worker.ready and code != p.STARTUP_FAILED_EXIT:
+                log.warning("worker %s of %s exited (code %s)", worker.id, queue, code)
+                state.failures = 0
+                continue
+            error = self._startup_error(worker, code)
+            self._failed(queue, state, now, error)
+
+    def _retire(self, state: QueueState, worker: Worker) -> None:
+        state.redeliveries += int(worker.beat.get("reclaimed", 0))
+
+    def _startup_error(self, worker: Worker, code: int | None) -> dict[str, Any]:
+        """Why a worker exited before it was ready: its own words, else its exit code."""
+        beat = _json(self.redis.get(p.worker_key(worker.id))) or {}
+        error = beat.get("startup_failed")
+        if isinstance(error, dict) and error.get("message"):
+            return {
+                "type": str(error.get("exception") or error.get("type") or "StartupFailed"),
+                "message": str(error["message"])[:2000],
+            }
+        return {"type": "WorkerExited", "message": f"the worker exited with code {code}"}
+
+    def _failed(self, queue: str, state: QueueState, now: float, error: dict[str, Any]) -> None:
         state.failures += 1
         delay = backoff_s(state.failures)
         state.retry_at = now + delay
-        log.warning("a worker of %s failed (%s); retrying in %.0f s", queue, reason, delay)
+        log.warning(
+            "a worker of %s could not start (%s: %s); retrying in %.0f s",
+            queue,
+            error.get("type"),
+            error.get("message"),
+            delay,
+        )
+        if not state.ready:
+            self._set_unavailable(queue, state, error)
 
-    def _reap(self, queue: str, state: QueueState, now: float) -> None:
-        for handle in list(state.workers):
-            if self.backend.alive(handle):
+    def _set_unavailable(self, queue: str, state: QueueState, error: dict[str, Any]) -> None:
+        """Refuse calls to a queue whose service cannot start, and fail those waiting."""
+        service = state.info.service
+        described = {
+            "service": f"{service}@{state.info.version}",
+            "queue": queue,
+            "exception": error.get("type"),
+            "reason": error.get("message"),
+            "since_ms": core.now_ms(),
+            "log": f"brass logs {service}",
+        }
+        if state.unavailable is None:
+            pipe = self.redis.pipeline(transaction=False)
+            pipe.hset(p.UNAVAILABLE_KEY, queue, json.dumps(described))
+            pipe.publish(p.REGISTRY_CHANNEL, p.announcement("unavailable", queue))
+            pipe.execute()
+        else:
+            described["since_ms"] = state.unavailable.get("since_ms", described["since_ms"])
+        state.unavailable = described
+        failed = self._fail_waiting(queue, ServiceUnavailable.of(described))
+        if failed:
+            log.warning("failed %d waiting calls of %s: it cannot start", failed, queue)
+
+    def _set_available(self, queue: str, state: QueueState) -> None:
+        state.unavailable = None
+        state.failures = 0
+        pipe = self.redis.pipeline(transaction=False)
+        pipe.hdel(p.UNAVAILABLE_KEY, queue)
+        pipe.publish(p.REGISTRY_CHANNEL, p.announcement("unavailable", queue))
+        pipe.execute()
+        log.info("%s is available again", queue)
+
+    def _fail_waiting(self, queue: str, error: ServiceUnavailable) -> int:
+        """Answer every call no worker has taken with ``error``; returns how many."""
+        ops = QueueOps(self.redis, self.settings, queue, p.ORCHESTRATOR_CONSUMER)
+        ops.ensure_group()
+        failed = 0
+        try:
+            while True:
+                taken = ops.read(">", count=100)
+                entries = taken[0][1] if taken else []
+                if not entries:
+                    return failed
+                for entry_id, fields in entries:
+                    if fields:
+                        envelope = p.CallEnvelope.unpack(fields[p.ENTRY_FIELD])
+                        ops.fail(CallRef.of(entry_id, envelope), error)
+                        failed += 1
+        finally:
+            self.redis.xgroup_delconsumer(p.queue_stream(queue), p.GROUP, p.ORCHESTRATOR_CONSUMER)
+
+    def _sweep_consumers(self) -> None:
+        """Remove from each group the consumers of workers that are gone, once nothing is
+        pending for them (other workers reclaimed their calls)."""
+        for queue, state in self.queues.items():
+            live = {w.id for w in (*state.workers, *state.draining)}
+            try:
+                consumers = self.redis.xinfo_consumers(p.queue_stream(queue), p.GROUP)
+            except redis.ResponseError:  # no stream or group yet
                 continue
-            state.workers.remove(handle)
-            code = self.backend.exit_code(handle)
-            if code:
-                self._failed(queue, state, now, f"exit code {code}")
-            else:
-                state.failures = 0
+            for consumer in consumers:
+                name = consumer["name"]
+                name = name.decode() if isinstance(name, bytes) else str(name)
+                if name in live or consumer.get("pending"):
+                    continue
+                if consumer.get("idle", 0) < self.settings.lease_ms:
+                    continue  # a worker of another orchestrator's, just started
+                self.redis.xgroup_delconsumer(p.queue_stream(queue), p.GROUP, name)
+
+    # --- what it did ----------------------------------------------------------------------
+
+    def status(self) -> dict[str, Any]:
+        """The latest view and decision of every queue, and every worker."""
+        queues = {}
+        workers = []
+        dead = self.redis.pipeline(transaction=False)
+        names = list(self.queues)
+        for queue in names:
+            dead.xlen(p.dead_letter_stream(queue))
+        for queue, dead_letters in zip(names, dead.execute(), strict=True):
+            state = self.queues[queue]
+            view = state.view
+            queues[queue] = {
+                "service": state.info.service,
+                "version": state.info.version,
+                "bindings": state.info.bindings,
+                "backlog": view.backlog if view else 0,
+                "in_flight": view.in_flight if view else 0,
+                "desired": state.decision.desired,
+                "reason": state.decision.reason,
+                "ready": state.ready,
+                "starting": len(state.workers) - state.ready,
+                "draining": len(state.draining),
+                "limits": view.limits.to_dict() if view else None,
+                "idle_s": round(view.idle_s, 1) if view else None,
+                "failures": state.failures,
+                "unavailable": state.unavailable,
+                "dead_letters": int(dead_letters),
+                "redeliveries": state.redeliveries
+                + sum(int(w.beat.get("reclaimed", 0)) for w in state.workers + state.draining),
+            }
+            for worker in state.workers + state.draining:
+                workers.append(
+                    {
+                        "id": worker.id,
+                        "queue": queue,
+                        "state": (
+                            "draining"
+                            if worker in state.draining
+                            else "ready"
+                            if worker.ready
+                            else "starting"
+                        ),
+                        "call": worker.beat.get("call"),
+                        "up_s": round(time.monotonic() - worker.started_at, 1),
+                    }
+                )
+        return {
+            "at_ms": core.now_ms(),
+            "backend": self.settings.backend,
+            "queues": queues,
+            "workers": workers,
+        }
+
+    def _publish(self) -> None:
+        self.redis.set(p.STATUS_KEY, json.dumps(self.status()), ex=p.STATUS_TTL_S)
+
+    # --- running --------------------------------------------------------------------------
 
     def run(self, stop: Any) -> None:
         """Step until ``stop.is_set()``; then stop every worker (each drains its call)."""
+        away = False
         try:
             while not stop.is_set():
                 try:
                     self.step()
+                    if away:
+                        log.info("orchestrator: Valkey is back")
+                    away = False
                 except redis.ConnectionError as exc:
-                    log.warning("orchestrator: %s", exc)
+                    if not away:
+                        log.warning("orchestrator: Valkey is away (%s); waiting", exc)
+                    away = True
+                except Exception:  # a bug or a surprise: logged, and the loop goes on
+                    log.exception("orchestrator step failed")
+                    stop.wait(1.0)
                 stop.wait(self.interval_s)
         finally:
             self.shutdown()
 
     def shutdown(self) -> None:
-        """Stop every worker at once (each drains its call)."""
-        handles = [h for s in self.queues.values() for h in s.workers]
-        self.backend.stop_all(handles)
+        """Stop every worker at once (each drains its call) and wait for them."""
+        workers = [w for s in self.queues.values() for w in (*s.workers, *s.draining)]
+        if workers:
+            grace = max(
+                max(int(w.beat.get("deadline_ms") or 0) - core.now_ms(), 0) / 1000 for w in workers
+            )
+            self.backend.stop_all([w.handle for w in workers], grace + STOP_MARGIN_S)
         for state in self.queues.values():
             state.workers.clear()
+            state.draining.clear()
+
+
+def _json(raw: bytes | None) -> dict[str, Any] | None:
+    if not raw:
+        return None
+    try:
+        value = json.loads(raw)
+    except ValueError:
+        return None
+    return value if isinstance(value, dict) else None

@@ -14,7 +14,8 @@ reason in the orchestrator's log.
 Containers carry labels (service, version, queue, worker id, and this Brass's instance), and
 the worker id is the container's name; an orchestrator restarting finds its running containers
 by label (``list``) and adopts them. Stops run in threads: SIGTERM, then SIGKILL after the
-grace period (at least the longest call deadline), without blocking the control loop.
+grace period the orchestrator gives (what is left of the deadline of the call the worker
+holds), without blocking the control loop.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from urllib.parse import urlsplit
 
 from brass.settings import Settings
 from orchestrator.backend import WorkerHandle, WorkerSpec
+from orchestrator.process import LOGS_KEPT, prune_logs
 
 __all__ = ["DockerBackend"]
 
@@ -47,6 +49,8 @@ WORKER_SETTINGS = (
     "result_ttl_s",
     "sync_result_ttl_s",
 )
+#: Lines of a failed worker's log kept after its container is removed.
+LOG_LINES_KEPT = 500
 #: How long container states read from the engine are trusted (one listing per step).
 _STATE_TTL_S = 0.2
 
@@ -66,7 +70,6 @@ class DockerBackend:
         self.client = client or docker.from_env()
         self.instance = instance_of(settings)
         self.socket = Path(settings.valkey_socket)
-        self.grace_s = settings.call_timeout_s + 10
         self._states: dict[str, tuple[str, int | None]] = {}
         self._read_at = 0.0
         self._stopping: dict[str, threading.Thread] = {}
@@ -174,32 +177,54 @@ class DockerBackend:
     def exit_code(self, handle: WorkerHandle) -> int | None:
         self._refresh()
         _, code = self._states.get(handle.ref, ("gone", None))
+        if code:
+            self._keep_log(handle)
         self._remove(handle.ref)
         return None if code is None else int(code)
 
+    def _keep_log(self, handle: WorkerHandle) -> None:
+        """The last lines of a worker that failed, kept where ``brass logs`` looks (its
+        container is removed)."""
+        import docker.errors
+
+        service = handle.queue.partition("@")[0]
+        folder = self.settings.worker_log_dir(service)
+        try:
+            text = self.client.containers.get(handle.ref).logs(tail=LOG_LINES_KEPT)
+            folder.mkdir(parents=True, exist_ok=True)
+            prune_logs(folder, LOGS_KEPT - 1)
+            (folder / f"{handle.worker_id}.log").write_bytes(text)
+        except (docker.errors.APIError, OSError) as exc:
+            log.warning("could not keep the log of %s: %s", handle.worker_id, exc)
+
     # --- stop -----------------------------------------------------------------------------
 
-    def stop(self, handle: WorkerHandle) -> None:
-        """SIGTERM now (the worker drains), SIGKILL after the grace period, in a thread."""
+    def stop(self, handle: WorkerHandle, grace_s: float) -> None:
+        """SIGTERM now (the worker drains), SIGKILL after ``grace_s``, in a thread."""
+        if handle.ref in self._stopping:
+            return
         thread = threading.Thread(
-            target=self._stop, args=(handle.ref,), name=f"stop-{handle.worker_id}", daemon=True
+            target=self._stop,
+            args=(handle.ref, grace_s),
+            name=f"stop-{handle.worker_id}",
+            daemon=True,
         )
         self._stopping[handle.ref] = thread
         thread.start()
 
-    def stop_all(self, handles: list[WorkerHandle]) -> None:
+    def stop_all(self, handles: list[WorkerHandle], grace_s: float) -> None:
         for handle in handles:
-            self.stop(handle)
+            self.stop(handle, grace_s)
         for handle in handles:
             thread = self._stopping.get(handle.ref)
             if thread is not None:
-                thread.join(self.grace_s + 10)
+                thread.join(grace_s + 30)
 
-    def _stop(self, ref: str) -> None:
+    def _stop(self, ref: str, grace_s: float) -> None:
         import docker.errors
 
         try:
-            self.client.containers.get(ref).stop(timeout=int(self.grace_s))
+            self.client.containers.get(ref).stop(timeout=max(1, round(grace_s)))
         except docker.errors.NotFound:
             pass
         except docker.errors.APIError as exc:

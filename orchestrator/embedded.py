@@ -65,7 +65,9 @@ class EmbeddedValkey:
         password: str | None = None,
         unix_socket: Path | None = None,
         bind: str = "127.0.0.1",
+        fsync: str = "everysec",
     ) -> None:
+        self.fsync = fsync
         self.bind = bind
         self.directory = directory
         self.port = port or free_port()
@@ -79,6 +81,14 @@ class EmbeddedValkey:
     def url(self) -> str:
         auth = f":{quote(self.password, safe='')}@" if self.password else ""
         return f"redis://{auth}127.0.0.1:{self.port}/0"
+
+    @property
+    def running(self) -> bool:
+        return self.process is not None and self.process.poll() is None
+
+    @property
+    def exit_code(self) -> int | None:
+        return None if self.process is None else self.process.poll()
 
     def start(self, timeout_s: float = 10.0) -> EmbeddedValkey:
         args = [
@@ -98,7 +108,7 @@ class EmbeddedValkey:
             self.directory.mkdir(parents=True, exist_ok=True)
             args += ["--dir", str(self.directory)]
         if self.persist and self.directory is not None:
-            args += ["--appendonly", "yes"]
+            args += ["--appendonly", "yes", "--appendfsync", self.fsync]
         if self.unix_socket is not None:
             self.unix_socket.parent.mkdir(parents=True, exist_ok=True)
             self.unix_socket.unlink(missing_ok=True)

@@ -3,13 +3,16 @@
 Starts an embedded Valkey with a password of its own (unless ``BRASS_REDIS_URL`` names a
 server), makes the operator's admin key on first start (``<data-dir>/admin.key``), starts the
 gateway and the orchestrator with the process backend; loads the example services under
-``services/`` and creates the ``robots/*`` and ``parts/*`` datasets if they are missing.
-Ctrl-C or SIGTERM stops everything: workers drain, then the gateway and Valkey stop. Every
-child also dies with this process.
+``services/`` (each keeps one warm worker unless given other limits: ``brass scale``) and
+creates the ``robots/*`` and ``parts/*`` datasets if they are missing. An embedded Valkey that
+dies is started again on the same data (its AOF) and port. Ctrl-C or SIGTERM stops
+everything: workers drain, then the gateway and Valkey stop. Every child also dies with this
+process.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import signal
 import subprocess
@@ -18,13 +21,14 @@ import threading
 import time
 from pathlib import Path
 from types import FrameType
+from typing import Any
 
 import httpx
 import redis
 
+from brass import protocol as p
 from brass.lifecycle import die_with_parent
 from brass.settings import Settings
-from orchestrator.acl import ensure_gateway_user
 from orchestrator.admin import ensure_admin_key
 from orchestrator.backend import Backend
 from orchestrator.control import Orchestrator
@@ -35,6 +39,12 @@ __all__ = ["find_content_dir", "up"]
 
 log = logging.getLogger("brass.up")
 EXAMPLE_NAMESPACE = "example"
+#: The limits an example service gets unless it has its own: one warm worker.
+EXAMPLE_LIMITS = {"min": 1}
+#: How often `brass up` looks at its children, and the longest pause between tries to start
+#: its Valkey again.
+WATCH_S = 0.2
+VALKEY_RETRY_MAX_S = 5.0
 
 
 def find_content_dir(name: str) -> Path | None:
@@ -166,6 +176,35 @@ def check_exposure(settings: Settings) -> str | None:
     )
 
 
+def keep_examples_warm(r: Any) -> None:
+    """Give each example service ``EXAMPLE_LIMITS`` unless it has limits of its own."""
+    for raw in r.smembers(p.SERVICES_KEY):
+        name = raw.decode()
+        if name.startswith(EXAMPLE_NAMESPACE + "/"):
+            r.hsetnx(p.SCALING_KEY, name, json.dumps(EXAMPLE_LIMITS))
+
+
+def watch_children(
+    stop: threading.Event, gateway: subprocess.Popen[bytes], valkey: EmbeddedValkey | None
+) -> None:
+    """Until ``stop`` or the gateway exits: start an embedded Valkey again when it dies (same
+    port, password and data), trying with a growing pause while it fails."""
+    pause = WATCH_S
+    while not stop.is_set() and gateway.poll() is None:
+        stop.wait(pause)
+        if valkey is None or stop.is_set() or valkey.running:
+            pause = WATCH_S
+            continue
+        log.error("Valkey exited (code %s); starting it again", valkey.exit_code)
+        try:
+            valkey.start()
+            log.warning("Valkey is back on port %d", valkey.port)
+            pause = WATCH_S
+        except RuntimeError as exc:
+            pause = min(pause * 2, VALKEY_RETRY_MAX_S)
+            log.error("%s; trying again in %.1f s", exc, pause)
+
+
 def up(settings: Settings, examples: bool = True) -> int:
     refusal = check_exposure(settings)
     if refusal is not None:
@@ -188,7 +227,9 @@ def up(settings: Settings, examples: bool = True) -> int:
             password = stored_password(folder / "password")
             # The socket gets a folder of its own: that folder is what containers mount.
             socket = folder / "socket" / "valkey.sock" if settings.backend == "docker" else None
-            valkey = EmbeddedValkey(folder, password=password, unix_socket=socket).start()
+            valkey = EmbeddedValkey(
+                folder, password=password, unix_socket=socket, fsync=settings.valkey_fsync
+            ).start()
             settings = settings.replace(redis_url=valkey.url)
             if socket is not None:
                 settings = settings.replace(valkey_socket=str(socket))
@@ -204,17 +245,16 @@ def up(settings: Settings, examples: bool = True) -> int:
         env = {**ProcessBackend(settings).env}
         # Only the loaders get the admin key: never the gateway or a worker (service code).
         loader_env = {**env, "BRASS_API_KEY": admin_key}
-        gateway_url = ensure_gateway_user(
-            redis.Redis.from_url(settings.redis_url), settings.redis_url
-        )
+        orchestrator = Orchestrator(settings, make_backend(settings))
+        # The orchestrator makes the gateway's Valkey user, and makes it again if Valkey
+        # restarts (users live in memory).
         gateway = subprocess.Popen(
             [sys.executable, "-m", "brass_server"],
-            env={**env, "BRASS_REDIS_URL": gateway_url},
+            env={**env, "BRASS_REDIS_URL": orchestrator.users.gateway()},
             start_new_session=True,
             preexec_fn=die_with_parent,
         )
         _wait_healthy(url, gateway)
-        orchestrator = Orchestrator(settings, make_backend(settings))
         runner = threading.Thread(target=orchestrator.run, args=(stop,), name="orchestrator")
         runner.start()
         if examples:
@@ -226,9 +266,14 @@ def up(settings: Settings, examples: bool = True) -> int:
                 load_examples(url, services_dir, loader_env)
             if datasets_dir is not None:
                 create_datasets(url, datasets_dir, loader_env)
+            keep_examples_warm(orchestrator.redis)
         print(f"Brass is up at {url}  (data in {settings.data_dir}; Ctrl-C stops)", flush=True)
-        while not stop.is_set() and gateway.poll() is None:
-            stop.wait(0.5)
+        print(
+            f"Clients find it with BRASS_URL={url}; `brass status` shows its queues and "
+            "workers, `brass logs NAME` a service's worker log.",
+            flush=True,
+        )
+        watch_children(stop, gateway, valkey)
         if gateway.poll() is not None:
             log.error("the gateway exited with code %s; stopping", gateway.returncode)
         stop.set()

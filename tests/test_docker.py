@@ -135,7 +135,7 @@ def docker_cluster(built: dict[str, Any], tmp_path: Path) -> Iterator[DockerClus
 
 def _workers_of(cluster: DockerCluster, queue: str) -> list[Any]:
     state = cluster.orchestrator.queues.get(queue)
-    return list(state.workers) if state else []
+    return [w.handle for w in state.workers] if state else []
 
 
 def test_kinematics_in_a_container_answers_as_the_process_worker(
@@ -227,7 +227,7 @@ def test_a_killed_container_s_call_is_answered_once_and_sigterm_drains(
     future = echo.sleep.submit(2.0)
     time.sleep(0.8)
     (worker,) = _workers_of(c, queue)
-    c.backend.stop(worker)
+    c.backend.stop(worker, 30)
     assert future.result(60) >= 2.0
     wait_for(lambda: not c.backend.alive(worker), what="the drained container to exit")
 
@@ -250,7 +250,7 @@ def test_an_orchestrator_restart_adopts_running_containers(
     for _ in range(8):
         again.step()
     assert [x.name for x in c.containers()] == [before]  # adopted, not duplicated
-    assert [h.worker_id for h in again.queues[service].workers] == [before]
+    assert [w.id for w in again.queues[service].workers] == [before]
     c.orchestrator.redis.close()
     c.orchestrator = again
 

@@ -1,84 +1,403 @@
-"""The orchestrator with the process backend (warm workers, on-demand workers, scaling up
-under backlog and down when idle) and over a fake backend (adoption, what a worker is started
-with, back-off, pruning). Each test gets a Valkey of its own (it manages every queue)."""
+"""The orchestrator with the process backend, against a real gateway and Valkey (scaling from
+zero to the maximum and back, drains that lose nothing, replaced workers, restarts of the
+orchestrator and of Valkey, services that cannot start), and over a fake backend (adoption,
+what a worker is started with, pruning). Each test gets a Valkey of its own (it manages every
+queue), with a password, so workers and the gateway run as their own ACL users."""
 
 from __future__ import annotations
 
+import asyncio
+import os
+import secrets
+import signal
 import threading
+import time
+from pathlib import Path
+from typing import Any
 
+import httpx
 import redis
 
-import brass
-from brass import core
+from brass import codecs, core
 from brass import protocol as p
 from brass.settings import Settings
 from orchestrator.backend import WorkerHandle, WorkerSpec
 from orchestrator.control import Orchestrator
 from orchestrator.embedded import EmbeddedValkey
 from orchestrator.process import ProcessBackend
+from orchestrator.up import watch_children
 from tests.conftest import ECHO, ROOT, Cluster, wait_for
 
 READER = ROOT / "tests" / "services" / "reader" / "service.py"
+BROKEN = ROOT / "tests" / "services" / "broken" / "service.py"
 
 
-def test_scaling_with_the_process_backend(tmp_path):
-    valkey = EmbeddedValkey(persist=False).start()
-    cluster = Cluster(valkey, tmp_path, queue_wait_s=30)
-    settings = Settings.from_env(
-        {},
-        redis_url=valkey.url,
-        data_dir=tmp_path,
-        min_workers=1,
-        max_workers=2,
-        idle_timeout_s=1.5,
-        lease_ms=1500,
-    )
-    orchestrator = Orchestrator(settings, ProcessBackend(settings, drain_timeout_s=10))
-    stop = threading.Event()
-    runner = threading.Thread(target=orchestrator.run, args=(stop,))
-    runner.start()
+class Orchestrated:
+    """A Valkey, a gateway, and an orchestrator over the process backend in a thread."""
+
+    def __init__(self, root: Path, persist: bool = False, **settings: Any) -> None:
+        self.valkey = EmbeddedValkey(
+            root / "valkey", persist=persist, password=secrets.token_hex(8), fsync="always"
+        ).start()
+        self.cluster = Cluster(self.valkey, root / "data", queue_wait_s=30)
+        self.settings = Settings.from_env(
+            {},
+            redis_url=self.valkey.url,
+            data_dir=root / "data",
+            lease_ms=1500,
+            **{"downscale_delay_s": 1.0, "idle_to_zero_s": 2.0, **settings},
+        )
+        self.backend = ProcessBackend(self.settings)
+        self.orchestrator = Orchestrator(self.settings, self.backend)
+        # The gateway's Valkey user, as `brass up` has the orchestrator make it (and make it
+        # again after a Valkey restart).
+        self.orchestrator.users.gateway()
+        self._stop = threading.Event()
+        self._runner = threading.Thread(target=self.orchestrator.run, args=(self._stop,))
+        self._runner.start()
+        self.headers = {"Authorization": f"Bearer {self.cluster.admin_key}"}
+
+    def workers(self, queue: str) -> list[Any]:
+        state = self.orchestrator.queues.get(queue)
+        return list(state.workers) if state else []
+
+    def call(self, service: str, method: str, **inputs: Any) -> httpx.Response:
+        return self.cluster.http.post(
+            f"/services/{service}/{method}", json=inputs, headers=self.headers
+        )
+
+    def burst(self, service: str, n: int, seconds: float) -> list[httpx.Response]:
+        """``n`` concurrent synchronous ``sleep(seconds)`` calls."""
+
+        async def run() -> list[httpx.Response]:
+            limits = httpx.Limits(max_connections=n + 8)
+            async with httpx.AsyncClient(
+                base_url=self.cluster.url, timeout=120, limits=limits, headers=self.headers
+            ) as client:
+                return await asyncio.gather(
+                    *(
+                        client.post(f"/services/{service}/sleep", json={"seconds": seconds})
+                        for _ in range(n)
+                    )
+                )
+
+        return asyncio.run(run())
+
+    def records(self, method: str) -> list[dict[bytes, bytes]]:
+        r = self.cluster.redis
+        found = [r.hgetall(k) for k in r.scan_iter("brass:call:*", count=1000)]
+        return [f for f in found if f.get(b"method") == method.encode()]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._runner.join(120)
+        self.cluster.close()
+        self.valkey.stop()
+
+
+def _answered_once(responses: list[httpx.Response], records: list[dict[bytes, bytes]]) -> None:
+    """Every call answered, by its first run: no call ran twice or was lost."""
+    assert [r.status_code for r in responses] == [200] * len(responses), {
+        r.status_code: r.text for r in responses if r.status_code != 200
+    }
+    assert len(records) == len(responses)
+    assert {rec[b"status"] for rec in records} == {b"done"}
+    assert {rec.get(b"attempt", b"1") for rec in records} == {b"1"}
+
+
+def test_a_burst_scales_from_zero_to_the_maximum_and_back(tmp_path):
+    o = Orchestrated(tmp_path, max_workers=6)
     try:
-        echo = cluster.load(ECHO)
-        # A service without data resources is kept warm: one worker, before any call.
-        wait_for(lambda: len(orchestrator.queues.get(echo, _empty).workers) == 1, what="warm")
-        key = cluster.admin_key  # this Valkey's, not the session's
-        assert brass.connect(f"{cluster.url}/services/{echo}", api_key=key).echo(3) == 3
+        echo = o.cluster.load(ECHO)
+        queue = echo  # the latest version, no bindings
+        time.sleep(0.5)
+        assert o.workers(queue) == []  # min 0: no worker before a call
+        peak = 0
+        sampling = threading.Event()
 
-        # A queue with bindings gets a worker when its first call arrives.
-        dataset = brass.connect_to_dataset("tests/orch", url=cluster.url, create=True, api_key=key)
-        dataset.put("/greeting", b"hi")
-        dataset.create_version()
-        reader = cluster.load(READER)
-        read = brass.connect(f"{cluster.url}/services/{reader}", data="tests/orch", api_key=key)
-        assert read.read("/greeting") == "hi"
-        bound = p.queue_name(reader.split("@")[0], 1, {"data": "tests/orch@1"})
-        assert len(orchestrator.queues[bound].workers) == 1
+        def sample() -> None:
+            nonlocal peak
+            while not sampling.is_set():
+                peak = max(peak, len(o.backend.list()))
+                time.sleep(0.02)
 
-        # A backlog brings a second worker (the maximum), then idleness takes both away
-        # from the bound queue, while the warm queue keeps its one.
-        sleeper = brass.connect(f"{cluster.url}/services/{echo}", api_key=key)
-        futures = [sleeper.sleep.submit(1.5) for _ in range(6)]
-        wait_for(lambda: len(orchestrator.queues[echo].workers) == 2, what="a second worker")
-        assert all(f.result(60) >= 1.5 for f in futures)
-        wait_for(lambda: not orchestrator.queues[bound].workers, timeout_s=30, what="idle stop")
+        sampler = threading.Thread(target=sample)
+        sampler.start()
+        began = time.monotonic()
+        responses = o.burst(echo, 200, 0.2)
+        took = time.monotonic() - began
+        sampling.set()
+        sampler.join()
+        _answered_once(responses, o.records("sleep"))
+        assert peak == 6, peak  # the maximum at once, never more
+        assert took < 200 * 0.2 / 3, took  # far better than one worker, or one at a time
+        wait_for(lambda: not o.backend.list(), timeout_s=30, what="back to zero workers")
+    finally:
+        o.close()
+
+
+def test_scaling_down_during_long_calls_loses_nothing_and_runs_nothing_twice(tmp_path):
+    o = Orchestrated(tmp_path, max_workers=4, downscale_delay_s=0.3)
+    try:
+        echo = o.cluster.load(ECHO)
+        # Four long calls: four workers. As short ones finish the need drops, and the
+        # orchestrator drains workers that still hold long calls (they finish them first).
+        async_ids = []
+        for seconds in (4.0, 4.0, 0.3, 0.3):
+            answer = o.cluster.http.post(
+                f"/services/{echo}/sleep?async=1", json={"seconds": seconds}, headers=o.headers
+            )
+            async_ids.append(answer.json()["call_id"])
+        wait_for(lambda: len(o.workers(echo)) == 4, what="four workers")
+        wait_for(lambda: o.orchestrator.queues[echo].draining, timeout_s=10, what="a drain")
+        assert len(o.backend.list()) <= 4
+
+        def done() -> bool:
+            return all(o.cluster.redis.hget(p.call_key(c), "status") == b"done" for c in async_ids)
+
+        wait_for(done, timeout_s=30, what="every call done")
+        _answered_once([httpx.Response(200)] * 4, o.records("sleep"))
+        # The loop never blocked on a drain: it kept stepping while workers drained.
+        assert o.orchestrator.queues[echo].decision.reason
+    finally:
+        o.close()
+
+
+def test_a_killed_worker_is_replaced_and_its_call_redelivered(tmp_path):
+    o = Orchestrated(tmp_path, min_workers=1, max_workers=1)
+    try:
+        echo = o.cluster.load(ECHO)
+        wait_for(lambda: any(w.ready for w in o.workers(echo)), what="a warm worker")
+        answer = o.cluster.http.post(
+            f"/services/{echo}/sleep?async=1", json={"seconds": 1.0}, headers=o.headers
+        )
+        call_id = answer.json()["call_id"]
         wait_for(
-            lambda: len(orchestrator.queues[echo].workers) == 1,
+            lambda: o.cluster.redis.hget(p.call_key(call_id), "status") == b"running",
+            what="the call running",
+        )
+        (victim,) = o.workers(echo)
+        os.kill(victim.handle.ref.pid, signal.SIGKILL)
+        killed = time.monotonic()
+        wait_for(
+            lambda: any(w.id != victim.id for w in o.workers(echo)),
+            timeout_s=5,
+            what="a replacement",
+        )
+        replaced_s = time.monotonic() - killed
+        assert replaced_s < 1.0, replaced_s
+        wait_for(
+            lambda: o.cluster.redis.hget(p.call_key(call_id), "status") == b"done",
             timeout_s=30,
-            what="back to the warm minimum",
+            what="the redelivered call",
+        )
+        assert o.cluster.redis.hget(p.call_key(call_id), "attempt") == b"2"
+        # The dead consumer leaves the group once its call was reclaimed.
+        stream = p.queue_stream(echo)
+        wait_for(
+            lambda: (
+                victim.id
+                not in {
+                    c["name"].decode() for c in o.cluster.redis.xinfo_consumers(stream, p.GROUP)
+                }
+            ),
+            timeout_s=20,
+            what="the dead consumer removed",
         )
     finally:
-        stop.set()
-        runner.join(60)
-        cluster.close()
-        valkey.stop()
-    assert not any(state.workers for state in orchestrator.queues.values())
+        o.close()
 
 
-class _Empty:
-    workers: list = []
+def test_an_orchestrator_restart_mid_burst_neither_duplicates_nor_orphans(tmp_path):
+    o = Orchestrated(tmp_path, max_workers=3)
+    try:
+        echo = o.cluster.load(ECHO)
+        results: list[list[httpx.Response]] = []
+        caller = threading.Thread(target=lambda: results.append(o.burst(echo, 30, 0.5)))
+        caller.start()
+        wait_for(lambda: len(o.workers(echo)) == 3, what="three workers")
+        # The loop stops without draining (as if its process were replaced), and a new
+        # orchestrator over the same backend takes over.
+        first = o.orchestrator
+        first.shutdown = lambda: None  # type: ignore[method-assign]
+        o._stop.set()
+        o._runner.join(10)
+        before = {w.id for w in first.queues[echo].workers}
+        o.orchestrator = Orchestrator(o.settings, o.backend)
+        assert {w.id for w in o.orchestrator.queues[echo].workers} == before
+        o._stop = threading.Event()
+        o._runner = threading.Thread(target=o.orchestrator.run, args=(o._stop,))
+        o._runner.start()
+        peak = 0
+        while caller.is_alive():
+            peak = max(peak, len(o.backend.list()))
+            time.sleep(0.02)
+        caller.join()
+        assert peak <= 3, peak
+        _answered_once(results[0], o.records("sleep"))
+        first.redis.close()
+    finally:
+        o.close()
 
 
-_empty = _Empty()
+def test_a_service_that_cannot_start_fails_its_calls_at_once(tmp_path):
+    o = Orchestrated(tmp_path)
+    try:
+        broken = o.cluster.load(BROKEN)
+        began = time.monotonic()
+        first = o.call(broken, "echo", value=1)
+        first_s = time.monotonic() - began
+        assert first.status_code == 502, first.text
+        error = first.json()["error"]
+        assert error["type"] == "ServiceUnavailable"
+        assert "calibration file /etc/arm.yaml is missing" in error["message"]
+        assert error["exception"] == "RuntimeError" and error["log"].startswith("brass logs")
+        assert first_s < 3.0, first_s  # a cold start that fails, not a 30 s wait
+        # Known now: refused before it is queued.
+        began = time.monotonic()
+        again = o.call(broken, "echo", value=2)
+        assert again.status_code == 502 and time.monotonic() - began < 1.0
+        # Retried with a back-off, not in a loop.
+        time.sleep(3)
+        assert o.orchestrator.queues[broken].failures <= 3
+        status = o.cluster.http.get("/status").json()
+        assert status["queues"][broken]["unavailable"]["exception"] == "RuntimeError"
+        metrics = o.cluster.http.get("/metrics").text
+        assert f'brass_queue_unavailable{{queue="{broken}"' in metrics
+        assert 'type="ServiceUnavailable"' in metrics
+        # Its log says why, where `brass logs` looks.
+        logs = list(o.settings.worker_log_dir(broken.split("@")[0]).glob("*.log"))
+        assert any("calibration file" in f.read_text() for f in logs)
+        # A fixed version is a new queue: it serves.
+        fixed = o.cluster.load(ECHO, name=broken.split("@")[0])
+        answer = o.call(fixed, "echo", value=3)
+        assert answer.status_code == 200 and answer.json() == {"value": 3}
+    finally:
+        o.close()
+
+
+def test_valkey_killed_under_load_loses_nothing_accepted(tmp_path):
+    o = Orchestrated(tmp_path, persist=True, min_workers=2, max_workers=2)
+    watcher_stop, hold = threading.Event(), threading.Event()
+
+    def watch() -> None:
+        watch_children(watcher_stop, o.cluster.gateway, o.valkey)
+        # A restarted Valkey dies with the thread that started it (as it would with `brass
+        # up`'s main thread): this one lives until the test is over.
+        hold.wait(120)
+
+    watcher = threading.Thread(target=watch)
+    watcher.start()
+    try:
+        echo = o.cluster.load(ECHO)
+        wait_for(lambda: sum(w.ready for w in o.workers(echo)) == 2, what="two workers")
+        accepted = []
+        for _ in range(40):
+            answer = o.cluster.http.post(
+                f"/services/{echo}/sleep?async=1", json={"seconds": 0.1}, headers=o.headers
+            )
+            assert answer.status_code == 202
+            accepted.append(answer.json()["call_id"])
+        o.valkey.process.kill()  # SIGKILL: no chance to flush anything
+        killed = time.monotonic()
+        # While it is away the gateway answers 503 with a structured error, not 500.
+        during = o.call(echo, "echo", value=1)
+        if during.status_code != 200:
+            assert during.status_code == 503, during.text
+            assert during.json()["error"]["type"] in ("StoreUnavailable", "NoWorkerAvailable")
+
+        def answered() -> bool:
+            try:
+                return o.call(echo, "echo", value=2).status_code == 200
+            except httpx.HTTPError:
+                return False
+
+        wait_for(answered, timeout_s=30, what="calls answered again")
+        back_s = time.monotonic() - killed
+        assert back_s < 10, back_s
+        # Every call accepted before the kill is done (redelivered if it was running).
+        r = redis.Redis.from_url(o.valkey.url)
+
+        def all_done() -> bool:
+            return all(r.hget(p.call_key(c), "status") == b"done" for c in accepted)
+
+        wait_for(all_done, timeout_s=60, what="every accepted call done")
+        # The workers survived: no new worker was needed.
+        assert all(o.backend.alive(w.handle) for w in o.workers(echo))
+        r.close()
+    finally:
+        watcher_stop.set()
+        o.close()
+        hold.set()
+        watcher.join(5)
+
+
+def test_scaling_limits_by_route_and_cli(tmp_path):
+    o = Orchestrated(tmp_path)
+    try:
+        echo = o.cluster.load(ECHO)
+        name = echo.split("@")[0]
+        url = f"/services/{name}/_scaling"
+        assert o.cluster.http.get(url).json()["source"] == "default"
+        # Writing needs a key that owns the namespace; bad limits name the field.
+        assert o.cluster.http.put(url, json={"min": 1}).status_code == 401
+        bad = o.cluster.http.put(url, json={"min": 3, "max": 2}, headers=o.headers)
+        assert bad.status_code == 400 and bad.json()["error"]["field"] == "min"
+        bad = o.cluster.http.put(url, json={"workers": 3}, headers=o.headers)
+        assert bad.status_code == 400 and bad.json()["error"]["field"] == "workers"
+        ok = o.cluster.http.put(url, json={"min": 1, "max": 3}, headers=o.headers)
+        assert ok.status_code == 200, ok.text
+        wait_for(lambda: len(o.workers(echo)) == 1, what="the new minimum")
+        # The command line, through the same route.
+        import subprocess
+        import sys
+
+        shown = subprocess.run(
+            [sys.executable, "-m", "brass_client.cli", "scale", name, "--max", "5"],
+            env={**o.cluster.client_env, "BRASS_URL": o.cluster.url},
+            capture_output=True,
+            text=True,
+        )
+        assert shown.returncode == 0, shown.stderr
+        assert "min 1, max 5" in shown.stdout and "service limits" in shown.stdout
+        status = subprocess.run(
+            [sys.executable, "-m", "brass_client.cli", "status", "--once"],
+            env={**o.cluster.client_env, "BRASS_URL": o.cluster.url},
+            capture_output=True,
+            text=True,
+        )
+        assert status.returncode == 0 and name in status.stdout, status.stderr
+        # A method name never shadows the route, and the call route still works.
+        assert o.call(echo, "echo", value=4).json() == {"value": 4}
+        metrics = o.cluster.http.get("/metrics")
+        assert metrics.headers["Content-Type"].startswith("text/plain")
+        assert f'brass_call_seconds_count{{method="echo",service="{name}"}} 1.0' in metrics.text
+        assert f'brass_queue_workers{{queue="{echo}"' in metrics.text
+    finally:
+        o.close()
+
+
+def test_a_bound_queue_gets_workers_only_with_calls(tmp_path):
+    o = Orchestrated(tmp_path, min_workers=1)
+    try:
+        key = o.cluster.admin_key
+        import brass
+
+        dataset = brass.connect_to_dataset(
+            "tests/orch", url=o.cluster.url, create=True, api_key=key
+        )
+        dataset.put("/greeting", b"hi")
+        dataset.create_version()
+        reader = o.cluster.load(READER)
+        bound = p.queue_name(reader.split("@")[0], 1, {"data": "tests/orch@1"})
+        time.sleep(0.5)
+        assert o.workers(bound) == []
+        read = brass.connect(f"{o.cluster.url}/services/{reader}", data="tests/orch", api_key=key)
+        assert read.read("/greeting") == "hi"
+        assert len(o.workers(bound)) == 1
+        wait_for(lambda: not o.workers(bound), timeout_s=30, what="idle to zero")
+    finally:
+        o.close()
 
 
 class FakeBackend:
@@ -87,19 +406,23 @@ class FakeBackend:
     def __init__(self, running: list[WorkerHandle] | None = None) -> None:
         self.specs: list[WorkerSpec] = []
         self.dead: dict[str, int] = {}
-        self.stopped: list[str] = []
+        self.stopped: dict[str, float] = {}
+        self.fail_starts = False
         self._running = running or []
 
     def start(self, spec: WorkerSpec) -> WorkerHandle:
+        if self.fail_starts:
+            raise RuntimeError("the engine is down")
         self.specs.append(spec)
         return WorkerHandle(spec.worker_id, spec.queue, None)
 
-    def stop(self, handle: WorkerHandle) -> None:
-        self.stopped.append(handle.worker_id)
+    def stop(self, handle: WorkerHandle, grace_s: float) -> None:
+        self.stopped[handle.worker_id] = grace_s
 
-    def stop_all(self, handles: list[WorkerHandle]) -> None:
+    def stop_all(self, handles: list[WorkerHandle], grace_s: float) -> None:
         for handle in handles:
-            self.stop(handle)
+            self.stop(handle, grace_s)
+            self.dead[handle.worker_id] = 0
 
     def alive(self, handle: WorkerHandle) -> bool:
         return handle.worker_id not in self.dead
@@ -138,7 +461,8 @@ def test_the_control_loop_over_a_fake_backend(tmp_path):
         orchestrator = Orchestrator(settings, backend)
         # A worker an earlier orchestrator started is adopted, not duplicated.
         orchestrator.step()
-        assert orchestrator.queues[warm].workers == [adopted] and backend.specs == []
+        assert [w.handle for w in orchestrator.queues[warm].workers] == [adopted]
+        assert backend.specs == []
 
         # A bound queue that calls were sent to: its worker is started with what a container
         # backend needs, the launch description and the dataset version's folder.
@@ -146,7 +470,8 @@ def test_the_control_loop_over_a_fake_backend(tmp_path):
         bound = p.queue_name("t/Bound", version, {"robot": "robots/PR2@3"})
         info = p.QueueInfo("t/Bound", version, {"robot": "robots/PR2@3"}, core.now_ms())
         r.hset(p.QUEUES_KEY, bound, info.to_json())
-        r.xadd(p.queue_stream(bound), {p.ENTRY_FIELD: b"x"})
+        call = p.CallEnvelope("c1", "t/Bound", version, "m", b"", info.bindings, "", 0)
+        r.xadd(p.queue_stream(bound), {p.ENTRY_FIELD: call.pack()})
         orchestrator.step()
         (spec,) = backend.specs
         assert spec.queue == bound and spec.launch == launch
@@ -155,11 +480,26 @@ def test_the_control_loop_over_a_fake_backend(tmp_path):
         assert mount.resource == "robot" and mount.dataset == "robots/PR2@3"
         assert mount.source == tmp_path / "datasets" / "robots" / "PR2" / "versions" / "3"
 
-        # A worker that exits with an error is not restarted at once (back-off).
-        backend.dead[spec.worker_id] = 1
+        # A worker that exits before it was ready is a failed start: the queue backs off,
+        # is marked unavailable, and its waiting call fails with the reason.
+        r.hset(p.call_key("c1"), "status", p.QUEUED)
+        failure = {"startup_failed": {"exception": "OSError", "message": "no robot here"}}
+        r.set(p.worker_key(spec.worker_id), codecs.encode(failure, codecs.JSON))
+        backend.dead[spec.worker_id] = p.STARTUP_FAILED_EXIT
         orchestrator.step()
-        assert orchestrator.queues[bound].workers == [] and len(backend.specs) == 1
-        assert orchestrator.queues[bound].retry_at > 0
+        state = orchestrator.queues[bound]
+        assert state.workers == [] and len(backend.specs) == 1 and state.retry_at > 0
+        assert r.hexists(p.UNAVAILABLE_KEY, bound)
+        result = p.CallResult.unpack(r.get(p.result_key("c1")))
+        assert result.status == 502 and result.error["reason"] == "no robot here"
+        assert r.xlen(p.queue_stream(bound)) == 0
+
+        # A backend that raises backs the queue off; the loop goes on.
+        state.retry_at = 0
+        backend.fail_starts = True
+        orchestrator.step()
+        assert state.failures == 2 and state.retry_at > time.monotonic()
+        backend.fail_starts = False
 
         # A registration nobody stamped for the prune age, with nothing queued, is pruned;
         # a fresh one is kept.
@@ -170,19 +510,25 @@ def test_the_control_loop_over_a_fake_backend(tmp_path):
         assert r.hexists(p.QUEUES_KEY, stale) is False and stale not in orchestrator.queues
         assert r.hexists(p.QUEUES_KEY, bound)
 
-        # A version removed from the registry loses its queue and its workers.
-        backend.dead.clear()
-        r.xadd(p.queue_stream(bound), {p.ENTRY_FIELD: b"y"})
-        orchestrator.queues[bound].retry_at = 0
+        # A version removed from the registry loses its queue and its workers, and its
+        # unavailable mark.
+        state.retry_at = 0
         orchestrator.step()
-        started = orchestrator.queues[bound].workers[0].worker_id
+        started = orchestrator.queues[bound].workers[0].id
         r.eval(p.REMOVE_SCRIPT, 1, p.service_key("t/Bound"), str(version))
         orchestrator.step()
-        assert started in backend.stopped and bound not in orchestrator.queues
-        assert not r.hexists(p.QUEUES_KEY, bound)
+        assert started in backend.stopped
+        backend.dead[started] = 0
+        orchestrator.step()
+        assert bound not in orchestrator.queues and not r.hexists(p.QUEUES_KEY, bound)
+        assert not r.hexists(p.UNAVAILABLE_KEY, bound)
+
+        # The step's view is published for the gateway.
+        published = codecs.decode(r.get(p.STATUS_KEY), codecs.JSON)
+        assert warm in published["queues"] and published["queues"][warm]["ready"] == 0
 
         orchestrator.shutdown()
-        assert set(backend.stopped) == {"w-old", started}
+        assert "w-old" in backend.stopped
         orchestrator.redis.close()
         r.close()
     finally:
