@@ -141,11 +141,13 @@ def ensure_rootfs(client: Any, cache: Path, progress: Progress = _print) -> str:
         for junk in ("var/cache/apt/archives", "var/lib/apt/lists"):
             shutil.rmtree(root / junk, ignore_errors=True)
         progress(f"importing the root filesystem as {ROOTFS_TAG}")
-        tar = subprocess.Popen(["tar", "-C", str(root), "-c", "."], stdout=subprocess.PIPE)
-        imported = subprocess.run(
-            ["docker", "import", "-", ROOTFS_TAG], stdin=tar.stdout, capture_output=True, text=True
-        )
-        tar.wait()
+        with subprocess.Popen(["tar", "-C", str(root), "-c", "."], stdout=subprocess.PIPE) as tar:
+            imported = subprocess.run(
+                ["docker", "import", "-", ROOTFS_TAG],
+                stdin=tar.stdout,
+                capture_output=True,
+                text=True,
+            )
         if imported.returncode:
             raise ImageError(f"docker import failed: {imported.stderr.strip()}")
     return ROOTFS_TAG

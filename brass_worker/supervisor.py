@@ -240,7 +240,7 @@ class Supervisor:
             except redis.ConnectionError as exc:
                 self._store_away(exc)
                 continue
-            if self._away_since:
+            if self._away_since and self._last_beat:  # a beat went through
                 log.info("Valkey is back after %.1f s", time.monotonic() - self._away_since)
                 self._away_since = 0.0
 
