@@ -115,7 +115,10 @@ class Supervisor:
         self.ops = QueueOps(self.redis, settings, self.queue, self.id)
         self.mounts = self._mounts(mounts or {})
         self.stopping = False
-        self._ctx = multiprocessing.get_context("spawn")
+        # Forked, not spawned: the service process starts with Brass already imported (a
+        # worker is ready in ~0.35 s instead of ~0.55 s). The supervisor has no threads, and
+        # redis-py never closes a connection from a process that did not open it.
+        self._ctx = multiprocessing.get_context("fork")
         self.slot = CallSlot(self._ctx)
         self.process: Any = None
         self.launch: dict[str, Any] = {}

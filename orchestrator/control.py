@@ -367,10 +367,9 @@ class Orchestrator:
         beat = _json(self.redis.get(p.worker_key(worker.id))) or {}
         error = beat.get("startup_failed")
         if isinstance(error, dict) and error.get("message"):
-            return {
-                "type": str(error.get("exception") or error.get("type") or "StartupFailed"),
-                "message": str(error["message"])[:2000],
-            }
+            kind = str(error.get("exception") or error.get("type") or "StartupFailed")
+            message = str(error["message"]).removeprefix(f"{kind}: ")
+            return {"type": kind, "message": message[:2000]}
         return {"type": "WorkerExited", "message": f"the worker exited with code {code}"}
 
     def _failed(self, queue: str, state: QueueState, now: float, error: dict[str, Any]) -> None:
