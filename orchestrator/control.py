@@ -266,6 +266,11 @@ class Orchestrator:
             return
         if state.unavailable is not None and state.ready:
             self._set_available(queue, state)
+        elif state.unavailable is not None and backlog:
+            # Calls that reached it anyway (a gateway that missed the announcement, a
+            # service calling another): answered now, not after the next failed start.
+            error = ServiceUnavailable.of(state.unavailable)
+            backlog -= self._fail_waiting(queue, error)
         limits, _ = core.limits_for(
             scaling, state.info.service, state.info.version, self.policy.limits
         )

@@ -142,3 +142,16 @@ def test_a_call_record_is_described_with_progress_and_outputs():
     }
     running = core.describe_call("c", {"status": "running", "progress": "0.25"}, None)
     assert running["progress"] == 0.25 and "outputs" not in running
+
+
+def test_scaling_limits_of_a_version_win_over_its_service():
+    default = core.Limits(0, 8)
+    raw = {
+        b"ns/S": b'{"min": 1, "max": 4, "target": 1}',
+        b"ns/S@2": b'{"min": 0, "max": 2, "target": 3}',
+        b"ns/T": b"not json",
+    }
+    assert core.limits_for(raw, "ns/S", 2, default) == (core.Limits(0, 2, 3.0), "version")
+    assert core.limits_for(raw, "ns/S", 1, default) == (core.Limits(1, 4, 1.0), "service")
+    assert core.limits_for(raw, "ns/T", 1, default) == (default, "default")
+    assert core.limits_for({}, "ns/U", 1, default) == (default, "default")

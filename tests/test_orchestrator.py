@@ -252,11 +252,21 @@ def test_a_service_that_cannot_start_fails_its_calls_at_once(tmp_path):
         assert error["type"] == "ServiceUnavailable"
         assert "calibration file /etc/arm.yaml is missing" in error["message"]
         assert error["exception"] == "RuntimeError" and error["log"].startswith("brass logs")
-        assert first_s < 3.0, first_s  # a cold start that fails, not a 30 s wait
+        assert first_s < 1.0, first_s  # a cold start that fails, not a 30 s wait
         # Known now: refused before it is queued.
         began = time.monotonic()
         again = o.call(broken, "echo", value=2)
         assert again.status_code == 502 and time.monotonic() - began < 1.0
+        # A call that reaches the queue anyway (asynchronous, queued before the gateway heard)
+        # is answered by the orchestrator at once too.
+        call = p.CallEnvelope(p.new_call_id(), broken.split("@")[0], 1, "echo", b"", {}, "", 0)
+        o.cluster.redis.hset(p.call_key(call.id), "status", p.QUEUED)
+        o.cluster.redis.xadd(p.queue_stream(broken), {p.ENTRY_FIELD: call.pack()})
+        wait_for(
+            lambda: o.cluster.redis.hget(p.call_key(call.id), "status") == b"failed",
+            timeout_s=2,
+            what="the queued call failed",
+        )
         # Retried with a back-off, not in a loop.
         time.sleep(3)
         assert o.orchestrator.queues[broken].failures <= 3
