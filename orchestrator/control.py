@@ -235,7 +235,7 @@ class Orchestrator:
                 for worker in list(state.workers):
                     self._stop(state, worker)
             if state.unavailable is not None:
-                self._set_available(queue, state)
+                self._set_available(queue, state, "not wanted any more")
             if not state.draining:
                 self.queues.pop(queue)
         if now - self._swept_at >= CONSUMER_SWEEP_S:
@@ -290,10 +290,20 @@ class Orchestrator:
             backing_off=now < state.retry_at,
         )
         decision = decide(view, self.policy)
-        if state.unavailable is not None and not state.workers and now >= state.retry_at:
-            # Nothing reaches a queue that cannot start (gateways refuse its calls): try
-            # again after the back-off, with or without work, while it is the latest version
-            # or has callers.
+        if (
+            state.unavailable is not None
+            and not state.workers
+            and view.idle_s > self.policy.idle_to_zero_s
+            and decision.desired == 0
+        ):
+            # Nobody has called it for a while: no more retries, and no more refusals; the
+            # next call starts a worker again (and fails fast if it still cannot start).
+            self._set_available(queue, state, "dormant: no calls, no more retries")
+        retrying = state.workers or now >= state.retry_at
+        if state.unavailable is not None and retrying and decision.desired < 1:
+            # Nothing reaches a queue that cannot start (gateways refuse its calls): one
+            # worker tries again after each back-off, with or without work, and is kept
+            # until it is ready (the queue is available again) or fails.
             decision = Decision(1, "retrying a service that could not start")
         if decision.desired != state.decision.desired:
             log.info(
@@ -414,14 +424,14 @@ class Orchestrator:
         if failed:
             log.warning("failed %d waiting calls of %s: it cannot start", failed, queue)
 
-    def _set_available(self, queue: str, state: QueueState) -> None:
+    def _set_available(self, queue: str, state: QueueState, why: str = "available again") -> None:
         state.unavailable = None
         state.failures = 0
         pipe = self.redis.pipeline(transaction=False)
         pipe.hdel(p.UNAVAILABLE_KEY, queue)
         pipe.publish(p.REGISTRY_CHANNEL, p.announcement("unavailable", queue))
         pipe.execute()
-        log.info("%s is available again", queue)
+        log.info("%s: %s", queue, why)
 
     def _fail_waiting(self, queue: str, error: ServiceUnavailable) -> int:
         """Answer every call no worker has taken with ``error``; returns how many."""

@@ -241,7 +241,7 @@ def test_an_orchestrator_restart_mid_burst_neither_duplicates_nor_orphans(tmp_pa
 
 
 def test_a_service_that_cannot_start_fails_its_calls_at_once(tmp_path):
-    o = Orchestrated(tmp_path)
+    o = Orchestrated(tmp_path, idle_to_zero_s=30)
     try:
         broken = o.cluster.load(BROKEN)
         began = time.monotonic()
@@ -267,9 +267,12 @@ def test_a_service_that_cannot_start_fails_its_calls_at_once(tmp_path):
             timeout_s=2,
             what="the queued call failed",
         )
-        # Retried with a back-off, not in a loop.
-        time.sleep(3)
-        assert o.orchestrator.queues[broken].failures <= 3
+        # Retried with a back-off, not in a loop, also once the queue has been idle past
+        # idle_to_zero_s (2 s here): each retry runs to its failure, none is stopped.
+        time.sleep(4)
+        state = o.orchestrator.queues[broken]
+        assert 2 <= state.failures <= 4 and not state.draining, state.failures
+        assert len(list(o.settings.worker_log_dir(broken.split("@")[0]).glob("*.log"))) <= 4
         status = o.cluster.http.get("/status").json()
         assert status["queues"][broken]["unavailable"]["exception"] == "RuntimeError"
         metrics = o.cluster.http.get("/metrics").text
@@ -511,6 +514,24 @@ def test_the_control_loop_over_a_fake_backend(tmp_path):
         assert state.failures == 2 and state.retry_at > time.monotonic()
         backend.fail_starts = False
 
+        # After the back-off one worker retries, with or without calls, and is kept while it
+        # starts even once the queue has been idle for idle_to_zero_s.
+        state.retry_at = 0
+        orchestrator.step()
+        assert len(state.workers) == 1
+        retry = state.workers[0]
+        state.last_busy -= 10 * settings.idle_to_zero_s
+        orchestrator.step()
+        assert state.workers == [retry] and retry.id not in backend.stopped
+        # It fails, and nobody has called for that long: the queue goes dormant, with no
+        # more retries or refusals (the next call tries again).
+        backend.dead[retry.id] = p.STARTUP_FAILED_EXIT
+        orchestrator.step()
+        assert state.unavailable is None and not r.hexists(p.UNAVAILABLE_KEY, bound)
+        state.retry_at = 0
+        orchestrator.step()
+        assert state.workers == [] and len(backend.specs) == 2
+
         # A registration nobody stamped for the prune age, with nothing queued, is pruned;
         # a fresh one is kept.
         stale = p.queue_name("t/Bound", version, {"robot": "robots/PR2@1"})
@@ -520,9 +541,9 @@ def test_the_control_loop_over_a_fake_backend(tmp_path):
         assert r.hexists(p.QUEUES_KEY, stale) is False and stale not in orchestrator.queues
         assert r.hexists(p.QUEUES_KEY, bound)
 
-        # A version removed from the registry loses its queue and its workers, and its
-        # unavailable mark.
-        state.retry_at = 0
+        # A version removed from the registry loses its queue and its workers.
+        call = p.CallEnvelope("c2", "t/Bound", version, "m", b"", info.bindings, "", 0)
+        r.xadd(p.queue_stream(bound), {p.ENTRY_FIELD: call.pack()})
         orchestrator.step()
         started = orchestrator.queues[bound].workers[0].id
         r.eval(p.REMOVE_SCRIPT, 1, p.service_key("t/Bound"), str(version))
