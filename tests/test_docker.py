@@ -6,6 +6,7 @@ unusable engine fails the run."""
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import os
 import secrets
@@ -78,11 +79,13 @@ class DockerCluster:
             data_dir=root / "data",
             valkey_socket=str(socket),
             backend="docker",
-            lease_ms=1500,
-            call_timeout_s=60,
-            min_workers=1,
-            max_workers=2,
-            **settings,
+            **{
+                "lease_ms": 1500,
+                "call_timeout_s": 60,
+                "min_workers": 1,
+                "max_workers": 2,
+                **settings,
+            },
         )
         self.backend = DockerBackend(self.settings)
         self.orchestrator = Orchestrator(self.settings, self.backend)
@@ -374,3 +377,46 @@ def test_a_service_joins_a_network_only_if_the_operator_allows_it(
         network.remove()
         closed.client.close()
         opened.client.close()
+
+
+def test_a_burst_scales_containers_from_zero_to_the_maximum_and_back(
+    built: dict[str, Any], tmp_path: Path
+):
+    c = DockerCluster(
+        tmp_path, min_workers=0, max_workers=3, downscale_delay_s=0.5, idle_to_zero_s=1.0
+    )
+    stop = threading.Event()
+    loop = threading.Thread(target=c.orchestrator.run, args=(stop,))
+    try:
+        service = c.load("tests/DockerEcho", built["Echo"])
+        loop.start()
+        time.sleep(1)
+        assert c.containers() == []  # min 0: nothing before a call
+        peak = 0
+
+        async def burst() -> list[Any]:
+            headers = {"Authorization": f"Bearer {c.key}"}
+            async with httpx.AsyncClient(
+                base_url=c.cluster.url, timeout=120, headers=headers
+            ) as client:
+                return await asyncio.gather(
+                    *(
+                        client.post(f"/services/{service}/sleep", json={"seconds": 0.5})
+                        for _ in range(12)
+                    )
+                )
+
+        box: dict[str, Any] = {}
+        caller = threading.Thread(target=lambda: box.update(answers=asyncio.run(burst())))
+        caller.start()
+        while caller.is_alive():
+            peak = max(peak, len(c.containers()))
+            time.sleep(0.1)
+        assert [a.status_code for a in box["answers"]] == [200] * 12
+        assert peak == 3
+        wait_for(lambda: not c.containers(), timeout_s=60, what="back to zero containers")
+    finally:
+        stop.set()
+        if loop.is_alive():
+            loop.join(120)
+        c.close()
