@@ -5,6 +5,12 @@ back into numpy arrays and bytes (nested lists cannot tell an empty array's shap
 shape ``(0,)``). BSON and msgpack carry an array as a map
 ``{"__ndarray__": dtype, "shape": [...], "data": <little-endian bytes>}``, decoded here straight
 into a numpy array. The internal queue messages use the msgpack form.
+
+What comes in is strict: JSON without ``NaN``/``Infinity`` or numbers that overflow a
+float64, integers within 64 bits (signed, or unsigned up to 2^64 - 1) in every format, no
+BSON types beyond JSON's (ObjectId, dates, Decimal128, regexes ... are refused). What goes out
+as JSON never fails on a number: a non-finite float (a result may hold one) is written as the
+string ``"NaN"``, ``"Infinity"`` or ``"-Infinity"``; msgpack and BSON carry them natively.
 """
 
 from __future__ import annotations
@@ -173,15 +179,25 @@ def _msgpack_hook(obj: dict[Any, Any]) -> Any:
     return _map_to_array(obj) if ARRAY_MARKER in obj else obj
 
 
-def _bson_arrays(value: Any) -> Any:
+#: What a BSON body may hold: JSON's types, binary, and 32/64-bit integers.
+_BSON_PLAIN = (str, bool, int, float, bytes, type(None))
+
+
+def _bson_arrays(value: Any, where: str = "") -> Any:
     if isinstance(value, dict):
         if ARRAY_MARKER in value:
             return _map_to_array(value)
-        return {k: _bson_arrays(v) for k, v in value.items()}
+        return {k: _bson_arrays(v, f"{where}.{k}" if where else k) for k, v in value.items()}
     if isinstance(value, list):
-        return [_bson_arrays(v) for v in value]
+        return [_bson_arrays(v, f"{where}[{i}]") for i, v in enumerate(value)]
     if isinstance(value, Int64):  # large integers come back as plain ints, as they went
         return int(value)
+    if not isinstance(value, _BSON_PLAIN):
+        raise MalformedBody(
+            f"invalid BSON: {where or 'the body'} holds a {type(value).__name__}, which Brass "
+            "does not take (send JSON types, binary or numbers)",
+            field=where,
+        )
     return value
 
 
@@ -191,7 +207,29 @@ _BSON_OPTIONS: CodecOptions[Any] = CodecOptions(
 
 
 def _encode_json(obj: Any) -> bytes:
-    return json.dumps(obj, default=_json_default, separators=(",", ":"), allow_nan=False).encode()
+    try:
+        text = json.dumps(obj, default=_json_default, separators=(",", ":"), allow_nan=False)
+    except ValueError:  # a non-finite float somewhere: written as a string (off the fast path)
+        text = json.dumps(
+            _finite(obj), default=_json_default, separators=(",", ":"), allow_nan=False
+        )
+    return text.encode()
+
+
+_NON_FINITE = {"nan": "NaN", "inf": "Infinity", "-inf": "-Infinity"}
+
+
+def _finite(value: Any) -> Any:
+    """``value`` with every non-finite float (in arrays too) as its JSON string."""
+    if isinstance(value, float | np.floating):
+        return _NON_FINITE.get(repr(float(value)), float(value))
+    if isinstance(value, np.ndarray):
+        return _finite(value.tolist())
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
 
 
 def _encode_bson(obj: Any) -> bytes:
@@ -217,11 +255,39 @@ def encode(obj: Any, fmt: str) -> bytes:
     return _ENCODERS[fmt](obj)
 
 
+_INT_MIN, _INT_MAX = -(2**63), 2**64 - 1
+
+
+def _json_constant(name: str) -> Any:
+    raise MalformedBody(f"invalid JSON: {name} is not a JSON number (send a finite number)")
+
+
+def _json_float(text: str) -> float:
+    value = float(text)
+    if value in (float("inf"), float("-inf")):
+        raise MalformedBody(f"invalid JSON: the number {text[:40]} is too large for a float64")
+    return value
+
+
+def _json_int(text: str) -> int:
+    value = int(text)
+    if not _INT_MIN <= value <= _INT_MAX:
+        shown = text if len(text) <= 40 else text[:40] + "..."
+        raise MalformedBody(f"invalid JSON: the integer {shown} does not fit in 64 bits")
+    return value
+
+
+def _loads_json(data: bytes | str) -> Any:
+    return json.loads(
+        data, parse_constant=_json_constant, parse_float=_json_float, parse_int=_json_int
+    )
+
+
 def decode(data: bytes, fmt: str) -> Any:
     """Decode a body; anything undecodable raises ``MalformedBody`` saying why."""
     try:
         if fmt == JSON:
-            return json.loads(data)
+            return _loads_json(data)
         if fmt == FORM:
             return _decode_form(data)
         if fmt == MSGPACK:
@@ -238,13 +304,13 @@ def decode(data: bytes, fmt: str) -> Any:
 
 def _decode_form(data: bytes) -> Any:
     if data.lstrip().startswith((b"{", b"[")):
-        return json.loads(data)
+        return _loads_json(data)
     decoded: dict[str, Any] = {}
     for key, value in urllib.parse.parse_qsl(
         data.decode(), keep_blank_values=True, strict_parsing=True
     ):
         try:
-            decoded[key] = json.loads(value)
-        except json.JSONDecodeError:
+            decoded[key] = _loads_json(value)
+        except (json.JSONDecodeError, MalformedBody):
             decoded[key] = value
     return decoded

@@ -30,7 +30,14 @@ from typing import Any
 
 from brass import codecs
 from brass import protocol as p
-from brass.errors import DatasetNotFound, InputError, ServiceNotFound, VersionNotFound
+from brass.errors import (
+    DatasetNotFound,
+    InputError,
+    MalformedBody,
+    ServiceNotFound,
+    VersionNotFound,
+)
+from brass.names import is_digits
 
 __all__ = [
     "DEADLINE_GRACE_S",
@@ -130,7 +137,7 @@ def decode_service_hash(name: str, raw: Mapping[bytes, bytes]) -> ServiceEntry:
         text = key.decode() if isinstance(key, bytes) else key
         if text == "latest":
             latest = int(value)
-        elif text.isdigit():
+        elif is_digits(text):
             records[int(text)] = ServiceRecord.from_json(value)
     if not records:  # never loaded, or every version removed (the counter stays)
         raise ServiceNotFound(f"no service named {name!r} is loaded", service=name)
@@ -191,7 +198,7 @@ def decode_dataset_hash(name: str, raw: Mapping[bytes, bytes]) -> DatasetEntry:
         (
             {"version": int(k[1:]), **json.loads(v)}
             for k, v in fields.items()
-            if k[:1] == "v" and k[1:].isdigit()
+            if k[:1] == "v" and is_digits(k[1:])
         ),
         key=lambda v: v["version"],
     )
@@ -228,13 +235,24 @@ def new_envelope(
         service=service,
         version=version,
         method=method,
-        inputs=codecs.encode(dict(inputs), codecs.MSGPACK),
+        inputs=_encoded_inputs(inputs),
         bindings=dict(bindings),
         reply=reply,
         deadline_ms=int((started + timeout_s) * 1000),
         is_async=is_async,
         meta=dict(meta or {}),
     )
+
+
+def _encoded_inputs(inputs: Mapping[str, Any]) -> bytes:
+    try:
+        return codecs.encode(dict(inputs), codecs.MSGPACK)
+    except UnicodeEncodeError:
+        raise MalformedBody(
+            "a string in the inputs is not valid Unicode (a lone surrogate such as \\ud800?)"
+        ) from None
+    except (OverflowError, TypeError, ValueError) as exc:
+        raise MalformedBody(f"the inputs cannot be encoded: {exc}") from None
 
 
 def result_ttl_s(is_async: bool, async_ttl_s: int, sync_ttl_s: int) -> int:

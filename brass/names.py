@@ -23,13 +23,19 @@ def check_name(name: str, field: str = "name") -> str:
     return name
 
 
+def is_digits(text: str) -> bool:
+    """Whether ``text`` is ASCII digits only (``str.isdigit`` also takes "²" and "٣", which
+    ``int`` then refuses or reads)."""
+    return text.isascii() and text.isdigit()
+
+
 def parse_ref(ref: str, field: str = "name") -> tuple[str, int | None]:
     """``'robots/PR2@3'`` -> ``('robots/PR2', 3)``; no version -> ``None`` (the latest)."""
     name, sep, version = ref.partition("@")
     check_name(name, field)
     if not sep:
         return name, None
-    if not version.isdigit() or int(version) < 1:
+    if not is_digits(version) or int(version) < 1:
         raise InputError(field, f"{ref!r}: a version is a positive integer, as in {name}@1")
     return name, int(version)
 

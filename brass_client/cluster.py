@@ -49,6 +49,7 @@ class ClusterTransport:
         self._lock = threading.Lock()
         self._reader: threading.Thread | None = None
         self._registrations = core.QueueRegistrations()
+        self._touched_at = float("-inf")
 
     def describe(self, service: str) -> dict[str, Any]:
         name, version = parse_ref(service, "service")
@@ -93,6 +94,12 @@ class ClusterTransport:
         ttl = core.record_ttl_s(envelope, self.result_ttl_s, self.result_ttl_s, now)
         register = self._registrations.due(envelope.queue, now / 1000)
         pipe = self.redis.pipeline(transaction=False)
+        if time.monotonic() - self._touched_at > p.REPLY_STREAM_TTL_S / 4:
+            # The reply stream exists before any reply (workers never create one), and
+            # expires once this process is gone.
+            pipe.xadd(self.reply, {b"hello": b"1"})
+            pipe.expire(self.reply, p.REPLY_STREAM_TTL_S)
+            self._touched_at = time.monotonic()
         p.stage_submit(pipe, envelope, ttl, now, register)
         try:
             pipe.execute()

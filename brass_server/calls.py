@@ -76,7 +76,7 @@ class CallBroker:
 
     async def _read_replies(self) -> None:
         last_id = "0-0"  # the stream is this process's own: read it all
-        last_expire = 0.0
+        last_expire = float("-inf")  # monotonic time starts near 0 on a fresh host
         while True:
             try:
                 if time.monotonic() - last_expire > p.REPLY_STREAM_TTL_S / 4:
@@ -91,6 +91,9 @@ class CallBroker:
                 raise
             except Exception as exc:  # Redis restarting: keep the waiting calls, retry
                 log.warning("reply reader: %s; retrying", exc)
+                # Workers reply only to a stream that exists (NOMKSTREAM): make it again at
+                # once, in case the server came back without it.
+                last_expire = float("-inf")
                 await asyncio.sleep(0.5)
                 continue
             if not replies:

@@ -6,6 +6,7 @@ import os
 from typing import IO, Any
 
 from brass.errors import Conflict, DatasetNotFound, InputError
+from brass.names import is_digits
 from brass_server.gateway import Gateway
 from brass_server.handlers import BaseHandler
 from brass_server.middleware import Route, namespace_in_name
@@ -35,7 +36,7 @@ def _version_arg(handler: BaseHandler) -> int | None:
     text = handler.get_query_argument("version", None)
     if text is None or text == "draft":
         return None
-    if not text.isdigit() or int(text) < 1:
+    if not is_digits(text) or int(text) < 1:
         raise InputError("version", f"a version is a positive integer or 'draft', not {text!r}")
     return int(text)
 

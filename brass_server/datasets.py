@@ -150,7 +150,7 @@ class DatasetStore:
     async def file_path(self, name: str, path: str, version: int | None) -> Path:
         await self._require_version(name, version)
         full = self._root(name, version) / clean_path(path)
-        if not full.is_file():
+        if not full.is_file():  # also a path "under" a file (ENOTDIR)
             where = "the draft" if version is None else f"version {version}"
             raise FileNotFound(f"dataset {name} has no file {path!r} in {where}", path=path)
         return full

@@ -29,7 +29,7 @@ from brass.errors import (
     UnsupportedFormat,
 )
 from brass.keys import ANONYMOUS, Principal
-from brass.names import parse_ref
+from brass.names import is_digits, parse_ref
 from brass_server.gateway import Gateway
 from brass_server.metrics import CONTENT_TYPE as METRICS_TYPE
 from brass_server.middleware import Route
@@ -102,7 +102,7 @@ class BaseHandler(tornado.web.RequestHandler):
     def _body_affordable(self) -> bool:
         length = self.request.headers.get("Content-Length", "")
         chunked = "chunked" in self.request.headers.get("Transfer-Encoding", "").lower()
-        if not length.isdigit() and not chunked:
+        if not is_digits(length) and not chunked:
             return False
         return chunked or 0 < int(length) <= self.body_limit_bytes
 

@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 from brass.errors import PayloadTooLarge
 from brass.keys import SCOPES
+from brass.names import is_digits
 
 if TYPE_CHECKING:  # the handlers import this module
     from brass_server.handlers import BaseHandler
@@ -132,7 +133,7 @@ class BodyLimit(Middleware):
     async def before_request(self, handler: BaseHandler) -> None:
         limit = handler.body_limit_bytes
         length = handler.request.headers.get("Content-Length", "")
-        declared = int(length) if length.isdigit() else 0
+        declared = int(length) if is_digits(length) else 0
         if declared > limit:
             waiting = handler.request.headers.get("Expect", "").lower() == "100-continue"
             absurd = max(handler.gateway.settings.max_upload_bytes, limit)

@@ -116,10 +116,12 @@ class Registry:
         Returns the version and whether it is new.
         """
         check_name(name, "name")
+        if not isinstance(spec, dict) or not isinstance(spec.get("methods"), dict):
+            raise InputError("spec", "must be an object whose 'methods' maps names to methods")
         try:
             ServiceSpec.parse(spec, name, 0)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise InputError("spec", f"not a valid service spec: {exc}") from None
+        except Exception as exc:  # untrusted input: any parse failure is the caller's
+            raise InputError("spec", f"not a valid service spec: {exc!r}") from None
         if not isinstance(launch, dict) or "kind" not in launch:
             raise InputError("launch", "must say how to launch the service, with a 'kind'")
         digest = _digest(spec, launch)

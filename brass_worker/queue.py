@@ -184,7 +184,11 @@ class QueueOps:
         pipe.evalsha(self._finish.sha, len(keys), *keys, *args)
         if call.reply:
             pipe.xadd(
-                call.reply, {p.REPLY_FIELD: result}, maxlen=p.REPLY_STREAM_MAXLEN, approximate=True
+                call.reply,
+                {p.REPLY_FIELD: result},
+                maxlen=p.REPLY_STREAM_MAXLEN,
+                approximate=True,
+                nomkstream=True,
             )
         self._stage_ack(pipe, call.entry_id, read_next)
         replies = pipe.execute(raise_on_error=False)
@@ -209,7 +213,11 @@ class QueueOps:
         pipe = self.redis.pipeline(transaction=False)
         if stored is not None and call.reply:
             pipe.xadd(
-                call.reply, {p.REPLY_FIELD: stored}, maxlen=p.REPLY_STREAM_MAXLEN, approximate=True
+                call.reply,
+                {p.REPLY_FIELD: stored},
+                maxlen=p.REPLY_STREAM_MAXLEN,
+                approximate=True,
+                nomkstream=True,
             )
         self._stage_ack(pipe, call.entry_id, read_next)
         replies = pipe.execute()

@@ -10,6 +10,8 @@ import asyncio
 import os
 import secrets
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -278,9 +280,16 @@ def test_a_service_that_cannot_start_fails_its_calls_at_once(tmp_path):
         metrics = o.cluster.http.get("/metrics").text
         assert f'brass_queue_unavailable{{queue="{broken}"' in metrics
         assert 'type="ServiceUnavailable"' in metrics
-        # Its log says why, where `brass logs` looks.
-        logs = list(o.settings.worker_log_dir(broken.split("@")[0]).glob("*.log"))
-        assert any("calibration file" in f.read_text() for f in logs)
+        # Its log says why, and `brass logs` shows it.
+        logs = subprocess.run(
+            [sys.executable, "-m", "brass_client.cli", "logs", broken.split("@")[0]],
+            env={**o.cluster.client_env, "BRASS_DATA_DIR": str(o.settings.data_dir)},
+            capture_output=True,
+            text=True,
+        )
+        assert logs.returncode == 0, logs.stderr
+        assert "calibration file /etc/arm.yaml is missing" in logs.stdout
+        assert "Traceback" in logs.stdout and "in calibrate" in logs.stdout
         # A fixed version is a new queue: it serves.
         fixed = o.cluster.load(ECHO, name=broken.split("@")[0])
         answer = o.call(fixed, "echo", value=3)
@@ -362,9 +371,6 @@ def test_scaling_limits_by_route_and_cli(tmp_path):
         assert ok.status_code == 200, ok.text
         wait_for(lambda: len(o.workers(echo)) == 1, what="the new minimum")
         # The command line, through the same route.
-        import subprocess
-        import sys
-
         shown = subprocess.run(
             [sys.executable, "-m", "brass_client.cli", "scale", name, "--max", "5"],
             env={**o.cluster.client_env, "BRASS_URL": o.cluster.url},
