@@ -6,12 +6,14 @@ one call carries the call id as a hash tag, so each group of keys stays on one R
 slot and each script touches one slot only.
 
 The state of a call lives in its call record (a hash), whose ``status`` moves
-``queued -> running -> done | failed | cancelled`` only through the scripts below, so a
-withdrawal (no worker came), a cancellation and a worker's start never race. A fast call may
-go from ``queued`` straight to ``done``: a worker marks a first delivery ``running`` only once
-it has run for a tick (``brass_worker.supervisor``), which keeps that round trip off the fast
-path. Services keep no state, so a call that was withdrawn in that window and ran anyway
-did no harm; its result is not stored over the withdrawal's.
+``queued -> running -> done | failed | cancelled`` only through the scripts below. A fast call
+may go from ``queued`` straight to ``done``: a worker marks a first delivery ``running`` only
+once it has run for a tick (``brass_worker.supervisor``), which keeps that round trip off the
+fast path. So a call is withdrawn (no worker came in time) or cancelled while queued by
+removing its *entry* first (``DEQUEUE_SCRIPT``: only if no worker has taken it), and only
+then given its final result: a caller told that a call is over is told so only of a call no
+worker will ever start. A call already taken is cancelled by its worker (the ``cancel`` flag)
+and answered ``cancelling``.
 """
 
 from __future__ import annotations
@@ -39,6 +41,9 @@ PREFIX = "brass"
 GROUP = "workers"
 ENTRY_FIELD = b"e"
 REPLY_FIELD = b"r"
+#: On a queue entry re-added for a worker that died: deliveries its call already had. A
+#: worker's attempt is this plus the entry's own delivery count.
+PRIOR_FIELD = b"a"
 
 # Statuses of a call record.
 QUEUED, RUNNING, DONE, FAILED, CANCELLED = "queued", "running", "done", "failed", "cancelled"
@@ -373,10 +378,12 @@ def stage_submit(
     record_ttl_s: int,
     now_ms: int,
     register: bool = True,
-) -> None:
+) -> int:
     """Add the commands that queue a call to a pipeline (sync or asyncio): its record first,
     so it can be looked up at once, then the queue entry, then (with ``register``) the
-    queue's registration for the orchestrator, stamped with the time."""
+    queue's registration for the orchestrator, stamped with the time. Returns the position
+    of the ``XADD`` among the pipeline's replies: the entry id, which ``DEQUEUE_SCRIPT``
+    needs to withdraw the call."""
     queue = envelope.queue
     key = call_key(envelope.id)
     pipe.hset(
@@ -393,10 +400,12 @@ def stage_submit(
         },
     )
     pipe.expire(key, record_ttl_s)
+    position = len(pipe)
     pipe.xadd(queue_stream(queue), {ENTRY_FIELD: envelope.pack()})
     if register:
         info = QueueInfo(envelope.service, envelope.version, envelope.bindings, now_ms)
         pipe.hset(QUEUES_KEY, queue, info.to_json())
+    return position
 
 
 # --- call-state scripts (each touches the keys of one call only) -------------------------
@@ -451,6 +460,46 @@ redis.call('SET', KEYS[2], ARGV[2], 'EX', ARGV[3])
 return 1
 """
 
+#: KEYS: a queue stream. ARGV: the group, an entry id. Removes the entry if no worker has
+#: taken it (it is not pending in the group): returns 1, and then no worker ever will, so the
+#: call may be given its final result (``WITHDRAW_SCRIPT``) and is never started. Returns 0
+#: if a worker holds it or it is gone (finished).
+DEQUEUE_SCRIPT = """
+local ok, pending = pcall(redis.call, 'XPENDING', KEYS[1], ARGV[1], ARGV[2], ARGV[2], 1)
+if ok and #pending > 0 then
+  return 0
+end
+return redis.call('XDEL', KEYS[1], ARGV[2])
+"""
+
+#: KEYS: a queue stream. ARGV: the group, a consumer that is gone, how many at most.
+#: Re-adds every entry pending for that consumer as a new entry (with the deliveries so far in
+#: ``PRIOR_FIELD``) and drops the old one, atomically: an idle worker takes it at once instead
+#: of after the lease. Entries another worker has reclaimed meanwhile are not that
+#: consumer's any more, and are left alone. Returns how many were re-added.
+REQUEUE_SCRIPT = """
+local pending = redis.call('XPENDING', KEYS[1], ARGV[1], '-', '+', tonumber(ARGV[3]), ARGV[2])
+local moved = 0
+for _, item in ipairs(pending) do
+  local id, deliveries = item[1], tonumber(item[4])
+  local found = redis.call('XRANGE', KEYS[1], id, id)
+  redis.call('XACK', KEYS[1], ARGV[1], id)
+  redis.call('XDEL', KEYS[1], id)
+  if #found > 0 then
+    local fields, entry, prior = found[1][2], nil, 0
+    for i = 1, #fields, 2 do
+      if fields[i] == 'e' then entry = fields[i + 1] end
+      if fields[i] == 'a' then prior = tonumber(fields[i + 1]) or 0 end
+    end
+    if entry then
+      redis.call('XADD', KEYS[1], '*', 'e', entry, 'a', tostring(prior + deliveries))
+      moved = moved + 1
+    end
+  end
+end
+return moved
+"""
+
 #: KEYS: queue registrations hash. ARGV: queue name, cutoff ms. Removes the queue's
 #: registration if nobody stamped it since the cutoff (atomically: a caller re-registering it
 #: at the same moment wins); returns 1 if removed.
@@ -488,10 +537,11 @@ redis.call('PEXPIRE', KEYS[1], math.ceil(burst * 1000 / rate) + 1000)
 return wait
 """
 
-#: KEYS: call record. Asks a running call to stop; returns its status.
+#: KEYS: call record. Asks a call a worker holds (running, or taken and not yet marked) to
+#: stop; returns its status.
 CANCEL_SCRIPT = """
 local st = redis.call('HGET', KEYS[1], 'status')
-if st == 'running' then
+if st == 'running' or st == 'queued' then
   redis.call('HSET', KEYS[1], 'cancel', '1')
 end
 return st

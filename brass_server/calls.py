@@ -36,6 +36,9 @@ _READER_POOL_SIZE = 2
 #: Entries read off the reply stream at once.
 _REPLY_BATCH = 1000
 _REPLY_BLOCK_MS = 1000
+#: How long a cancellation waits for the gateway of a synchronous call to withdraw it.
+_WITHDRAW_POLLS = 10
+_WITHDRAW_POLL_S = 0.02
 
 
 class CallBroker:
@@ -52,7 +55,11 @@ class CallBroker:
         #: Synchronous calls withdrawn because no worker took them in time (``/metrics``).
         self.withdrawn = 0
         self._withdraw = redis.register_script(p.WITHDRAW_SCRIPT)
+        self._dequeue = redis.register_script(p.DEQUEUE_SCRIPT)
         self._cancel = redis.register_script(p.CANCEL_SCRIPT)
+        #: The synchronous calls this process waits on: their envelopes and queue entry ids
+        #: (a cancellation sent to another gateway reaches them through ``withdraw_here``).
+        self._entries: dict[str, tuple[p.CallEnvelope, str]] = {}
 
     async def start(self) -> None:
         # The reader gets a connection of its own: it blocks in XREAD most of the time.
@@ -114,18 +121,27 @@ class CallBroker:
         with contextlib.suppress(Exception):
             await self.redis.xtrim(self.reply_stream, minid=core.trim_minid(self._trim_after))
 
-    async def submit(self, envelope: p.CallEnvelope) -> None:
+    async def submit(self, envelope: p.CallEnvelope) -> str:
+        """Queue a call; returns its queue entry's id. An asynchronous call's record keeps
+        it too (a cancellation from anywhere needs it), at the cost of one more round trip."""
         now = core.now_ms()
         s = self.settings
         pipe = self.redis.pipeline(transaction=False)
         ttl = core.record_ttl_s(envelope, s.result_ttl_s, s.sync_result_ttl_s, now)
         register = self._registrations.due(envelope.queue, now / 1000)
-        p.stage_submit(pipe, envelope, ttl, now, register)
+        position = p.stage_submit(pipe, envelope, ttl, now, register)
         try:
-            await pipe.execute()
+            replies = await pipe.execute()
         except BaseException:
             self._registrations.forget(envelope.queue)
             raise
+        entry = replies[position]
+        entry_id = entry.decode() if isinstance(entry, bytes) else str(entry)
+        if envelope.is_async:
+            await self.redis.hset(p.call_key(envelope.id), "entry", entry_id)
+        else:
+            self._entries[envelope.id] = (envelope, entry_id)
+        return entry_id
 
     async def call(self, envelope: p.CallEnvelope) -> p.CallResult:
         """Submit a call and wait for its result, withdrawing it if no worker takes it."""
@@ -156,12 +172,25 @@ class CallBroker:
             )
         finally:
             self._waiters.pop(envelope.id, None)
+            self._entries.pop(envelope.id, None)
 
     async def _withdraw_with(
-        self, envelope: p.CallEnvelope, error: BrassError, notify: bool = True
+        self,
+        envelope: p.CallEnvelope,
+        error: BrassError,
+        notify: bool = True,
+        queue: str = "",
+        entry: str = "",
     ) -> p.CallResult | None:
-        """Give a call no worker has started ``error`` as its final result, atomically (a
-        worker starting it at the same moment loses); tell whoever waits. None if too late."""
+        """Give a call no worker has taken ``error`` as its final result; tell whoever
+        waits. Its queue entry goes first (``DEQUEUE_SCRIPT``), so no worker starts it
+        after. None if too late: a worker holds it (or it finished)."""
+        entry = entry or self._entries.get(envelope.id, (envelope, ""))[1]
+        queue = queue or (envelope.queue if envelope.service else "")
+        if entry and queue:
+            removed = await self._dequeue(keys=[p.queue_stream(queue)], args=[p.GROUP, entry])
+            if not removed:
+                return None
         result = p.CallResult.failure(envelope.id, error)
         packed = result.pack()
         status = p.CANCELLED if isinstance(error, CallCancelled) else p.FAILED
@@ -195,7 +224,32 @@ class CallBroker:
         envelope = p.CallEnvelope(
             call_id, "", 0, record.get("method", ""), b"", {}, record.get("reply", ""), 0
         )
-        if await self._withdraw_with(envelope, CallCancelled("the call was cancelled")):
-            return p.CANCELLED
+        cancelled = CallCancelled("the call was cancelled")
+        entry = record.get("entry", "")
+        if not entry and call_id in self._entries:
+            envelope, entry = self._entries[call_id]
+        if entry:
+            withdrawn = await self._withdraw_with(
+                envelope, cancelled, queue=record.get("queue", ""), entry=entry
+            )
+            if withdrawn:
+                return p.CANCELLED
+        elif record.get("status") == p.QUEUED and record.get("reply"):
+            # A synchronous call another gateway waits on: it knows the entry, and withdraws
+            # it if no worker has taken it.
+            await self.redis.publish(p.REGISTRY_CHANNEL, p.announcement("withdraw", call_id))
+            for _ in range(_WITHDRAW_POLLS):
+                await asyncio.sleep(_WITHDRAW_POLL_S)
+                if await self.redis.hget(p.call_key(call_id), "status") == p.CANCELLED.encode():
+                    return p.CANCELLED
         status = await self._cancel(keys=[p.call_key(call_id)])
         return str(status.decode() if isinstance(status, bytes) else status)
+
+    async def withdraw_here(self, call_id: str) -> None:
+        """Cancel a synchronous call of this process that no worker has taken (asked by
+        another gateway); its caller gets ``CallCancelled``."""
+        held = self._entries.get(call_id)
+        if held is not None:
+            envelope, entry = held
+            cancelled = CallCancelled("the call was cancelled")
+            await self._withdraw_with(envelope, cancelled, entry=entry)

@@ -114,6 +114,8 @@ class Gateway:
                     self.keys.forget(name)
                 elif kind == "unavailable":
                     await self._load_unavailable(name)
+                elif kind == "withdraw":
+                    await self.broker.withdraw_here(name)
                 else:
                     (self.registry if kind == "service" else self.datasets).forget(name)
 

@@ -414,7 +414,7 @@ class CallStatusHandler(BaseHandler):
         record, _ = await self.gateway.broker.status(call_id)
         self._check_owner(call_id, record)
         status = await self.gateway.broker.cancel(call_id, record)
-        if status == "running":
+        if status in (p.RUNNING, p.QUEUED):  # a worker holds it: it stops the call
             self.send({"call_id": call_id, "status": "cancelling"}, 202)
         else:
             self.send({"call_id": call_id, "status": status})

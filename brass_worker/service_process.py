@@ -195,6 +195,9 @@ class ServiceProcess:
     ) -> Any:
         """Run one entry; returns the next entry if the finishing round trip fetched one."""
         envelope = p.CallEnvelope.unpack(fields[p.ENTRY_FIELD])
+        prior = fields.get(p.PRIOR_FIELD)
+        if prior:  # re-added for a worker that died: its earlier deliveries count
+            attempt += int(prior)
         envelope.attempt = attempt
         call = CallRef.of(entry_id, envelope)
         next_too = read_next and not self.slot.stopping

@@ -7,11 +7,13 @@ Each step (every ``STEP_INTERVAL_S``) reads the registry, the scaling limits and
 and the heartbeats of its workers (a worker is *starting* until its first heartbeat, then
 *ready*). Then per queue:
 
-- dead workers are reaped: one that never became ready is a failed start (its reason is in
-  its heartbeat key), and the queue backs off (1, 2, 4 ... 60 s); when no worker of it is
-  ready, the queue is marked unavailable, its waiting calls fail with ``ServiceUnavailable``
-  and gateways refuse new ones at once, until a start succeeds. A ready worker that dies is
-  replaced in the same step, without a back-off;
+- dead workers are reaped, and the calls they held are queued again at once
+  (``REQUEUE_SCRIPT``: redelivery within a step, not after the lease, which stays the fallback
+  for workers no orchestrator watches). One that never became ready is a failed start (its
+  reason is in its heartbeat key), and the queue backs off (1, 2, 4 ... 60 s); when no worker
+  of it is ready, the queue is marked unavailable, its waiting calls fail with
+  ``ServiceUnavailable`` and gateways refuse new ones at once, until a start succeeds. A ready
+  worker that dies is replaced in the same step, without a back-off;
 - workers are started or stopped to reach the policy's number. A stop never blocks the loop:
   the worker drains (it finishes its call and takes no other), it no longer counts as
   capacity, and the backend kills it only once what was left of its call's deadline has
@@ -58,6 +60,8 @@ STEP_INTERVAL_S = 0.1
 STOP_MARGIN_S = 10.0
 #: How often consumers of departed workers are looked for.
 CONSUMER_SWEEP_S = 5.0
+#: Calls of one departed worker queued again at once (a worker holds one; more is a bug).
+REQUEUE_BATCH = 100
 
 
 @dataclass
@@ -106,6 +110,7 @@ class Orchestrator:
         self.redis: Any = redis.Redis.from_url(settings.redis_url)
         self.users = AclUsers(self.redis, settings.redis_url)
         self._prune = self.redis.register_script(p.PRUNE_QUEUE_SCRIPT)
+        self._requeue = self.redis.register_script(p.REQUEUE_SCRIPT)
         self.queues: dict[str, QueueState] = {}
         self._run_id = ""
         self._swept_at = 0.0
@@ -375,7 +380,18 @@ class Orchestrator:
             self._failed(queue, state, now, error)
 
     def _retire(self, state: QueueState, worker: Worker) -> None:
+        """A worker that is gone: the calls it held are queued again at once (for an idle
+        worker to take now, not once their lease lapses)."""
         state.redeliveries += int(worker.beat.get("reclaimed", 0))
+        stream = p.queue_stream(worker.handle.queue)
+        try:
+            moved = int(self._requeue(keys=[stream], args=[p.GROUP, worker.id, REQUEUE_BATCH]))
+        except redis.ResponseError:  # no stream or group: it never took anything
+            return
+        if moved:
+            log.warning("queued %d calls of worker %s again: it is gone", moved, worker.id)
+        if moved < REQUEUE_BATCH:  # nothing is pending for it any more
+            self.redis.xgroup_delconsumer(stream, p.GROUP, worker.id)
 
     def _startup_error(self, worker: Worker, code: int | None) -> dict[str, Any]:
         """Why a worker exited before it was ready: its own words, else its exit code."""

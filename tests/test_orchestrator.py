@@ -46,8 +46,7 @@ class Orchestrated:
             {},
             redis_url=self.valkey.url,
             data_dir=root / "data",
-            lease_ms=1500,
-            **{"downscale_delay_s": 1.0, "idle_to_zero_s": 2.0, **settings},
+            **{"lease_ms": 1500, "downscale_delay_s": 1.0, "idle_to_zero_s": 2.0, **settings},
         )
         self.backend = ProcessBackend(self.settings)
         self.orchestrator = Orchestrator(self.settings, self.backend)
@@ -165,8 +164,9 @@ def test_scaling_down_during_long_calls_loses_nothing_and_runs_nothing_twice(tmp
         o.close()
 
 
-def test_a_killed_worker_is_replaced_and_its_call_redelivered(tmp_path):
-    o = Orchestrated(tmp_path, min_workers=1, max_workers=1)
+def test_a_killed_worker_is_replaced_and_its_call_redelivered_at_once(tmp_path):
+    # A long lease: only the orchestrator's requeue can redeliver the call in time.
+    o = Orchestrated(tmp_path, min_workers=1, max_workers=1, lease_ms=60_000)
     try:
         echo = o.cluster.load(ECHO)
         wait_for(lambda: any(w.ready for w in o.workers(echo)), what="a warm worker")
@@ -190,22 +190,16 @@ def test_a_killed_worker_is_replaced_and_its_call_redelivered(tmp_path):
         assert replaced_s < 1.0, replaced_s
         wait_for(
             lambda: o.cluster.redis.hget(p.call_key(call_id), "status") == b"done",
-            timeout_s=30,
+            timeout_s=10,
             what="the redelivered call",
         )
+        # Queued again at once, run by the replacement: the 1 s call, ~0.3 s of cold start.
+        assert time.monotonic() - killed < 5.0
         assert o.cluster.redis.hget(p.call_key(call_id), "attempt") == b"2"
-        # The dead consumer leaves the group once its call was reclaimed.
+        # The dead consumer has left the group.
         stream = p.queue_stream(echo)
-        wait_for(
-            lambda: (
-                victim.id
-                not in {
-                    c["name"].decode() for c in o.cluster.redis.xinfo_consumers(stream, p.GROUP)
-                }
-            ),
-            timeout_s=20,
-            what="the dead consumer removed",
-        )
+        consumers = o.cluster.redis.xinfo_consumers(stream, p.GROUP)
+        assert victim.id not in {c["name"].decode() for c in consumers}
     finally:
         o.close()
 

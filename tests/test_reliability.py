@@ -5,12 +5,14 @@ from __future__ import annotations
 import os
 import signal
 import threading
+import time
 from pathlib import Path
 
 import httpx
 
 from brass import protocol as p
-from tests.conftest import ROOT, Cluster, decode, wait_for
+from orchestrator.local import LocalCluster
+from tests.conftest import ECHO, ROOT, Cluster, decode, wait_for
 
 LIFECYCLE = ROOT / "tests" / "services" / "lifecycle" / "service.py"
 
@@ -146,3 +148,96 @@ def test_a_service_process_that_crashes_fails_its_call_and_is_replaced(cluster: 
     again = httpx.post(f"{cluster.url}/services/{service}/sleep", json={"seconds": 0}, timeout=60)
     assert again.status_code == 200
     assert _events(tmp_path).count("startup") == 2  # a fresh service process took over
+
+
+def _never_started(
+    cluster: Cluster, call_id: str, service: str, status: bytes, markers: Path
+) -> None:
+    """A worker serving the queue now never starts the call that was declared over."""
+    worker = cluster.worker(service)
+    try:
+        time.sleep(1.0)  # the worker reads the queue at once: time to take anything there
+        record = cluster.redis.hgetall(p.call_key(call_id))
+        assert record[b"status"] == status
+        assert b"worker" not in record and b"started_ms" not in record, record
+        assert cluster.redis.xlen(p.queue_stream(service)) == 0
+        events = (markers / "events").read_text().split()
+        assert "startup" in events and "run" not in events, events
+    finally:
+        worker.send_signal(signal.SIGTERM)
+        worker.wait(30)
+
+
+def test_a_call_cancelled_while_queued_never_starts(cluster: Cluster, tmp_path):
+    cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
+    service = cluster.load(LIFECYCLE)  # no worker yet
+    answer = cluster.post(service, "sleep", {"seconds": 0.5}, params={"async": "1"})
+    call_id = answer.json()["call_id"]
+    cancelled = cluster.http.delete(f"/calls/{call_id}")
+    assert cancelled.json()["status"] == "cancelled"
+    _never_started(cluster, call_id, service, b"cancelled", tmp_path)
+
+
+def test_a_withdrawn_sync_call_never_starts(tmp_path, valkey):
+    short = Cluster(valkey, tmp_path / "data", queue_wait_s=0.5)
+    short.env["LIFECYCLE_MARKERS"] = str(tmp_path)
+    try:
+        service = short.load(LIFECYCLE)
+        answer = short.post(service, "sleep", {"seconds": 0.5})
+        assert answer.status_code == 503 and answer.json()["error"]["type"] == "NoWorkerAvailable"
+        _never_started(short, answer.headers["X-Brass-Call-Id"], service, b"failed", tmp_path)
+    finally:
+        short.close()
+
+
+def test_a_sync_call_cancelled_through_another_gateway_never_starts(cluster: Cluster, tmp_path):
+    cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
+    service = cluster.load(LIFECYCLE)  # no worker yet
+    thread, box = _call_in_thread(cluster, service, "sleep", {"seconds": 0.5})
+    call_id = wait_for(
+        lambda: next(
+            (
+                k.decode().split("{")[1].rstrip("}")
+                for k in cluster.redis.scan_iter("brass:call:*")
+                if cluster.redis.hget(k, "service") == service.encode()
+            ),
+            None,
+        ),
+        what="the call queued",
+    )
+    # Cancelled through a second gateway on the same Valkey, which does not know the entry.
+    other = LocalCluster(cluster.redis_url, tmp_path / "other")
+    try:
+        answer = httpx.delete(
+            f"{other.url}/calls/{call_id}",
+            headers={"Authorization": f"Bearer {other.admin_key}"},
+            timeout=10,
+        )
+    finally:
+        other.close()
+    assert answer.json()["status"] == "cancelled", answer.text
+    thread.join(30)
+    assert box["response"].status_code == 409
+    _never_started(cluster, call_id, service, b"cancelled", tmp_path)
+
+
+def test_a_taken_call_is_cancelled_by_its_worker(cluster: Cluster):
+    service = cluster.load(ECHO)
+    worker = cluster.worker(service)
+    try:
+        answer = cluster.post(service, "sleep", {"seconds": 30}, params={"async": "1"})
+        call_id = answer.json()["call_id"]
+        wait_for(
+            lambda: cluster.redis.hget(p.call_key(call_id), "status") == b"running",
+            what="running",
+        )
+        cancelled = cluster.http.delete(f"/calls/{call_id}")
+        assert cancelled.status_code == 202 and cancelled.json()["status"] == "cancelling"
+        wait_for(
+            lambda: cluster.redis.hget(p.call_key(call_id), "status") == b"cancelled",
+            timeout_s=5,
+            what="stopped by its worker",
+        )
+    finally:
+        worker.send_signal(signal.SIGTERM)
+        worker.wait(30)
