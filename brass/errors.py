@@ -28,6 +28,7 @@ and the client raises the same type back from the structured body
     │   └── WorkerLost              502   every worker that took the call died (dead-lettered)
     ├── Conflict                    409   e.g. a dataset version that already exists
     ├── StoreUnavailable            503   the gateway cannot reach Valkey (restarting?)
+    ├── GatewayStopping             503   the gateway is stopping (``GET /calls/{id}`` elsewhere)
     └── TransportError              503   the client could not reach the server
 """
 
@@ -45,6 +46,7 @@ __all__ = [
     "DeadlineExceeded",
     "FileNotFound",
     "Forbidden",
+    "GatewayStopping",
     "InputError",
     "MalformedBody",
     "MethodNotAllowed",
@@ -201,6 +203,13 @@ class Conflict(BrassError):
 
 class StoreUnavailable(BrassError):
     """The gateway cannot reach Valkey; retry in a moment (``retry_after_s``)."""
+
+    status = 503
+
+
+class GatewayStopping(BrassError):
+    """The gateway is stopping. ``withdrawn``: the call never started (send it again);
+    otherwise it may still finish: its result is at ``GET /calls/{call}`` on any gateway."""
 
     status = 503
 

@@ -78,6 +78,9 @@ class Settings:
     body_timeout_s: float = 600.0
     #: Open connections one gateway process keeps; more are answered 503 and closed.
     max_connections: int = 10_000
+    #: On SIGTERM the gateway stops accepting, and waits this long for the results of the
+    #: synchronous calls in flight; then each left is answered ``503 GatewayStopping``.
+    shutdown_grace_s: float = 30.0
     #: The listen backlog (connections the kernel queues before the gateway accepts them).
     listen_backlog: int = 1024
     #: Calls per second one key (or one anonymous address) may make; 0: unlimited. A key's own

@@ -113,6 +113,12 @@ async def serve(
     if ready is not None:
         ready.set()
     await stop.wait()
+    # Stop accepting; answer every synchronous call in flight (its result, or a 503 after the
+    # grace period), then close the connections left (idle ones, and answered ones).
     server.stop()
+    gateway.stopping = True
+    log.info("stopping: %d synchronous calls in flight", gateway.broker.in_flight)
+    await gateway.broker.drain(settings.shutdown_grace_s)
+    await asyncio.sleep(0.1)  # let the last answers reach their sockets
     await server.close_all_connections()
     await gateway.stop()

@@ -23,6 +23,7 @@ from brass.errors import (
     CallCancelled,
     CallNotFound,
     DeadlineExceeded,
+    GatewayStopping,
     NoWorkerAvailable,
 )
 from brass.settings import Settings
@@ -244,6 +245,37 @@ class CallBroker:
                     return p.CANCELLED
         status = await self._cancel(keys=[p.call_key(call_id)])
         return str(status.decode() if isinstance(status, bytes) else status)
+
+    async def drain(self, grace_s: float) -> None:
+        """At shutdown: wait up to ``grace_s`` for the results of the synchronous calls in
+        flight, then answer each one left: withdrawn if no worker has taken it (it never
+        starts), else told where its result will be."""
+        deadline = time.monotonic() + grace_s
+        while self._waiters and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
+        for call_id, waiter in list(self._waiters.items()):
+            if waiter.done():
+                continue
+            envelope, _ = self._entries.get(call_id, (None, ""))
+            stopping = GatewayStopping(
+                f"the gateway stopped before {call_id} finished; it still runs: its result "
+                f"will be at GET /calls/{call_id}",
+                call=call_id,
+                withdrawn=False,
+            )
+            if envelope is not None:
+                withdrawn = GatewayStopping(
+                    f"the gateway stopped before any worker took {call_id}: it was withdrawn "
+                    "and will not run; send it again",
+                    call=call_id,
+                    withdrawn=True,
+                )
+                with contextlib.suppress(Exception):
+                    if await self._withdraw_with(envelope, withdrawn, notify=False):
+                        stopping = withdrawn
+            if not waiter.done():
+                waiter.set_result(p.CallResult.failure(call_id, stopping))
+        log.info("drained: every synchronous call answered")
 
     async def withdraw_here(self, call_id: str) -> None:
         """Cancel a synchronous call of this process that no worker has taken (asked by

@@ -54,6 +54,8 @@ class Gateway:
     host_names: frozenset[str] | None
     origins: frozenset[str]
     metrics: GatewayMetrics = field(default_factory=GatewayMetrics)
+    #: Set at shutdown: requests on connections still open are answered 503.
+    stopping: bool = False
     #: Queues whose service cannot start (the orchestrator says so): their calls fail at once.
     unavailable: dict[str, dict[str, Any]] = field(default_factory=dict)
     _listener: asyncio.Task[None] = field(init=False)

@@ -18,6 +18,7 @@ from brass import protocol as p
 from brass.errors import (
     BrassError,
     Forbidden,
+    GatewayStopping,
     InputError,
     MalformedBody,
     MethodNotAllowed,
@@ -86,6 +87,9 @@ class BaseHandler(tornado.web.RequestHandler):
                 setattr(cls, name, _answer_refusal_first(method))
 
     async def prepare(self) -> None:
+        if self.gateway.stopping:
+            self.set_header("Connection", "close")
+            raise GatewayStopping("the gateway is stopping: send the request again")
         try:
             await self.gateway.middleware.before(self)
         except BrassError as exc:

@@ -287,7 +287,11 @@ def up(settings: Settings, examples: bool = True) -> int:
         if orchestrator is not None:
             orchestrator.shutdown()
         if gateway is not None and gateway.poll() is None:
-            gateway.terminate()
-            gateway.wait(15)
+            gateway.terminate()  # it answers its calls in flight first (shutdown_grace_s)
+            try:
+                gateway.wait(settings.shutdown_grace_s + 10)
+            except subprocess.TimeoutExpired:
+                gateway.kill()
+                gateway.wait()
         if valkey is not None:
             valkey.stop()

@@ -241,3 +241,40 @@ def test_a_taken_call_is_cancelled_by_its_worker(cluster: Cluster):
     finally:
         worker.send_signal(signal.SIGTERM)
         worker.wait(30)
+
+
+def test_sigterm_of_the_gateway_answers_every_sync_call(tmp_path, valkey):
+    gateway = Cluster(valkey, tmp_path / "data", shutdown_grace_s=2.0)
+    gateway.env["LIFECYCLE_MARKERS"] = str(tmp_path)
+    try:
+        service = gateway.load(LIFECYCLE)
+        worker = gateway.worker(service)
+        first, first_box = _call_in_thread(gateway, service, "sleep", {"seconds": 1.0})
+        wait_for(lambda: _running_call(gateway, service), what="the first call running")
+        calls = [_call_in_thread(gateway, service, "sleep", {"seconds": 4.0}) for _ in range(2)]
+        time.sleep(0.3)  # both queued behind the first
+        gateway.gateway.send_signal(signal.SIGTERM)
+        first.join(10)
+        for thread, _ in calls:
+            thread.join(10)
+        # The call that finished within the grace period got its result.
+        assert first_box["response"].status_code == 200
+        answers = sorted(
+            (box["response"].json()["error"] for _, box in calls), key=lambda e: e["withdrawn"]
+        )
+        # The one running at the end of the grace period: a 503 that says where its result
+        # will be; the one no worker had taken: withdrawn, and it never runs.
+        assert [e["type"] for e in answers] == ["GatewayStopping"] * 2
+        assert [e["withdrawn"] for e in answers] == [False, True]
+        running_id = answers[0]["call"]
+        wait_for(
+            lambda: gateway.redis.hget(p.call_key(running_id), "status") == b"done",
+            timeout_s=10,
+            what="the running call to finish in its worker",
+        )
+        time.sleep(0.5)
+        assert (tmp_path / "events").read_text().split().count("run") == 2
+        assert gateway.redis.hget(p.call_key(answers[1]["call"]), "status") == b"failed"
+        worker.send_signal(signal.SIGTERM)
+    finally:
+        gateway.close()
