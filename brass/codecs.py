@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import base64
 import json
+import re
 import urllib.parse
 from collections.abc import Callable
 from typing import Any
@@ -27,7 +28,7 @@ import numpy as np
 from bson.codec_options import CodecOptions, TypeRegistry
 from bson.int64 import Int64
 
-from brass.errors import MalformedBody, UnsupportedFormat
+from brass.errors import InputError, MalformedBody, UnsupportedFormat
 
 __all__ = [
     "BSON",
@@ -258,29 +259,59 @@ def encode(obj: Any, fmt: str) -> bytes:
 _INT_MIN, _INT_MAX = -(2**63), 2**64 - 1
 
 
-def _json_constant(name: str) -> Any:
-    raise MalformedBody(f"invalid JSON: {name} is not a JSON number (send a finite number)")
+class _Refused:
+    """Stands in for a number JSON cannot carry, until its place is known."""
 
-
-def _json_float(text: str) -> float:
-    value = float(text)
-    if value in (float("inf"), float("-inf")):
-        raise MalformedBody(f"invalid JSON: the number {text[:40]} is too large for a float64")
-    return value
-
-
-def _json_int(text: str) -> int:
-    value = int(text)
-    if not _INT_MIN <= value <= _INT_MAX:
-        shown = text if len(text) <= 40 else text[:40] + "..."
-        raise MalformedBody(f"invalid JSON: the integer {shown} does not fit in 64 bits")
-    return value
+    def __init__(self, why: str) -> None:
+        self.why = why
 
 
 def _loads_json(data: bytes | str) -> Any:
-    return json.loads(
-        data, parse_constant=_json_constant, parse_float=_json_float, parse_int=_json_int
-    )
+    refused: list[_Refused] = []
+
+    def constant(name: str) -> Any:
+        refused.append(_Refused(f"{name} is not a JSON number (send a finite number)"))
+        return refused[-1]
+
+    def floating(text: str) -> Any:
+        value = float(text)
+        if value in (float("inf"), float("-inf")):
+            refused.append(_Refused(f"the number {text[:40]} is too large for a float64"))
+            return refused[-1]
+        return value
+
+    def integer(text: str) -> Any:
+        value = int(text)
+        if not _INT_MIN <= value <= _INT_MAX:
+            shown = text if len(text) <= 40 else text[:40] + "..."
+            refused.append(_Refused(f"the integer {shown} does not fit in 64 bits"))
+            return refused[-1]
+        return value
+
+    value = json.loads(data, parse_constant=constant, parse_float=floating, parse_int=integer)
+    if refused:
+        where = find_path(value, lambda v: isinstance(v, _Refused)) or ""
+        field = re.split(r"[.\[]", where, maxsplit=1)[0] if where else "body"
+        at = f" (at {where})" if where and where != field else ""
+        raise InputError(field, refused[0].why + at)
+    return value
+
+
+def find_path(value: Any, bad: Callable[[Any], bool], where: str = "") -> str | None:
+    """Where in ``value`` (``a.b[2]``) the first item that is ``bad`` sits; None if none."""
+    if bad(value):
+        return where
+    if isinstance(value, dict):
+        for key, item in value.items():
+            found = find_path(item, bad, f"{where}.{key}" if where else str(key))
+            if found is not None:
+                return found
+    elif isinstance(value, list):
+        for i, item in enumerate(value):
+            found = find_path(item, bad, f"{where}[{i}]")
+            if found is not None:
+                return found
+    return None
 
 
 def decode(data: bytes, fmt: str) -> Any:
@@ -294,7 +325,7 @@ def decode(data: bytes, fmt: str) -> Any:
             return msgpack.unpackb(data, object_hook=_msgpack_hook, raw=False, strict_map_key=False)
         if fmt == BSON:
             return _bson_arrays(bson.decode(data))
-    except MalformedBody:
+    except (MalformedBody, InputError):
         raise
     except Exception as exc:  # each library raises its own family of decode errors
         name = {JSON: "JSON", BSON: "BSON", MSGPACK: "msgpack", FORM: "form"}[fmt]
@@ -311,6 +342,6 @@ def _decode_form(data: bytes) -> Any:
     ):
         try:
             decoded[key] = _loads_json(value)
-        except (json.JSONDecodeError, MalformedBody):
+        except (json.JSONDecodeError, InputError):
             decoded[key] = value
     return decoded

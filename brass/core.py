@@ -23,6 +23,7 @@ once and tested without a server (``tests/test_core.py``):
 from __future__ import annotations
 
 import json
+import re
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -226,12 +227,13 @@ def new_envelope(
     is_async: bool = False,
     meta: Mapping[str, Any] | None = None,
     now_s: float | None = None,
+    call_id: str | None = None,
 ) -> p.CallEnvelope:
-    """The envelope of a new call: a fresh id, inputs msgpack-encoded, a deadline of
-    ``timeout_s`` from ``now_s`` (default: now)."""
+    """The envelope of a new call: a fresh id (unless given), inputs msgpack-encoded, a
+    deadline of ``timeout_s`` from ``now_s`` (default: now)."""
     started = time.time() if now_s is None else now_s
     return p.CallEnvelope(
-        id=p.new_call_id(),
+        id=call_id or p.new_call_id(),
         service=service,
         version=version,
         method=method,
@@ -248,11 +250,24 @@ def _encoded_inputs(inputs: Mapping[str, Any]) -> bytes:
     try:
         return codecs.encode(dict(inputs), codecs.MSGPACK)
     except UnicodeEncodeError:
-        raise MalformedBody(
-            "a string in the inputs is not valid Unicode (a lone surrogate such as \\ud800?)"
+        where = codecs.find_path(dict(inputs), _not_unicode) or "inputs"
+        field = re.split(r"[.\[]", where, maxsplit=1)[0]
+        at = f" (at {where})" if where != field else ""
+        raise InputError(
+            field, f"a string that is not valid Unicode (a lone surrogate such as \\ud800?){at}"
         ) from None
     except (OverflowError, TypeError, ValueError) as exc:
         raise MalformedBody(f"the inputs cannot be encoded: {exc}") from None
+
+
+def _not_unicode(value: Any) -> bool:
+    if not isinstance(value, str):
+        return False
+    try:
+        value.encode()
+    except UnicodeEncodeError:
+        return True
+    return False
 
 
 def result_ttl_s(is_async: bool, async_ttl_s: int, sync_ttl_s: int) -> int:

@@ -186,6 +186,13 @@ def rate_key(principal: str) -> str:
     return f"{PREFIX}:rate:{{{principal}}}"
 
 
+def idempotency_key(owner: str, key: str) -> str:
+    """String: ``<call id> <request digest>`` of the first call a caller (``owner``: its key
+    id, or its address) sent with ``Idempotency-Key: key``; expires with the call's result."""
+    digest = hashlib.sha256(key.encode()).hexdigest()[:32]
+    return f"{PREFIX}:idem:{{{owner}:{digest}}}"
+
+
 def dataset_key(name: str) -> str:
     """Hash: ``kind``, ``created_ms``, ``latest``, and ``v<N>`` -> version summary JSON."""
     return f"{PREFIX}:dataset:{{{name}}}"

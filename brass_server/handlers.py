@@ -3,7 +3,9 @@ format; the gateway never runs service code and never answers with HTML or a tra
 
 from __future__ import annotations
 
+import asyncio
 import functools
+import hashlib
 import json
 import logging
 import time
@@ -17,6 +19,9 @@ from brass import codecs, core
 from brass import protocol as p
 from brass.errors import (
     BrassError,
+    CallNotFound,
+    Conflict,
+    DeadlineExceeded,
     Forbidden,
     GatewayStopping,
     InputError,
@@ -38,6 +43,8 @@ from brass_server.openapi import openapi_document
 
 log = logging.getLogger("brass.gateway")
 
+#: How often a repeated request (``Idempotency-Key``) looks whether the first one finished.
+_REPLAY_POLL_S = 0.05
 #: Query parameters of a call that are not data-resource bindings.
 CALL_OPTIONS = ("async", "timeout_s")
 
@@ -78,6 +85,8 @@ class BaseHandler(tornado.web.RequestHandler):
 
     #: A middleware's refusal, answered once the body is read (see ``prepare``).
     refused: BrassError | None = None
+    #: Whether the request's body has been read (the method runs only after it has).
+    body_read = False
 
     def __init_subclass__(cls, **kw: Any) -> None:
         super().__init_subclass__(**kw)
@@ -188,6 +197,11 @@ class BaseHandler(tornado.web.RequestHandler):
             if self.gateway.settings.debug and exc is not None:
                 error = BrassError(f"internal error in the gateway: {exc}")
                 error.details["traceback"] = "".join(traceback.format_exception(exc))
+        if not self.body_read:
+            # Answered from ``prepare``, before the body was read (every route streams its
+            # body): Tornado then closes the connection, so the client must not send its next
+            # request on it (it would meet a reset).
+            self.set_header("Connection", "close")
         if isinstance(error, TooManyRequests | StoreUnavailable):
             self.set_header("Retry-After", str(error.details.get("retry_after_s", 1)))
         self.send({"error": error.to_dict()}, error.status, self.response_format())
@@ -209,6 +223,7 @@ def _answer_refusal_first(method: Any) -> Any:
 
     @functools.wraps(method)
     async def checked(self: BaseHandler, *args: Any, **kwargs: Any) -> Any:
+        self.body_read = True  # Tornado calls the method once the whole body is in
         if self.refused is not None:
             raise self.refused
         return await method(self, *args, **kwargs)
@@ -345,6 +360,11 @@ class CallHandler(BaseHandler):
             described = self.gateway.unavailable.get(envelope.queue)
             if described is not None:  # its service cannot start: say so now, not in 30 s
                 raise ServiceUnavailable.of(described)
+        idempotency = self.request.headers.get("Idempotency-Key")
+        if idempotency is not None:
+            earlier = await self._first_with_key(idempotency, envelope, ns, name, method)
+            if earlier is not None:
+                return await self._answer_again(earlier, envelope, fmt_out)
         self.set_header("X-Brass-Call-Id", envelope.id)
         if is_async:
             await self.gateway.broker.submit(envelope)
@@ -354,6 +374,62 @@ class CallHandler(BaseHandler):
         result = await self.gateway.broker.call(envelope)
         self.send_result(result, fmt_out)
         return result
+
+    async def _first_with_key(
+        self, key: str, envelope: p.CallEnvelope, ns: str, name: str, method: str
+    ) -> str | None:
+        """Claim ``Idempotency-Key: key`` for this call; the id of the call that claimed it
+        first, if one did (the same request again: not run again)."""
+        if not 0 < len(key) <= 255 or not key.isascii() or not key.isprintable():
+            raise InputError("Idempotency-Key", "must be 1-255 printable ASCII characters")
+        owner = self.principal.key_id or f"ip-{self.request.remote_ip}"
+        digest = hashlib.sha256(
+            f"{ns}/{name}/{method}?{self.request.query}".encode() + envelope.inputs
+        ).hexdigest()[:32]
+        s = self.gateway.settings
+        ttl = core.result_ttl_s(envelope.is_async, s.result_ttl_s, s.sync_result_ttl_s)
+        stored_key = p.idempotency_key(owner, key)
+        claimed = await self.gateway.redis.set(
+            stored_key, f"{envelope.id} {digest}", nx=True, ex=ttl
+        )
+        if claimed:
+            return None
+        stored: Any = await self.gateway.redis.get(stored_key)
+        if stored is None:  # expired this instant: this call is the first now
+            await self.gateway.redis.set(stored_key, f"{envelope.id} {digest}", ex=ttl)
+            return None
+        earlier, _, earlier_digest = stored.decode().partition(" ")
+        if earlier_digest != digest:
+            raise Conflict(
+                f"Idempotency-Key {key!r} was used for another request (call {earlier})",
+                field="Idempotency-Key",
+                call=earlier,
+            )
+        return earlier
+
+    async def _answer_again(
+        self, call_id: str, envelope: p.CallEnvelope, fmt: str
+    ) -> p.CallResult | None:
+        """Answer a repeated request as the first: its call's status, or its result (waited
+        for, up to the deadline, if it is still running)."""
+        self.set_header("X-Brass-Call-Id", call_id)
+        self.set_header("Idempotent-Replayed", "true")
+        deadline = envelope.deadline_ms / 1000 + core.DEADLINE_GRACE_S
+        while True:
+            try:
+                record, result = await self.gateway.broker.status(call_id)
+            except CallNotFound:
+                record, result = {"status": p.QUEUED}, None  # its record is being written
+            if envelope.is_async:
+                self.set_header("Location", f"/calls/{call_id}")
+                self.send({"call_id": call_id, "status": record.get("status")}, 202, fmt)
+                return None
+            if result is not None:
+                self.send_result(result, fmt)
+                return result
+            if time.time() > deadline:
+                raise DeadlineExceeded(f"call {call_id} did not finish before its deadline")
+            await asyncio.sleep(_REPLAY_POLL_S)
 
     def send_result(self, result: p.CallResult, fmt: str) -> None:
         if not result.ok:

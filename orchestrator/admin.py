@@ -28,11 +28,14 @@ def ensure_admin_key(redis: Any, path: Path) -> str:
     parsed = parse_token(token) if token else None
     if parsed is None:
         token, record = new_key("admin", ["admin"], ["*"], created_ms=core.now_ms())
+        # Valkey first, then the file, whole (a rename): whoever sees the file can use it.
+        store_key(redis, record)
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        partial = path.with_name(f".{path.name}.{os.getpid()}")
+        fd = os.open(partial, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
         with os.fdopen(fd, "w") as f:
             f.write(token + "\n")
-        store_key(redis, record)
+        os.replace(partial, path)
         return token
     key_id, secret = parsed
     raw = redis.hgetall(p.api_key_key(key_id))

@@ -29,7 +29,8 @@ def test_json_that_cannot_be_carried_is_a_400(cluster: Cluster, echo: str, body,
     )
     assert answer.status_code == 400, answer.text
     error = answer.json()["error"]
-    assert error["type"] == "MalformedBody" and says in error["message"]
+    assert error["type"] == "InputError" and error["field"] == "value"
+    assert says in error["message"]
 
 
 def test_the_largest_64_bit_integers_pass(cluster: Cluster, echo: str):

@@ -278,3 +278,35 @@ def test_sigterm_of_the_gateway_answers_every_sync_call(tmp_path, valkey):
         worker.send_signal(signal.SIGTERM)
     finally:
         gateway.close()
+
+
+def test_an_idempotency_key_runs_a_call_once(cluster: Cluster, tmp_path):
+    cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
+    service = cluster.load(LIFECYCLE)
+    worker = cluster.worker(service)
+    try:
+        headers = {"Idempotency-Key": "order-17"}
+        url = f"/services/{service}/sleep"
+        first = cluster.http.post(url, json={"seconds": 0.2}, headers=headers)
+        again = cluster.http.post(url, json={"seconds": 0.2}, headers=headers)
+        assert first.status_code == again.status_code == 200
+        assert first.headers["X-Brass-Call-Id"] == again.headers["X-Brass-Call-Id"]
+        assert again.headers["Idempotent-Replayed"] == "true" and again.json() == first.json()
+        # The same key for another request is a conflict naming the first call.
+        other = cluster.http.post(url, json={"seconds": 0.3}, headers=headers)
+        assert other.status_code == 409 and other.json()["error"]["field"] == "Idempotency-Key"
+        # Asynchronous: the same call id, and still one run.
+        async_headers = {"Idempotency-Key": "order-18"}
+        a = cluster.http.post(f"{url}?async=1", json={"seconds": 0.2}, headers=async_headers)
+        b = cluster.http.post(f"{url}?async=1", json={"seconds": 0.2}, headers=async_headers)
+        assert a.json()["call_id"] == b.json()["call_id"]
+        wait_for(
+            lambda: cluster.redis.hget(p.call_key(a.json()["call_id"]), "status") == b"done",
+            what="the async call",
+        )
+        assert (tmp_path / "events").read_text().split().count("run") == 2
+        bad = cluster.http.post(url, json={"seconds": 0.2}, headers={"Idempotency-Key": ""})
+        assert bad.status_code == 400
+    finally:
+        worker.send_signal(signal.SIGTERM)
+        worker.wait(30)
