@@ -145,21 +145,31 @@ class CallBroker:
         return entry_id
 
     async def call(self, envelope: p.CallEnvelope) -> p.CallResult:
-        """Submit a call and wait for its result, withdrawing it if no worker takes it."""
+        """Submit a call and wait for its result. If no worker has taken it by its deadline
+        (504) or within ``queue_wait_s`` (503), it is withdrawn, and never runs; once taken,
+        its worker answers, by the deadline (it kills a call that runs past it)."""
         loop = asyncio.get_running_loop()
         waiter: asyncio.Future[p.CallResult] = loop.create_future()
         self._waiters[envelope.id] = waiter
         try:
             await self.submit(envelope)
             remaining_s = envelope.deadline_ms / 1000 - time.time()
+            wait_s = min(self.settings.queue_wait_s, remaining_s)
             with contextlib.suppress(TimeoutError):
-                wait_s = min(self.settings.queue_wait_s, remaining_s + core.DEADLINE_GRACE_S)
                 return await asyncio.wait_for(asyncio.shield(waiter), max(wait_s, 0.001))
-            unserved = NoWorkerAvailable(
-                f"no worker took the call within {self.settings.queue_wait_s:g} s; the "
-                f"queue {envelope.queue} has no free worker",
-                queue=envelope.queue,
-            )
+            unserved: BrassError
+            if remaining_s <= self.settings.queue_wait_s:
+                unserved = DeadlineExceeded(
+                    f"{envelope.method} reached its deadline before a worker took it (the "
+                    f"queue {envelope.queue} is busy)",
+                    queue=envelope.queue,
+                )
+            else:
+                unserved = NoWorkerAvailable(
+                    f"no worker took the call within {self.settings.queue_wait_s:g} s; the "
+                    f"queue {envelope.queue} has no free worker",
+                    queue=envelope.queue,
+                )
             withdrawn = await self._withdraw_with(envelope, unserved, notify=False)
             if withdrawn is not None:
                 self.withdrawn += 1
