@@ -38,7 +38,9 @@ def _rss_mib(pid: int) -> float:
     return 0.0
 
 
-async def _one(port: int, request: bytes, started: float) -> tuple[int | str, float]:
+async def _one(
+    port: int, request: bytes, started: float, timeout_s: float
+) -> tuple[int | str, float]:
     try:
         reader, writer = await asyncio.open_connection("127.0.0.1", port)
         writer.write(request)
@@ -51,9 +53,13 @@ async def _one(port: int, request: bytes, started: float) -> tuple[int | str, fl
                 break
             key, _, value = line.decode().partition(":")
             headers[key.strip().lower()] = value.strip()
-        await reader.readexactly(int(headers.get("content-length", "0")))
+        body = await reader.readexactly(int(headers.get("content-length", "0")))
         writer.close()
-        return int(status_line.split()[1]), time.monotonic() - started
+        status = int(status_line.split()[1])
+        deadline_ms = json.loads(body).get("error", {}).get("deadline_ms") if body else None
+        if status == 504 and deadline_ms:  # how late after the deadline the gateway set
+            return status, time.time() - deadline_ms / 1000
+        return status, time.monotonic() - started - (timeout_s if status == 504 else 0)
     except (OSError, asyncio.IncompleteReadError, ValueError, IndexError) as exc:
         return type(exc).__name__, time.monotonic() - started
 
@@ -68,7 +74,7 @@ async def _run(port: int, service: str, calls: int, timeout_s: float) -> list[tu
     tasks = []
     for start in range(0, calls, 500):
         for _ in range(min(500, calls - start)):
-            tasks.append(asyncio.create_task(_one(port, request, time.monotonic())))
+            tasks.append(asyncio.create_task(_one(port, request, time.monotonic(), timeout_s)))
         await asyncio.sleep(0.05)
     return list(await asyncio.gather(*tasks))
 
@@ -107,15 +113,17 @@ def main() -> None:
             done.set()
             watcher.join()
             statuses = Counter(status for status, _ in results)
-            late = [t - args.timeout_s for status, t in results if status == 504]
+            late = [t for status, t in results if status == 504]
             print(f"{args.calls} calls in {took:.1f} s: {dict(statuses)}")
             errors = sum(n for s, n in statuses.items() if not isinstance(s, int))
             print(f"connection errors: {errors}")
             print(f"gateway RSS: {rss_before:.0f} MiB before, {peak[0]:.0f} MiB at peak")
             if late:
+                q = statistics.quantiles(late, n=100)
                 print(
                     f"504 after the deadline: median {statistics.median(late):+.2f} s, "
-                    f"latest {max(late):+.2f} s"
+                    f"p90 {q[89]:+.2f} s, p99 {q[98]:+.2f} s, latest {max(late):+.2f} s "
+                    f"({sum(x > 1 for x in late)} over 1 s)"
                 )
         finally:
             cluster.close()

@@ -479,6 +479,21 @@ end
 return redis.call('XDEL', KEYS[1], ARGV[2])
 """
 
+#: KEYS: a queue stream. ARGV: the group, then entry ids. ``DEQUEUE_SCRIPT`` for many entries
+#: at once (calls whose deadline passes together); returns {1 or 0 for each}.
+DEQUEUE_MANY_SCRIPT = """
+local out = {}
+for i = 2, #ARGV do
+  local ok, pending = pcall(redis.call, 'XPENDING', KEYS[1], ARGV[1], ARGV[i], ARGV[i], 1)
+  if ok and #pending > 0 then
+    out[i - 1] = 0
+  else
+    out[i - 1] = redis.call('XDEL', KEYS[1], ARGV[i])
+  end
+end
+return out
+"""
+
 #: KEYS: a queue stream. ARGV: the group, a consumer that is gone, how many at most.
 #: Re-adds every entry pending for that consumer as a new entry (with the deliveries so far in
 #: ``PRIOR_FIELD``) and drops the old one, atomically: an idle worker takes it at once instead

@@ -37,6 +37,8 @@ _READER_POOL_SIZE = 2
 #: Entries read off the reply stream at once.
 _REPLY_BATCH = 1000
 _REPLY_BLOCK_MS = 1000
+#: Calls of one queue withdrawn in one round trip, at most.
+_WITHDRAW_BATCH = 500
 #: How long a cancellation waits for the gateway of a synchronous call to withdraw it.
 _WITHDRAW_POLLS = 10
 _WITHDRAW_POLL_S = 0.02
@@ -57,6 +59,10 @@ class CallBroker:
         self.withdrawn = 0
         self._withdraw = redis.register_script(p.WITHDRAW_SCRIPT)
         self._dequeue = redis.register_script(p.DEQUEUE_SCRIPT)
+        self._dequeue_many = redis.register_script(p.DEQUEUE_MANY_SCRIPT)
+        #: Calls whose wait ran out in this moment, by queue, withdrawn together.
+        self._expiring: dict[str, list[Any]] = {}
+        self._flusher: asyncio.Task[None] | None = None
         self._cancel = redis.register_script(p.CANCEL_SCRIPT)
         #: The synchronous calls this process waits on: their envelopes and queue entry ids
         #: (a cancellation sent to another gateway reaches them through ``withdraw_here``).
@@ -163,6 +169,7 @@ class CallBroker:
                     f"{envelope.method} reached its deadline before a worker took it (the "
                     f"queue {envelope.queue} is busy)",
                     queue=envelope.queue,
+                    deadline_ms=envelope.deadline_ms,
                 )
             else:
                 unserved = NoWorkerAvailable(
@@ -170,7 +177,7 @@ class CallBroker:
                     f"queue {envelope.queue} has no free worker",
                     queue=envelope.queue,
                 )
-            withdrawn = await self._withdraw_with(envelope, unserved, notify=False)
+            withdrawn = await self._withdraw_together(envelope, unserved)
             if withdrawn is not None:
                 self.withdrawn += 1
                 return withdrawn
@@ -184,6 +191,65 @@ class CallBroker:
         finally:
             self._waiters.pop(envelope.id, None)
             self._entries.pop(envelope.id, None)
+
+    async def _withdraw_together(
+        self, envelope: p.CallEnvelope, error: BrassError
+    ) -> p.CallResult | None:
+        """``_withdraw_with`` for a call whose wait just ran out, batched with the others
+        whose wait ran out in the same moment (a burst of calls expires together): two round
+        trips per queue and batch instead of two per call, so a deadline holds under load."""
+        entry = self._entries.get(envelope.id, (envelope, ""))[1]
+        if not entry:
+            return await self._withdraw_with(envelope, error, notify=False)
+        loop = asyncio.get_running_loop()
+        done: asyncio.Future[p.CallResult | None] = loop.create_future()
+        self._expiring.setdefault(envelope.queue, []).append((envelope, entry, error, done))
+        if self._flusher is None or self._flusher.done():
+            self._flusher = asyncio.create_task(self._flush_expiring())
+        return await done
+
+    async def _flush_expiring(self) -> None:
+        await asyncio.sleep(0)  # the timers firing in this loop iteration join the batch
+        while self._expiring:
+            batches, self._expiring = self._expiring, {}
+            for queue, items in batches.items():
+                for start in range(0, len(items), _WITHDRAW_BATCH):
+                    chunk = items[start : start + _WITHDRAW_BATCH]
+                    try:
+                        await self._withdraw_chunk(queue, chunk)
+                    except Exception as exc:  # Valkey away: each caller hears of it
+                        for *_, done in chunk:
+                            if not done.done():
+                                done.set_exception(exc)
+
+    async def _withdraw_chunk(self, queue: str, chunk: list[Any]) -> None:
+        removed = await self._dequeue_many(
+            keys=[p.queue_stream(queue)], args=[p.GROUP, *(entry for _, entry, _, _ in chunk)]
+        )
+        pipe = self.redis.pipeline(transaction=False)
+        results: list[p.CallResult | None] = []
+        for (envelope, _, error, _), gone in zip(chunk, removed, strict=True):
+            if not gone:
+                results.append(None)  # a worker has it: its caller waits for the outcome
+                continue
+            result = p.CallResult.failure(envelope.id, error)
+            status = p.CANCELLED if isinstance(error, CallCancelled) else p.FAILED
+            pipe.eval(
+                p.WITHDRAW_SCRIPT,
+                2,
+                p.call_key(envelope.id),
+                p.result_key(envelope.id),
+                status,
+                result.pack(),
+                self.settings.result_ttl_s,
+                core.now_ms(),
+            )
+            results.append(result)
+        written = iter(await pipe.execute())
+        for (*_, done), maybe in zip(chunk, results, strict=True):
+            outcome = maybe if maybe is not None and next(written) else None
+            if not done.done():
+                done.set_result(outcome)
 
     async def _withdraw_with(
         self,
