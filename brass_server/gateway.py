@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import logging
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,6 +22,8 @@ from brass_server.middleware import BodyLimit, Chain, Middleware, RequestStats
 from brass_server.registry import Registry
 
 __all__ = ["Gateway", "default_middleware"]
+
+log = logging.getLogger("brass.gateway")
 
 #: Redis connections per gateway process: a burst of calls queues for one of these.
 POOL_SIZE = 32
@@ -111,15 +114,20 @@ class Gateway:
                     await self._load_unavailable()
                 continue
             if message and message.get("type") == "message":
-                kind, name = p.parse_announcement(message["data"])
-                if kind == "key":
-                    self.keys.forget(name)
-                elif kind == "unavailable":
-                    await self._load_unavailable(name)
-                elif kind == "withdraw":
-                    await self.broker.withdraw_here(name)
-                else:
-                    (self.registry if kind == "service" else self.datasets).forget(name)
+                try:
+                    await self._announced(*p.parse_announcement(message["data"]))
+                except Exception:  # the listener must outlive any one announcement
+                    log.exception("handling %r", message["data"])
+
+    async def _announced(self, kind: str, name: str) -> None:
+        if kind == "key":
+            self.keys.forget(name)
+        elif kind == "unavailable":
+            await self._load_unavailable(name)
+        elif kind == "withdraw":
+            await self.broker.withdraw_here(name)
+        else:
+            (self.registry if kind == "service" else self.datasets).forget(name)
 
     async def _load_unavailable(self, queue: str | None = None) -> None:
         """Read which queues cannot start: all of them, or ``queue`` only."""

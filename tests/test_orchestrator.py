@@ -248,7 +248,9 @@ def test_a_service_that_cannot_start_fails_its_calls_at_once(tmp_path):
         assert error["type"] == "ServiceUnavailable"
         assert "calibration file /etc/arm.yaml is missing" in error["message"]
         assert error["exception"] == "RuntimeError" and error["log"].startswith("brass logs")
-        assert first_s < 1.0, first_s  # a cold start that fails, not a 30 s wait
+        # A cold start that fails, not a 30 s wait (0.4 s on a quiet machine: bench/autoscaling.py;
+        # the margin is for a loaded CI machine).
+        assert first_s < 1.5, first_s
         # Known now: refused before it is queued.
         began = time.monotonic()
         again = o.call(broken, "echo", value=2)
