@@ -467,21 +467,11 @@ redis.call('SET', KEYS[2], ARGV[2], 'EX', ARGV[3])
 return 1
 """
 
-#: KEYS: a queue stream. ARGV: the group, an entry id. Removes the entry if no worker has
-#: taken it (it is not pending in the group): returns 1, and then no worker ever will, so the
-#: call may be given its final result (``WITHDRAW_SCRIPT``) and is never started. Returns 0
-#: if a worker holds it or it is gone (finished).
+#: KEYS: a queue stream. ARGV: the group, then entry ids (one, or many calls whose deadline
+#: passes together). Removes each entry no worker has taken (not pending in the group): 1, and
+#: then no worker ever will, so its call may be given its final result (``WITHDRAW_SCRIPT``)
+#: and is never started; 0 if a worker holds it or it is gone (finished). Returns {1|0 ...}.
 DEQUEUE_SCRIPT = """
-local ok, pending = pcall(redis.call, 'XPENDING', KEYS[1], ARGV[1], ARGV[2], ARGV[2], 1)
-if ok and #pending > 0 then
-  return 0
-end
-return redis.call('XDEL', KEYS[1], ARGV[2])
-"""
-
-#: KEYS: a queue stream. ARGV: the group, then entry ids. ``DEQUEUE_SCRIPT`` for many entries
-#: at once (calls whose deadline passes together); returns {1 or 0 for each}.
-DEQUEUE_MANY_SCRIPT = """
 local out = {}
 for i = 2, #ARGV do
   local ok, pending = pcall(redis.call, 'XPENDING', KEYS[1], ARGV[1], ARGV[i], ARGV[i], 1)

@@ -57,9 +57,7 @@ class CallBroker:
         self._registrations = core.QueueRegistrations()
         #: Synchronous calls withdrawn because no worker took them in time (``/metrics``).
         self.withdrawn = 0
-        self._withdraw = redis.register_script(p.WITHDRAW_SCRIPT)
         self._dequeue = redis.register_script(p.DEQUEUE_SCRIPT)
-        self._dequeue_many = redis.register_script(p.DEQUEUE_MANY_SCRIPT)
         #: Calls whose wait ran out in this moment, by queue, withdrawn together.
         self._expiring: dict[str, list[Any]] = {}
         self._flusher: asyncio.Task[None] | None = None
@@ -198,12 +196,9 @@ class CallBroker:
         """``_withdraw_with`` for a call whose wait just ran out, batched with the others
         whose wait ran out in the same moment (a burst of calls expires together): two round
         trips per queue and batch instead of two per call, so a deadline holds under load."""
-        entry = self._entries.get(envelope.id, (envelope, ""))[1]
-        if not entry:
-            return await self._withdraw_with(envelope, error, notify=False)
         loop = asyncio.get_running_loop()
         done: asyncio.Future[p.CallResult | None] = loop.create_future()
-        self._expiring.setdefault(envelope.queue, []).append((envelope, entry, error, done))
+        self._expiring.setdefault(envelope.queue, []).append((envelope, error, done))
         if self._flusher is None or self._flusher.done():
             self._flusher = asyncio.create_task(self._flush_expiring())
         return await done
@@ -216,25 +211,44 @@ class CallBroker:
                 for start in range(0, len(items), _WITHDRAW_BATCH):
                     chunk = items[start : start + _WITHDRAW_BATCH]
                     try:
-                        await self._withdraw_chunk(queue, chunk)
+                        withdrawn = await self._withdraw_many(
+                            queue, [(envelope, error) for envelope, error, _ in chunk]
+                        )
                     except Exception as exc:  # Valkey away: each caller hears of it
                         for *_, done in chunk:
                             if not done.done():
                                 done.set_exception(exc)
+                        continue
+                    for (*_, done), result in zip(chunk, withdrawn, strict=True):
+                        if not done.done():
+                            done.set_result(result)
 
-    async def _withdraw_chunk(self, queue: str, chunk: list[Any]) -> None:
-        removed = await self._dequeue_many(
-            keys=[p.queue_stream(queue)], args=[p.GROUP, *(entry for _, entry, _, _ in chunk)]
+    async def _withdraw_many(
+        self,
+        queue: str,
+        calls: list[tuple[p.CallEnvelope, BrassError]],
+        entries: list[str] | None = None,
+    ) -> list[p.CallResult | None]:
+        """Give calls of ``queue`` no worker has taken their ``error`` as final result, in two
+        round trips: their queue entries go first (``DEQUEUE_SCRIPT``), so no worker starts
+        them after, then their records. None for each that was too late (a worker holds it, or
+        it finished). ``entries``: their entry ids, where this process does not hold them."""
+        ids = entries or [self._entries.get(e.id, (e, ""))[1] for e, _ in calls]
+        known = [entry for entry in ids if entry]
+        removed = iter(
+            await self._dequeue(keys=[p.queue_stream(queue)], args=[p.GROUP, *known])
+            if known and queue
+            else []
         )
         pipe = self.redis.pipeline(transaction=False)
         results: list[p.CallResult | None] = []
-        for (envelope, _, error, _), gone in zip(chunk, removed, strict=True):
-            if not gone:
+        for (envelope, error), entry in zip(calls, ids, strict=True):
+            if entry and queue and not next(removed):
                 results.append(None)  # a worker has it: its caller waits for the outcome
                 continue
             result = p.CallResult.failure(envelope.id, error)
             status = p.CANCELLED if isinstance(error, CallCancelled) else p.FAILED
-            pipe.eval(
+            pipe.eval(  # the text, not its sha: a restarted server has no script cache
                 p.WITHDRAW_SCRIPT,
                 2,
                 p.call_key(envelope.id),
@@ -246,10 +260,7 @@ class CallBroker:
             )
             results.append(result)
         written = iter(await pipe.execute())
-        for (*_, done), maybe in zip(chunk, results, strict=True):
-            outcome = maybe if maybe is not None and next(written) else None
-            if not done.done():
-                done.set_result(outcome)
+        return [r if r is not None and next(written) else None for r in results]
 
     async def _withdraw_with(
         self,
@@ -259,26 +270,13 @@ class CallBroker:
         queue: str = "",
         entry: str = "",
     ) -> p.CallResult | None:
-        """Give a call no worker has taken ``error`` as its final result; tell whoever
-        waits. Its queue entry goes first (``DEQUEUE_SCRIPT``), so no worker starts it
-        after. None if too late: a worker holds it (or it finished)."""
-        entry = entry or self._entries.get(envelope.id, (envelope, ""))[1]
+        """Withdraw one call (``_withdraw_many``) and tell whoever waits on its reply stream.
+        None if too late."""
         queue = queue or (envelope.queue if envelope.service else "")
-        if entry and queue:
-            removed = await self._dequeue(keys=[p.queue_stream(queue)], args=[p.GROUP, entry])
-            if not removed:
-                return None
-        result = p.CallResult.failure(envelope.id, error)
-        packed = result.pack()
-        status = p.CANCELLED if isinstance(error, CallCancelled) else p.FAILED
-        withdrawn = await self._withdraw(
-            keys=[p.call_key(envelope.id), p.result_key(envelope.id)],
-            args=[status, packed, self.settings.result_ttl_s, core.now_ms()],
-        )
-        if not withdrawn:
-            return None
-        if notify and envelope.reply:
-            await self.redis.xadd(envelope.reply, {p.REPLY_FIELD: packed})
+        given = [entry] if entry else None
+        (result,) = await self._withdraw_many(queue, [(envelope, error)], given)
+        if result is not None and notify and envelope.reply:
+            await self.redis.xadd(envelope.reply, {p.REPLY_FIELD: result.pack()})
         return result
 
     async def status(self, call_id: str) -> tuple[dict[str, str], p.CallResult | None]:
