@@ -27,6 +27,7 @@ replaced when the slot shows another call.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
 import os
@@ -207,7 +208,8 @@ class Supervisor:
                 return self._startup_failed({"type": type(exc).__name__, "message": exc.message})
             log.info("worker %s serving %s", self.id, self.queue)
             self._supervise()
-            self.ops.leave()
+            with contextlib.suppress(redis.ConnectionError):  # else its heartbeat expires
+                self.ops.leave()
             return 0
         finally:
             self._kill()
@@ -229,11 +231,12 @@ class Supervisor:
         while True:
             self.process.join(TICK_S)
             running = self.slot.read()
+            alive = self.process.is_alive()
+            if not alive and self.process.exitcode == 0 and (self.stopping or self.burst):
+                return  # drained (Valkey or not)
             try:
                 self._beat(running)
-                if not self.process.is_alive():
-                    if self.process.exitcode == 0 and (self.stopping or self.burst):
-                        return
+                if not alive:
                     self._died(running)
                     if self.stopping:
                         return
@@ -242,6 +245,8 @@ class Supervisor:
                     self._watch_call(running)
             except redis.ConnectionError as exc:
                 self._store_away(exc)
+                if not alive:
+                    time.sleep(TICK_S)  # join returns at once on a dead process: never spin
                 continue
             if self._away_since and self._last_beat:  # a beat went through
                 log.info("Valkey is back after %.1f s", time.monotonic() - self._away_since)

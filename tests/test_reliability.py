@@ -11,6 +11,7 @@ from pathlib import Path
 import httpx
 
 from brass import protocol as p
+from orchestrator.embedded import EmbeddedValkey
 from orchestrator.local import LocalCluster
 from tests.conftest import ECHO, ROOT, Cluster, decode, wait_for
 
@@ -322,3 +323,26 @@ def test_a_call_no_worker_takes_by_its_deadline_gets_a_504_on_time(cluster: Clus
     assert answer.json()["error"]["type"] == "DeadlineExceeded"
     assert -0.05 < late_s < 0.5, late_s
     _never_started(cluster, answer.headers["X-Brass-Call-Id"], service, b"failed", tmp_path)
+
+
+def test_a_worker_stopped_while_valkey_is_gone_exits_without_spinning(tmp_path):
+    valkey = EmbeddedValkey(persist=False).start()
+    own = Cluster(valkey, tmp_path)
+    try:
+        service = own.load(ECHO)
+        worker = own.worker(service)
+        valkey.stop()  # gone for good, as when everything around the worker was killed
+        time.sleep(1.0)
+        # Waiting for Valkey costs (almost) no CPU...
+        with open(f"/proc/{worker.pid}/stat") as f:
+            before = sum(int(x) for x in f.read().split()[13:15])
+        time.sleep(2.0)
+        with open(f"/proc/{worker.pid}/stat") as f:
+            after = sum(int(x) for x in f.read().split()[13:15])
+        ticks = os.sysconf("SC_CLK_TCK")
+        assert (after - before) / ticks < 0.5, (after - before) / ticks
+        # ... and SIGTERM still ends it: its service process drains, it exits.
+        worker.send_signal(signal.SIGTERM)
+        assert worker.wait(15) is not None
+    finally:
+        own.close()
