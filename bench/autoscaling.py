@@ -15,9 +15,7 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
 import random
-import secrets
 import statistics
 import sys
 import tempfile
@@ -31,39 +29,19 @@ import httpx
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from brass.settings import Settings  # noqa: E402
-from orchestrator.control import Orchestrator  # noqa: E402
-from orchestrator.embedded import EmbeddedValkey  # noqa: E402
-from orchestrator.local import LocalCluster  # noqa: E402
-from orchestrator.process import ProcessBackend  # noqa: E402
+from orchestrator.system import LocalSystem  # noqa: E402
 from orchestrator.up import watch_children  # noqa: E402
 
 ECHO = ROOT / "services" / "echo" / "service.py"
 BROKEN = ROOT / "tests" / "services" / "broken" / "service.py"
 
 
-class System:
-    """Valkey, a gateway and an orchestrator (process backend), as `brass up` runs them."""
+class System(LocalSystem):
+    """``LocalSystem`` with an HTTP client, and helpers for the figures."""
 
     def __init__(self, root: Path, persist: bool = False, **settings: Any) -> None:
-        self.valkey = EmbeddedValkey(
-            root / "valkey", persist=persist, password=secrets.token_hex(8)
-        ).start()
-        self.cluster = LocalCluster(self.valkey.url, root / "data", queue_wait_s=60)
-        self.settings = Settings.from_env(
-            {}, redis_url=self.valkey.url, data_dir=root / "data", **settings
-        )
-        self.backend = ProcessBackend(self.settings)
-        self.orchestrator = Orchestrator(self.settings, self.backend)
-        self.orchestrator.users.gateway()
-        self.stop = threading.Event()
-        self.runner = threading.Thread(target=self.orchestrator.run, args=(self.stop,))
-        self.runner.start()
-        self.http = httpx.Client(
-            base_url=self.cluster.url,
-            timeout=120,
-            headers={"Authorization": f"Bearer {self.cluster.admin_key}"},
-        )
+        super().__init__(root, persist=persist, **settings)
+        self.http = httpx.Client(base_url=self.cluster.url, timeout=120, headers=self.headers)
 
     def load(self, target: Path, **limits: int) -> str:
         service = self.cluster.load(target)
@@ -72,42 +50,26 @@ class System:
             self.http.put(f"/services/{name}/_scaling", json=limits).raise_for_status()
         return service
 
-    def workers(self) -> int:
+    def count(self) -> int:
+        """Worker processes alive now."""
         return len(self.backend.list())
 
-    def burst(self, service: str, n: int, seconds: float) -> list[float]:
-        """``n`` concurrent ``sleep(seconds)`` calls; each one's latency."""
-
-        async def one(client: httpx.AsyncClient) -> float:
-            began = time.perf_counter()
-            answer = await client.post(f"/services/{service}/sleep", json={"seconds": seconds})
+    def latencies(self, service: str, n: int, seconds: float) -> list[float]:
+        timed = self.burst(service, n, seconds)
+        for answer, _ in timed:
             answer.raise_for_status()
-            return time.perf_counter() - began
-
-        async def run() -> list[float]:
-            async with httpx.AsyncClient(
-                base_url=self.cluster.url,
-                timeout=300,
-                limits=httpx.Limits(max_connections=n + 8),
-                headers=dict(self.http.headers),
-            ) as client:
-                return list(await asyncio.gather(*(one(client) for _ in range(n))))
-
-        return asyncio.run(run())
+        return [took for _, took in timed]
 
     def wait_workers(self, count: int, timeout_s: float = 600) -> None:
         deadline = time.monotonic() + timeout_s
-        while self.workers() != count:
+        while self.count() != count:
             if time.monotonic() > deadline:
-                raise TimeoutError(f"{self.workers()} workers, not {count}")
+                raise TimeoutError(f"{self.count()} workers, not {count}")
             time.sleep(0.05)
 
     def close(self) -> None:
-        self.stop.set()
-        self.runner.join(120)
         self.http.close()
-        self.cluster.close()
-        self.valkey.stop()
+        super().close()
 
 
 def cold_starts(root: Path) -> dict[str, Any]:
@@ -145,7 +107,7 @@ def bursts(root: Path) -> dict[str, Any]:
     try:
         echo = s.load(ECHO)
         began = time.perf_counter()
-        s.burst(echo, 40, 1.0)
+        s.latencies(echo, 40, 1.0)
         took = time.perf_counter() - began
         out["40 x sleep(1.0), max 8, from zero: total s"] = round(took, 2)
         out["  effective parallelism"] = round(40 / took, 1)
@@ -155,13 +117,13 @@ def bursts(root: Path) -> dict[str, Any]:
 
         def watch() -> None:
             while not reached and time.perf_counter() - began < 60:
-                if s.workers() >= 8:
+                if s.count() >= 8:
                     reached.append(time.perf_counter() - began)
                 time.sleep(0.01)
 
         watcher = threading.Thread(target=watch)
         watcher.start()
-        latencies = s.burst(echo, 200, 0.2)
+        latencies = s.latencies(echo, 200, 0.2)
         took = time.perf_counter() - began
         watcher.join()
         out["200 x sleep(0.2), from zero: time to max (8), s"] = round(reached[0], 2)
@@ -178,7 +140,7 @@ def bursts(root: Path) -> dict[str, Any]:
         fixed.wait_workers(8)
         time.sleep(2)  # every worker ready
         began = time.perf_counter()
-        fixed.burst(echo, 200, 0.2)
+        fixed.latencies(echo, 200, 0.2)
         out["  same on a warm fixed pool of 8, total s"] = round(time.perf_counter() - began, 2)
     finally:
         fixed.close()
@@ -232,7 +194,7 @@ def trace(root: Path, minutes: float, **policy: Any) -> dict[str, Any]:
 
     def sample() -> None:
         while not ending.is_set():
-            samples.append(s.workers())
+            samples.append(s.count())
             time.sleep(0.1)
 
     try:
@@ -241,7 +203,7 @@ def trace(root: Path, minutes: float, **policy: Any) -> dict[str, Any]:
         began = time.monotonic()
         sampler.start()
         while time.monotonic() - began < minutes * 60:
-            latencies += s.burst(echo, rng.randint(10, 80), 0.5)
+            latencies += s.latencies(echo, rng.randint(10, 80), 0.5)
             time.sleep(min(rng.uniform(20, 90), max(minutes * 60 - (time.monotonic() - began), 0)))
         ending.set()
         sampler.join()

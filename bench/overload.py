@@ -25,17 +25,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from measure import rss_mib  # noqa: E402  (bench/, the script's folder)
+
 from orchestrator.embedded import EmbeddedValkey  # noqa: E402
 from orchestrator.local import LocalCluster  # noqa: E402
 
 ECHO = ROOT / "services" / "echo" / "service.py"
-
-
-def _rss_mib(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return 0.0
 
 
 async def _one(
@@ -101,12 +96,12 @@ def main() -> None:
 
             def watch() -> None:
                 while not done.is_set():
-                    peak[0] = max(peak[0], _rss_mib(cluster.gateway.pid))
+                    peak[0] = max(peak[0], rss_mib(cluster.gateway.pid))
                     time.sleep(0.2)
 
             watcher = threading.Thread(target=watch)
             watcher.start()
-            rss_before = _rss_mib(cluster.gateway.pid)
+            rss_before = rss_mib(cluster.gateway.pid)
             began = time.monotonic()
             results = asyncio.run(_run(cluster.port, service, args.calls, args.timeout_s))
             took = time.monotonic() - began

@@ -20,24 +20,19 @@ import httpx
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from measure import rss_mib  # noqa: E402  (bench/, the script's folder)
+
 from orchestrator.embedded import EmbeddedValkey  # noqa: E402
 from orchestrator.local import LocalCluster  # noqa: E402
 
 ECHO = ROOT / "services" / "echo" / "service.py"
 
 
-def _rss_mib(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return 0.0
-
-
 def _snapshot(cluster: LocalCluster, workers: list) -> dict[str, float]:
     info = cluster.redis.info("memory")
     return {
-        "gateway_rss_mib": round(_rss_mib(cluster.gateway.pid), 1),
-        "workers_rss_mib": round(sum(_rss_mib(w.pid) for w in workers), 1),
+        "gateway_rss_mib": round(rss_mib(cluster.gateway.pid), 1),
+        "workers_rss_mib": round(sum(rss_mib(w.pid) for w in workers), 1),
         "valkey_used_mib": round(info["used_memory"] / 2**20, 2),
         "keys": cluster.redis.dbsize(),
     }

@@ -20,7 +20,7 @@ from brass.lifecycle import die_with_parent
 from brass.settings import Settings
 from orchestrator.backend import WorkerHandle, WorkerSpec
 
-__all__ = ["LOGS_KEPT", "ProcessBackend", "prune_logs"]
+__all__ = ["LOGS_KEPT", "ProcessBackend", "child_env", "prune_logs"]
 
 log = logging.getLogger("brass.orchestrator")
 
@@ -35,7 +35,7 @@ class ProcessBackend:
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
-        self.env = {**_inherited_env(), **settings.to_env()}
+        self.env = child_env(settings)
         self._started: list[WorkerHandle] = []
         # Workers die with the thread that started them (PR_SET_PDEATHSIG follows the
         # parent thread), so one thread that lives as long as this backend starts them all:
@@ -122,5 +122,8 @@ def _mtime(path: Path) -> float:
         return 0.0
 
 
-def _inherited_env() -> dict[str, str]:
-    return {k: v for k, v in os.environ.items() if not k.startswith("BRASS_")}
+def child_env(settings: Settings) -> dict[str, str]:
+    """The environment of a child of `brass up`: this one without its ``BRASS_*``, then
+    ``settings`` as ``BRASS_*``."""
+    inherited = {k: v for k, v in os.environ.items() if not k.startswith("BRASS_")}
+    return {**inherited, **settings.to_env()}

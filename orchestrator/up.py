@@ -33,7 +33,7 @@ from orchestrator.admin import ensure_admin_key
 from orchestrator.backend import Backend
 from orchestrator.control import Orchestrator
 from orchestrator.embedded import EmbeddedValkey, stored_password
-from orchestrator.process import ProcessBackend
+from orchestrator.process import ProcessBackend, child_env
 
 __all__ = ["find_content_dir", "up"]
 
@@ -242,7 +242,7 @@ def up(settings: Settings, examples: bool = True) -> int:
             f"Admin key: {settings.admin_key_file} (the brass command finds it there)",
             flush=True,
         )
-        env = {**ProcessBackend(settings).env}
+        env = child_env(settings)
         # Only the loaders get the admin key: never the gateway or a worker (service code).
         loader_env = {**env, "BRASS_API_KEY": admin_key}
         orchestrator = Orchestrator(settings, make_backend(settings))

@@ -6,9 +6,7 @@ queue), with a password, so workers and the gateway run as their own ACL users."
 
 from __future__ import annotations
 
-import asyncio
 import os
-import secrets
 import signal
 import subprocess
 import sys
@@ -26,7 +24,7 @@ from brass.settings import Settings
 from orchestrator.backend import WorkerHandle, WorkerSpec
 from orchestrator.control import Orchestrator
 from orchestrator.embedded import EmbeddedValkey
-from orchestrator.process import ProcessBackend
+from orchestrator.system import LocalSystem
 from orchestrator.up import watch_children
 from tests.conftest import ECHO, ROOT, Cluster, wait_for
 
@@ -34,66 +32,31 @@ READER = ROOT / "tests" / "services" / "reader" / "service.py"
 BROKEN = ROOT / "tests" / "services" / "broken" / "service.py"
 
 
-class Orchestrated:
-    """A Valkey, a gateway, and an orchestrator over the process backend in a thread."""
+class Orchestrated(LocalSystem):
+    """``LocalSystem`` with the test ``Cluster`` (its ``http`` client) and test timings."""
 
     def __init__(self, root: Path, persist: bool = False, **settings: Any) -> None:
-        self.valkey = EmbeddedValkey(
-            root / "valkey", persist=persist, password=secrets.token_hex(8), fsync="always"
-        ).start()
-        self.cluster = Cluster(self.valkey, root / "data", queue_wait_s=30)
-        self.settings = Settings.from_env(
-            {},
-            redis_url=self.valkey.url,
-            data_dir=root / "data",
+        super().__init__(
+            root,
+            persist=persist,
+            fsync="always",
+            cluster=lambda valkey, data_dir: Cluster(valkey, data_dir, queue_wait_s=30),
             **{"lease_ms": 1500, "downscale_delay_s": 1.0, "idle_to_zero_s": 2.0, **settings},
         )
-        self.backend = ProcessBackend(self.settings)
-        self.orchestrator = Orchestrator(self.settings, self.backend)
-        # The gateway's Valkey user, as `brass up` has the orchestrator make it (and make it
-        # again after a Valkey restart).
-        self.orchestrator.users.gateway()
-        self._stop = threading.Event()
-        self._runner = threading.Thread(target=self.orchestrator.run, args=(self._stop,))
-        self._runner.start()
-        self.headers = {"Authorization": f"Bearer {self.cluster.admin_key}"}
-
-    def workers(self, queue: str) -> list[Any]:
-        state = self.orchestrator.queues.get(queue)
-        return list(state.workers) if state else []
+        self.cluster: Cluster
 
     def call(self, service: str, method: str, **inputs: Any) -> httpx.Response:
         return self.cluster.http.post(
             f"/services/{service}/{method}", json=inputs, headers=self.headers
         )
 
-    def burst(self, service: str, n: int, seconds: float) -> list[httpx.Response]:
-        """``n`` concurrent synchronous ``sleep(seconds)`` calls."""
-
-        async def run() -> list[httpx.Response]:
-            limits = httpx.Limits(max_connections=n + 8)
-            async with httpx.AsyncClient(
-                base_url=self.cluster.url, timeout=120, limits=limits, headers=self.headers
-            ) as client:
-                return await asyncio.gather(
-                    *(
-                        client.post(f"/services/{service}/sleep", json={"seconds": seconds})
-                        for _ in range(n)
-                    )
-                )
-
-        return asyncio.run(run())
+    def answers(self, service: str, n: int, seconds: float) -> list[httpx.Response]:
+        return [answer for answer, _ in self.burst(service, n, seconds)]
 
     def records(self, method: str) -> list[dict[bytes, bytes]]:
         r = self.cluster.redis
         found = [r.hgetall(k) for k in r.scan_iter("brass:call:*", count=1000)]
         return [f for f in found if f.get(b"method") == method.encode()]
-
-    def close(self) -> None:
-        self._stop.set()
-        self._runner.join(120)
-        self.cluster.close()
-        self.valkey.stop()
 
 
 def _answered_once(responses: list[httpx.Response], records: list[dict[bytes, bytes]]) -> None:
@@ -125,7 +88,7 @@ def test_a_burst_scales_from_zero_to_the_maximum_and_back(tmp_path):
         sampler = threading.Thread(target=sample)
         sampler.start()
         began = time.monotonic()
-        responses = o.burst(echo, 200, 0.2)
+        responses = o.answers(echo, 200, 0.2)
         took = time.monotonic() - began
         sampling.set()
         sampler.join()
@@ -153,13 +116,20 @@ def test_scaling_down_during_long_calls_loses_nothing_and_runs_nothing_twice(tmp
         wait_for(lambda: o.orchestrator.queues[echo].draining, timeout_s=10, what="a drain")
         assert len(o.backend.list()) <= 4
 
+        # The loop does not wait on a drain: it keeps stepping (publishing its status) while a
+        # worker finishes its 4 s call.
+        def published_at() -> int:
+            return int(codecs.decode(o.cluster.redis.get(p.STATUS_KEY), codecs.JSON)["at_ms"])
+
+        before = published_at()
+        time.sleep(0.5)
+        assert o.orchestrator.queues[echo].draining and published_at() - before >= 300
+
         def done() -> bool:
             return all(o.cluster.redis.hget(p.call_key(c), "status") == b"done" for c in async_ids)
 
         wait_for(done, timeout_s=30, what="every call done")
         _answered_once([httpx.Response(200)] * 4, o.records("sleep"))
-        # The loop never blocked on a drain: it kept stepping while workers drained.
-        assert o.orchestrator.queues[echo].decision.reason
     finally:
         o.close()
 
@@ -209,21 +179,18 @@ def test_an_orchestrator_restart_mid_burst_neither_duplicates_nor_orphans(tmp_pa
     try:
         echo = o.cluster.load(ECHO)
         results: list[list[httpx.Response]] = []
-        caller = threading.Thread(target=lambda: results.append(o.burst(echo, 30, 0.5)))
+        caller = threading.Thread(target=lambda: results.append(o.answers(echo, 30, 0.5)))
         caller.start()
         wait_for(lambda: len(o.workers(echo)) == 3, what="three workers")
         # The loop stops without draining (as if its process were replaced), and a new
         # orchestrator over the same backend takes over.
         first = o.orchestrator
         first.shutdown = lambda: None  # type: ignore[method-assign]
-        o._stop.set()
-        o._runner.join(10)
+        o.stop.set()
+        o.runner.join(10)
         before = {w.id for w in first.queues[echo].workers}
-        o.orchestrator = Orchestrator(o.settings, o.backend)
-        assert {w.id for w in o.orchestrator.queues[echo].workers} == before
-        o._stop = threading.Event()
-        o._runner = threading.Thread(target=o.orchestrator.run, args=(o._stop,))
-        o._runner.start()
+        again = o.start_loop()
+        assert {w.id for w in again.queues[echo].workers} == before
         peak = 0
         while caller.is_alive():
             peak = max(peak, len(o.backend.list()))
@@ -359,6 +326,14 @@ def test_scaling_limits_by_route_and_cli(tmp_path):
         assert o.cluster.http.get(url).json()["source"] == "default"
         # Writing needs a key that owns the namespace; bad limits name the field.
         assert o.cluster.http.put(url, json={"min": 1}).status_code == 401
+        made = o.cluster.http.post(
+            "/keys",
+            json={"name": "other", "scopes": ["services:load"], "namespaces": ["other"]},
+            headers=o.headers,
+        )
+        stranger = {"Authorization": f"Bearer {made.json()['key']}"}
+        assert o.cluster.http.put(url, json={"min": 1}, headers=stranger).status_code == 403
+        assert o.cluster.http.delete(url, headers=stranger).status_code == 403
         bad = o.cluster.http.put(url, json={"min": 3, "max": 2}, headers=o.headers)
         assert bad.status_code == 400 and bad.json()["error"]["field"] == "min"
         bad = o.cluster.http.put(url, json={"workers": 3}, headers=o.headers)
