@@ -67,9 +67,7 @@ class LocalSystem:
         state = self.orchestrator.queues.get(queue)
         return list(state.workers) if state else []
 
-    def burst(
-        self, service: str, n: int, seconds: float
-    ) -> list[tuple[httpx.Response, float]]:
+    def burst(self, service: str, n: int, seconds: float) -> list[tuple[httpx.Response, float]]:
         """``n`` concurrent synchronous ``sleep(seconds)`` calls: each answer, and its time."""
 
         async def one(client: httpx.AsyncClient) -> tuple[httpx.Response, float]:
