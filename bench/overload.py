@@ -1,6 +1,8 @@
 """Overload (issue 12): 10,000 concurrent synchronous ``sleep(5)`` calls with ``timeout_s=20``
 on 8 workers. Prints connection errors (goal 0), the gateway's peak RSS (goal < 1 GiB), and how
-late the 504s arrive after their deadline (goal <= 1 s).
+late the 504s arrive after their deadline (goal <= 1 s), as the gateway set it (the request's
+arrival + timeout) and as the client sees it (its send + timeout: also how long a request
+waited to be read).
 
     python bench/overload.py [--calls 10000] [--workers 8]
 
@@ -33,9 +35,9 @@ from orchestrator.local import LocalCluster  # noqa: E402
 ECHO = ROOT / "services" / "echo" / "service.py"
 
 
-async def _one(
-    port: int, request: bytes, started: float, timeout_s: float
-) -> tuple[int | str, float]:
+async def _one(port: int, request: bytes, timeout_s: float) -> tuple[int | str, float, float]:
+    """(status or error, seconds after the gateway's deadline, seconds after send + timeout)."""
+    sent = time.time()
     try:
         reader, writer = await asyncio.open_connection("127.0.0.1", port)
         writer.write(request)
@@ -52,11 +54,12 @@ async def _one(
         writer.close()
         status = int(status_line.split()[1])
         deadline_ms = json.loads(body).get("error", {}).get("deadline_ms") if body else None
-        if status == 504 and deadline_ms:  # how late after the deadline the gateway set
-            return status, time.time() - deadline_ms / 1000
-        return status, time.monotonic() - started - (timeout_s if status == 504 else 0)
+        now = time.time()
+        if status == 504 and deadline_ms:
+            return status, now - deadline_ms / 1000, now - sent - timeout_s
+        return status, 0.0, now - sent
     except (OSError, asyncio.IncompleteReadError, ValueError, IndexError) as exc:
-        return type(exc).__name__, time.monotonic() - started
+        return type(exc).__name__, 0.0, time.time() - sent
 
 
 async def _run(port: int, service: str, calls: int, timeout_s: float) -> list[tuple]:
@@ -69,7 +72,7 @@ async def _run(port: int, service: str, calls: int, timeout_s: float) -> list[tu
     tasks = []
     for start in range(0, calls, 500):
         for _ in range(min(500, calls - start)):
-            tasks.append(asyncio.create_task(_one(port, request, time.monotonic(), timeout_s)))
+            tasks.append(asyncio.create_task(_one(port, request, timeout_s)))
         await asyncio.sleep(0.05)
     return list(await asyncio.gather(*tasks))
 
@@ -107,16 +110,18 @@ def main() -> None:
             took = time.monotonic() - began
             done.set()
             watcher.join()
-            statuses = Counter(status for status, _ in results)
-            late = [t for status, t in results if status == 504]
+            statuses = Counter(status for status, *_ in results)
             print(f"{args.calls} calls in {took:.1f} s: {dict(statuses)}")
             errors = sum(n for s, n in statuses.items() if not isinstance(s, int))
             print(f"connection errors: {errors}")
             print(f"gateway RSS: {rss_before:.0f} MiB before, {peak[0]:.0f} MiB at peak")
-            if late:
+            for column, seen_by in ((1, "the deadline the gateway set"), (2, "send + timeout")):
+                late = [r[column] for r in results if r[0] == 504]
+                if len(late) < 2:
+                    continue
                 q = statistics.quantiles(late, n=100)
                 print(
-                    f"504 after the deadline: median {statistics.median(late):+.2f} s, "
+                    f"504 after {seen_by}: median {statistics.median(late):+.2f} s, "
                     f"p90 {q[89]:+.2f} s, p99 {q[98]:+.2f} s, latest {max(late):+.2f} s "
                     f"({sum(x > 1 for x in late)} over 1 s)"
                 )

@@ -184,7 +184,10 @@ class CallBroker:
                 return await asyncio.wait_for(asyncio.shield(waiter), max(remaining_s, 0.001))
             return p.CallResult.failure(
                 envelope.id,
-                DeadlineExceeded(f"{envelope.method} did not finish before its deadline"),
+                DeadlineExceeded(
+                    f"{envelope.method} did not finish before its deadline",
+                    deadline_ms=envelope.deadline_ms,
+                ),
             )
         finally:
             self._waiters.pop(envelope.id, None)

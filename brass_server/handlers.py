@@ -353,6 +353,8 @@ class CallHandler(BaseHandler):
             bindings=bindings,
             reply="" if is_async else self.gateway.broker.reply_stream,
             timeout_s=self._timeout_s(),
+            # From when the request arrived, so time it spent waiting in this gateway counts.
+            now_s=time.time() - self.request.request_time(),
             is_async=is_async,
             meta={"principal": self.principal.key_id} if self.principal.key_id else None,
         )

@@ -210,7 +210,10 @@ class ServiceProcess:
             if verdict is not Verdict.RUN:
                 return self._skip(call, verdict, next_too)
         if core.now_ms() >= envelope.deadline_ms:
-            err = DeadlineExceeded(f"{envelope.method} reached its deadline before it started")
+            err = DeadlineExceeded(
+                f"{envelope.method} reached its deadline before it started",
+                deadline_ms=envelope.deadline_ms,
+            )
             return retrying(lambda: self.ops.fail(call, err, read_next=next_too))
         self.slot.begin(call, envelope.deadline_ms)
         set_current_call(CurrentCall(call.call_id, call.method, attempt, self._reporter(call)))

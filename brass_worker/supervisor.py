@@ -279,7 +279,9 @@ class Supervisor:
         error: BrassError | None = None
         if core.now_ms() >= call.deadline_ms:
             error = DeadlineExceeded(
-                f"{call.method} did not finish before its deadline", method=call.method
+                f"{call.method} did not finish before its deadline",
+                method=call.method,
+                deadline_ms=call.deadline_ms,
             )
         elif now - call.started >= TICK_S and self.ops.cancel_requested(call.call_id):
             error = CallCancelled(f"{call.method} was cancelled", method=call.method)

@@ -192,9 +192,12 @@ def test_cancel_a_waiting_synchronous_call(cluster: Cluster, echo: str):
 
 def test_deadline_stops_a_python_call(cluster: Cluster, echo: str):
     began = time.monotonic()
+    sent_ms = time.time() * 1000
     response = cluster.post(echo, "sleep", {"seconds": 20}, params={"timeout_s": "1"})
     assert response.status_code == 504 and _error(response)["type"] == "DeadlineExceeded"
     assert time.monotonic() - began < 5
+    # The error says which deadline it kept: the request's arrival plus its timeout.
+    assert 0 <= _error(response)["deadline_ms"] - sent_ms <= 1000 + 200
 
 
 def test_deadline_stops_a_call_stuck_in_native_code(cluster: Cluster, echo: str):

@@ -316,12 +316,13 @@ def test_an_idempotency_key_runs_a_call_once(cluster: Cluster, tmp_path):
 def test_a_call_no_worker_takes_by_its_deadline_gets_a_504_on_time(cluster: Cluster, tmp_path):
     cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
     service = cluster.load(LIFECYCLE)  # no worker yet
-    began = time.monotonic()
+    began, sent = time.monotonic(), time.time()
     answer = cluster.post(service, "sleep", {"seconds": 0.1}, params={"timeout_s": "1"})
     late_s = time.monotonic() - began - 1.0
     assert answer.status_code == 504, answer.text
     assert answer.json()["error"]["type"] == "DeadlineExceeded"
     assert -0.05 < late_s < 0.5, late_s
+    assert 0 <= answer.json()["error"]["deadline_ms"] / 1000 - (sent + 1.0) < 0.2
     _never_started(cluster, answer.headers["X-Brass-Call-Id"], service, b"failed", tmp_path)
 
 
