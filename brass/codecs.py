@@ -28,7 +28,7 @@ import numpy as np
 from bson.codec_options import CodecOptions, TypeRegistry
 from bson.int64 import Int64
 
-from brass.errors import InputError, MalformedBody, UnsupportedFormat
+from brass.errors import InputError, MalformedBody, NotAcceptable, UnsupportedFormat
 
 __all__ = [
     "BSON",
@@ -110,7 +110,7 @@ def format_for_accept(header: str | None, default: str) -> str:
         elif mime in _ALIASES and _ALIASES[mime] != FORM:
             choices.append((quality, position, _ALIASES[mime]))
     if not choices:
-        raise UnsupportedFormat(
+        raise NotAcceptable(
             f"cannot answer in any of the accepted formats ({header}); use one of "
             + ", ".join(FORMATS),
             supported=list(FORMATS),

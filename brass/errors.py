@@ -52,6 +52,7 @@ __all__ = [
     "MethodNotAllowed",
     "MethodNotFound",
     "NoWorkerAvailable",
+    "NotAcceptable",
     "NotFound",
     "PayloadTooLarge",
     "RequestError",
@@ -113,6 +114,12 @@ class PayloadTooLarge(RequestError):
 
 class UnsupportedFormat(RequestError):
     status = 415
+
+
+class NotAcceptable(UnsupportedFormat):
+    """No format the request's ``Accept`` allows can carry the answer."""
+
+    status = 406
 
 
 class TooManyRequests(RequestError):

@@ -238,7 +238,8 @@ def _parse_shape(shape: Any) -> Shape:
 def _shape_text(shape: Shape) -> str:
     if shape is None:
         return "any shape"
-    dims = ", ".join("N" if d is None else str(d) for d in shape)
+    free = iter("NMKLPQRS")  # dimensions of any size, each its own letter
+    dims = ", ".join(next(free, "*") if d is None else str(d) for d in shape)
     return f"shape ({dims}{',' if len(shape) == 1 else ''})"
 
 

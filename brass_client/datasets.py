@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Literal
 
 from brass.datasets import clean_path
 from brass.errors import DatasetNotFound
@@ -12,6 +12,9 @@ from brass.names import check_name
 from brass_client.transport import HTTPTransport
 
 __all__ = ["DatasetClient"]
+
+#: A dataset version as the client names it: a number, ``"latest"`` or ``"draft"``.
+Version = int | Literal["latest", "draft"]
 
 
 class DatasetClient:
@@ -39,15 +42,30 @@ class DatasetClient:
             return self._http.request("PUT", url, content=bytes(data))
         return self._http.request("PUT", url, content=data.read())
 
-    def get(self, path: str, version: int | None = None) -> bytes:
-        """The bytes of ``path`` in the draft, or in ``version``."""
-        params = {} if version is None else {"version": str(version)}
+    def get(self, path: str, version: Version = "latest") -> bytes:
+        """The bytes of ``path`` in the newest version (``version``: a number, or
+        ``"draft"`` for what is uploaded but not yet published)."""
+        params = self._version_params(version)
         return self._http.get_bytes(f"{self._base}/files/{clean_path(path)}", **params)
 
-    def list(self, version: int | None = None) -> list[dict[str, Any]]:
-        """Files of the draft, or of ``version``: ``[{"path": "/model", "bytes": ...}]``."""
-        params = {} if version is None else {"version": version}
-        return self._http.get(f"{self._base}/files", **params)["files"]
+    def list(self, version: Version = "latest") -> list[dict[str, Any]]:
+        """Files of the newest version (or of ``version``, or ``"draft"``):
+        ``[{"path": "/model", "bytes": ...}]``."""
+        return self._http.get(f"{self._base}/files", **self._version_params(version))["files"]
+
+    def _version_params(self, version: Version) -> dict[str, str]:
+        if version == "latest":
+            latest = self.info()["latest"]
+            if not latest:
+                raise DatasetNotFound(
+                    f"dataset {self.name} has no version yet: read the draft with "
+                    "version='draft', or publish one (create_version)",
+                    dataset=self.name,
+                )
+            version = latest
+        if version != "draft" and not (isinstance(version, int) and version >= 1):
+            raise ValueError(f"version must be a number, 'latest' or 'draft', not {version!r}")
+        return {"version": str(version)}
 
     def delete(self, path: str) -> None:
         self._http.request("DELETE", f"{self._base}/files/{clean_path(path)}")

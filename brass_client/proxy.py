@@ -13,6 +13,7 @@ from collections.abc import Callable
 from concurrent.futures import Future
 from typing import Any
 
+from brass.errors import InputError
 from brass.spec import MethodSpec, ServiceSpec
 from brass_client.transport import AsyncTransport, Transport
 
@@ -42,9 +43,35 @@ def _docstring(service: ServiceSpec, method: MethodSpec) -> str:
         ]
     if method.outputs:
         lines.append("Outputs:")
-        lines += [f"    {o.name}: {o.type.expected()}" for o in method.outputs]
+        lines += [
+            f"    {o.name}: {o.type.expected()}" + (f" -- {o.doc}" if o.doc else "")
+            for o in method.outputs
+        ]
     lines.append("_timeout_s: deadline of this call in seconds (default: the server's)")
     return "\n".join(lines)
+
+
+def _check_bindings(spec: ServiceSpec, bindings: dict[str, str]) -> None:
+    """Refuse at once what no call could use: an unknown keyword (often a misspelt option,
+    which ``connect`` would otherwise take for a binding), or a data resource left unbound."""
+    names = spec.resource_names
+    for key, value in bindings.items():
+        if key not in names:
+            has = ", ".join(names) or "none"
+            raise InputError(
+                key,
+                f"not a data resource of {spec.name} (it has {has}); the options of connect "
+                "are format, timeout_s, url and api_key",
+            )
+        if not isinstance(value, str):
+            raise InputError(key, f"bind it to a dataset name, as 'robots/PR2', not {value!r}")
+    for resource in spec.data_resources:
+        if resource["name"] not in bindings and not resource.get("default"):
+            raise InputError(
+                resource["name"],
+                f"data resource of {spec.name} not bound: connect(..., "
+                f"{resource['name']}='namespace/dataset')",
+            )
 
 
 class _Base:
@@ -60,7 +87,10 @@ class _Base:
         self._name = str(description["name"])
         self._version = int(description["version"])
         self._spec = ServiceSpec.parse(description, self._name, self._version)
-        self._bindings = dict(bindings)
+        _check_bindings(self._spec, bindings)
+        # Defaults too: calls through the cluster (no gateway to fill them in) need them.
+        defaults = {r["name"]: r["default"] for r in self._spec.data_resources if r.get("default")}
+        self._bindings = {**defaults, **bindings}
         self._timeout_s = timeout_s
         self._target = f"{self._name}@{self._version}"
         self.__doc__ = self._spec.doc

@@ -60,6 +60,8 @@ class FilesHandler(BaseHandler):
 class FileHandler(BaseHandler):
     """``PUT`` uploads into the draft (streamed to disk); ``GET`` downloads."""
 
+    negotiated = False
+
     _upload: IO[bytes] | None = None
 
     async def prepare(self) -> None:

@@ -95,10 +95,16 @@ class BaseHandler(tornado.web.RequestHandler):
             if method is not None and not getattr(method, "_checks_refusal", False):
                 setattr(cls, name, _answer_refusal_first(method))
 
+    #: Whether this route answers in the negotiated formats (JSON, msgpack, BSON): then an
+    #: ``Accept`` that allows none of them is a 406. Pages, files and metrics answer in their own.
+    negotiated = True
+
     async def prepare(self) -> None:
         if self.gateway.stopping:
             self.set_header("Connection", "close")
             raise GatewayStopping("the gateway is stopping: send the request again")
+        if self.negotiated:
+            codecs.format_for_accept(self.request.headers.get("Accept"), codecs.JSON)
         try:
             await self.gateway.middleware.before(self)
         except BrassError as exc:
@@ -299,9 +305,11 @@ class ServiceHandler(BaseHandler):
             f"{ns}/{name}", body["spec"], launch, if_changed=bool(body.get("if_changed"))
         )
         if limits is not None:
-            await self.gateway.redis.hset(
-                p.SCALING_KEY, f"{ns}/{name}", json.dumps(limits.to_dict())
+            # keep_limits: a manifest's limits, which never undo an operator's `brass scale`
+            write = (
+                self.gateway.redis.hsetnx if body.get("keep_limits") else self.gateway.redis.hset
             )
+            await write(p.SCALING_KEY, f"{ns}/{name}", json.dumps(limits.to_dict()))
         self.send(
             {"name": f"{ns}/{name}", "version": version, "created": created},
             201 if created else 200,
@@ -342,7 +350,7 @@ class CallHandler(BaseHandler):
         found = await self.gateway.registry.get(service_name, version)
         spec = found.spec
         method_spec = spec.method(method)
-        bindings = await self._bindings(spec.resource_names, body.pop("_datasets", None))
+        bindings = await self._bindings(spec.data_resources, body.pop("_datasets", None))
         inputs = method_spec.validate_inputs(body)
         is_async = self.get_query_argument("async", "0") not in ("0", "false", "")
         envelope = core.new_envelope(
@@ -456,7 +464,10 @@ class CallHandler(BaseHandler):
             ) from None
         return value
 
-    async def _bindings(self, resources: list[str], in_body: Any) -> dict[str, str]:
+    async def _bindings(self, declared: tuple[dict[str, str], ...], in_body: Any) -> dict[str, str]:
+        """The call's bindings (query and ``_datasets``), each resource's default where it
+        has one and the call binds none, resolved to dataset versions."""
+        resources = [r["name"] for r in declared]
         given: dict[str, str] = {}
         for key in self.request.query_arguments:
             if key not in CALL_OPTIONS:
@@ -471,6 +482,9 @@ class CallHandler(BaseHandler):
             if key not in resources:
                 known = ", ".join(resources) or "no data resources"
                 raise InputError(key, f"unknown data resource or option; the service has {known}")
+        for resource in declared:
+            if resource["name"] not in given and resource.get("default"):
+                given[resource["name"]] = resource["default"]
         missing = [r for r in resources if r not in given]
         if missing:
             raise InputError(
@@ -510,6 +524,8 @@ class CallStatusHandler(BaseHandler):
 
 
 class OpenAPIHandler(BaseHandler):
+    negotiated = False
+
     async def get(self) -> None:
         services = []
         for name in await self.gateway.registry.names():
@@ -583,6 +599,8 @@ class StatusHandler(BaseHandler):
 
 class MetricsHandler(BaseHandler):
     """``GET /metrics``: Prometheus text (``brass_server.metrics``)."""
+
+    negotiated = False
 
     async def get(self) -> None:
         status = await _orchestrator_status(self.gateway)

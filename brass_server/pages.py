@@ -32,6 +32,8 @@ class PageHandler(BaseHandler):
     """Base of HTML pages: ``render_page`` wraps content in the site's frame, and an error
     is answered as a page with its status, type and message (escaped)."""
 
+    negotiated = False
+
     def set_default_headers(self) -> None:
         super().set_default_headers()
         # The pages run no script from anywhere, are framed by no one, and leak no referrer.

@@ -58,6 +58,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     start.add_argument("--no-examples", action="store_true", help="do not load the examples")
     start.add_argument(
+        "--services",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="load the service folders in DIR too (each with a service.toml; repeatable)",
+    )
+    start.add_argument(
         "--backend",
         choices=["process", "docker"],
         help="where workers run (default process; docker builds and loads the example images)",
@@ -76,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     valkey.add_argument("--port", type=int, default=6379)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    logging.getLogger("httpx").setLevel(logging.WARNING)  # a line per request is noise here
     try:
         if args.command == "up":
             public = None if args.public_calls is None else ("yes" if args.public_calls else "no")
@@ -86,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
                 public_calls=public,
                 backend=args.backend,
             )
-            return up(settings, examples=not args.no_examples)
+            return up(settings, examples=not args.no_examples, service_dirs=tuple(args.services))
         settings = Settings.from_env()
     except SettingsError as exc:
         print(f"brass: {exc}", file=sys.stderr)

@@ -104,6 +104,14 @@ def test_malformed_bodies(cluster: Cluster, echo: str):
         f"/services/{echo}/echo", content=b"x", headers={"Content-Type": "text/plain"}
     )
     assert response.status_code == 415
+    # An Accept no format of ours meets is a 406 (in JSON, naming what we can answer in).
+    response = cluster.http.post(
+        f"/services/{echo}/echo", json={"value": 1}, headers={"Accept": "text/csv"}
+    )
+    assert response.status_code == 406 and _error(response)["type"] == "NotAcceptable"
+    assert codecs.MSGPACK in _error(response)["supported"]
+    # Files, metrics and pages answer in their own formats, whatever the Accept.
+    assert cluster.http.get("/metrics", headers={"Accept": "text/plain"}).status_code == 200
 
 
 def test_unknown_routes_and_methods_are_structured(cluster: Cluster):

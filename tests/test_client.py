@@ -30,6 +30,8 @@ def test_methods_have_real_signatures_and_docs(cluster: Cluster, echo: str):
     assert str(inspect.signature(service.sleep)) == "(seconds, *, _timeout_s=None)"
     assert "Sleep in Python" in service.sleep.__doc__
     assert "seconds: a number" in service.sleep.__doc__
+    split = brass.connect(f"{cluster.url}/services/{cluster.load(SPLIT)}")
+    assert "double: a number -- twice the input" in split.split.__doc__  # outputs' docs too
     assert {"echo", "sleep", "block", "fail"} <= set(dir(service))
     assert repr(service).startswith(f"<brass service {echo}")
 
@@ -95,6 +97,10 @@ def test_remote_errors_raise_the_matching_types(cluster: Cluster, echo: str):
         brass.connect("http://127.0.0.1:9/services/a/B")
     with pytest.raises(MethodNotFound):
         service.spec.method("nope")
+    # A misspelt option would be taken for a dataset binding: refused at connect, named.
+    with pytest.raises(InputError, match="options of connect") as typo:
+        brass.connect(f"{cluster.url}/services/{echo}", timeout=5)
+    assert typo.value.field == "timeout"
 
 
 def test_futures_for_many_calls_in_flight(cluster: Cluster, echo: str):

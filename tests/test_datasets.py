@@ -24,7 +24,9 @@ def test_upload_version_download(cluster: Cluster, tmp_path):
     local.write_bytes(b"<robot/>")
     dataset.put("/model", local)
     dataset.put("/meshes/a.stl", b"solid a")
-    assert [f["path"] for f in dataset.list()] == ["/meshes/a.stl", "/model"]
+    assert [f["path"] for f in dataset.list("draft")] == ["/meshes/a.stl", "/model"]
+    with pytest.raises(DatasetNotFound, match="no version yet"):
+        dataset.get("/model")  # the newest version, and there is none
     first = dataset.create_version()
     assert first["version"] == 1 and first["created"] and first["files"] == 2
     again = dataset.create_version()  # nothing changed: the same version
@@ -35,6 +37,9 @@ def test_upload_version_download(cluster: Cluster, tmp_path):
     assert dataset.get("/model", version=1) == b"<robot/>"  # versions never change
     assert dataset.get("/model", version=2) == b"<robot name='v2'/>"
     assert dataset.info()["latest"] == 2
+    dataset.put("/model", b"<robot name='draft'/>")
+    assert dataset.get("/model") == b"<robot name='v2'/>"  # the newest version by default
+    assert dataset.get("/model", version="draft") == b"<robot name='draft'/>"
     listed = dataset.list(version=1)
     assert {f["path"] for f in listed} == {"/model", "/meshes/a.stl"}
     assert all(len(f["sha256"]) == 64 for f in listed)
@@ -56,7 +61,7 @@ def test_dataset_errors(cluster: Cluster):
         missing.put("/model", b"x")
     dataset = brass.connect_to_dataset(_name(), url=cluster.url, create=True)
     with pytest.raises(FileNotFound):
-        dataset.get("/nothing")
+        dataset.get("/nothing", version="draft")
     with pytest.raises(InputError, match="path"):
         dataset.put("/../escape", b"x")
     with pytest.raises(DatasetNotFound):

@@ -10,7 +10,7 @@ from brass.errors import Conflict
 
 class Split(Service):
     @input(Float, "x")
-    @output(Float, "double")
+    @output(Float, "double", doc="twice the input")
     @output(Float, "half")
     def split(self, x: float) -> dict[str, float]:
         return {"half": x / 2, "double": x * 2}
