@@ -15,6 +15,7 @@ from typing import Any, TypeVar
 from brass.codecs import JSON, decode, encode
 from brass.context import current_call
 from brass.errors import FileNotFound, InputError
+from brass.names import parse_ref
 from brass.types import Type
 
 __all__ = [
@@ -121,19 +122,27 @@ def output(type: Type, name: str, doc: str | None = None) -> Callable[[F], F]:
     return decorate
 
 
-def data_resource(name: str, type: str = "binary", mode: str = "r") -> Callable[[C], C]:
-    """Declare a data resource of the class: a dataset bound per call (``?robot=robots/PR2``)."""
+def data_resource(
+    name: str, type: str = "binary", mode: str = "r", default: str | None = None
+) -> Callable[[C], C]:
+    """Declare a data resource of the class: a dataset bound per call (``?robot=robots/PR2``),
+    or ``default`` (a dataset name, as ``"robots/PR2"``) where a call binds none."""
     _check_name(name, "data resource")
     if type not in RESOURCE_KINDS:
         raise TypeError(f"data resource {name!r}: type must be one of {RESOURCE_KINDS}")
     if mode not in RESOURCE_MODES:
         raise TypeError(f"data resource {name!r}: mode must be 'r' or 'rw', not {mode!r}")
+    if default is not None:
+        parse_ref(default, f"data resource {name!r} default")
 
     def decorate(cls: C) -> C:
         own = dict(cls.__dict__.get(_RESOURCES_ATTR, {}))
         if name in own:
             raise TypeError(f"{cls.__name__}: data resource {name!r} declared twice")
-        own = {name: {"name": name, "type": type, "mode": mode}, **own}
+        declared = {"name": name, "type": type, "mode": mode}
+        if default is not None:
+            declared["default"] = default
+        own = {name: declared, **own}
         setattr(cls, _RESOURCES_ATTR, own)
         return cls
 

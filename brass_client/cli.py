@@ -18,6 +18,7 @@ from brass import codecs
 from brass.errors import BrassError
 from brass.keys import SCOPES
 from brass.loading import IMAGE_SERVICE_DIR, load_class, resolve_target
+from brass.manifest import MANIFEST, Manifest
 from brass.names import check_name
 from brass.service import spec_of
 from brass.settings import DEFAULT_URL, LOOPBACK_HOSTS, Settings
@@ -77,32 +78,49 @@ def _guarded(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Name
 
 
 def _default_target(name: str) -> str:
+    """Where ``brass_load_service ns/Name`` finds the service: ``services/<name>/`` (its
+    manifest, else its ``service.py``), relative to the working directory."""
     folder = Path("services") / name.split("/", 1)[1].lower()
+    if (folder / MANIFEST).is_file():
+        return str(folder)
     if (folder / "service.py").exists():
         return f"{folder / 'service.py'}:{name.split('/', 1)[1]}"
-    raise ValueError(f"no target given and {folder / 'service.py'} does not exist")
+    raise ValueError(
+        f"no target given, and neither {folder / MANIFEST} nor {folder / 'service.py'} exists"
+    )
 
 
 def cmd_load(args: argparse.Namespace) -> int:
     if getattr(args, "image", None):
         return _load_image(args, args.name, args.image)
     target = args.target or _default_target(args.name)
-    launch = resolve_target(target)
+    manifest = Manifest.read(Path(target)) if Path(target).is_dir() else None
+    launch = resolve_target(manifest.target if manifest else target)
     cls = load_class(launch)
-    name = args.name or f"{args.namespace}/{cls.__name__}"
+    name = args.name or (manifest.name if manifest else f"{args.namespace}/{cls.__name__}")
     check_name(name, "name")
-    body = {"spec": spec_of(cls), "launch": launch, "if_changed": args.if_changed}
-    answer = _http(args).request("POST", f"/services/{name}", json=_with_scaling(args, body))
+    spec = manifest.apply_bindings(spec_of(cls)) if manifest else spec_of(cls)
+    body = {"spec": spec, "launch": launch, "if_changed": args.if_changed}
+    answer = _http(args).request(
+        "POST", f"/services/{name}", json=_with_scaling(args, body, manifest)
+    )
     word = "loaded" if answer["created"] else "unchanged:"
     print(f"{word} {answer['name']} version {answer['version']}")
     return 0
 
 
-def _with_scaling(args: argparse.Namespace, body: dict[str, Any]) -> dict[str, Any]:
-    """``body`` with the worker limits ``--min``/``--max`` asked for (the service's own)."""
+def _with_scaling(
+    args: argparse.Namespace, body: dict[str, Any], manifest: Manifest | None = None
+) -> dict[str, Any]:
+    """``body`` with the worker limits ``--min``/``--max`` asked for, else the manifest's;
+    ``--keep-limits``: only where the service has none yet."""
     given = {k: getattr(args, k, None) for k in ("min", "max")}
     scaling = {k: v for k, v in given.items() if v is not None}
-    return {**body, "scaling": scaling} if scaling else body
+    if not scaling and manifest is not None:
+        scaling = dict(manifest.scaling)
+    if not scaling:
+        return body
+    return {**body, "scaling": scaling, "keep_limits": bool(getattr(args, "keep_limits", False))}
 
 
 def _load_image(args: argparse.Namespace, name: str | None, ref: str) -> int:
@@ -168,7 +186,10 @@ def build_docker_main(argv: list[str] | None = None) -> int:
 
 def _load_parser(parser: argparse.ArgumentParser, name_optional: bool) -> None:
     if name_optional:
-        parser.add_argument("target", help="FILE.py[:Class] or package.module[:Class]")
+        parser.add_argument(
+            "target",
+            help="a service folder (with service.toml), FILE.py[:Class] or package.module[:Class]",
+        )
         parser.add_argument("--name", help="service name (default NAMESPACE/<Class>)")
         parser.add_argument("--namespace", default="example")
     else:
@@ -176,7 +197,8 @@ def _load_parser(parser: argparse.ArgumentParser, name_optional: bool) -> None:
         parser.add_argument(
             "target",
             nargs="?",
-            help="FILE.py[:Class] or module:Class (default services/<name>/service.py)",
+            help="a service folder, FILE.py[:Class] or module:Class (default services/<name>/: "
+            "its service.toml, else its service.py)",
         )
     parser.add_argument(
         "--if-changed",
@@ -187,6 +209,11 @@ def _load_parser(parser: argparse.ArgumentParser, name_optional: bool) -> None:
     parser.add_argument(
         "--network",
         help="with --image: a Docker network its workers join (if BRASS_WORKER_NETWORKS allows)",
+    )
+    parser.add_argument(
+        "--keep-limits",
+        action="store_true",
+        help="set the manifest's worker limits only if the service has none yet",
     )
     parser.add_argument("--min", type=int, help="workers kept without calls (brass scale)")
     parser.add_argument("--max", type=int, help="most workers at once (brass scale)")
@@ -302,6 +329,31 @@ def cmd_call(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_new(args: argparse.Namespace) -> int:
+    from brass_client.scaffold import scaffold
+
+    folder = scaffold(args.name, args.dir, force=args.force)
+    print(f"made {folder}/: service.py, {MANIFEST}, test_service.py, Dockerfile")
+    print(f"  brass run {folder} mean values='[1, 2, 3]'   # one call, in this process")
+    print(f"  python -m pytest {folder}                   # its tests")
+    print(f"  brass load {folder}                         # into a running brass up")
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from brass.testing import run_local
+
+    datasets = {}
+    for item in args.bind:
+        resource, sep, folder = item.partition("=")
+        if not sep:
+            raise ValueError(f"--bind {item!r}: give RESOURCE=FOLDER")
+        datasets[resource] = Path(folder)
+    outputs = run_local(args.target, args.method, _parse_inputs(args.inputs), datasets)
+    sys.stdout.write(codecs.encode(outputs, codecs.JSON).decode() + "\n")
+    return 0
+
+
 def cmd_services(args: argparse.Namespace) -> int:
     http = _http(args)
     if args.remove:
@@ -377,6 +429,21 @@ def main(argv: list[str] | None = None) -> int:
     call.add_argument("--timeout-s", type=float)
     _client_flags(call)
     call.set_defaults(run=_guarded(cmd_call))
+
+    new = sub.add_parser("new", help="make a service folder: brass new ns/Name [--dir DIR]")
+    new.add_argument("name", help="the service's name, as lab/Stats")
+    new.add_argument("--dir", type=Path, help="where (default services/<name>)")
+    new.add_argument("--force", action="store_true", help="overwrite the files it makes")
+    new.set_defaults(run=_guarded(cmd_new))
+
+    run = sub.add_parser(
+        "run", help="call a method in this process: brass run FILE.py|DIR method name=value"
+    )
+    run.add_argument("target", help="a service folder (service.toml), or FILE.py[:Class]")
+    run.add_argument("method")
+    run.add_argument("inputs", nargs="*", help="name=value pairs, or one JSON object")
+    run.add_argument("--bind", action="append", default=[], metavar="RESOURCE=FOLDER")
+    run.set_defaults(run=_guarded(cmd_run))
 
     services = sub.add_parser("services", help="list services, describe or remove one")
     services.add_argument("name", nargs="?")

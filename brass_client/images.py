@@ -21,7 +21,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -252,9 +252,11 @@ def build_service(
     progress: Progress = _print,
     target: str = "service.py",
     dockerfile: Path | None = None,
+    build_args: Mapping[str, str] | None = None,
 ) -> BuiltImage:
     """Build the image of the service in ``folder`` (the build context; its ``Dockerfile``
-    unless ``dockerfile`` is given), tag it by content, read its spec from the image."""
+    unless ``dockerfile`` is given; ``build_args`` as a manifest's), tag it by content, read
+    its spec from the image."""
     check_name(name, "name")
     folder = Path(folder)
     if dockerfile is None and not (folder / target.split(":")[0]).is_file():
@@ -277,7 +279,12 @@ def build_service(
         progress(f"building the image of {name}")
         staging = f"brass/staging:{name.replace('/', '-').lower()}"
         image_id = _build(
-            client, context, dockerfile, staging, {"BASE_IMAGE": base, "OFFLINE": "1"}, progress
+            client,
+            context,
+            dockerfile,
+            staging,
+            {**(build_args or {}), "BASE_IMAGE": base, "OFFLINE": "1"},
+            progress,
         )
     tag = image_tag(name, image_id)
     client.images.get(image_id).tag(*tag.split(":"))

@@ -18,7 +18,7 @@ import redis.asyncio as aioredis
 from brass import protocol as p
 from brass.core import ServiceEntry, ServiceRecord, decode_service_hash, now_ms
 from brass.errors import InputError, ServiceNotFound
-from brass.names import check_name
+from brass.names import check_name, parse_ref
 from brass.spec import ServiceSpec
 
 __all__ = ["Registry", "ServiceVersion"]
@@ -119,9 +119,15 @@ class Registry:
         if not isinstance(spec, dict) or not isinstance(spec.get("methods"), dict):
             raise InputError("spec", "must be an object whose 'methods' maps names to methods")
         try:
-            ServiceSpec.parse(spec, name, 0)
+            parsed = ServiceSpec.parse(spec, name, 0)
         except Exception as exc:  # untrusted input: any parse failure is the caller's
             raise InputError("spec", f"not a valid service spec: {exc!r}") from None
+        for resource in parsed.data_resources:
+            default = resource.get("default") if isinstance(resource, dict) else None
+            if default is not None:
+                if not isinstance(default, str):
+                    raise InputError("spec", "a data resource's default is a dataset name")
+                parse_ref(default, f"spec: data resource {resource.get('name')!r} default")
         if not isinstance(launch, dict) or "kind" not in launch:
             raise InputError("launch", "must say how to launch the service, with a 'kind'")
         digest = _digest(spec, launch)

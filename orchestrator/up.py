@@ -2,8 +2,8 @@
 
 Starts an embedded Valkey with a password of its own (unless ``BRASS_REDIS_URL`` names a
 server), makes the operator's admin key on first start (``<data-dir>/admin.key``), starts the
-gateway and the orchestrator with the process backend; loads the example services under
-``services/`` (each keeps one warm worker unless given other limits: ``brass scale``) and
+gateway and the orchestrator with the process backend; loads every service folder of
+``services/`` (and of ``--services DIR``) by its manifest, ``service.toml``, and
 creates the ``robots/*`` and ``parts/*`` datasets if they are missing. An embedded Valkey that
 dies is started again on the same data (its AOF) and port. Ctrl-C or SIGTERM stops
 everything: workers drain, then the gateway and Valkey stop. Every child also dies with this
@@ -12,7 +12,6 @@ process.
 
 from __future__ import annotations
 
-import json
 import logging
 import signal
 import subprocess
@@ -26,8 +25,9 @@ from typing import Any
 import httpx
 import redis
 
-from brass import protocol as p
+from brass.errors import BrassError
 from brass.lifecycle import die_with_parent
+from brass.manifest import MANIFEST, Manifest, find_manifests
 from brass.settings import Settings
 from orchestrator.admin import ensure_admin_key
 from orchestrator.backend import Backend
@@ -35,12 +35,9 @@ from orchestrator.control import Orchestrator
 from orchestrator.embedded import EmbeddedValkey, stored_password
 from orchestrator.process import ProcessBackend, child_env
 
-__all__ = ["find_content_dir", "up"]
+__all__ = ["find_content_dir", "service_folders", "up"]
 
 log = logging.getLogger("brass.up")
-EXAMPLE_NAMESPACE = "example"
-#: The limits an example service gets unless it has its own: one warm worker.
-EXAMPLE_LIMITS = {"min": 1}
 #: How often `brass up` looks at its children, and the longest pause between tries to start
 #: its Valkey again.
 WATCH_S = 0.2
@@ -69,10 +66,35 @@ def _wait_healthy(url: str, process: subprocess.Popen[bytes], timeout_s: float =
     raise RuntimeError(f"the gateway did not answer on {url} within {timeout_s:.0f} s")
 
 
-def load_examples(url: str, services_dir: Path, env: dict[str, str]) -> None:
-    """Load each ``services/<dir>/service.py`` as ``example/<Class>`` (new version only if it
-    changed). Each runs in its own process: service modules share the name ``service``."""
-    for file in sorted(services_dir.glob("*/service.py")):
+def service_folders(extra: list[Path], examples: bool = True) -> list[Path]:
+    """The service folders to load: those of ``services/`` with a manifest (unless not
+    ``examples``), then those of each ``extra`` folder (a service folder, or a folder of
+    them). A folder of ``services/`` with a ``service.py`` but no manifest is skipped, said."""
+    folders: list[Path] = []
+    services_dir = find_content_dir("services") if examples else None
+    if services_dir is not None:
+        folders += find_manifests(services_dir)
+        for file in sorted(services_dir.glob("*/service.py")):
+            if not (file.parent / MANIFEST).is_file():
+                log.warning(
+                    "%s has no %s: not loaded (brass new NAME --dir %s makes one)",
+                    file.parent,
+                    MANIFEST,
+                    file.parent,
+                )
+    for folder in extra:
+        found = find_manifests(folder)
+        if not found:
+            log.error("%s holds no service folder (no %s in it or below it)", folder, MANIFEST)
+        folders += found
+    return folders
+
+
+def load_services(url: str, folders: list[Path], env: dict[str, str]) -> None:
+    """Load each service folder by its manifest (a new version only if it changed; its
+    worker limits only if it has none). Each runs in its own process: service modules
+    share the name ``service``. The gateway logs each load; failures are printed here."""
+    for folder in folders:
         result = subprocess.run(
             [
                 sys.executable,
@@ -82,18 +104,15 @@ def load_examples(url: str, services_dir: Path, env: dict[str, str]) -> None:
                 "--url",
                 url,
                 "--if-changed",
-                "--namespace",
-                EXAMPLE_NAMESPACE,
-                str(file),
+                "--keep-limits",
+                str(folder),
             ],
             env=env,
             capture_output=True,
             text=True,
         )
         if result.returncode:
-            log.error("could not load %s: %s", file, result.stderr.strip())
-        else:
-            print(result.stdout.strip(), flush=True)
+            log.error("could not load %s: %s", folder, result.stderr.strip())
 
 
 def make_backend(settings: Settings) -> Backend:
@@ -104,8 +123,8 @@ def make_backend(settings: Settings) -> Backend:
     return ProcessBackend(settings)
 
 
-def load_example_images(url: str, services_dir: Path, settings: Settings, key: str) -> None:
-    """Build (if missing) and load the image of each example with a Dockerfile."""
+def load_service_images(url: str, folders: list[Path], settings: Settings, key: str) -> None:
+    """Build (if missing) and load the image of each service folder, by its manifest."""
     import docker
 
     from brass_client.images import ImageError, build_service
@@ -115,26 +134,28 @@ def load_example_images(url: str, services_dir: Path, settings: Settings, key: s
     cache = settings.data_dir / "image-cache"
     cache.mkdir(parents=True, exist_ok=True)
     http = HTTPTransport(url, "json", api_key=key)
-    for dockerfile in sorted(services_dir.glob("*/Dockerfile")):
-        folder = dockerfile.parent
+    for folder in folders:
         try:
-            cls = _example_class(folder)
-            built = build_service(client, f"{EXAMPLE_NAMESPACE}/{cls}", folder, cache)
-        except (ImageError, OSError, ValueError) as exc:
-            log.error("could not build the image of %s: %s", folder.name, exc)
+            manifest = Manifest.read(folder)
+            built = build_service(
+                client,
+                manifest.name,
+                folder,
+                cache,
+                target=f"{manifest.file}:{manifest.class_name}".rstrip(":"),
+                build_args=manifest.build_args,
+            )
+            body: dict[str, Any] = {
+                "spec": manifest.apply_bindings(built.spec),
+                "launch": built.launch,
+                "if_changed": True,
+            }
+        except (ImageError, OSError, ValueError, BrassError) as exc:
+            log.error("could not build the image of %s: %s", folder, exc)
             continue
-        body = {"spec": built.spec, "launch": built.launch, "if_changed": True}
-        answer = http.request("POST", f"/services/{EXAMPLE_NAMESPACE}/{cls}", json=body)
-        word = "loaded" if answer["created"] else "unchanged:"
-        print(f"{word} {answer['name']} version {answer['version']} ({built.tag})", flush=True)
-
-
-def _example_class(folder: Path) -> str:
-    """The example's class name, from the ``class X(Service)`` line of its service.py."""
-    for line in (folder / "service.py").read_text().splitlines():
-        if line.startswith("class ") and "(Service)" in line:
-            return line.split()[1].split("(")[0]
-    raise ValueError(f"{folder}/service.py defines no Service subclass")
+        if manifest.scaling:
+            body.update(scaling=dict(manifest.scaling), keep_limits=True)
+        http.request("POST", f"/services/{manifest.name}", json=body)
 
 
 def create_datasets(url: str, datasets_dir: Path, env: dict[str, str]) -> None:
@@ -176,14 +197,6 @@ def check_exposure(settings: Settings) -> str | None:
     )
 
 
-def keep_examples_warm(r: Any) -> None:
-    """Give each example service ``EXAMPLE_LIMITS`` unless it has limits of its own."""
-    for raw in r.smembers(p.SERVICES_KEY):
-        name = raw.decode()
-        if name.startswith(EXAMPLE_NAMESPACE + "/"):
-            r.hsetnx(p.SCALING_KEY, name, json.dumps(EXAMPLE_LIMITS))
-
-
 def watch_children(
     stop: threading.Event, gateway: subprocess.Popen[bytes], valkey: EmbeddedValkey | None
 ) -> None:
@@ -205,7 +218,7 @@ def watch_children(
             log.error("%s; trying again in %.1f s", exc, pause)
 
 
-def up(settings: Settings, examples: bool = True) -> int:
+def up(settings: Settings, examples: bool = True, service_dirs: tuple[Path, ...] = ()) -> int:
     refusal = check_exposure(settings)
     if refusal is not None:
         print(f"brass up: {refusal}", file=sys.stderr)
@@ -257,16 +270,14 @@ def up(settings: Settings, examples: bool = True) -> int:
         _wait_healthy(url, gateway)
         runner = threading.Thread(target=orchestrator.run, args=(stop,), name="orchestrator")
         runner.start()
-        if examples:
-            services_dir = find_content_dir("services")
-            datasets_dir = find_content_dir("datasets")
-            if services_dir is not None and settings.backend == "docker":
-                load_example_images(url, services_dir, settings, admin_key)
-            elif services_dir is not None:
-                load_examples(url, services_dir, loader_env)
-            if datasets_dir is not None:
-                create_datasets(url, datasets_dir, loader_env)
-            keep_examples_warm(orchestrator.redis)
+        folders = service_folders(list(service_dirs), examples)
+        if settings.backend == "docker":
+            load_service_images(url, folders, settings, admin_key)
+        else:
+            load_services(url, folders, loader_env)
+        datasets_dir = find_content_dir("datasets") if examples else None
+        if datasets_dir is not None:
+            create_datasets(url, datasets_dir, loader_env)
         print(f"Brass is up at {url}  (data in {settings.data_dir}; Ctrl-C stops)", flush=True)
         print(
             f"Clients find it with BRASS_URL={url}; `brass status` shows its queues and "
