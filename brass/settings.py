@@ -36,8 +36,8 @@ class Settings:
 
     #: Redis/Valkey URL; empty means ``brass up`` starts an embedded Valkey.
     redis_url: str = ""
-    #: The gateway URL clients and command-line tools talk to.
-    url: str = DEFAULT_URL
+    #: The gateway URL clients and command-line tools talk to (empty: ``client_url``).
+    url: str = ""
     host: str = "127.0.0.1"
     port: int = 8888
     data_dir: Path = field(default_factory=_default_data_dir)
@@ -164,6 +164,22 @@ class Settings:
 
     def replace(self, **changes: Any) -> Settings:
         return dataclasses.replace(self, **changes)
+
+    @property
+    def url_file(self) -> Path:
+        """Where a running ``brass up`` records its URL, for clients to find it."""
+        return self.data_dir / "url"
+
+    def client_url(self) -> str:
+        """The gateway clients talk to: ``url`` (``BRASS_URL``) if set, else the one a
+        ``brass up`` with this data folder recorded, else ``DEFAULT_URL``."""
+        if self.url:
+            return self.url
+        try:
+            recorded = self.url_file.read_text().strip()
+        except OSError:
+            recorded = ""
+        return recorded if recorded.startswith(("http://", "https://")) else DEFAULT_URL
 
     @property
     def admin_key_file(self) -> Path:

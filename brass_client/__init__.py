@@ -33,8 +33,9 @@ _cluster_lock = threading.Lock()
 
 
 def _default_url(url: str | None) -> str:
-    """``url``, else ``BRASS_URL`` (through the settings), else the local default."""
-    return url or Settings.from_env().url
+    """``url``, else ``BRASS_URL``, else the URL a local ``brass up`` recorded, else the
+    local default (``Settings.client_url``)."""
+    return url or Settings.from_env().client_url()
 
 
 def _default_key(api_key: str | None) -> str | None:

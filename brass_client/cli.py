@@ -30,8 +30,9 @@ __all__ = ["build_docker_main", "create_dataset_main", "load_service_main", "mai
 
 
 def _url(args: argparse.Namespace) -> str:
-    """``--url``, else ``BRASS_URL`` (through the settings), else the local default."""
-    return str(args.url or Settings.from_env().url)
+    """``--url``, else ``BRASS_URL``, else the URL a local ``brass up`` recorded, else the
+    local default."""
+    return str(args.url or Settings.from_env().client_url())
 
 
 def _key(args: argparse.Namespace) -> str | None:
@@ -221,7 +222,10 @@ def _load_parser(parser: argparse.ArgumentParser, name_optional: bool) -> None:
 
 
 def _client_flags(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--url", help=f"gateway URL (default $BRASS_URL or {DEFAULT_URL})")
+    parser.add_argument(
+        "--url",
+        help=f"gateway URL (default $BRASS_URL, else the local brass up's, else {DEFAULT_URL})",
+    )
     parser.add_argument(
         "--api-key",
         help="API key (default $BRASS_API_KEY, or the local admin key of `brass up`)",

@@ -21,6 +21,7 @@ from brass import core
 from brass import protocol as p
 from brass.errors import DeadlineExceeded, error_from_dict
 from brass.names import parse_ref
+from brass_client.calls import RemoteCall
 
 __all__ = ["ClusterTransport"]
 
@@ -71,7 +72,7 @@ class ClusterTransport:
         inputs: dict[str, Any],
         bindings: dict[str, str],
         timeout_s: float | None,
-    ) -> Future[dict[str, Any]]:
+    ) -> RemoteCall:
         name, _, version = service.rpartition("@")
         envelope = core.new_envelope(
             service=name,
@@ -82,7 +83,11 @@ class ClusterTransport:
             reply=self.reply,
             timeout_s=timeout_s or self.call_timeout_s,
         )
-        future: Future[dict[str, Any]] = Future()
+        future = RemoteCall(
+            envelope.id,
+            lambda: self._status(envelope.id),
+            lambda: self._request_cancel(envelope.id),
+        )
         with self._lock:
             self._waiters[envelope.id] = future
             if self._reader is None:
@@ -109,6 +114,17 @@ class ClusterTransport:
             self._registrations.forget(envelope.queue)
             raise
         return future
+
+    def _status(self, call_id: str) -> dict[str, Any]:
+        raw = self.redis.hgetall(p.call_key(call_id))
+        record = {k.decode(): v.decode() for k, v in raw.items()}
+        return core.describe_call(call_id, record, None)
+
+    def _request_cancel(self, call_id: str) -> str:
+        """Flag the call cancelled: a worker that has not started it never will, and one
+        running it stops it (the result, ``CallCancelled``, comes as any other)."""
+        self.redis.hset(p.call_key(call_id), "cancel", "1")
+        return "cancelling"
 
     def call(
         self,

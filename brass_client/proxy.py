@@ -2,7 +2,9 @@
 
 Each method has the real signature and docstring of the remote one (``help(service)`` works).
 Inputs are checked locally before they are sent; one output comes back as the value, several
-as a named tuple. ``method.submit(...)`` returns a ``concurrent.futures.Future``.
+as a named tuple. ``method.submit(...)`` returns a call handle (``brass_client.calls``): a
+``concurrent.futures.Future`` with ``call_id``, ``status()``, ``progress`` and a remote
+``cancel()``; on the asyncio proxy, ``await method.submit(...)`` gives an ``AsyncCall``.
 """
 
 from __future__ import annotations
@@ -10,11 +12,11 @@ from __future__ import annotations
 import inspect
 from collections import namedtuple
 from collections.abc import Callable
-from concurrent.futures import Future
 from typing import Any
 
 from brass.errors import InputError
 from brass.spec import MethodSpec, ServiceSpec
+from brass_client.calls import AsyncCall, Call
 from brass_client.transport import AsyncTransport, Transport
 
 __all__ = ["AsyncServiceProxy", "ServiceProxy"]
@@ -155,31 +157,18 @@ class ServiceProxy(_Base):
             raw = self._transport.call(self._target, method.name, inputs, self._bindings, timeout_s)
             return self._unpack(method, raw)
 
-        def submit(*args: Any, **kwargs: Any) -> Future[Any]:
+        def submit(*args: Any, **kwargs: Any) -> Call:
             inputs, timeout_s = self._prepare(method, args, kwargs)
-            future: Future[Any] = Future()
-            raw = self._transport.submit(
+            remote = self._transport.submit(
                 self._target, method.name, inputs, self._bindings, timeout_s
             )
-            raw.add_done_callback(lambda f: _chain(f, future, method, self))
-            return future
+            return Call(remote, lambda raw: self._unpack(method, raw))
 
         call.__name__ = call.__qualname__ = method.name
         call.__doc__ = _docstring(self._spec, method)
         call.__signature__ = _signature(method)  # type: ignore[attr-defined]
         call.submit = submit  # type: ignore[attr-defined]
         return call
-
-
-def _chain(raw: Future[Any], future: Future[Any], method: MethodSpec, proxy: _Base) -> None:
-    error = raw.exception()
-    if error is not None:
-        future.set_exception(error)
-        return
-    try:
-        future.set_result(proxy._unpack(method, raw.result()))
-    except Exception as exc:
-        future.set_exception(exc)
 
 
 class AsyncServiceProxy(_Base):
@@ -195,9 +184,23 @@ class AsyncServiceProxy(_Base):
             )
             return self._unpack(method, raw)
 
+        async def submit(*args: Any, **kwargs: Any) -> AsyncCall:
+            inputs, timeout_s = self._prepare(method, args, kwargs)
+            transport = self._transport
+            call_id = await transport.submit(
+                self._target, method.name, inputs, self._bindings, timeout_s
+            )
+            return AsyncCall(
+                call_id,
+                lambda wait_s: transport.call_status(call_id, wait_s),
+                lambda: transport.cancel(call_id),
+                lambda raw: self._unpack(method, raw),
+            )
+
         call.__name__ = call.__qualname__ = method.name
         call.__doc__ = _docstring(self._spec, method)
         call.__signature__ = _signature(method)  # type: ignore[attr-defined]
+        call.submit = submit  # type: ignore[attr-defined]
         return call
 
     async def aclose(self) -> None:

@@ -8,13 +8,14 @@ import atexit
 import contextlib
 import threading
 from collections.abc import Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Protocol
 
 import httpx
 
 from brass import codecs
 from brass.errors import BrassError, TransportError, error_from_dict
+from brass_client.calls import RemoteCall, outputs_of, wait_for_final
 
 __all__ = [
     "AsyncHTTPTransport",
@@ -58,11 +59,12 @@ class Transport(Protocol):
         inputs: dict[str, Any],
         bindings: dict[str, str],
         timeout_s: float | None,
-    ) -> Future[dict[str, Any]]: ...
+    ) -> RemoteCall: ...
 
 
 class AsyncTransport(Protocol):
-    """What an ``AsyncServiceProxy`` needs: the same as ``Transport``, as coroutines."""
+    """What an ``AsyncServiceProxy`` needs: the same as ``Transport``, as coroutines;
+    ``submit`` returns the call's id, ``call_status`` long-polls it, ``cancel`` cancels it."""
 
     async def describe(self, service: str) -> dict[str, Any]: ...
 
@@ -74,6 +76,19 @@ class AsyncTransport(Protocol):
         bindings: dict[str, str],
         timeout_s: float | None,
     ) -> dict[str, Any]: ...
+
+    async def submit(
+        self,
+        service: str,
+        method: str,
+        inputs: dict[str, Any],
+        bindings: dict[str, str],
+        timeout_s: float | None,
+    ) -> str: ...
+
+    async def call_status(self, call_id: str, wait_s: float = 0.0) -> dict[str, Any]: ...
+
+    async def cancel(self, call_id: str) -> str: ...
 
     async def aclose(self) -> None: ...
 
@@ -130,6 +145,16 @@ def _call_request(
         "headers": {**transport.auth, **headers},
         # The server enforces the deadline; the socket waits a little longer for its answer.
         "timeout": httpx.Timeout(None if timeout_s is None else timeout_s + 10, connect=10),
+    }
+
+
+def _status_request(transport: Any, call_id: str, wait_s: float) -> dict[str, Any]:
+    """The request of ``GET /calls/{id}[?wait_s=]``, for the sync and asyncio transports."""
+    return {
+        "url": f"{transport.base_url}/calls/{call_id}",
+        "params": {"wait_s": f"{wait_s:.3f}"} if wait_s > 0 else {},
+        "headers": {**transport.auth, "Accept": transport.format},
+        "timeout": httpx.Timeout(wait_s + 30, connect=10),
     }
 
 
@@ -226,9 +251,39 @@ class HTTPTransport:
         inputs: dict[str, Any],
         bindings: dict[str, str],
         timeout_s: float | None,
-    ) -> Future[dict[str, Any]]:
-        """The call on a thread of a shared pool (HTTP has no call handle to wait on)."""
-        return _submit_pool().submit(self.call, service, method, inputs, bindings, timeout_s)
+    ) -> RemoteCall:
+        """Queue the call (``?async=1``: its id at once), then wait for its result on a
+        thread of a shared pool, long-polling ``GET /calls/{id}``."""
+        request = _call_request(self, service, method, inputs, bindings, timeout_s)
+        request["params"]["async"] = "1"
+        request["timeout"] = httpx.Timeout(60, connect=10)
+        with _reaching(self.base_url):
+            response = self.client.post(**request)
+        call_id = str(raise_for_body(response)["call_id"])
+        remote = RemoteCall(
+            call_id, lambda: self.call_status(call_id), lambda: self.cancel(call_id)
+        )
+
+        def wait() -> None:
+            try:
+                final = wait_for_final(lambda s: self.call_status(call_id, s), call_id, None)
+                remote.set_result(outputs_of(final))
+            except BaseException as exc:
+                remote.set_exception(exc)
+
+        _submit_pool().submit(wait)
+        return remote
+
+    def call_status(self, call_id: str, wait_s: float = 0.0) -> dict[str, Any]:
+        """``GET /calls/{id}``, in this transport's format (arrays stay arrays); with
+        ``wait_s``, once the call is final or after that long."""
+        with _reaching(self.base_url):
+            response = self.client.get(**_status_request(self, call_id, wait_s))
+        return raise_for_body(response)
+
+    def cancel(self, call_id: str) -> str:
+        """``DELETE /calls/{id}``: the status it answers (cancelled, cancelling, done ...)."""
+        return str(self.request("DELETE", f"/calls/{call_id}")["status"])
 
 
 class AsyncHTTPTransport:
@@ -270,6 +325,33 @@ class AsyncHTTPTransport:
                 **_call_request(self, service, method, inputs, bindings, timeout_s)
             )
         return raise_for_body(response)
+
+    async def submit(
+        self,
+        service: str,
+        method: str,
+        inputs: dict[str, Any],
+        bindings: dict[str, str],
+        timeout_s: float | None,
+    ) -> str:
+        request = _call_request(self, service, method, inputs, bindings, timeout_s)
+        request["params"]["async"] = "1"
+        request["timeout"] = httpx.Timeout(60, connect=10)
+        with _reaching(self.base_url):
+            response = await self.client.post(**request)
+        return str(raise_for_body(response)["call_id"])
+
+    async def call_status(self, call_id: str, wait_s: float = 0.0) -> dict[str, Any]:
+        with _reaching(self.base_url):
+            response = await self.client.get(**_status_request(self, call_id, wait_s))
+        return raise_for_body(response)
+
+    async def cancel(self, call_id: str) -> str:
+        with _reaching(self.base_url):
+            response = await self.client.delete(
+                f"{self.base_url}/calls/{call_id}", headers={**self.auth, "Accept": codecs.JSON}
+            )
+        return str(raise_for_body(response)["status"])
 
     async def aclose(self) -> None:
         await self.client.aclose()

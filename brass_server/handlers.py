@@ -498,13 +498,45 @@ class CallHandler(BaseHandler):
         }
 
 
+#: The longest ``GET /calls/{id}?wait_s=`` waits for a call to finish, and how often it looks.
+MAX_STATUS_WAIT_S = 60.0
+_STATUS_POLL_FIRST_S = 0.005
+_STATUS_POLL_LAST_S = 0.1
+
+
 class CallStatusHandler(BaseHandler):
-    """``GET /calls/{id}``: status, progress and, when finished, the result."""
+    """``GET /calls/{id}``: status, progress and, when finished, the result; with
+    ``?wait_s=N``, once the call is final or after N seconds, whichever is first (a long
+    poll: the client's call handles wait on it)."""
 
     async def get(self, call_id: str) -> None:
+        wait_s = self._wait_s()
         record, result = await self.gateway.broker.status(call_id)
         self._check_owner(call_id, record)
+        until = time.monotonic() + wait_s
+        pause = _STATUS_POLL_FIRST_S
+        while record.get("status") not in p.FINAL_STATUSES and not self.gateway.stopping:
+            left = until - time.monotonic()
+            if left <= 0 or self.request.connection is None:
+                break
+            await asyncio.sleep(min(pause, left))
+            pause = min(pause * 2, _STATUS_POLL_LAST_S)
+            record, result = await self.gateway.broker.status(call_id)
         self.send(core.describe_call(call_id, record, result))
+
+    def _wait_s(self) -> float:
+        text = self.get_query_argument("wait_s", None)
+        if text is None:
+            return 0.0
+        try:
+            wait_s = float(text)
+        except ValueError:
+            wait_s = -1.0
+        if not 0 <= wait_s <= MAX_STATUS_WAIT_S:  # NaN fails this too
+            raise InputError(
+                "wait_s", f"seconds to wait for the call, from 0 to {MAX_STATUS_WAIT_S:g}"
+            )
+        return wait_s
 
     async def delete(self, call_id: str) -> None:
         record, _ = await self.gateway.broker.status(call_id)

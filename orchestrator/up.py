@@ -12,6 +12,7 @@ process.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import signal
 import subprocess
@@ -218,6 +219,13 @@ def watch_children(
             log.error("%s; trying again in %.1f s", exc, pause)
 
 
+def _record_url(settings: Settings, url: str) -> None:
+    """Where clients using this data folder find the gateway (atomically replaced)."""
+    partial = settings.url_file.with_suffix(".partial")
+    partial.write_text(url + "\n")
+    partial.replace(settings.url_file)
+
+
 def up(settings: Settings, examples: bool = True, service_dirs: tuple[Path, ...] = ()) -> int:
     refusal = check_exposure(settings)
     if refusal is not None:
@@ -234,6 +242,7 @@ def up(settings: Settings, examples: bool = True, service_dirs: tuple[Path, ...]
     valkey = None
     gateway = None
     orchestrator = None
+    url = ""
     try:
         if not settings.redis_url:
             folder = settings.data_dir / "valkey"
@@ -278,10 +287,12 @@ def up(settings: Settings, examples: bool = True, service_dirs: tuple[Path, ...]
         datasets_dir = find_content_dir("datasets") if examples else None
         if datasets_dir is not None:
             create_datasets(url, datasets_dir, loader_env)
+        _record_url(settings, url)
         print(f"Brass is up at {url}  (data in {settings.data_dir}; Ctrl-C stops)", flush=True)
         print(
-            f"Clients find it with BRASS_URL={url}; `brass status` shows its queues and "
-            "workers, `brass logs NAME` a service's worker log.",
+            f"Clients on this machine find it (recorded in {settings.url_file}); elsewhere "
+            f"set BRASS_URL={url}. `brass status` shows its queues and workers, "
+            "`brass logs NAME` a service's worker log.",
             flush=True,
         )
         watch_children(stop, gateway, valkey)
@@ -306,3 +317,6 @@ def up(settings: Settings, examples: bool = True, service_dirs: tuple[Path, ...]
                 gateway.wait()
         if valkey is not None:
             valkey.stop()
+        with contextlib.suppress(OSError):
+            if url and settings.url_file.read_text().strip() == url:
+                settings.url_file.unlink()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import inspect
+import time
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ import pytest
 import brass
 from brass import protocol as p
 from brass.errors import (
+    CallCancelled,
     Conflict,
     DeadlineExceeded,
     InputError,
@@ -107,6 +109,65 @@ def test_futures_for_many_calls_in_flight(cluster: Cluster, echo: str):
     service = brass.connect(f"{cluster.url}/services/{echo}")
     futures = [service.echo.submit(i) for i in range(50)]
     assert [f.result(30) for f in futures] == list(range(50))
+
+
+def test_a_submitted_call_is_a_handle_with_id_status_progress_and_remote_cancel(
+    cluster: Cluster, echo: str
+):
+    service = brass.connect(f"{cluster.url}/services/{echo}")
+    call = service.sleep.submit(0.6)
+    assert len(call.call_id) > 8 and call.status()["status"] in ("queued", "running")
+    wait_for(lambda: 0 < call.progress < 1, what="progress reported by the service")
+    assert call.result(30) == pytest.approx(0.6, abs=0.3)
+    assert call.status()["status"] == "done" and call.progress == 1.0
+    assert not call.cancel()  # over already
+    # Cancelling the handle cancels the remote call: its worker stops it.
+    long = service.sleep.submit(30)
+    wait_for(lambda: long.status()["status"] == "running", what="the long call to start")
+    began = time.monotonic()
+    assert long.cancel()
+    with pytest.raises(CallCancelled):
+        long.result(30)
+    assert time.monotonic() - began < 5
+    assert long.status()["status"] == "cancelled"
+    failing = service.fail.submit("kaput")
+    with pytest.raises(ServiceError, match="kaput"):
+        failing.result(30)
+
+
+def test_a_status_long_poll_answers_when_the_call_ends(cluster: Cluster, echo: str):
+    started = cluster.post(echo, "sleep", {"seconds": 0.5}, params={"async": "1"})
+    call_id = started.json()["call_id"]
+    began = time.monotonic()
+    body = cluster.http.get(f"/calls/{call_id}", params={"wait_s": "20"}).json()
+    assert body["status"] == "done" and time.monotonic() - began < 3, body
+    quick = cluster.http.get(f"/calls/{call_id}", params={"wait_s": "0"})
+    assert quick.json()["outputs"] == {"slept": body["outputs"]["slept"]}
+    for bad in ("-1", "61", "nan", "soon"):
+        answer = cluster.http.get(f"/calls/{call_id}", params={"wait_s": bad})
+        assert answer.status_code == 400 and answer.json()["error"]["field"] == "wait_s"
+
+
+def test_asyncio_call_handles(cluster: Cluster, echo: str):
+    async def run() -> None:
+        service = await brass.connect_async(f"{cluster.url}/services/{echo}")
+        try:
+            call = await service.echo.submit({"a": [1, 2]})
+            assert call.call_id and await call.result(30) == {"a": [1, 2]}
+            long = await service.sleep.submit(30)
+            while (await long.status())["status"] != "running":
+                await asyncio.sleep(0.05)
+            assert await long.cancel()
+            with pytest.raises(CallCancelled):
+                await long.result(30)
+            slow = await service.sleep.submit(5)
+            with pytest.raises(asyncio.TimeoutError):
+                await slow.result(timeout=0.2)
+            assert await slow.cancel()
+        finally:
+            await service.aclose()
+
+    asyncio.run(run())
 
 
 def test_asyncio_variant(cluster: Cluster, echo: str):
