@@ -12,6 +12,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 __all__ = ["DEFAULT_URL", "PREFIX", "Settings", "SettingsError"]
 
@@ -180,6 +181,17 @@ class Settings:
         except OSError:
             recorded = ""
         return recorded if recorded.startswith(("http://", "https://")) else DEFAULT_URL
+
+    def client_key(self, url: str) -> str | None:
+        """The API key clients send to ``url``: ``api_key`` (``BRASS_API_KEY``) if set, else,
+        for a gateway on this machine, the admin key ``brass up`` keeps in this data folder
+        (if this user may read it), else none."""
+        if self.api_key:
+            return self.api_key
+        host = (urlsplit(url).hostname or "").lower()
+        if host in LOOPBACK_HOSTS and os.access(self.admin_key_file, os.R_OK):
+            return self.admin_key_file.read_text().strip() or None
+        return None
 
     @property
     def admin_key_file(self) -> Path:

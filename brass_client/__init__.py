@@ -38,9 +38,10 @@ def _default_url(url: str | None) -> str:
     return url or Settings.from_env().client_url()
 
 
-def _default_key(api_key: str | None) -> str | None:
-    """``api_key``, else ``BRASS_API_KEY`` (through the settings), else none (anonymous)."""
-    return api_key or Settings.from_env().api_key or None
+def _default_key(api_key: str | None, url: str) -> str | None:
+    """``api_key``, else ``BRASS_API_KEY``, else the admin key of a local ``brass up`` for a
+    gateway on this machine (``Settings.client_key``), else none (anonymous)."""
+    return api_key or Settings.from_env().client_key(url)
 
 
 def _split(target: str, url: str | None) -> tuple[str | None, str]:
@@ -89,7 +90,8 @@ def connect(
     parse_ref(service, "service")
     transport: Transport | None = _cluster_transport() if base is None else None
     if transport is None:
-        transport = HTTPTransport(_default_url(base), format, api_key=_default_key(api_key))
+        url = _default_url(base)
+        transport = HTTPTransport(url, format, api_key=_default_key(api_key, url))
     return ServiceProxy(transport, transport.describe(service), bindings, timeout_s)
 
 
@@ -105,7 +107,8 @@ async def connect_async(
     """Like ``connect``, but the proxy's methods are coroutines (many calls in flight)."""
     base, service = _split(target, url)
     parse_ref(service, "service")
-    transport = AsyncHTTPTransport(_default_url(base), format, api_key=_default_key(api_key))
+    url = _default_url(base)
+    transport = AsyncHTTPTransport(url, format, api_key=_default_key(api_key, url))
     return AsyncServiceProxy(transport, await transport.describe(service), bindings, timeout_s)
 
 
@@ -113,9 +116,10 @@ def connect_to_dataset(
     name: str, *, url: str | None = None, create: bool = False, api_key: str | None = None
 ) -> DatasetClient:
     """A client for the dataset ``name`` (``'robots/PR2'``); ``create`` makes it if missing.
-    Writes need ``api_key`` (default ``BRASS_API_KEY``) with ``datasets:write`` on the
-    dataset's namespace."""
-    client = DatasetClient(name, HTTPTransport(_default_url(url), api_key=_default_key(api_key)))
+    Writes need ``api_key`` (default ``BRASS_API_KEY``, or a local ``brass up``'s admin key)
+    with ``datasets:write`` on the dataset's namespace."""
+    base = _default_url(url)
+    client = DatasetClient(name, HTTPTransport(base, api_key=_default_key(api_key, base)))
     if create:
         client.create()
     return client

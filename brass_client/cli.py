@@ -12,7 +12,6 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
-from urllib.parse import urlsplit
 
 from brass import codecs
 from brass.errors import BrassError
@@ -21,7 +20,7 @@ from brass.loading import IMAGE_SERVICE_DIR, load_class, resolve_target
 from brass.manifest import MANIFEST, Manifest
 from brass.names import check_name
 from brass.service import spec_of
-from brass.settings import DEFAULT_URL, LOOPBACK_HOSTS, Settings
+from brass.settings import DEFAULT_URL, Settings
 from brass_client import DatasetClient, connect, connect_to_dataset
 from brass_client.ops_cli import add_commands
 from brass_client.transport import HTTPTransport
@@ -36,17 +35,9 @@ def _url(args: argparse.Namespace) -> str:
 
 
 def _key(args: argparse.Namespace) -> str | None:
-    """``--api-key``, else ``BRASS_API_KEY``, else, for a gateway on this machine, the admin
-    key ``brass up`` keeps in its data folder (if this user may read it)."""
-    settings = Settings.from_env()
-    given = getattr(args, "api_key", None) or settings.api_key
-    if given:
-        return str(given)
-    host = (urlsplit(_url(args)).hostname or "").lower()
-    local = settings.admin_key_file
-    if host in LOOPBACK_HOSTS and os.access(local, os.R_OK):
-        return local.read_text().strip() or None
-    return None
+    """``--api-key``, else ``Settings.client_key``: ``BRASS_API_KEY``, or the local admin key
+    of a ``brass up`` on this machine."""
+    return getattr(args, "api_key", None) or Settings.from_env().client_key(_url(args))
 
 
 def _http(args: argparse.Namespace) -> HTTPTransport:

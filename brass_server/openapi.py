@@ -130,6 +130,15 @@ def openapi_document(services: list[ServiceVersion]) -> dict[str, Any]:
             "get": {
                 "operationId": "call_status",
                 "summary": "Status and result of a call",
+                "parameters": [
+                    {
+                        "name": "wait_s",
+                        "in": "query",
+                        "required": False,
+                        "description": "answer once the call is over, or after this long",
+                        "schema": {"type": "number", "minimum": 0, "maximum": 60},
+                    }
+                ],
                 "responses": {"200": _json("status"), "404": _ERROR_RESPONSES["404"]},
             },
             "delete": {

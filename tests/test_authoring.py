@@ -13,6 +13,7 @@ import pytest
 
 import brass
 from brass.manifest import Manifest, ManifestError
+from brass.testing import brass_serve  # noqa: F401  (the fixture, as a plugin would give it)
 from tests.conftest import ROOT, Cluster
 
 READER = ROOT / "tests" / "services" / "reader" / "service.py"
@@ -132,3 +133,9 @@ def test_loading_a_folder_uses_its_manifest(cluster: Cluster, tmp_path):
     assert brass.connect(f"{cluster.url}/services/authors/Reader").read("/greeting") == "hello"
     described = cluster.http.get("/services/authors/Reader").json()
     assert described["data_resources"][0]["default"] == "tests/greetings"
+
+
+def test_the_brass_serve_fixture_serves_a_folder(brass_serve, tmp_path):  # noqa: F811
+    assert _cli("new", "lab/Stats", "--dir", str(tmp_path / "stats")).returncode == 0
+    stats = brass_serve(tmp_path / "stats")
+    assert stats.name == "lab/Stats" and stats.mean([2.0, 4.0]).mean == 3.0

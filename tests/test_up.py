@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
 import time
+import tomllib
+from dataclasses import fields
 from pathlib import Path
 
 import httpx
@@ -14,6 +17,8 @@ import numpy as np
 import pytest
 
 import brass
+from brass.manifest import Manifest
+from brass.settings import Settings
 from orchestrator.embedded import free_port
 from tests.conftest import ROOT
 
@@ -36,10 +41,41 @@ def _processes_with(marker: str) -> list[int]:
     return found
 
 
+def _readme_blocks(language: str) -> list[str]:
+    """The README's fenced code blocks in ``language``."""
+    text = (ROOT / "README.md").read_text()
+    return re.findall(rf"^```{language}\n(.*?)^```", text, flags=re.S | re.M)
+
+
+def test_the_readme_names_every_setting_and_its_manifest_parses(tmp_path):
+    readme = (ROOT / "README.md").read_text()
+    missing = [f"BRASS_{f.name.upper()}" for f in fields(Settings)]
+    assert [name for name in missing if name not in readme] == []
+    (tomls,) = _readme_blocks("toml")
+    assert Manifest.parse(tomllib.loads(tomls), tmp_path / "service.toml").name == "lab/Stats"
+
+
 def test_brass_up_serves_the_paper_example_and_stops_cleanly(tmp_path):
     port = free_port()
     data_dir = tmp_path / "brass-up-data"
     env = {k: v for k, v in os.environ.items() if not k.startswith("BRASS_")}
+    # A service folder of one's own, made by `brass new`, served with --services.
+    mine = tmp_path / "my-services"
+    made = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "brass_client.cli",
+            "new",
+            "lab/Stats",
+            "--dir",
+            str(mine / "stats"),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert made.returncode == 0, made.stderr
     up = subprocess.Popen(
         [
             sys.executable,
@@ -50,6 +86,8 @@ def test_brass_up_serves_the_paper_example_and_stops_cleanly(tmp_path):
             str(port),
             "--data-dir",
             str(data_dir),
+            "--services",
+            str(mine),
         ],
         env=env,
         stdout=subprocess.PIPE,
@@ -70,6 +108,10 @@ def test_brass_up_serves_the_paper_example_and_stops_cleanly(tmp_path):
         text = "".join(lines)
         assert f"Brass is up at {url}" in text, text
         assert "robots/PR2@1" in text
+        # Each load said once (by the gateway), and no HTTP client chatter.
+        assert text.count("loaded example/Echo version") == 1, text
+        assert "loaded lab/Stats version 1" in text and "httpx" not in text, text
+        assert (data_dir / "url").read_text().strip() == url  # where clients find it
         # Secure by default: Valkey has a password, the operator an admin key (0600) made on
         # first start, and nothing anonymous writes.
         key_file = data_dir / "admin.key"
@@ -118,6 +160,20 @@ def test_brass_up_serves_the_paper_example_and_stops_cleanly(tmp_path):
         dataset = brass.connect_to_dataset("tests/upload", url=url, create=True, api_key=key)
         dataset.put("/note.txt", b"hello")
         assert dataset.create_version()["version"] == 1
+        # Its own service, by its manifest's name; the manifest's scaling limits were set.
+        assert brass.connect(f"{url}/services/lab/Stats", api_key=key).mean([1, 2, 6]) == (3.0, 3)
+        # The README's Python, verbatim, as a user on this machine runs it: no URL, no key
+        # given (the client finds both through the data folder).
+        readme = subprocess.run(
+            [sys.executable, "-c", "\n".join(_readme_blocks("python"))],
+            env={**env, "BRASS_DATA_DIR": str(data_dir)},
+            capture_output=True,
+            text=True,
+            cwd=tmp_path,
+            timeout=300,
+        )
+        assert readme.returncode == 0, readme.stdout + readme.stderr
+        assert "[[0, 0], [2, 0]]" in readme.stdout and "Outputs:" in readme.stdout
         assert _processes_with(str(data_dir)), "expected gateway, Valkey and workers running"
     finally:
         up.send_signal(signal.SIGINT)
@@ -126,5 +182,6 @@ def test_brass_up_serves_the_paper_example_and_stops_cleanly(tmp_path):
         if up.stdout:
             up.stdout.close()
     assert code == 0, "".join(lines) + rest
+    assert not (data_dir / "url").exists()  # a stopped brass up is not where clients look
     time.sleep(0.5)
     assert _processes_with(str(data_dir)) == []  # nothing orphaned
