@@ -22,11 +22,16 @@ from brass_server.handlers import (
     OpenAPIHandler,
     ScalingHandler,
     ServiceHandler,
-    ServicesHandler,
     StatusHandler,
 )
 from brass_server.middleware import Route, access_log, namespace_is_first
-from brass_server.pages import IndexHandler
+from brass_server.web import (
+    WEB_DIR,
+    AssetHandler,
+    CatalogueHandler,
+    WebPageHandler,
+    swagger_dir,
+)
 
 __all__ = ["make_app", "serve"]
 
@@ -41,12 +46,25 @@ def make_app(gateway: Gateway) -> tornado.web.Application:
 
     segment = r"[^/]+"
     routes: list[Any] = [
-        (r"/", IndexHandler, kw("index", page=True)),
+        (r"/", WebPageHandler, {**kw("index", page=True), "page": "index.html"}),
+        (
+            r"/apps/kinematics/?",
+            WebPageHandler,
+            {**kw("app_kinematics", page=True), "page": "kinematics.html"},
+        ),
+        (
+            r"/apps/grasping/?",
+            WebPageHandler,
+            {**kw("app_grasping", page=True), "page": "grasping.html"},
+        ),
+        (r"/docs/?", WebPageHandler, {**kw("docs", page=True), "page": "docs.html"}),
+        (r"/web/(.+)", AssetHandler, {"path": str(WEB_DIR)}),
+        (r"/docs/static/(.+)", AssetHandler, {"path": str(swagger_dir())}),
         (r"/healthz", HealthHandler, kw("health")),
         (r"/openapi.json", OpenAPIHandler, kw("openapi")),
         (r"/status", StatusHandler, kw("status")),
         (r"/metrics", MetricsHandler, kw("metrics")),
-        (r"/services/?", ServicesHandler, kw("services")),
+        (r"/services/?", CatalogueHandler, kw("services")),
         (
             rf"/services/({segment})/({segment})/?",
             ServiceHandler,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import secrets
+import signal
 import subprocess
 import sys
 import time
@@ -128,3 +129,49 @@ def robot_datasets(cluster: Cluster) -> None:
 def decode(response: httpx.Response) -> Any:
     fmt = codecs.format_for_content_type(response.headers["Content-Type"])
     return codecs.decode(response.content, fmt)
+
+
+class BrassUp:
+    """``brass up`` as a user starts it (its own data folder, a free port, no BRASS_*
+    variables from this process), until ``stop()``: ``url``, its ``output`` so far, ``code``."""
+
+    def __init__(self, data_dir: Path, *args: str, timeout_s: float = 180) -> None:
+        from orchestrator.embedded import free_port
+
+        self.data_dir = data_dir
+        self.url = f"http://127.0.0.1:{free_port()}"
+        self.env = {k: v for k, v in os.environ.items() if not k.startswith("BRASS_")}
+        port = self.url.rsplit(":", 1)[1]
+        command = ["up", "--port", port, "--data-dir", str(data_dir), *args]
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "brass_client.cli", *command],
+            env=self.env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            cwd=ROOT,
+        )
+        self.lines: list[str] = []
+        self.code: int | None = None
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            line = self.process.stdout.readline()  # type: ignore[union-attr]
+            assert line or self.process.poll() is None, self.output
+            self.lines.append(line)
+            if "Brass is up at" in line:
+                return
+        raise TimeoutError(f"brass up did not come up in {timeout_s} s:\n{self.output}")
+
+    @property
+    def output(self) -> str:
+        return "".join(self.lines)
+
+    def stop(self) -> int:
+        """Ctrl-C, as a user stops it; its exit code (the rest of its output is kept)."""
+        if self.code is None:
+            self.process.send_signal(signal.SIGINT)
+            self.code = self.process.wait(60)
+            if self.process.stdout:
+                self.lines.append(self.process.stdout.read())
+                self.process.stdout.close()
+        return self.code

@@ -64,7 +64,10 @@ def test_every_write_route_declares_a_scope(valkey, tmp_path):
     app = make_app(Gateway.create(Settings.from_env({}, redis_url=valkey.url, data_dir=tmp_path)))
     checked = 0
     for rule in app.wildcard_router.rules:
-        route = rule.target_kwargs["route"]
+        route = rule.target_kwargs.get("route")
+        if route is None:  # static assets: read only, and so without a route of ours
+            assert not any(_defines(rule.target, m) for m in WRITE_METHODS), rule.target
+            continue
         for method in WRITE_METHODS:
             if _defines(rule.target, method):
                 assert route.scope(method) is not None, f"{route.name} {method.upper()}"

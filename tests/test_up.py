@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import re
-import signal
 import subprocess
 import sys
 import time
@@ -19,8 +18,7 @@ import pytest
 import brass
 from brass.manifest import Manifest
 from brass.settings import Settings
-from orchestrator.embedded import free_port
-from tests.conftest import ROOT
+from tests.conftest import ROOT, BrassUp
 
 pytestmark = pytest.mark.slow
 
@@ -56,7 +54,6 @@ def test_the_readme_names_every_setting_and_its_manifest_parses(tmp_path):
 
 
 def test_brass_up_serves_the_paper_example_and_stops_cleanly(tmp_path):
-    port = free_port()
     data_dir = tmp_path / "brass-up-data"
     env = {k: v for k, v in os.environ.items() if not k.startswith("BRASS_")}
     # A service folder of one's own, made by `brass new`, served with --services.
@@ -76,36 +73,10 @@ def test_brass_up_serves_the_paper_example_and_stops_cleanly(tmp_path):
         text=True,
     )
     assert made.returncode == 0, made.stderr
-    up = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "brass_client.cli",
-            "up",
-            "--port",
-            str(port),
-            "--data-dir",
-            str(data_dir),
-            "--services",
-            str(mine),
-        ],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        cwd=ROOT,
-    )
-    lines = []
+    up = BrassUp(data_dir, "--services", str(mine))
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            line = up.stdout.readline()  # type: ignore[union-attr]
-            assert line or up.poll() is None, "".join(lines)
-            lines.append(line)
-            if "Brass is up at" in line:
-                break
-        url = f"http://127.0.0.1:{port}"
-        text = "".join(lines)
+        url = up.url
+        text = up.output
         assert f"Brass is up at {url}" in text, text
         assert "robots/PR2@1" in text
         # Each load said once (by the gateway), and no HTTP client chatter.
@@ -176,12 +147,8 @@ def test_brass_up_serves_the_paper_example_and_stops_cleanly(tmp_path):
         assert "[[0, 0], [2, 0]]" in readme.stdout and "Outputs:" in readme.stdout
         assert _processes_with(str(data_dir)), "expected gateway, Valkey and workers running"
     finally:
-        up.send_signal(signal.SIGINT)
-        code = up.wait(60)
-        rest = up.stdout.read() if up.stdout else ""
-        if up.stdout:
-            up.stdout.close()
-    assert code == 0, "".join(lines) + rest
+        code = up.stop()
+    assert code == 0, up.output
     assert not (data_dir / "url").exists()  # a stopped brass up is not where clients look
     time.sleep(0.5)
     assert _processes_with(str(data_dir)) == []  # nothing orphaned
