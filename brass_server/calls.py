@@ -77,9 +77,13 @@ class CallBroker:
 
     async def stop(self) -> None:
         if self._reader is not None:
-            self._reader.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._reader
+            # Cancelled again until it ends: redis-py may turn a cancellation that lands while
+            # it connects into a ConnectionError, which the reader survives on purpose.
+            while not self._reader.done():
+                self._reader.cancel()
+                await asyncio.wait([self._reader], timeout=0.1)
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                self._reader.result()
             await self._reader_redis.aclose()
 
     @property

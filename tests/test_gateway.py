@@ -157,9 +157,10 @@ def test_pages_answer_errors_as_pages(valkey, tmp_path):
 def test_every_route_declares_its_needs(valkey, tmp_path):
     settings = Settings.from_env({}, redis_url=valkey.url, data_dir=tmp_path)
     app = make_app(Gateway.create(settings))
-    routes = {
+    routes = {  # static assets (read only) have no route of ours
         rule.target_kwargs["route"].name: rule.target_kwargs["route"]
         for rule in app.wildcard_router.rules
+        if "route" in rule.target_kwargs
     }
     assert routes["call"].scope("POST") == "call"
     assert routes["call"].max_body_bytes == settings.max_body_bytes
