@@ -38,11 +38,14 @@ def percentile(values: list[float], q: float) -> float:
     return float(np.percentile(np.array(values), q))
 
 
-def latency(port: int, service: str, calls: int) -> dict[str, float]:
+ECHO_BODY = b'{"value": 42}'
+
+
+def latency(port: int, path: str, calls: int, body: bytes = ECHO_BODY) -> dict[str, float]:
+    """One client in a loop (``http.client``, one kept-alive connection): POST ``body`` to
+    ``path`` ``calls`` times after 200 warm-up calls."""
     connection = http.client.HTTPConnection("127.0.0.1", port)
-    body = b'{"value": 42}'
     headers = {"Content-Type": "application/json"}
-    path = f"/services/{service}/echo"
     times = []
     for i in range(calls + 200):
         began = time.perf_counter()
@@ -61,13 +64,14 @@ def latency(port: int, service: str, calls: int) -> dict[str, float]:
     }
 
 
-def throughput(url: str, service: str, duration_s: int) -> dict[str, float]:
+def throughput(url: str, duration_s: int, body: bytes = ECHO_BODY) -> dict[str, float]:
+    """``wrk -t2 -c64`` POSTing ``body`` to ``url`` for ``duration_s``."""
     wrk = shutil.which("wrk")
     if wrk is None:
         raise SystemExit("wrk is not installed: apt-get install wrk")
     with tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False) as script:
         script.write(
-            'wrk.method = "POST"\nwrk.body = \'{"value": 42}\'\n'
+            f"wrk.method = \"POST\"\nwrk.body = '{body.decode()}'\n"
             'wrk.headers["Content-Type"] = "application/json"\n'
         )
     out = subprocess.run(
@@ -79,7 +83,7 @@ def throughput(url: str, service: str, duration_s: int) -> dict[str, float]:
             "--latency",
             "-s",
             script.name,
-            f"{url}/services/{service}/echo",
+            url,
         ],
         capture_output=True,
         text=True,
@@ -98,7 +102,7 @@ def throughput(url: str, service: str, duration_s: int) -> dict[str, float]:
 
 
 def _median_run(url: str, service: str, duration_s: int, repeat: int) -> dict[str, Any]:
-    runs = [throughput(url, service, duration_s) for _ in range(repeat)]
+    runs = [throughput(f"{url}/services/{service}/echo", duration_s) for _ in range(repeat)]
     runs.sort(key=lambda r: r["calls_per_s"])
     return {**runs[len(runs) // 2], "runs": [round(r["calls_per_s"]) for r in runs]}
 
@@ -132,7 +136,7 @@ def main() -> int:
         for _ in range(args.workers):
             cluster.worker(service)
         results = {
-            "latency_json": latency(cluster.port, service, args.calls),
+            "latency_json": latency(cluster.port, f"/services/{service}/echo", args.calls),
             "throughput_64": _median_run(cluster.url, service, args.duration_s, args.repeat),
             "array_10000x9_msgpack": big_array(cluster.url, service, "msgpack", 30),
             "array_10000x9_json": big_array(cluster.url, service, "json", 10),

@@ -25,6 +25,7 @@ from typing import Any
 import bson
 import msgpack
 import numpy as np
+import orjson
 from bson.codec_options import CodecOptions, TypeRegistry
 from bson.int64 import Int64
 
@@ -207,7 +208,27 @@ _BSON_OPTIONS: CodecOptions[Any] = CodecOptions(
 )
 
 
+_ORJSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
+
+
+def _orjson_default(value: Any) -> Any:
+    """What orjson cannot write itself: bytes, and arrays it does not take (non-contiguous,
+    float16, complex ...)."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return _json_default(value)
+
+
 def _encode_json(obj: Any) -> bytes:
+    """orjson (numpy arrays natively, ~10x faster on large results); the standard library
+    where orjson would write a ``null`` that may stand for a non-finite float (orjson writes
+    NaN as null: ours are ``"NaN"`` strings), or cannot encode at all (ints beyond 64 bits)."""
+    try:
+        out = orjson.dumps(obj, default=_orjson_default, option=_ORJSON_OPTIONS)
+        if b"null" not in out:
+            return out
+    except (TypeError, orjson.JSONEncodeError):
+        pass
     try:
         text = json.dumps(obj, default=_json_default, separators=(",", ":"), allow_nan=False)
     except ValueError:  # a non-finite float somewhere: written as a string (off the fast path)
@@ -266,7 +287,42 @@ class _Refused:
         self.why = why
 
 
+#: A run of 19 digits or more that is an integer (not a float's long fraction, ``0.000123...``,
+#: nor a float's integer part) may be beyond 64 bits, which orjson would read as a float
+#: without a word; the standard parser refuses it, naming the field.
+_DIGIT_RUN = re.compile(rb"\d{19}")
+_SMALL_BODY = 4096
+_DOT, _LOWER_E, _UPPER_E = ord("."), ord("e"), ord("E")
+
+
+def _has_long_integer(data: bytes | str) -> bool:
+    raw = data.encode() if isinstance(data, str) else data
+    if len(raw) < _SMALL_BODY and not _DIGIT_RUN.search(raw):
+        return False
+    # Vectorised (a regex scan of a 2 MB body costs ~40 ms): the runs between non-digits.
+    codes = np.frombuffer(raw, np.uint8)
+    edges = np.concatenate(([-1], np.flatnonzero((codes < 48) | (codes > 57)), [len(codes)]))
+    runs = np.flatnonzero(np.diff(edges) > 19)
+    if not runs.size:
+        return False
+    padded = np.concatenate(([0], codes, [0]))
+    before, after = padded[edges[runs] + 1], padded[edges[runs + 1] + 1]
+    integer = (before != _DOT) & (after != _DOT) & (after != _LOWER_E) & (after != _UPPER_E)
+    return bool(integer.any())
+
+
 def _loads_json(data: bytes | str) -> Any:
+    """orjson when it can say the same (it refuses NaN, Infinity, 1e400 and lone surrogates
+    too); the standard parser for the rest and to name what is wrong, and where."""
+    if not _has_long_integer(data):  # the standard parser refuses it, naming the field
+        try:
+            return orjson.loads(data)
+        except orjson.JSONDecodeError:
+            pass
+    return _loads_json_strictly(data)
+
+
+def _loads_json_strictly(data: bytes | str) -> Any:
     refused: list[_Refused] = []
 
     def constant(name: str) -> Any:

@@ -10,6 +10,7 @@ manipulators in ``/manipulators`` (JSON: ``{"rightarm": {"group": "right_arm", "
 from __future__ import annotations
 
 import json
+import threading
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,6 +48,12 @@ class Robot:
     ) -> None:
         self.model = pin.buildModelFromUrdf(urdf)
         self.data = self.model.createData()
+        # Scratch space for forward(), one per thread: creating it per call cost more than
+        # the kinematics (~150 us for the PR2). It holds nothing between calls that matters.
+        self._scratch = threading.local()
+        # Scratch space for forward(), one per thread: creating it per call cost more than
+        # the kinematics (~150 us for the PR2). It holds nothing between calls that matters.
+        self._scratch = threading.local()
         self.name = self.model.name
         self.package_dirs = package_dirs or []
         groups, effectors = _read_srdf(srdf) if srdf else ({}, {})
@@ -218,7 +225,9 @@ class Robot:
         """The 4x4 pose of the tip (or ``frame``) in the robot's root frame."""
         frame_id = manipulator.tip_frame if frame is None else self._query_frame(frame)
         q = self.configuration(manipulator, joints)
-        data = self.model.createData()  # per call: the service keeps no mutable state
+        data = getattr(self._scratch, "data", None)
+        if data is None:
+            data = self._scratch.data = self.model.createData()
         pin.forwardKinematics(self.model, data, q)
         return np.array(pin.updateFramePlacement(self.model, data, frame_id).homogeneous)
 
