@@ -24,7 +24,7 @@ from brass import (
     Value,
     codecs,
 )
-from brass.errors import MalformedBody, UnsupportedFormat
+from brass.errors import InputError, MalformedBody, UnsupportedFormat
 
 FORMATS = [codecs.JSON, codecs.BSON, codecs.MSGPACK]
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
@@ -157,3 +157,28 @@ def test_format_negotiation():
 def test_curl_style_form_bodies():
     assert codecs.decode(b'{"value": 1}', codecs.FORM) == {"value": 1}
     assert codecs.decode(b"value=3&name=abc", codecs.FORM) == {"value": 3, "name": "abc"}
+
+
+def test_json_fast_path_says_what_the_strict_parser_says():
+    """orjson reads large bodies; it must agree with the standard parser on every value and
+    never let through what the strict parser refuses (an integer beyond 64 bits it would read
+    as a float, NaN, 1e400), however deep in a large body."""
+    floats = np.random.default_rng(3).normal(size=(2000, 9)) * 10.0 ** np.arange(-6, 3)
+    body = codecs.encode({"value": floats, "n": 2**64 - 1, "big": 1e300}, codecs.JSON)
+    assert len(body) > 4096
+    fast = codecs.decode(body, codecs.JSON)
+    strict = codecs._loads_json_strictly(body)
+    assert fast == strict and np.array_equal(np.asarray(fast["value"]), floats)
+    padding = b'"pad": "' + b"x" * 5000 + b'", '
+    for bad, reason in [
+        (b"18446744073709551616", "does not fit in 64 bits"),
+        (b"[1, -9223372036854775809]", "does not fit in 64 bits"),
+        (b"NaN", "not a JSON number"),
+        (b"1e400", "too large"),
+    ]:
+        with pytest.raises(InputError, match=reason) as info:
+            codecs.decode(b"{" + padding + b'"deep": {"x": ' + bad + b"}}", codecs.JSON)
+        assert info.value.field == "deep"
+    # A float with a long fraction or integer part is a float, not a refused integer.
+    assert codecs.decode(b'{"a": 0.0001234567890123456789}', codecs.JSON)["a"] > 0
+    assert codecs.decode(b'{"a": 12345678901234567890123.5}', codecs.JSON)["a"] > 1e22
