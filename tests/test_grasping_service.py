@@ -58,10 +58,12 @@ def test_fan_out_gives_the_same_answer_as_one_worker(cluster: Cluster, grasping:
     spread = proxy.analyzeShapeUncertainty(**args, workers=2)
     assert np.array_equal(alone.grasps["quality"], spread.grasps["quality"])
     assert alone.evaluations == spread.evaluations
-    # Launching spare jobs: the first to come back are used, at least the schedule's count.
-    spare = proxy.analyzeShapeUncertainty(**args, workers=2, spare=2)
-    assert spare.perturbations_used >= 60
-    assert 0 <= spare.best["quality"] <= 1
+    # Spare jobs hedge slow workers: copies of jobs, the first back counts, and the answer
+    # is the one without them, every time.
+    for _ in range(2):
+        spare = proxy.analyzeShapeUncertainty(**args, workers=2, spare=2)
+        assert np.array_equal(spare.grasps["quality"], alone.grasps["quality"])
+        assert spare.perturbations_used == alone.perturbations_used == 60
 
 
 def test_pose_uncertainty_is_deterministic_and_fans_out(cluster: Cluster, grasping: str):
@@ -124,6 +126,13 @@ def test_parts_dataset_recipe(cluster: Cluster):
         ({"polygon": RECTANGLE, "perturbations": []}, "perturbations"),
         ({"polygon": RECTANGLE, "vertex_stds": [0.1, 0.1]}, "vertex_stds"),
         ({"polygon": RECTANGLE, "weighting": "max"}, "weighting"),
+        ({"polygon": RECTANGLE, "seed": -1}, "seed"),
+        ({"polygon": RECTANGLE, "center_of_mass": [9, 9]}, "center_of_mass"),
+        # 10,000 vertices: refused before any work that grows with their square.
+        (
+            {"polygon": [[np.cos(t), np.sin(t)] for t in np.linspace(0, 6.28, 10_000)]},
+            "polygon",
+        ),
     ],
 )
 def test_bad_input_is_a_400_naming_the_field(
@@ -133,6 +142,17 @@ def test_bad_input_is_a_400_naming_the_field(
     assert response.status_code == 400, response.text
     error = codecs.decode(response.content, codecs.JSON)["error"]
     assert error["field"] == field
+
+
+def test_vertices_are_told_apart_relative_to_the_parts_size(cluster: Cluster, grasping: str):
+    small = np.array(RECTANGLE, dtype=float) * 0.1
+    far = (small + 1e5).tolist()  # np.allclose's relative tolerance merged two of its vertices
+    near = cluster.post(grasping, "analyzeShapeUncertainty", {"polygon": small.tolist()})
+    moved = cluster.post(grasping, "analyzeShapeUncertainty", {"polygon": far})
+    assert moved.status_code == 200, moved.text
+    a, b = near.json(), moved.json()
+    assert len(b["filtered"]) == len(a["filtered"]) == len(RECTANGLE)
+    assert np.allclose(a["grasps"]["quality"], b["grasps"]["quality"])
 
 
 def test_bad_pose_input_is_a_400(cluster: Cluster, grasping: str):

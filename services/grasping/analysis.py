@@ -65,6 +65,8 @@ __all__ = [
 ]
 
 _EPS = 1e-9
+#: The most vertices a part may have (the paper's parts have tens).
+MAX_VERTICES = 1000
 
 
 def validate_polygon(vertices: np.ndarray, field: str = "polygon") -> np.ndarray:
@@ -83,15 +85,21 @@ def vertices_in_order(
         raise ValueError(field, "must be N x 2 vertices")
     if len(points) < 3:
         raise ValueError(field, f"needs at least 3 vertices, got {len(points)}")
+    if len(points) > MAX_VERTICES:  # before any work that grows with the square of it
+        raise ValueError(field, f"at most {MAX_VERTICES} vertices, got {len(points)}")
     if not np.isfinite(points).all():
         raise ValueError(field, "vertices must be finite")
+    # Coincidence is judged relative to the part's size, wherever the part is (a relative
+    # tolerance on coordinates would merge real vertices of a part far from the origin).
+    tolerance = _EPS * max(float(np.ptp(points, axis=0).max()), 1e-300)
     order = np.arange(len(points))
-    if len(points) > 3 and np.allclose(points[0], points[-1]):
+    if len(points) > 3 and np.abs(points[0] - points[-1]).max() <= tolerance:
         points, order = points[:-1], order[:-1]  # a closing vertex repeated
     steps = np.linalg.norm(np.diff(np.vstack([points, points[:1]]), axis=0), axis=1)
-    if (steps <= _EPS).any():
+    if (steps <= tolerance).any():
         raise ValueError(field, "has repeated consecutive vertices")
-    if np.linalg.matrix_rank(points - points.mean(axis=0), tol=_EPS) < 2:
+    centred = (points - points.mean(axis=0)) / (tolerance / _EPS)
+    if np.linalg.matrix_rank(centred, tol=_EPS) < 2:
         raise ValueError(field, "has no area: its vertices are collinear")
     ring = LinearRing(points)
     if not ring.is_simple:
@@ -628,7 +636,8 @@ def analyze(
         used += done
         if m < len(schedule) - 1 and elimination > 0 and len(alive) > 1:
             quality = wins[alive] / np.maximum(weights_seen[alive], 1e-300)
-            keep = max(1, math.ceil((1 - elimination) * len(alive)))
+            # Rounded first: (1 - 0.1) * 50 is 45.000000000000007, and must keep 45.
+            keep = max(1, math.ceil(round((1 - elimination) * len(alive), 9)))
             # The top candidates by Q so far, ties broken at random (seeded).
             order = np.lexsort((ties.random(len(alive)), -quality))
             alive = np.sort(alive[order[:keep]])

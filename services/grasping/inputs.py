@@ -7,6 +7,7 @@ from typing import Any
 
 import analysis
 import numpy as np
+from shapely.geometry import Point
 from shapely.geometry import Polygon as ShapelyPolygon
 
 from brass import Array, Bool, Float, Int, List, Optional, Polygon, Record, String, input
@@ -16,11 +17,11 @@ __all__ = [
     "MAX_CANDIDATES",
     "MAX_SAMPLES",
     "POSE_BATCH",
-    "SPARE_OFFSET",
     "WEIGHTINGS",
     "Grasp",
     "Grasps",
     "PoseGraspRecord",
+    "check_seed",
     "diameter_of",
     "non_negative",
     "part",
@@ -44,7 +45,6 @@ WEIGHTINGS = ("density", "mean")
 POSE_BATCH = 100  # simulated samples per pymunk space (and per sub-call chunk)
 MAX_CANDIDATES = 20000
 MAX_SAMPLES = 200000
-SPARE_OFFSET = 10**9  # perturbation numbers of spare jobs, beyond any schedule
 
 
 def part(
@@ -56,12 +56,22 @@ def part(
     except ValueError as exc:
         field, reason = exc.args
         raise InputError(field, reason) from None
+    shape = ShapelyPolygon(points)
     if center_of_mass is None:
-        centroid = ShapelyPolygon(points).centroid
+        centroid = shape.centroid
         return points, np.array([centroid.x, centroid.y]), order
     if not np.isfinite(center_of_mass).all():
         raise InputError("center_of_mass", "must be finite")
+    if not shape.buffer(1e-9 * diameter_of(points)).covers(Point(*center_of_mass)):
+        raise InputError("center_of_mass", "must lie inside the part (or on its boundary)")
     return points, np.asarray(center_of_mass, dtype=float), order
+
+
+def check_seed(seed: int, field: str = "seed") -> int:
+    """A seed numpy takes: a whole number in [0, 2^63)."""
+    if not 0 <= seed < 2**63:
+        raise InputError(field, f"must be a whole number from 0 to 2^63 - 1, got {seed}")
+    return seed
 
 
 def non_negative(value: float, field: str) -> float:
@@ -71,8 +81,9 @@ def non_negative(value: float, field: str) -> float:
 
 
 def diameter_of(points: np.ndarray) -> float:
-    """The part's diameter: its largest vertex-to-vertex distance."""
-    return float(np.max(np.linalg.norm(points[:, None] - points[None], axis=2)))
+    """The part's diameter: its largest vertex-to-vertex distance (between hull vertices)."""
+    hull = np.asarray(ShapelyPolygon(points).convex_hull.exterior.coords)[:-1]
+    return float(np.max(np.linalg.norm(hull[:, None] - hull[None], axis=2)))
 
 
 def shape_inputs(fn: Any) -> Any:
@@ -115,5 +126,11 @@ _SHAPE_INPUTS = [
     input(String, "weighting", doc="'density' (the paper's) or 'mean'", default="density"),
     input(Int, "seed", default=0),
     input(Int, "workers", doc="jobs per perturbation set, spread over workers", default=1),
-    input(Int, "spare", doc="extra jobs launched; the first to finish are used", default=0),
+    input(
+        Int,
+        "spare",
+        doc="copies of jobs launched to hedge slow workers (the first copy back is used; "
+        "the answer is the same)",
+        default=0,
+    ),
 ]

@@ -15,11 +15,11 @@ from inputs import (
     MAX_CANDIDATES,
     MAX_SAMPLES,
     POSE_BATCH,
-    SPARE_OFFSET,
     WEIGHTINGS,
     Grasp,
     Grasps,
     PoseGraspRecord,
+    check_seed,
     diameter_of,
     non_negative,
     part,
@@ -96,6 +96,7 @@ class Grasping(Service):
         workers: int,
         spare: int,
     ) -> tuple[dict[str, Any], Candidates, float]:
+        check_seed(seed)
         points, center, order = part(polygon, center_of_mass)
         radius = analysis.max_radius(points, center)
         diameter = diameter_of(points)
@@ -191,29 +192,25 @@ class Grasping(Service):
         self, common: dict[str, Any], workers: int, spare: int
     ) -> analysis.Evaluator:
         """Each perturbation set's chunks, grouped into ``workers`` jobs (plus ``spare``
-        extra jobs of fresh chunks), run by ``fanout.run_jobs``."""
+        copies of them, hedging slow workers), run by ``fanout.run_jobs``."""
 
         def evaluate(grasps: Candidates, start: int, count: int) -> tuple[np.ndarray, float, int]:
             chunks = analysis.chunks(start, count)
             groups = [
                 list(range(j, len(chunks), workers)) for j in range(min(workers, len(chunks)))
             ]
-            # Spare chunks draw perturbations no set of the schedule uses.
-            extra = analysis.chunks(SPARE_OFFSET + start, spare * analysis.CHUNK)
-            jobs, keys = [], []
-            for group in groups:
-                jobs.append(self._job(common, grasps, [chunks[j] for j in group]))
-                keys.append(group)
-            for j in range(spare):
-                jobs.append(self._job(common, grasps, [extra[j]]))
-                keys.append([len(chunks) + j])
+            # Spare jobs repeat the groups (round robin): whichever copy of a group comes
+            # back first gives its result, the same either way.
+            jobs = [self._job(common, grasps, [chunks[j] for j in group]) for group in groups]
+            copies = list(range(len(groups))) + [j % len(groups) for j in range(spare)]
             results = run_jobs(
                 self.service_ref,
                 "evaluatePerturbations",
-                jobs,
+                [jobs[c] for c in copies],
                 lambda job: self.evaluatePerturbations(**job),
-                needed=len(groups) if spare else None,
+                copies=copies,
             )
+            keys = groups
             # Sum chunk by chunk in chunk order: the same floating-point sums however the
             # chunks were spread (and the same as analysis.local_evaluator's).
             rows: dict[int, tuple[np.ndarray, float, int]] = {}
@@ -345,6 +342,7 @@ class Grasping(Service):
     ) -> dict[str, Any]:
         """Quality of one pre-grasp under Gaussian pose uncertainty, by quasi-static
         simulation of each sampled pose (section 3.8)."""
+        check_seed(seed)
         points, center, _ = part(polygon, center_of_mass)
         grasp = self._pose_grasp(points, approach_direction, offset, gripper_width, opening)
         position_std = non_negative(position_std, "position_std")
@@ -499,6 +497,7 @@ class Grasping(Service):
         """``count`` grasps for the part at ``pose``, each with its probability of force
         closure under the pose uncertainty (the original example/Grasping's interface):
         candidates square to the edges, each scored by simulation."""
+        check_seed(seed)
         points, center, _ = part(polygon, None)
         if not 1 <= count <= 1000:
             raise InputError("count", "must be in [1, 1000]")

@@ -180,3 +180,16 @@ def test_slip_closure_credits_a_corner_that_slides_onto_a_flat_edge():
     steep = part.copy()
     steep[2] = [4, 0.3]
     assert not analysis.success(grasp, steep, center, 1.0, 0.7)[0]
+
+
+def test_elimination_keeps_an_exact_share():
+    """R = 0.1 of 50 candidates keeps 45: (1 - 0.1) * 50 is 45.000000000000007 in floating
+    point, whose ceiling kept one candidate too many."""
+    grasps = analysis.candidates(RECTANGLE, 0.0, 2.5, np.radians([-15, -7.5, 0, 7.5, 15]))
+    assert len(grasps) == 50
+
+    def evaluate(subset, start, count):
+        return np.arange(len(subset), dtype=float), float(count), count
+
+    _, _, alive, _ = analysis.analyze(grasps, [1, 1], 0.1, evaluate, seed=0)
+    assert len(alive) == 45
