@@ -532,7 +532,9 @@ def _aligned_closure(
             & moved.holds(vertices, center)
             & _friction_closure(moved, v_s, v_h, _edge_normals(vertices, adjacent), alpha)
         )
-    return ok & (vertex_closure | friction | slip)
+    # Two frictionless contacts (mu = 0) never close: nothing resists a force along the
+    # jaws, however the part lies between them.
+    return ok & (vertex_closure | friction | slip) & (alpha > 0)
 
 
 #: Perturbations are evaluated in chunks of this many consecutive indices (the unit of work

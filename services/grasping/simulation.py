@@ -155,6 +155,8 @@ def simulate(
 
     mu = friction
     outcome = np.zeros(count, dtype=bool)
+    if mu <= 0:  # two frictionless contacts never close, whatever the pose
+        return outcome
     for i in range(count):
         first, second = (_contacts(parts[i], jaw) for jaw, _, _ in jaws[i])
         if not len(first) or not len(second):

@@ -72,6 +72,17 @@ def test_convex_vertex_closure():
     assert analysis.success(grasp, part, np.array([1.0, 0.4]), 0.99, 0.1)[0]
 
 
+def test_frictionless_jaws_never_close():
+    """mu = 0: two parallel frictionless jaws resist no force along them, whatever touches."""
+    vertex = np.array([[0, 0], [2, 0], [2, 0.6], [1.0, 1.2], [0, 0.6]], dtype=float)
+    grasp = _one((1.4, 0.0), (0.0, 1.0))
+    assert not analysis.success(grasp, vertex, np.array([1.0, 0.4]), 0.99, 0.0)[0]
+    grasps = analysis.candidates(RECTANGLE, 0.0, 1.5, np.radians([0.0]))
+    center = RECTANGLE.mean(axis=0)
+    assert analysis.success(grasps, RECTANGLE, center, 1.0, 0.7).any()
+    assert not analysis.success(grasps, RECTANGLE, center, 1.0, 0.0).any()
+
+
 def test_adaptive_elimination_saves_evaluations():
     grasps = analysis.candidates(RECTANGLE, 0.0, 4, np.radians(np.linspace(-15, 15, 5)))
     center = RECTANGLE.mean(axis=0)

@@ -28,6 +28,12 @@ def test_a_centred_grasp_on_a_rectangle_closes():
     assert out.all()
 
 
+def test_frictionless_jaws_do_not_close():
+    grasp = PoseGrasp((0.0, 1.0), 0.0, 1.0, 0.2)
+    out = simulate(RECTANGLE, RECTANGLE.mean(axis=0), grasp, np.zeros(3), np.zeros(3), 0.0)
+    assert not out.any()
+
+
 def test_jaws_beside_the_part_do_not_close():
     grasp = PoseGrasp((0.0, 1.0), 3.0, 1.0, 0.2)  # the jaws' span is 2.5..3.5 to the left
     out = simulate(RECTANGLE, RECTANGLE.mean(axis=0), grasp, np.zeros(2), np.zeros(2), 0.7)
