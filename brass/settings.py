@@ -171,25 +171,39 @@ class Settings:
         """Where a running ``brass up`` records its URL, for clients to find it."""
         return self.data_dir / "url"
 
-    def client_url(self) -> str:
-        """The gateway clients talk to: ``url`` (``BRASS_URL``) if set, else the one a
-        ``brass up`` with this data folder recorded, else ``DEFAULT_URL``."""
-        if self.url:
-            return self.url
+    def recorded_url(self) -> str:
+        """The URL a running ``brass up`` with this data folder recorded ("" if none)."""
         try:
             recorded = self.url_file.read_text().strip()
         except OSError:
-            recorded = ""
-        return recorded if recorded.startswith(("http://", "https://")) else DEFAULT_URL
+            return ""
+        return recorded if recorded.startswith(("http://", "https://")) else ""
+
+    def client_url(self) -> str:
+        """The gateway clients talk to: ``url`` (``BRASS_URL``) if set, else the one a
+        ``brass up`` with this data folder recorded, else ``DEFAULT_URL``."""
+        return self.url or self.recorded_url() or DEFAULT_URL
 
     def client_key(self, url: str) -> str | None:
-        """The API key clients send to ``url``: ``api_key`` (``BRASS_API_KEY``) if set, else,
-        for a gateway on this machine, the admin key ``brass up`` keeps in this data folder
-        (if this user may read it), else none."""
+        """The API key clients send to ``url``: ``api_key`` (``BRASS_API_KEY``) if set, else
+        the admin key kept in this data folder (if this user may read it) for a gateway on
+        this machine: while a ``brass up`` runs, only the one it recorded (never another
+        process listening on a loopback port); with none recorded (``docker-compose``), any
+        loopback address. Else none."""
         if self.api_key:
             return self.api_key
-        host = (urlsplit(url).hostname or "").lower()
-        if host in LOOPBACK_HOSTS and os.access(self.admin_key_file, os.R_OK):
+        target = urlsplit(url)
+        recorded = self.recorded_url()
+        if recorded:
+            own = urlsplit(recorded)
+            mine = (target.hostname, target.port) == (own.hostname, own.port)
+        else:
+            mine = True
+        if (
+            mine
+            and (target.hostname or "").lower() in LOOPBACK_HOSTS
+            and os.access(self.admin_key_file, os.R_OK)
+        ):
             return self.admin_key_file.read_text().strip() or None
         return None
 

@@ -83,6 +83,21 @@ def test_settings_reject_unknown_variables_and_bad_values():
     assert round_trip == settings
 
 
+def test_clients_find_a_local_brass_up_and_give_its_key_to_it_only(tmp_path):
+    settings = Settings(data_dir=tmp_path)
+    (tmp_path / "admin.key").write_text("brass_admin\n")
+    assert settings.client_url() == "http://127.0.0.1:8888"  # nothing recorded
+    assert settings.client_key("http://127.0.0.1:8888") == "brass_admin"  # compose: loopback
+    assert settings.client_key("http://192.0.2.7:8888") is None  # never off this machine
+    (tmp_path / "url").write_text("http://127.0.0.1:8891\n")  # a brass up runs here
+    assert settings.client_url() == "http://127.0.0.1:8891"
+    assert settings.client_key("http://127.0.0.1:8891") == "brass_admin"
+    assert settings.client_key("http://127.0.0.1:8888") is None  # another local listener
+    given = settings.replace(url="http://127.0.0.1:9999", api_key="brass_given")
+    assert given.client_url() == "http://127.0.0.1:9999"
+    assert given.client_key("http://127.0.0.1:8888") == "brass_given"
+
+
 def test_dead_letters_are_capped(r: redis.Redis, monkeypatch: pytest.MonkeyPatch):
     monkeypatch.setattr(p, "DEAD_LETTER_MAXLEN", 100)
     ops = QueueOps(r, Settings.from_env({}), "tests/Capped@1", "w1")
