@@ -15,7 +15,7 @@ from concurrent.futures import Future
 from typing import Any
 
 from brass import protocol as p
-from brass.errors import DeadlineExceeded, error_from_dict
+from brass.errors import error_from_dict
 
 __all__ = ["AsyncCall", "Call", "RemoteCall", "outputs_of"]
 
@@ -142,16 +142,10 @@ class AsyncCall:
         return f"<brass call {self.call_id}>"
 
 
-def wait_for_final(
-    get: Callable[[float], dict[str, Any]], call_id: str, timeout_s: float | None
-) -> dict[str, Any]:
-    """Long-poll ``GET /calls/{id}`` until the call is final; the server ends it by its
-    deadline, and this gives up a while after that (``DeadlineExceeded``)."""
-    until = None if timeout_s is None else time.monotonic() + timeout_s
+def wait_for_final(get: Callable[[float], dict[str, Any]]) -> dict[str, Any]:
+    """Long-poll ``GET /calls/{id}`` until the call is final (the server ends every call by
+    its deadline)."""
     while True:
-        left = LONG_POLL_S if until is None else min(LONG_POLL_S, until - time.monotonic())
-        if left <= 0:
-            raise DeadlineExceeded(f"call {call_id} gave no result in time", call=call_id)
-        body = get(left)
+        body = get(LONG_POLL_S)
         if body.get("status") in p.FINAL_STATUSES:
             return body

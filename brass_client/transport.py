@@ -266,7 +266,7 @@ class HTTPTransport:
 
         def wait() -> None:
             try:
-                final = wait_for_final(lambda s: self.call_status(call_id, s), call_id, None)
+                final = wait_for_final(lambda s: self.call_status(call_id, s))
                 remote.set_result(outputs_of(final))
             except BaseException as exc:
                 remote.set_exception(exc)

@@ -104,7 +104,7 @@ class BaseHandler(tornado.web.RequestHandler):
             self.set_header("Connection", "close")
             raise GatewayStopping("the gateway is stopping: send the request again")
         if self.negotiated:
-            codecs.format_for_accept(self.request.headers.get("Accept"), codecs.JSON)
+            self.answer_format()  # a 406 now, before any work
         try:
             await self.gateway.middleware.before(self)
         except BrassError as exc:
@@ -155,15 +155,27 @@ class BaseHandler(tornado.web.RequestHandler):
     def request_format(self) -> str:
         return codecs.format_for_content_type(self.request.headers.get("Content-Type"))
 
+    _answer_format: str | None = None
+
+    def answer_format(self) -> str:
+        """The format the client asked for (``Accept``), else the request's (JSON for a form
+        or an unknown one); ``NotAcceptable`` if ``Accept`` allows none. Parsed once."""
+        if self._answer_format is None:
+            try:
+                default = self.request_format()
+            except UnsupportedFormat:
+                default = codecs.JSON
+            if default == codecs.FORM:
+                default = codecs.JSON
+            self._answer_format = codecs.format_for_accept(
+                self.request.headers.get("Accept"), default
+            )
+        return self._answer_format
+
     def response_format(self) -> str:
+        """``answer_format``, or JSON where there is none (errors are answered anyway)."""
         try:
-            default = self.request_format()
-        except UnsupportedFormat:
-            default = codecs.JSON
-        if default == codecs.FORM:
-            default = codecs.JSON
-        try:
-            return codecs.format_for_accept(self.request.headers.get("Accept"), default)
+            return self.answer_format()
         except UnsupportedFormat:
             return codecs.JSON
 
@@ -322,6 +334,24 @@ class ServiceHandler(BaseHandler):
         self.send({"name": service_name, "removed_versions": removed})
 
 
+def seconds_argument(
+    handler: BaseHandler, name: str, default: float, most: float, zero_ok: bool = False
+) -> float:
+    """The query argument ``name``: seconds in (0, ``most``] (``[0, most]`` with
+    ``zero_ok``), else a 400 naming it; ``default`` when absent."""
+    text = handler.get_query_argument(name, None)
+    if text is None:
+        return default
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (0 <= value <= most and (zero_ok or value > 0)):  # NaN fails this too
+        low = "[0" if zero_ok else "(0"
+        raise InputError(name, f"must be a number of seconds in {low}, {most:g}], not {text!r}")
+    return value
+
+
 class CallHandler(BaseHandler):
     """``POST /services/{ns}/{name}[@{version}]/{method}``: one call."""
 
@@ -450,19 +480,9 @@ class CallHandler(BaseHandler):
             self.send(core.decode_outputs(result), 200, fmt)
 
     def _timeout_s(self) -> float:
-        text = self.get_query_argument("timeout_s", None)
-        if text is None:
-            return self.gateway.settings.call_timeout_s
-        try:
-            value = float(text)
-            if not 0 < value <= p.MAX_CALL_TIMEOUT_S:
-                raise ValueError
-        except ValueError:
-            raise InputError(
-                "timeout_s",
-                f"must be a number of seconds in (0, {p.MAX_CALL_TIMEOUT_S}], not {text!r}",
-            ) from None
-        return value
+        return seconds_argument(
+            self, "timeout_s", self.gateway.settings.call_timeout_s, p.MAX_CALL_TIMEOUT_S
+        )
 
     async def _bindings(self, declared: tuple[dict[str, str], ...], in_body: Any) -> dict[str, str]:
         """The call's bindings (query and ``_datasets``), each resource's default where it
@@ -525,18 +545,7 @@ class CallStatusHandler(BaseHandler):
         self.send(core.describe_call(call_id, record, result))
 
     def _wait_s(self) -> float:
-        text = self.get_query_argument("wait_s", None)
-        if text is None:
-            return 0.0
-        try:
-            wait_s = float(text)
-        except ValueError:
-            wait_s = -1.0
-        if not 0 <= wait_s <= MAX_STATUS_WAIT_S:  # NaN fails this too
-            raise InputError(
-                "wait_s", f"seconds to wait for the call, from 0 to {MAX_STATUS_WAIT_S:g}"
-            )
-        return wait_s
+        return seconds_argument(self, "wait_s", 0.0, MAX_STATUS_WAIT_S, zero_ok=True)
 
     async def delete(self, call_id: str) -> None:
         record, _ = await self.gateway.broker.status(call_id)

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import httpx
+import pytest
 
 from brass import protocol as p
 from orchestrator.embedded import EmbeddedValkey
@@ -49,9 +50,18 @@ def _events(folder: Path) -> list[str]:
     return [line.split()[0] for line in path.read_text().splitlines()] if path.exists() else []
 
 
-def test_a_killed_workers_call_completes_on_another_worker_once(cluster: Cluster, tmp_path):
+@pytest.fixture
+def lifecycle(cluster: Cluster, tmp_path: Path) -> str:
+    """The lifecycle test service, loaded anew (no worker yet), recording its startups and
+    runs in ``tmp_path / "events"``."""
     cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
-    service = cluster.load(LIFECYCLE)
+    return cluster.load(LIFECYCLE)
+
+
+def test_a_killed_workers_call_completes_on_another_worker_once(
+    cluster: Cluster, tmp_path, lifecycle: str
+):
+    service = lifecycle
     doomed = cluster.worker(service)
     thread, box = _call_in_thread(cluster, service, "sleep", {"seconds": 1.0})
     call_id = _running_call(cluster, service)
@@ -75,9 +85,8 @@ def _split(service: str) -> tuple[str, int]:
     return name, int(version)
 
 
-def test_a_long_call_is_not_run_twice(cluster: Cluster, tmp_path):
-    cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
-    service = cluster.load(LIFECYCLE)
+def test_a_long_call_is_not_run_twice(cluster: Cluster, tmp_path, lifecycle: str):
+    service = lifecycle
     cluster.worker(service)
     cluster.worker(service)  # idle, and reclaiming every lapsed lease
     # Four times the 1.5 s lease: the running worker keeps extending its claim.
@@ -88,9 +97,10 @@ def test_a_long_call_is_not_run_twice(cluster: Cluster, tmp_path):
     assert _events(tmp_path).count("run") == 1
 
 
-def test_sigterm_drains_the_current_call_then_runs_shutdown(cluster: Cluster, tmp_path):
-    cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
-    service = cluster.load(LIFECYCLE)
+def test_sigterm_drains_the_current_call_then_runs_shutdown(
+    cluster: Cluster, tmp_path, lifecycle: str
+):
+    service = lifecycle
     worker = cluster.worker(service)
     thread, box = _call_in_thread(cluster, service, "sleep", {"seconds": 1.5})
     _running_call(cluster, service)
@@ -102,9 +112,10 @@ def test_sigterm_drains_the_current_call_then_runs_shutdown(cluster: Cluster, tm
     assert not cluster.redis.exists(p.worker_key(worker.worker_id))  # type: ignore[attr-defined]
 
 
-def test_a_call_that_kills_every_worker_is_dead_lettered(cluster: Cluster, tmp_path):
-    cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
-    service = cluster.load(LIFECYCLE)
+def test_a_call_that_kills_every_worker_is_dead_lettered(
+    cluster: Cluster, tmp_path, lifecycle: str
+):
+    service = lifecycle
     thread, box = _call_in_thread(cluster, service, "sleep", {"seconds": 30})
     for deaths in range(2):  # max_deliveries=2: two workers die running it
         worker = cluster.worker(service, max_deliveries=2)
@@ -122,9 +133,8 @@ def test_a_call_that_kills_every_worker_is_dead_lettered(cluster: Cluster, tmp_p
     assert _events(tmp_path).count("run") == 2
 
 
-def test_worker_heartbeat_names_its_queue_and_call(cluster: Cluster, tmp_path):
-    cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
-    service = cluster.load(LIFECYCLE)
+def test_worker_heartbeat_names_its_queue_and_call(cluster: Cluster, tmp_path, lifecycle: str):
+    service = lifecycle
     worker = cluster.worker(service)
     thread, _ = _call_in_thread(cluster, service, "sleep", {"seconds": 2.5})
     call_id = _running_call(cluster, service)
@@ -138,9 +148,10 @@ def test_worker_heartbeat_names_its_queue_and_call(cluster: Cluster, tmp_path):
     thread.join(30)
 
 
-def test_a_service_process_that_crashes_fails_its_call_and_is_replaced(cluster: Cluster, tmp_path):
-    cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
-    service = cluster.load(LIFECYCLE)
+def test_a_service_process_that_crashes_fails_its_call_and_is_replaced(
+    cluster: Cluster, tmp_path, lifecycle: str
+):
+    service = lifecycle
     cluster.worker(service)
     response = httpx.post(f"{cluster.url}/services/{service}/crash", json={}, timeout=60)
     assert response.status_code == 500, response.text
@@ -169,9 +180,8 @@ def _never_started(
         worker.wait(30)
 
 
-def test_a_call_cancelled_while_queued_never_starts(cluster: Cluster, tmp_path):
-    cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
-    service = cluster.load(LIFECYCLE)  # no worker yet
+def test_a_call_cancelled_while_queued_never_starts(cluster: Cluster, tmp_path, lifecycle: str):
+    service = lifecycle  # no worker yet
     answer = cluster.post(service, "sleep", {"seconds": 0.5}, params={"async": "1"})
     call_id = answer.json()["call_id"]
     cancelled = cluster.http.delete(f"/calls/{call_id}")
@@ -191,9 +201,10 @@ def test_a_withdrawn_sync_call_never_starts(tmp_path, valkey):
         short.close()
 
 
-def test_a_sync_call_cancelled_through_another_gateway_never_starts(cluster: Cluster, tmp_path):
-    cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
-    service = cluster.load(LIFECYCLE)  # no worker yet
+def test_a_sync_call_cancelled_through_another_gateway_never_starts(
+    cluster: Cluster, tmp_path, lifecycle: str
+):
+    service = lifecycle  # no worker yet
     thread, box = _call_in_thread(cluster, service, "sleep", {"seconds": 0.5})
     call_id = wait_for(
         lambda: next(
@@ -281,9 +292,8 @@ def test_sigterm_of_the_gateway_answers_every_sync_call(tmp_path, valkey):
         gateway.close()
 
 
-def test_an_idempotency_key_runs_a_call_once(cluster: Cluster, tmp_path):
-    cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
-    service = cluster.load(LIFECYCLE)
+def test_an_idempotency_key_runs_a_call_once(cluster: Cluster, tmp_path, lifecycle: str):
+    service = lifecycle
     worker = cluster.worker(service)
     try:
         headers = {"Idempotency-Key": "order-17"}
@@ -313,9 +323,10 @@ def test_an_idempotency_key_runs_a_call_once(cluster: Cluster, tmp_path):
         worker.wait(30)
 
 
-def test_a_call_no_worker_takes_by_its_deadline_gets_a_504_on_time(cluster: Cluster, tmp_path):
-    cluster.env["LIFECYCLE_MARKERS"] = str(tmp_path)
-    service = cluster.load(LIFECYCLE)  # no worker yet
+def test_a_call_no_worker_takes_by_its_deadline_gets_a_504_on_time(
+    cluster: Cluster, tmp_path, lifecycle: str
+):
+    service = lifecycle  # no worker yet
     began, sent = time.monotonic(), time.time()
     answer = cluster.post(service, "sleep", {"seconds": 0.1}, params={"timeout_s": "1"})
     late_s = time.monotonic() - began - 1.0
