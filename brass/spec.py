@@ -167,3 +167,8 @@ class ServiceSpec:
     @property
     def resource_names(self) -> list[str]:
         return [r["name"] for r in self.data_resources]
+
+    @property
+    def binding_defaults(self) -> dict[str, str]:
+        """The dataset each data resource with a default is bound to when a call binds none."""
+        return {r["name"]: r["default"] for r in self.data_resources if r.get("default")}

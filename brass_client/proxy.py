@@ -67,12 +67,11 @@ def _check_bindings(spec: ServiceSpec, bindings: dict[str, str]) -> None:
             )
         if not isinstance(value, str):
             raise InputError(key, f"bind it to a dataset name, as 'robots/PR2', not {value!r}")
-    for resource in spec.data_resources:
-        if resource["name"] not in bindings and not resource.get("default"):
+    for name in names:
+        if name not in bindings and name not in spec.binding_defaults:
             raise InputError(
-                resource["name"],
-                f"data resource of {spec.name} not bound: connect(..., "
-                f"{resource['name']}='namespace/dataset')",
+                name,
+                f"data resource of {spec.name} not bound: connect(..., {name}='namespace/dataset')",
             )
 
 
@@ -91,8 +90,7 @@ class _Base:
         self._spec = ServiceSpec.parse(description, self._name, self._version)
         _check_bindings(self._spec, bindings)
         # Defaults too: calls through the cluster (no gateway to fill them in) need them.
-        defaults = {r["name"]: r["default"] for r in self._spec.data_resources if r.get("default")}
-        self._bindings = {**defaults, **bindings}
+        self._bindings = {**self._spec.binding_defaults, **bindings}
         self._timeout_s = timeout_s
         self._target = f"{self._name}@{self._version}"
         self.__doc__ = self._spec.doc

@@ -36,6 +36,7 @@ from brass.errors import (
 )
 from brass.keys import ANONYMOUS, Principal
 from brass.names import is_digits, parse_ref
+from brass.spec import ServiceSpec
 from brass_server.gateway import Gateway
 from brass_server.metrics import CONTENT_TYPE as METRICS_TYPE
 from brass_server.middleware import Route
@@ -380,7 +381,7 @@ class CallHandler(BaseHandler):
         found = await self.gateway.registry.get(service_name, version)
         spec = found.spec
         method_spec = spec.method(method)
-        bindings = await self._bindings(spec.data_resources, body.pop("_datasets", None))
+        bindings = await self._bindings(spec, body.pop("_datasets", None))
         inputs = method_spec.validate_inputs(body)
         is_async = self.get_query_argument("async", "0") not in ("0", "false", "")
         envelope = core.new_envelope(
@@ -484,10 +485,10 @@ class CallHandler(BaseHandler):
             self, "timeout_s", self.gateway.settings.call_timeout_s, p.MAX_CALL_TIMEOUT_S
         )
 
-    async def _bindings(self, declared: tuple[dict[str, str], ...], in_body: Any) -> dict[str, str]:
+    async def _bindings(self, spec: ServiceSpec, in_body: Any) -> dict[str, str]:
         """The call's bindings (query and ``_datasets``), each resource's default where it
         has one and the call binds none, resolved to dataset versions."""
-        resources = [r["name"] for r in declared]
+        resources = spec.resource_names
         given: dict[str, str] = {}
         for key in self.request.query_arguments:
             if key not in CALL_OPTIONS:
@@ -502,9 +503,7 @@ class CallHandler(BaseHandler):
             if key not in resources:
                 known = ", ".join(resources) or "no data resources"
                 raise InputError(key, f"unknown data resource or option; the service has {known}")
-        for resource in declared:
-            if resource["name"] not in given and resource.get("default"):
-                given[resource["name"]] = resource["default"]
+        given = {**spec.binding_defaults, **given}
         missing = [r for r in resources if r not in given]
         if missing:
             raise InputError(

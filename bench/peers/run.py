@@ -21,7 +21,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -102,50 +102,46 @@ def brass(env: dict[str, str], tmp: Path) -> Iterator[tuple[int, str, str]]:
         valkey.stop()
 
 
-def peer(name: str, python: str, env: dict[str, str]) -> Callable[[], object]:
-    """A context manager factory starting one peer: yields (port, echo path, fk path)."""
+@contextmanager
+def peer(name: str, python: str, env: dict[str, str]) -> Iterator[tuple[int, str, str]]:
+    """Start one peer until the block ends: yields (port, echo path, fk path)."""
     port = free_port()
-
-    @contextmanager
-    def run() -> Iterator[tuple[int, str, str]]:
-        if name == "celery":
-            valkey = EmbeddedValkey(persist=False).start()
-            celery_env = {**env, "BRASS_PEER_REDIS": valkey.url}
-            commands = [
-                [
-                    python,
-                    "-m",
-                    "celery",
-                    "-A",
-                    "celery_service",
-                    "worker",
-                    "-c",
-                    "2",
-                    "-l",
-                    "warning",
-                ],
-                [python, "celery_service.py", str(port)],
-            ]
-        else:
-            valkey = None
-            celery_env = env
-            commands = {
-                "bentoml": [
-                    [python, "-m", "bentoml", "serve", "bento_service:Peer", "--port", str(port)]
-                ],
-                "ray": [[python, "ray_service.py", str(port)]],
-                # Our own interpreter (uvloop, as the gateway runs), not the peers'.
-                "bare": [[sys.executable, "bare_tornado.py", str(port)]],
-            }[name]
-        try:
-            with _processes(*commands, env=celery_env) as started:
-                _wait_http(f"http://127.0.0.1:{port}/echo", started)
-                yield port, "/echo", "/forwardKinematics"
-        finally:
-            if valkey is not None:
-                valkey.stop()
-
-    return run
+    if name == "celery":
+        valkey = EmbeddedValkey(persist=False).start()
+        celery_env = {**env, "BRASS_PEER_REDIS": valkey.url}
+        commands = [
+            [
+                python,
+                "-m",
+                "celery",
+                "-A",
+                "celery_service",
+                "worker",
+                "-c",
+                "2",
+                "-l",
+                "warning",
+            ],
+            [python, "celery_service.py", str(port)],
+        ]
+    else:
+        valkey = None
+        celery_env = env
+        commands = {
+            "bentoml": [
+                [python, "-m", "bentoml", "serve", "bento_service:Peer", "--port", str(port)]
+            ],
+            "ray": [[python, "ray_service.py", str(port)]],
+            # Our own interpreter (uvloop, as the gateway runs), not the peers'.
+            "bare": [[sys.executable, "bare_tornado.py", str(port)]],
+        }[name]
+    try:
+        with _processes(*commands, env=celery_env) as started:
+            _wait_http(f"http://127.0.0.1:{port}/echo", started)
+            yield port, "/echo", "/forwardKinematics"
+    finally:
+        if valkey is not None:
+            valkey.stop()
 
 
 def measure(port: int, echo: str, fk: str, duration_s: int, calls: int, has_fk: bool) -> dict:
@@ -177,7 +173,7 @@ def main() -> None:
                 rows["Brass"] = measure(port, echo, fk, args.duration_s, args.calls, True)
         for name in [s for s in systems if s != "brass"]:
             print(f"starting {name} ...", file=sys.stderr, flush=True)
-            with peer(name, args.peers_python, env)() as (port, echo, fk):  # type: ignore[attr-defined]
+            with peer(name, args.peers_python, env) as (port, echo, fk):
                 rows[name] = measure(port, echo, fk, args.duration_s, args.calls, name != "bare")
     print("| system | echo p50 | echo p99 | echo calls/s @ 64 | FK p50 | FK calls/s @ 64 |")
     print("|---|---|---|---|---|---|")
