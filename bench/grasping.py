@@ -1,12 +1,16 @@
 """Grasping figures, through a real gateway and workers of ``example/Grasping``.
 
-    python bench/grasping.py [--only parts,elimination,speedup,pose] [--workers 2]
+    python bench/grasping.py [--only parts,push,elimination,speedup,pose] [--workers 2]
 
 - parts: Q* and runtime for every part of ``datasets/parts/brackets`` under the paper's three
   configurations, C1 (d_C 0, rho 1.5, 5 angles), C2 (0.03, 7.5, 9), C3 (0.09, 20, 15), with
   N = 100 perturbations, vertex std 0.2 r and centre-of-mass std 0.7 r (r the part's maximum
   radius; d_C in units of r too), gripper width 25% of the diameter, mu 0.7; one worker.
-  Whisker diagrams of C2 go to bench/whiskers/.
+  Whisker diagrams of C2 go to bench/whiskers/ (SVG and PNG).
+- push: Q* per part with zero-slip pushes only and with conservative slip (the paper's push
+  model), at the settings of its Figure 3.8 (d_C 0, rho 1.5, 5 angles), at the default
+  tolerances and at 0.05r / 0.15r; per edge group for the Part-D-like part, beside the
+  paper's figures for Part D.
 - elimination: the paper's study (d_C 0.06, rho 6, 5 angles, N = 70): for every part and 20
   seeds, one set of 70 against the schedule [2, 3, 5, 60] with R = 0.7, on the same
   perturbations: evaluations saved and Q*_adaptive / Q*, at the default tolerances and at
@@ -46,6 +50,7 @@ import analysis  # noqa: E402
 
 CONFIGS = {"C1": (0.0, 1.5, 5), "C2": (0.03, 7.5, 9), "C3": (0.09, 20.0, 15)}
 SHAPE = {"vertex_std": 0.2, "com_std": 0.7, "relative": True, "friction": 0.7}
+TOLERANCES = {"0.2r/0.7r": (0.2, 0.7), "0.05r/0.15r": (0.05, 0.15)}
 
 
 def parts() -> dict[str, dict[str, Any]]:
@@ -85,17 +90,65 @@ def bench_parts(proxy: Any) -> None:
             elapsed = time.perf_counter() - began
             times[c].append(elapsed)
             row += [f"{result.best['quality']:.3f}", f"{elapsed:.2f}"]
-        svg = proxy.whiskerDiagram(**part_args(part), **SHAPE, **config("C2"), perturbations=[100])
-        (out / f"{name}.svg").write_text(svg)
+        picture = {**part_args(part), **SHAPE, **config("C2"), "perturbations": [100]}
+        (out / f"{name}.svg").write_text(proxy.whiskerDiagram(**picture))
+        (out / f"{name}.png").write_bytes(proxy.whiskerImage(**picture))
         print("| " + " | ".join(row) + " |", flush=True)
     for c, values in times.items():
         print(f"{c}: mean {np.mean(values):.3f} s, max {np.max(values):.3f} s per part")
 
 
+def bench_push(proxy: Any) -> None:
+    print("\n## Q* by push model (d_C 0, rho 1.5, 5 angles, N = 100, density-weighted)")
+    print(
+        "| part | 0.2r/0.7r zero slip | 0.2r/0.7r conservative slip "
+        "| 0.05r/0.15r zero slip | 0.05r/0.15r conservative slip |"
+    )
+    print("|---|---|---|---|---|")
+    fig38 = {"filter_distance": 0.0, "density": 1.5, "approach_angles": [-15, -7.5, 0, 7.5, 15]}
+    for name, part in parts().items():
+        row = [name]
+        for vertex, com in TOLERANCES.values():
+            for model in ("zero_slip", "conservative_slip"):
+                result = proxy.analyzeShapeUncertainty(
+                    **part_args(part),
+                    **{**SHAPE, "vertex_std": vertex, "com_std": com},
+                    **fig38,
+                    push_model=model,
+                    perturbations=[100],
+                )
+                row.append(f"{result.best['quality']:.3f}")
+        print("| " + " | ".join(row) + " |", flush=True)
+    part = parts()["fig3_8_part_D_like"]
+    print(
+        "\nPart-D-like, best Q per edge group (the paper's Part D: horizontal edges 0.436 "
+        "zero slip, 0.942 with slip; vertical left edge 0.903 zero slip)"
+    )
+    print("| tolerances | push model | horizontal edges | vertical edges |")
+    print("|---|---|---|---|")
+    for label, (vertex, com) in TOLERANCES.items():
+        for model in ("zero_slip", "conservative_slip"):
+            result = proxy.analyzeShapeUncertainty(
+                **part_args(part),
+                **{**SHAPE, "vertex_std": vertex, "com_std": com},
+                **fig38,
+                push_model=model,
+                perturbations=[100],
+            )
+            grasps = result.grasps
+            quality = np.asarray(grasps["quality"])
+            edges = np.asarray(grasps["edges"])
+            horizontal = np.isin(edges, [0, 2])
+            print(
+                f"| {label} | {model} | {quality[horizontal].max():.3f} "
+                f"| {quality[~horizontal].max():.3f} |",
+                flush=True,
+            )
+
+
 #: The paper's adaptive-elimination study (section 3.5): d_C 0.06, rho 6, 5 angles, N = 70.
 ADAPTIVE = {"filter_distance": 0.06, "density": 6.0, "approach_angles": [-15, -7.5, 0, 7.5, 15]}
 SCHEDULE, ELIMINATION = [2, 3, 5, 60], 0.7
-TOLERANCES = {"0.2r/0.7r": (0.2, 0.7), "0.05r/0.15r": (0.05, 0.15)}
 
 
 def bench_elimination(proxy: Any, seeds: int = 20) -> None:
@@ -298,7 +351,7 @@ def grasping_cluster(workers: int) -> Iterator[Any]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--only", default="parts,elimination,speedup,pose")
+    parser.add_argument("--only", default="parts,push,elimination,speedup,pose")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--seeds", type=int, default=20)
     args = parser.parse_args()
@@ -306,6 +359,8 @@ def main() -> None:
     with grasping_cluster(args.workers) as proxy:
         if "parts" in wanted:
             bench_parts(proxy)
+        if "push" in wanted:
+            bench_push(proxy)
         if "elimination" in wanted:
             bench_elimination(proxy, args.seeds)
         if "speedup" in wanted:

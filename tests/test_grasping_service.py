@@ -98,6 +98,8 @@ def test_plan_grasps_and_whiskers(cluster: Cluster, grasping: str):
     assert qualities == sorted(qualities, reverse=True) and qualities[0] > 0.5
     svg = proxy.whiskerDiagram(RECTANGLE, vertex_std=0.01, perturbations=[20])
     assert svg.startswith("<svg") and "Q* =" in svg and svg.rstrip().endswith("</svg>")
+    png = proxy.whiskerImage(RECTANGLE, vertex_std=0.01, perturbations=[20])
+    assert png.startswith(b"\x89PNG\r\n")
 
 
 def test_parts_dataset_recipe(cluster: Cluster):
@@ -111,7 +113,7 @@ def test_parts_dataset_recipe(cluster: Cluster):
     assert info["latest"] >= 1
     root = cluster.data_dir / "datasets" / "parts" / "brackets" / "versions" / str(info["latest"])
     names = sorted(p.stem for p in root.glob("*.json"))
-    assert len(names) == 16 and "tape_dispenser" in names and "tol_rectangle" in names
+    assert len(names) == 17 and "tape_dispenser" in names and "tol_rectangle" in names
 
 
 @pytest.mark.parametrize(
@@ -126,6 +128,7 @@ def test_parts_dataset_recipe(cluster: Cluster):
         ({"polygon": RECTANGLE, "perturbations": []}, "perturbations"),
         ({"polygon": RECTANGLE, "vertex_stds": [0.1, 0.1]}, "vertex_stds"),
         ({"polygon": RECTANGLE, "weighting": "max"}, "weighting"),
+        ({"polygon": RECTANGLE, "push_model": "any_slip"}, "push_model"),
         ({"polygon": RECTANGLE, "seed": -1}, "seed"),
         ({"polygon": RECTANGLE, "center_of_mass": [9, 9]}, "center_of_mass"),
         # 10,000 vertices: refused before any work that grows with their square.

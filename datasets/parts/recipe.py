@@ -1,5 +1,6 @@
 """The ``parts/brackets`` dataset: the 2-D parts of the grasping service, from the JSON files
-beside this recipe (12 bracket-like parts and the 4 tolerancing test parts).
+beside this recipe (12 bracket-like parts, the 4 tolerancing test parts, and parts drawn
+after the dissertation's figures, named for them).
 
     python datasets/parts/recipe.py [--url URL] [--if-missing]
 

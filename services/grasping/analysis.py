@@ -1,34 +1,46 @@
 """Push grasps of 2-D polygonal parts under shape uncertainty (after Kehoe et al., chapter 3 of
-the original dissertation: Algorithms 1 and 2), vectorised with numpy over candidate grasps.
+the original dissertation: Algorithms 1 and 2), vectorised with numpy over candidate grasps and
+perturbed parts.
 
 A candidate grasp is a nominal contact point ``p`` on the part and an approach direction
 ``d`` (the filtered edge's inward normal turned by the approach angle phi). The first jaw, of
 width ``w``, sweeps in from infinity along ``d`` with one corner on the approach line (the
 jaw lies to the left of the line for phi >= 0, to the right for phi < 0, left and right seen
-along ``d``). For each perturbed part (every vertex and the centre of mass drawn from
-isotropic Gaussians) a grasp succeeds when:
+along ``d``). On each perturbed part (every vertex and the centre of mass drawn from
+isotropic Gaussians, in the part's own frame) a grasp succeeds when:
 
-1. ``f_C``: the jaw's first contact is its corner on an edge of the part (a part vertex on
-   the jaw's face is counted as a failure: conservative);
-2. ``f_alpha``, zero-slip push: the push direction lies in the friction cone of that edge,
-   Mason's voting theorem (the cone's two edges and the push direction) turns the part
-   toward alignment with the jaw, the jaw can lie flush on the edge, and the centre of mass
-   projects inside the jaw's contact segment; conservative-slip push: outside the cone the
-   corner slides along the edge, which is accepted only when the sliding moves it toward the
-   centre of mass's foot on the edge and the rotation is toward alignment; the aligned
-   position is then anywhere between the first contact and the foot;
+1. ``f_C``, the first contact, by geometry alone: everything the jaw's face touches within a
+   tolerance of TOLERANCE x the part's size. Touches spread along the face are a flush
+   contact (a segment, both ends kept, or points at one height): already aligned. One point
+   at a jaw corner is a corner on an edge; one point inside the face is a part vertex on the
+   jaw. Ties are never broken by vertex order.
+2. ``f_alpha``, the push, in the configuration space of Figure 3.5. In the frame of a corner
+   on an edge: the centre of mass at height ``r`` above the edge, its foot ``sigma`` from
+   the corner toward the jaw, the face leaning away by phi'. The inverse friction cone from
+   the centre of mass meets the edge at ``|sigma| <= mu r`` (the bounds b1, b2).
+   Zero slip: the corner inside it and the push line passing the centre of mass on the side
+   that turns the edge onto the jaw (``sigma cos phi' > r sin phi'``): aligned with the
+   corner where it touched. Conservative slip: beyond the cone on the jaw's side (``sigma >
+   mu r``) the cone's edges turn the part toward the jaw and the corner slides toward the
+   foot whatever the path, until it enters the cone at ``sigma = mu r``, where the push must
+   lie in the friction cone (``phi' < atan mu``) to keep turning it the right way: aligned
+   anywhere from the first contact to that bound. A part vertex on the jaw: the edge on the
+   centre of mass's side comes down; inside the inverse cone the vertex sticks, outside it
+   slides outward along the face and then the corner along that edge toward the foot (a
+   conservative slip). ``push_model="zero_slip"`` leaves out the slips.
 3. ``f_beta``, force closure with the second jaw closing parallel to the first over the same
-   lateral span, on every aligned position the push can end in: convex-vertex closure (the
-   second jaw's first contact is a convex vertex whose projection falls inside the first
-   jaw's contact segment), friction closure (its corner meets an edge, and some line
-   between the two contacts lies in both friction cones: Nguyen's condition), or slip
-   closure (outside that cone the corner slides down the edge into the concave corner it
-   makes with the next edge, the part shifting along the jaws by as much, and friction
-   closure holds there with the first jaw still flush over the centre of mass).
+   span, on *every* aligned position (SLIP_SAMPLES of a slip's range): the first jaw must lie
+   flush with the centre of mass's foot on its contact segment; then a convex vertex, or a
+   parallel face, within mu times the gap of the contact segment (Nguyen's test with the
+   jaw's normal; no offset is the paper's convex-vertex closure), friction closure where the
+   second jaw's corner meets an edge (Nguyen), or slip closure (that corner sliding down its
+   edge into a concave corner, the part shifting along the jaws, friction closure there).
+   With mu = 0 nothing closes.
 
-Where this reading is stricter than the paper's (a first contact of a part vertex on the
-jaw's face, a slip past a convex corner), the grasp counts as a failure, so Q stays a lower
-bound on the probability of force closure.
+Where this reading must guess (a vertex meeting a jaw corner, a path it cannot predict), the
+grasp counts as a failure, so Q stays a lower bound on the probability of force closure; the
+tests check that the pymunk simulation closes every grasp the analysis credits on the test
+parts.
 
 Q(g) is the fraction of perturbations on which g succeeds, each perturbation weighted by its
 probability density (the paper's estimator; ``weighting="mean"`` gives the plain Monte Carlo
@@ -43,12 +55,15 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from shapely.geometry import LinearRing, LineString, Polygon
 
 __all__ = [
     "CHUNK",
+    "PUSH_MODELS",
+    "PUSH_MODES",
     "Candidates",
     "Evaluator",
     "analyze",
@@ -56,6 +71,7 @@ __all__ = [
     "chunks",
     "evaluate_chunk",
     "filter_polygon",
+    "jaw_faces",
     "local_evaluator",
     "max_radius",
     "perturb",
@@ -132,7 +148,8 @@ def filter_polygon(points: np.ndarray, distance: float) -> np.ndarray:
     """The paper's polygon extension of Ramer-Douglas-Peucker: remove each edge in turn,
     simplify the remaining polyline (through every vertex) with tolerance ``distance``, close
     it again, and keep the simple result with the fewest edges; collinear edges merged."""
-    merged = _merge_collinear(points, 1e-9)
+    size = float(np.ptp(points, axis=0).max())
+    merged = _merge_collinear(points, TOLERANCE * size)
     if distance <= 0:
         return merged
     best = merged
@@ -145,9 +162,11 @@ def filter_polygon(points: np.ndarray, distance: float) -> np.ndarray:
         if len(candidate) < 3:
             continue
         ring = LinearRing(candidate)
-        if not ring.is_simple or Polygon(candidate).area <= _EPS:
+        if not ring.is_simple or Polygon(candidate).area <= (TOLERANCE * size) ** 2:
             continue
-        candidate = _merge_collinear(candidate if ring.is_ccw else candidate[::-1], 1e-9)
+        candidate = _merge_collinear(
+            candidate if ring.is_ccw else candidate[::-1], TOLERANCE * size
+        )
         if len(candidate) < len(best):
             best = candidate
     return best
@@ -189,7 +208,9 @@ def candidates(
     mean = lengths.mean()
     nominal, normals, edges = [], [], []
     for e, (a, b, length) in enumerate(zip(starts, ends, lengths, strict=True)):
-        count = max(1, round(density * length / mean))
+        # Halves round up, judged within the tolerance (1.5 may come out as 1.4999999999999998
+        # for a scaled or moved copy of the part).
+        count = max(1, math.floor(density * length / mean + 0.5 + TOLERANCE))
         tangent = (b - a) / length
         inward = np.array([-tangent[1], tangent[0]])  # counter-clockwise: left is inside
         for s in (np.arange(count) + 0.5) / count:
@@ -240,6 +261,10 @@ def perturb(
     noise = np.empty((count, len(points) + 1, 2))
     for row, k in enumerate(indices):
         noise[row] = np.random.default_rng([seed, int(k)]).standard_normal((len(points) + 1, 2))
+    # The draws are taken in the part's own frame (its first edge along x), so a turned
+    # part is perturbed by the same shapes, turned with it.
+    frame = _frame(points)
+    noise = noise @ frame
     vertex_noise, com_noise = noise[:, :-1], noise[:, -1]
     vertices = points + vertex_noise * std[None, :, None]
     if com_std is None:
@@ -255,6 +280,13 @@ def perturb(
     return vertices, centers, log_density
 
 
+def _frame(points: np.ndarray) -> np.ndarray:
+    """A rotation taking the part's frame (x along its first edge) to the world's."""
+    edge = points[1] - points[0]
+    c, s = edge / np.linalg.norm(edge)
+    return np.array([[c, s], [-s, c]])
+
+
 def _centroids(vertices: np.ndarray) -> np.ndarray:
     """Area centroids of many polygons (count x N x 2), by the shoelace formula."""
     x, y = vertices[..., 0], vertices[..., 1]
@@ -266,47 +298,103 @@ def _centroids(vertices: np.ndarray) -> np.ndarray:
     return np.stack([cx, cy], axis=1)
 
 
-def _first_contact(
-    vertices: np.ndarray,
+@dataclass(frozen=True)
+class _Touch:
+    """Where a flat jaw spanning lateral coordinates [lo, hi], swept along +depth_axis from
+    -infinity, first touches a polygon, per jaw: the depth (inf if the strip misses the
+    part), the lateral extent [low, high] of everything it touches at that depth (within the
+    tolerance), one touching point, its edge, and the polygon vertex it is (-1 if it is
+    inside an edge). ``high - low`` above the tolerance is a flush (or several-point)
+    contact; otherwise the contact is one point."""
+
+    depth: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    point: np.ndarray
+    edge: np.ndarray
+    vertex: np.ndarray
+
+
+def _touch(
+    parts: np.ndarray,
     depth_axis: np.ndarray,
     lateral_axis: np.ndarray,
     lo: np.ndarray,
     hi: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Where a segment jaw spanning lateral coordinates [lo, hi], swept along +depth_axis from
-    -infinity, first touches the polygon: the depth, the point, the edge index, and whether
-    the touch is a jaw corner on an edge (True) or a polygon vertex on the jaw face (False).
-    Vectorised over G jaws (axes G x 2, lo/hi G)."""
-    starts, ends = vertices, np.roll(vertices, -1, axis=0)
-    ls, le = lateral_axis @ starts.T, lateral_axis @ ends.T  # G x E
-    hs, he = depth_axis @ starts.T, depth_axis @ ends.T
+    tol: np.ndarray,
+    depth_only: bool = False,
+) -> Any:
+    """The first contact of R jaws (axes R x 2, spans and tolerances R) each with its own
+    polygon (``parts``, R x N x 2, or K x N x 2 for K blocks of jaws on one part each):
+    every edge clipped to the jaw's strip, its nearest
+    clipped end, and every end within the tolerance of the nearest overall. Ties are
+    decided by geometry alone (the extent of what touches), never by vertex order. With
+    ``depth_only``, just the depths."""
+    count, n = len(lo), parts.shape[1]
+    if len(parts) == count:  # each vertex's coordinates
+        lateral = np.einsum("rk,rek->re", lateral_axis, parts)
+        height = np.einsum("rk,rek->re", depth_axis, parts)
+        part_of = np.arange(count)
+    else:  # K parts shared by blocks of R / K consecutive jaws: no copy of the parts
+        block = count // len(parts)
+        lateral = np.einsum("kgc,knc->kgn", lateral_axis.reshape(-1, block, 2), parts)
+        height = np.einsum("kgc,knc->kgn", depth_axis.reshape(-1, block, 2), parts)
+        lateral, height = lateral.reshape(count, n), height.reshape(count, n)
+        part_of = np.arange(count) // block
+    ls, le = lateral, np.roll(lateral, -1, axis=1)  # each edge's ends
+    hs, he = height, np.roll(height, -1, axis=1)
+    slack = tol[:, None]
     span = le - ls
-    safe = np.where(np.abs(span) > _EPS, span, np.inf)
+    flat = np.abs(span) <= slack  # an edge along the depth axis: in the strip or not at all
+    safe = np.where(flat, 1.0, span)
     t_lo = (lo[:, None] - ls) / safe
     t_hi = (hi[:, None] - ls) / safe
-    t0 = np.clip(np.minimum(t_lo, t_hi), 0.0, 1.0)
-    t1 = np.clip(np.maximum(t_lo, t_hi), 0.0, 1.0)
-    flat = np.abs(span) <= _EPS  # an edge along the depth axis: in the strip or not at all
-    inside_flat = flat & (ls >= lo[:, None] - _EPS) & (ls <= hi[:, None] + _EPS)
-    t0 = np.where(flat, 0.0, t0)
-    t1 = np.where(flat, 1.0, t1)
-    overlaps = np.where(flat, inside_flat, t1 > t0 + _EPS)
-    d0 = hs + t0 * (he - hs)
-    d1 = hs + t1 * (he - hs)
-    pick_first = d0 <= d1
-    depth = np.where(overlaps, np.where(pick_first, d0, d1), np.inf)
-    t = np.where(pick_first, t0, t1)
-    edge = np.argmin(depth, axis=1)
-    rows = np.arange(len(lo))
-    best_t = t[rows, edge]
-    best_depth = depth[rows, edge]
-    point = starts[edge] + best_t[:, None] * (ends[edge] - starts[edge])
-    on_edge = (best_t > 1e-7) & (best_t < 1 - 1e-7)
-    return best_depth, point, edge, on_edge
+    t0 = np.where(flat, 0.0, np.clip(np.minimum(t_lo, t_hi), 0.0, 1.0))
+    t1 = np.where(flat, 1.0, np.clip(np.maximum(t_lo, t_hi), 0.0, 1.0))
+    l0, l1 = ls + t0 * span, ls + t1 * span
+    inside = (np.minimum(l0, l1) <= hi[:, None] + slack) & (
+        np.maximum(l0, l1) >= lo[:, None] - slack
+    )
+    rise = he - hs
+    d0, d1 = hs + t0 * rise, hs + t1 * rise
+    nearest = np.where(inside, np.minimum(d0, d1), np.inf)
+    depth = nearest.min(axis=1)
+    if depth_only:
+        return depth
+    # What touches is a few edges per jaw: resolve the ties on those alone.
+    r, e = np.nonzero((nearest <= depth[:, None] + slack) & np.isfinite(nearest))
+    limit, s = depth[r] + tol[r], tol[r]
+    t0, t1, l0, l1 = t0[r, e], t1[r, e], l0[r, e], l1[r, e]
+    touch0, touch1 = d0[r, e] <= limit, d1[r, e] <= limit
+    low = np.full(count, np.inf)
+    high = np.full(count, -np.inf)
+    for touching, at in ((touch0, l0), (touch1, l1)):
+        np.minimum.at(low, r[touching], at[touching])
+        np.maximum.at(high, r[touching], at[touching])
+    # A touching end that is a polygon vertex (within the tolerance of its edge's ends).
+    a, b = parts[part_of[r], e], parts[part_of[r], (e + 1) % n]
+    lengths = np.linalg.norm(b - a, axis=1)
+    vertex = np.full(count, -1)
+    ends = ((touch1 & ((1 - t1) * lengths <= s), (e + 1) % n), (touch0 & (t0 * lengths <= s), e))
+    for is_vertex, index in ends:  # any claim will do: a single contact is one point
+        vertex[r[is_vertex]] = index[is_vertex]
+    edge = np.zeros(count, dtype=np.int64)
+    point = np.zeros((count, 2))
+    t = np.where(touch0, t0, t1)
+    first_of_row = np.r_[True, r[1:] != r[:-1]] if len(r) else np.zeros(0, dtype=bool)
+    edge[r[first_of_row]] = e[first_of_row]
+    point[r[first_of_row]] = (a + t[:, None] * (b - a))[first_of_row]
+    has_vertex = vertex >= 0
+    point[has_vertex] = parts[part_of[has_vertex], vertex[has_vertex]]
+    return _Touch(depth, low, high, point, edge, vertex)
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.asarray(a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0])
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.asarray(np.einsum("ij,ij->i", a, b))
 
 
 def _rotate(v: np.ndarray, angle: float) -> np.ndarray:
@@ -314,121 +402,334 @@ def _rotate(v: np.ndarray, angle: float) -> np.ndarray:
     return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], axis=-1)
 
 
-def success(
-    grasps: Candidates, vertices: np.ndarray, center: np.ndarray, width: float, friction: float
-) -> np.ndarray:
-    """Whether each grasp achieves a conservative-slip push grasp with force closure on one
-    (perturbed) part: a boolean per candidate."""
-    alpha = math.atan(friction)
-    d = grasps.directions
-    u = np.stack([-d[:, 1], d[:, 0]], axis=1)  # left of the approach direction
-    side = np.where(grasps.angles >= 0, 1.0, -1.0)
-    a = np.einsum("ij,ij->i", grasps.points, u)
-    lo = np.where(side > 0, a, a - width)
-    hi = np.where(side > 0, a + width, a)
-    _, contact, edge, on_edge = _first_contact(vertices, d, u, lo, hi)
-    starts, ends = vertices[edge], np.roll(vertices, -1, axis=0)[edge]
-    lengths = np.linalg.norm(ends - starts, axis=1)
-    tangent = (ends - starts) / lengths[:, None]
-    normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)  # inward (counter-clockwise)
-    # phi': the signed angle from the push direction to the edge's inward normal.
-    phi = np.arctan2(_cross(d, normal), np.einsum("ij,ij->i", d, normal))
-    ok = on_edge & (np.abs(phi) < math.pi / 2 - 1e-6)
+def _vertex(parts: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """Vertex ``index[r] mod N`` of each row's polygon."""
+    return np.asarray(parts[np.arange(len(parts)), index % parts.shape[1]])
 
-    # Mason's voting theorem: the torque sense about the centre of mass of the cone's edges
-    # and the push direction; the part must turn toward alignment (phi' toward 0).
-    lever = contact - center
-    votes = (
-        np.sign(_cross(lever, _rotate(normal, alpha)))
-        + np.sign(_cross(lever, _rotate(normal, -alpha)))
-        + np.sign(_cross(lever, d))
-    )
-    turn = np.sign(votes)
-    toward = (np.abs(phi) < 1e-9) | (turn == -np.sign(phi))
-    ok &= toward
-    # The jaw's extension along the edge once flush, and the centre of mass's foot.
-    # (the jaw extends from the touching corner toward its middle: either corner can touch)
-    toward_middle = (lo + hi) / 2 - np.einsum("ij,ij->i", contact, u)
-    along_jaw = np.sign(np.einsum("ij,ij->i", tangent, u) * toward_middle)
-    along_jaw = np.where(along_jaw == 0, 1.0, along_jaw)
-    s_contact = np.einsum("ij,ij->i", contact - starts, tangent)
-    s_foot = np.einsum("ij,ij->i", center - starts, tangent)
-    sticks = np.abs(phi) <= alpha
-    # A slipping corner slides along the edge with the push's tangential component; it must
-    # slide toward the foot, and the foot must be within one jaw width of the contact.
-    slide = np.sign(np.einsum("ij,ij->i", d, tangent))
-    toward_foot = slide * (s_foot - s_contact) > 0
-    ok &= sticks | toward_foot
-    # The aligned corner positions: the contact (zero slip), or anywhere from the contact to
-    # the foot (conservative slip): check the two ends and the middle.
-    far = np.where(sticks, s_contact, s_foot)
-    result = ok.copy()
-    for fraction in (0.0, 0.5, 1.0):
-        rows = np.flatnonzero(result)  # only the candidates still in the running
-        if not len(rows):
-            break
-        corner = s_contact[rows] + fraction * (far[rows] - s_contact[rows])
-        result[rows] = _aligned_closure(
-            vertices,
-            center,
-            starts[rows],
-            tangent[rows],
-            normal[rows],
-            lengths[rows],
-            corner,
-            along_jaw[rows],
-            width,
-            alpha,
-        )
-    return result
+
+#: Push models: the paper's (zero-slip and conservative-slip pushes), and zero-slip only.
+PUSH_MODELS = ("conservative_slip", "zero_slip")
+#: How a push aligned the first jaw (``success(..., detail=True)``), by code.
+PUSH_MODES = ("none", "flush", "zero_slip", "conservative_slip", "vertex")
+NONE, FLUSH, ZERO_SLIP, SLIP, VERTEX = range(5)
+#: Aligned positions checked along a conservative slip, as fractions of the way from where it
+#: starts to where it must stop: the start first, then the far end (where most failures
+#: are), then between.
+SLIP_SAMPLES = (0.0, 1.0, 0.5, 0.25, 0.75)
+#: Geometric ties (a flush contact, a touch at a jaw's corner, a centre of mass over a
+#: contact's end) are judged within this fraction of the part's size: well above the
+#: rounding of a small part's coordinates far from the origin (a part 0.001 across at 10^6
+#: carries errors of 10^-7 of its size), far below any real feature.
+TOLERANCE = 1e-6
+#: success() works on at most about this many row-vertices at once (memory stays bounded).
+_BATCH_ELEMENTS = 400_000
 
 
 @dataclass(frozen=True)
 class _Jaw:
-    """The first jaw flush on an edge, per candidate: the edge's start point, tangent and
-    inward normal, its length, and the jaw's span [a, b] in arc length along the edge."""
+    """The first jaw aligned on a line of the part, per row: a point on the line, its
+    tangent and its normal into the part; what of the part lies on the line (arc length
+    ``[c_lo, c_hi]`` from the point: an edge, or the extent of a flush contact) and the
+    jaw's span ``[a, b]`` on it."""
 
-    starts: np.ndarray
+    origin: np.ndarray
     tangent: np.ndarray
     normal: np.ndarray
-    lengths: np.ndarray
+    c_lo: np.ndarray
+    c_hi: np.ndarray
     a: np.ndarray
     b: np.ndarray
 
+    _FIELDS = ("origin", "tangent", "normal", "c_lo", "c_hi", "a", "b")
+
     def take(self, rows: np.ndarray) -> _Jaw:
-        return _Jaw(
-            *(getattr(self, f)[rows] for f in ("starts", "tangent", "normal", "lengths", "a", "b"))
-        )
+        return _Jaw(*(getattr(self, f)[rows] for f in self._FIELDS))
+
+    @staticmethod
+    def concat(jaws: list[_Jaw]) -> _Jaw:
+        return _Jaw(*(np.concatenate([getattr(j, f) for j in jaws]) for f in _Jaw._FIELDS))
 
     def shifted(self, by: np.ndarray) -> _Jaw:
-        return _Jaw(self.starts, self.tangent, self.normal, self.lengths, self.a + by, self.b + by)
-
-    def holds(self, vertices: np.ndarray, center: np.ndarray) -> np.ndarray:
-        """Whether the jaw lies flush on the edge (no vertex within its span beyond the
-        edge's line) and its contact segment holds the centre of mass's foot."""
-        seg_a, seg_b = self.segment()
-        s_foot = np.einsum("ij,ij->i", center - self.starts, self.tangent)
-        ok = (seg_b > seg_a + 1e-9) & (s_foot > seg_a) & (s_foot < seg_b)
-        rel = vertices[None, :, :] - self.starts[:, None, :]  # G x N x 2
-        s_v = np.einsum("gnk,gk->gn", rel, self.tangent)
-        h_v = np.einsum("gnk,gk->gn", rel, self.normal)
-        within = (s_v > self.a[:, None] + 1e-9) & (s_v < self.b[:, None] - 1e-9)
-        return ok & ~(within & (h_v < -1e-9)).any(axis=1)
+        return _Jaw(
+            self.origin, self.tangent, self.normal, self.c_lo, self.c_hi, self.a + by, self.b + by
+        )
 
     def segment(self) -> tuple[np.ndarray, np.ndarray]:
-        """The contact segment: the jaw's span on the edge."""
-        return np.maximum(self.a, 0.0), np.minimum(self.b, self.lengths)
+        """The contact segment: the jaw's span on what lies on the line."""
+        return np.maximum(self.a, self.c_lo), np.minimum(self.b, self.c_hi)
 
     def coordinates(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Arc length along the edge and height above its line (into the part)."""
-        rel = points - self.starts
-        return np.einsum("ij,ij->i", rel, self.tangent), np.einsum("ij,ij->i", rel, self.normal)
+        """Arc length along the line and height above it (into the part)."""
+        rel = points - self.origin
+        return _dot(rel, self.tangent), _dot(rel, self.normal)
+
+    def holds(self, parts: np.ndarray, centers: np.ndarray, tol: np.ndarray) -> np.ndarray:
+        """Whether the jaw lies flush (nothing of the part below the line within its span)
+        and its contact segment holds the centre of mass's foot (an end, within the
+        tolerance, counts: the limit of a stable push)."""
+        seg_a, seg_b = self.segment()
+        s_foot, _ = self.coordinates(centers)
+        ok = (seg_b > seg_a + tol) & (s_foot >= seg_a - tol) & (s_foot <= seg_b + tol)
+        rows = np.flatnonzero(ok)  # the flush test only where the foot is covered
+        if len(rows):
+            jaw = self.take(rows)
+            base = _dot(jaw.origin, jaw.tangent)
+            t = tol[rows]
+            under = _touch(
+                parts[rows], jaw.normal, jaw.tangent, base + jaw.a, base + jaw.b, t, True
+            )
+            ok[rows] = under >= _dot(jaw.origin, jaw.normal) - t
+        return ok
 
 
-def _edge_normals(vertices: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    starts, ends = vertices[edges], vertices[(edges + 1) % len(vertices)]
-    tangent = (ends - starts) / np.linalg.norm(ends - starts, axis=1)[:, None]
-    return np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+def _edge_frames(
+    parts: np.ndarray, edges: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Each row's edge: start, unit tangent, inward normal (counter-clockwise), length."""
+    starts, ends = _vertex(parts, edges), _vertex(parts, edges + 1)
+    lengths = np.linalg.norm(ends - starts, axis=1)
+    tangent = (ends - starts) / lengths[:, None]
+    return starts, tangent, np.stack([-tangent[:, 1], tangent[:, 0]], axis=1), lengths
+
+
+def success(
+    grasps: Candidates,
+    vertices: np.ndarray,
+    center: np.ndarray,
+    width: float,
+    friction: float,
+    push_model: str = "conservative_slip",
+    detail: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """Whether each grasp achieves a conservative-slip push grasp with force closure on a
+    (perturbed) part: a boolean per candidate, or, for K parts (``vertices`` K x N x 2,
+    ``center`` K x 2), K x G. With ``detail``, also each one's push mode (a code into
+    PUSH_MODES). The push model is the configuration space of the paper's Figure 3.5; see
+    the module's docstring."""
+    parts = np.asarray(vertices, dtype=float)
+    one = parts.ndim == 2
+    parts = parts[None] if one else parts
+    centers = np.asarray(center, dtype=float).reshape(-1, 2)
+    g = len(grasps)
+    # A few parts at a time: every candidate on every part is one row.
+    step = max(1, _BATCH_ELEMENTS // max(1, g * parts.shape[1]))
+    won = np.zeros((len(parts), g), dtype=bool)
+    modes = np.zeros((len(parts), g), dtype=np.int64)
+    for first in range(0, len(parts), step):
+        batch = slice(first, first + step)
+        won[batch], modes[batch] = _success_rows(
+            grasps, parts[batch], centers[batch], width, friction, push_model
+        )
+    if one:
+        won, modes = won[0], modes[0]
+    return (won, modes) if detail else won
+
+
+def _success_rows(
+    grasps: Candidates,
+    parts_k: np.ndarray,
+    centers_k: np.ndarray,
+    width: float,
+    mu: float,
+    push_model: str,
+) -> tuple[np.ndarray, np.ndarray]:
+    alpha = math.atan(mu)
+    k_parts, g = len(parts_k), len(grasps)
+    part_of = np.repeat(np.arange(k_parts), g)  # row k * g + i is candidate i on part k
+    centers = np.repeat(centers_k, g, axis=0)
+    tol = np.repeat(TOLERANCE * np.ptp(parts_k, axis=1).max(axis=1), g)
+    d = np.tile(grasps.directions, (k_parts, 1))
+    u = np.stack([-d[:, 1], d[:, 0]], axis=1)  # left of the approach direction
+    side = np.where(np.tile(grasps.angles, k_parts) >= 0, 1.0, -1.0)
+    a = _dot(np.tile(grasps.points, (k_parts, 1)), u)
+    lo = np.where(side > 0, a, a - width)
+    hi = np.where(side > 0, a + width, a)
+    first = _touch(parts_k, d, u, lo, hi, tol)
+    found = np.isfinite(first.depth)
+    extended = found & (first.high - first.low > tol)
+    single = found & ~extended
+    at_corner = single & ((np.abs(first.low - lo) <= tol) | (np.abs(first.high - hi) <= tol))
+    mode = np.full(len(d), NONE)
+    # The aligned positions each push can end in, by sample (0: where it starts).
+    aligned: dict[int, list[tuple[_Jaw, np.ndarray]]] = {}
+
+    # Flush: the jaw lands on a segment (or on points spread along it): aligned already.
+    rows = np.flatnonzero(extended)
+    if len(rows):
+        mode[rows] = FLUSH
+        origin = first.depth[rows, None] * d[rows]  # the jaw's line, lateral coordinate 0
+        flush = _Jaw(
+            origin, u[rows], d[rows], first.low[rows], first.high[rows], lo[rows], hi[rows]
+        )
+        aligned.setdefault(0, []).append((flush, rows))
+
+    # A jaw corner on an edge: the pushes of Figure 3.5, in the frame of that corner.
+    rows = np.flatnonzero(at_corner & (first.vertex < 0))
+    if len(rows):
+        starts, tangent, normal, lengths = _edge_frames(parts_k[part_of[rows]], first.edge[rows])
+        p, c, t = first.point[rows], centers[rows], tol[rows]
+        # The jaw extends from the corner along the edge toward its middle (tangent * k).
+        toward = np.sign((lo[rows] + hi[rows]) / 2 - _dot(p, u[rows]))
+        k = np.where(np.sign(_dot(tangent, u[rows])) * toward >= 0, 1.0, -1.0)
+        cos_phi = _dot(d[rows], normal)
+        sin_phi = np.maximum(k * _dot(d[rows], tangent), 0.0)  # the face leans away: >= 0
+        r = _dot(c - p, normal)  # the centre of mass's height above the edge
+        sigma = k * _dot(c - p, tangent)  # its foot, from the corner toward the jaw
+        pushed = (cos_phi > 0) & (r > t)
+        # Zero slip: the corner inside the inverse friction cone from the centre of mass
+        # (|sigma| <= mu r: its bounds b1, b2) and the push line passing the centre of mass
+        # on the side that turns the edge down onto the jaw.
+        zero = pushed & (np.abs(sigma) <= mu * r) & (sigma * cos_phi - r * sin_phi > t)
+        # Conservative slip: beyond the cone on the jaw's side the part turns toward the
+        # jaw and the corner slides toward the foot whatever the path, until the corner
+        # enters the cone (at sigma = mu r), where the push must be in the friction cone to
+        # keep turning it toward the jaw.
+        slip = (
+            pushed
+            & ~zero
+            & (push_model == "conservative_slip")
+            & (sigma > mu * r)
+            & (sin_phi < mu * cos_phi)
+        )
+        s_p = _dot(p - starts, tangent)
+        mode[rows[zero]] = ZERO_SLIP
+        mode[rows[slip]] = SLIP
+        for j, fraction in enumerate(SLIP_SAMPLES):
+            sub = np.flatnonzero(zero | slip if j == 0 else slip)
+            if not len(sub):
+                continue
+            corner = s_p + k * np.where(slip, fraction * (sigma - mu * r), 0.0)
+            ends = corner + k * width
+            aligned.setdefault(j, []).append(
+                (
+                    _Jaw(
+                        starts[sub],
+                        tangent[sub],
+                        normal[sub],
+                        np.zeros(len(sub)),
+                        lengths[sub],
+                        np.minimum(corner, ends)[sub],
+                        np.maximum(corner, ends)[sub],
+                    ),
+                    rows[sub],
+                )
+            )
+
+    # A vertex of the part on the jaw's face, the contact normal the jaw's. The votes of
+    # the cone's edges and the push turn the part about it toward the centre of mass's
+    # side, bringing the edge on that side down onto the jaw. Inside the inverse friction
+    # cone the vertex sticks; outside it slides along the face away from the centre of
+    # mass (the friction on the part leans toward it) and, should it reach the jaw's end,
+    # the jaw's corner slides on along that edge toward the foot as in a conservative slip.
+    rows = np.flatnonzero(single & ~at_corner & (first.vertex >= 0))
+    if len(rows):
+        polys, c, t = parts_k[part_of[rows]], centers[rows], tol[rows]
+        v_index = first.vertex[rows]
+        v = _vertex(polys, v_index)
+        lam = _dot(c - v, u[rows])  # the centre of mass's foot on the face, from v
+        r = _dot(c - v, d[rows])
+        toward = np.sign(lam)
+        # Each neighbour edge's run toward the centre of mass's side and rise off the face:
+        # the one with the lower slope meets the jaw first.
+        slopes = []
+        for neighbour in (v_index + 1, v_index - 1):
+            w = _vertex(polys, neighbour) - v
+            run = toward * _dot(w, u[rows])
+            rise = _dot(w, d[rows])
+            slopes.append(np.where(run > t, rise / np.where(run > t, run, 1.0), np.inf))
+        take_next = slopes[0] <= slopes[1]
+        slope = np.minimum(slopes[0], slopes[1])
+        edge = np.where(take_next, v_index, v_index - 1)
+        starts, tangent, normal, lengths = _edge_frames(polys, edge)
+        k = np.where(take_next, 1.0, -1.0)  # away from the vertex along the edge
+        s_v = np.where(take_next, 0.0, lengths)
+        l_v = _dot(v, u[rows])
+        reach = np.where(toward > 0, hi[rows] - l_v, l_v - lo[rows])  # toward the foot
+        # The aligned edge's frame: the foot's distance from v along it, and the height.
+        sigma2 = k * _dot(c - v, tangent)
+        r2 = _dot(c - v, normal)
+        turns = np.isfinite(slope) & (r > t) & (np.abs(lam) > t) & (r2 > t)
+        # Sticking, checked where it is hardest: once aligned (the turn about the vertex
+        # tilts the line to the centre of mass further from the normal as it goes).
+        stick = turns & (np.abs(lam) <= mu * r) & (sigma2 <= mu * r2)
+        slide = (
+            turns
+            & ~stick
+            & (push_model == "conservative_slip")
+            & (slope < mu)
+            & ((sigma2 > mu * r2) | (slope * r2 < sigma2))
+        )
+        mode[rows[stick]] = VERTEX
+        mode[rows[slide]] = SLIP
+        # Where the jaw's back end can be once aligned, along the edge away from v: where
+        # it started (stick), or anywhere from there to the corner's stop at the cone's
+        # bound (slide).
+        back_start = reach - width
+        back_stop = np.where(slide, np.maximum(0.0, sigma2 - mu * r2), back_start)
+        for j, fraction in enumerate(SLIP_SAMPLES):
+            sub = np.flatnonzero(stick | slide if j == 0 else slide)
+            if not len(sub):
+                continue
+            back = back_start + fraction * (back_stop - back_start)
+            one, two = s_v + k * back, s_v + k * (back + width)
+            aligned.setdefault(j, []).append(
+                (
+                    _Jaw(
+                        starts[sub],
+                        tangent[sub],
+                        normal[sub],
+                        np.zeros(len(sub)),
+                        lengths[sub],
+                        np.minimum(one, two)[sub],
+                        np.maximum(one, two)[sub],
+                    ),
+                    rows[sub],
+                )
+            )
+
+    result = np.zeros(len(d), dtype=bool)
+    if aligned and alpha > 0:  # two frictionless contacts never close
+        for j in sorted(aligned):
+            jaw = _Jaw.concat([jaw for jaw, _ in aligned[j]])
+            owner = np.concatenate([rows for _, rows in aligned[j]])
+            if j == 0:
+                result[owner] = True
+            # Every aligned position a push can end in must close: each sample only for
+            # the rows still in the running.
+            keep = np.flatnonzero(result[owner])
+            if not len(keep):
+                continue
+            jaw, owner = jaw.take(keep), owner[keep]
+            polys = parts_k[part_of[owner]]
+            ok = _aligned_closure(polys, centers[owner], jaw, alpha, tol[owner])
+            result[owner[~ok]] = False
+    return result.reshape(k_parts, g), mode.reshape(k_parts, g)
+
+
+def jaw_faces(
+    grasps: Candidates, vertices: np.ndarray, width: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Where each grasp's jaws first touch the part, before any push moves it: the first
+    jaw's face and the second's (closing from the far side over the same span), each as its
+    two end points (G x 2 x 2). A jaw that misses the part has NaN ends."""
+    g = len(grasps)
+    parts = np.broadcast_to(vertices, (g, *vertices.shape))
+    tol = np.full(g, TOLERANCE * float(np.ptp(vertices, axis=0).max()))
+    d = grasps.directions
+    u = np.stack([-d[:, 1], d[:, 0]], axis=1)
+    a = _dot(grasps.points, u)
+    lo = np.where(grasps.angles >= 0, a, a - width)
+    hi = lo + width
+    faces = []
+    for depth_axis, sign in ((d, 1.0), (-d, -1.0)):
+        depth = sign * _touch(parts, depth_axis, u, lo, hi, tol).depth
+        depth = np.where(np.isfinite(depth), depth, np.nan)
+        faces.append(
+            np.stack(
+                [depth[:, None] * d + lo[:, None] * u, depth[:, None] * d + hi[:, None] * u], 1
+            )
+        )
+    return faces[0], faces[1]
 
 
 def _friction_closure(
@@ -444,97 +745,82 @@ def _friction_closure(
     hits = []
     for turn in (alpha, -alpha):
         ray = _rotate(far_normal, turn)
-        ray_h = np.einsum("ij,ij->i", ray, jaw.normal)
-        ray_s = np.einsum("ij,ij->i", ray, jaw.tangent)
+        ray_h = _dot(ray, jaw.normal)
+        ray_s = _dot(ray, jaw.tangent)
         reach = np.where(ray_h < -1e-12, q_h / np.maximum(-ray_h, 1e-12), np.inf)
         hit = q_s + reach * ray_s
         hits.append(np.where(np.isfinite(reach), hit, np.where(ray_s > 0, np.inf, -np.inf)))
     cone_lo, cone_hi = np.minimum(hits[0], hits[1]), np.maximum(hits[0], hits[1])
     # The far normal must point back toward the first jaw for its cone to reach the line.
-    facing = np.einsum("ij,ij->i", far_normal, jaw.normal) < 0
+    facing = _dot(far_normal, jaw.normal) < 0
     low = np.maximum.reduce([seg_a, lo1, cone_lo])
     high = np.minimum.reduce([seg_b, hi1, cone_hi])
     return np.asarray(facing & (high > low + 1e-12))
 
 
 def _aligned_closure(
-    vertices: np.ndarray,
-    center: np.ndarray,
-    starts: np.ndarray,
-    tangent: np.ndarray,
-    normal: np.ndarray,
-    lengths: np.ndarray,
-    corner: np.ndarray,
-    along_jaw: np.ndarray,
-    width: float,
-    alpha: float,
+    parts: np.ndarray, centers: np.ndarray, jaw: _Jaw, alpha: float, tol: np.ndarray
 ) -> np.ndarray:
-    """The first jaw flush on ``edge`` with its corner at arc length ``corner``, extending
-    ``along_jaw`` (+-1 along the edge) by ``width``: does it hold (flush, over the centre of
-    mass), and does the second jaw, closing parallel to it over the same span, reach force
-    closure: on a convex vertex over the contact segment, by friction (Nguyen) where its
-    corner meets an edge, or by slip closure, its corner slipping down that edge to the
+    """Does the aligned first jaw hold (flush, over the centre of mass), and does the
+    second jaw, closing parallel to it over the same span, reach force closure: on a convex
+    vertex or a parallel face near enough the contact segment, by friction (Nguyen) where
+    its corner meets an edge, or by slip closure, its corner slipping down that edge to the
     next one (a concave corner), where friction closure holds with the jaws shifted along
-    by the slip?"""
-    jaw = _Jaw(
-        starts,
-        tangent,
-        normal,
-        lengths,
-        np.minimum(corner, corner + along_jaw * width),
-        np.maximum(corner, corner + along_jaw * width),
-    )
-    ok = jaw.holds(vertices, center)
-    # The second jaw sweeps from deep inside back toward the edge's line over the same span:
-    # its first contact is the part's deepest point in the strip.
-    origin = np.einsum("ij,ij->i", starts, tangent)
-    depth, point, far_edge, on_edge = _first_contact(
-        vertices, -normal, tangent, origin + jaw.a, origin + jaw.b
-    )
-    q_s, q_h = jaw.coordinates(point)
-    ok &= np.isfinite(depth) & (q_h > 1e-9)
-    n = len(vertices)
+    by the slip? One row per aligned jaw, each with its own part."""
+    ok = jaw.holds(parts, centers, tol)
+    # The second jaw sweeps from deep inside back toward the line over the same span.
+    base = _dot(jaw.origin, jaw.tangent)
+    far = _touch(parts, -jaw.normal, jaw.tangent, base + jaw.a, base + jaw.b, tol)
+    q_s, q_h = jaw.coordinates(far.point)
+    ok &= np.isfinite(far.depth) & (q_h > tol)
     seg_a, seg_b = jaw.segment()
-    # Convex-vertex closure: a convex vertex (the polygon is counter-clockwise) projecting
-    # inside the contact segment.
-    at_start = np.linalg.norm(point - vertices[far_edge], axis=1) < 1e-7
-    before = np.where(at_start[:, None], vertices[(far_edge - 1) % n], vertices[far_edge])
-    after = np.where(at_start[:, None], vertices[(far_edge + 1) % n], vertices[(far_edge + 2) % n])
-    convex = _cross(point - before, after - point) > 0
-    vertex_closure = ~on_edge & convex & (q_s > seg_a) & (q_s < seg_b)
-    friction = on_edge & _friction_closure(jaw, q_s, q_h, _edge_normals(vertices, far_edge), alpha)
+    # The far contact a vertex or points spread along the second jaw's face (a face
+    # parallel to the first jaw, or several vertices at one height): the contact normal is
+    # the jaw's, and Nguyen's test is whether the contacts come within mu times the gap of
+    # the first jaw's contact segment, laterally (a convex vertex opposite the segment, the
+    # paper's convex-vertex closure, is the case of no offset).
+    mu = math.tan(alpha)
+    point_contact = far.high - far.low <= tol
+    vi = np.maximum(far.vertex, 0)
+    here = _vertex(parts, vi)
+    convex = _cross(here - _vertex(parts, vi - 1), _vertex(parts, vi + 1) - here) > 0
+    on_face = ~point_contact | ((far.vertex >= 0) & convex)
+    gap = np.maximum(far.low - base - seg_b, seg_a - (far.high - base))
+    vertex_closure = on_face & (gap < mu * q_h)
+    on_edge = point_contact & (far.vertex < 0)
+    far_normal = _edge_frames(parts, far.edge)[2]
+    friction = on_edge & _friction_closure(jaw, q_s, q_h, far_normal, alpha)
     # Slip closure: the corner slides down the far edge (toward the first jaw) to the
     # vertex v at its lower end, the part shifting along the jaws by as much; there, in the
     # concave corner, it meets the adjacent edge, and friction closure must hold on that
     # edge with the jaws at their shifted span (which must still hold the part flush over
     # the centre of mass).
-    slipping = on_edge & ~friction & ~vertex_closure & ok
+    slipping = on_edge & ~friction & ok
     slip = np.zeros_like(slipping)
     rows = np.flatnonzero(slipping)
     if len(rows):  # only where it can matter: the arrays below are per slipping candidate
-        sub, edges, qs, qh = jaw.take(rows), far_edge[rows], q_s[rows], q_h[rows]
-        ends = np.stack([vertices[edges], vertices[(edges + 1) % n]], axis=1)
+        sub, edges, qs, qh = jaw.take(rows), far.edge[rows], q_s[rows], q_h[rows]
+        polys, t = parts[rows], tol[rows]
+        ends = np.stack([_vertex(polys, edges), _vertex(polys, edges + 1)], axis=1)
         heights = np.stack([sub.coordinates(ends[:, 0])[1], sub.coordinates(ends[:, 1])[1]], 1)
         lower = np.argmin(heights, axis=1)  # 0: the far edge's start, 1: its end
         v = ends[np.arange(len(rows)), lower]
         v_s, v_h = sub.coordinates(v)
-        adjacent = np.where(lower == 0, (edges - 1) % n, (edges + 1) % n)
-        v_before = np.where((lower == 0)[:, None], vertices[(edges - 1) % n], ends[:, 0])
-        v_after = np.where((lower == 0)[:, None], ends[:, 1], vertices[(edges + 2) % n])
+        adjacent = np.where(lower == 0, edges - 1, edges + 1)
+        v_before = np.where((lower == 0)[:, None], _vertex(polys, edges - 1), ends[:, 0])
+        v_after = np.where((lower == 0)[:, None], ends[:, 1], _vertex(polys, edges + 2))
         # The corner lodges where the far edge meets the adjacent one: a concave corner
         # (past a convex one it would leave the part's edge).
         v_concave = _cross(v - v_before, v_after - v) < 0
         moved = sub.shifted(v_s - qs)
         slip[rows] = (
             v_concave
-            & (v_h > 1e-9)
+            & (v_h > t)
             & (v_h < qh)
-            & moved.holds(vertices, center)
-            & _friction_closure(moved, v_s, v_h, _edge_normals(vertices, adjacent), alpha)
+            & moved.holds(polys, centers[rows], t)
+            & _friction_closure(moved, v_s, v_h, _edge_frames(polys, adjacent)[2], alpha)
         )
-    # Two frictionless contacts (mu = 0) never close: nothing resists a force along the
-    # jaws, however the part lies between them.
-    return ok & (vertex_closure | friction | slip) & (alpha > 0)
+    return ok & (vertex_closure | friction | slip)
 
 
 #: Perturbations are evaluated in chunks of this many consecutive indices (the unit of work
@@ -565,6 +851,7 @@ def evaluate_chunk(
     count: int,
     seed: int,
     weighting: str = "density",
+    push_model: str = "conservative_slip",
 ) -> tuple[np.ndarray, float]:
     """Perturbations first .. first+count-1: each candidate's weighted successes, and their
     total weight."""
@@ -572,9 +859,10 @@ def evaluate_chunk(
     vertices, centers, log_density = perturb(points, center, vertex_std, com_std, indices, seed)
     # Densities share one constant across chunks and sets, so the weights add up.
     weights = np.exp(log_density) if weighting == "density" else np.ones(count)
+    won = np.asarray(success(grasps, vertices, centers, width, friction, push_model))
     wins = np.zeros(len(grasps))
-    for k in range(count):
-        wins += weights[k] * success(grasps, vertices[k], centers[k], width, friction)
+    for k in range(count):  # in order: the same sums however the chunks are spread
+        wins += weights[k] * won[k]
     return wins, float(weights.sum())
 
 
@@ -587,6 +875,7 @@ def local_evaluator(
     friction: float,
     seed: int,
     weighting: str = "density",
+    push_model: str = "conservative_slip",
 ) -> Evaluator:
     """Every chunk in this process."""
 
@@ -605,6 +894,7 @@ def local_evaluator(
                 size,
                 seed,
                 weighting,
+                push_model,
             )
             wins += chunk_wins
             total += weight

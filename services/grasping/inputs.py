@@ -124,6 +124,13 @@ _SHAPE_INPUTS = [
     input(List[Int], "perturbations", doc="the schedule M, e.g. [19, 81]", default=[100]),
     input(Float, "elimination", doc="R: fraction dropped after each set but the last", default=0.0),
     input(String, "weighting", doc="'density' (the paper's) or 'mean'", default="density"),
+    input(
+        String,
+        "push_model",
+        doc="'conservative_slip' (the paper's: zero-slip and conservative-slip pushes) or "
+        "'zero_slip' (pushes that never slip)",
+        default="conservative_slip",
+    ),
     input(Int, "seed", default=0),
     input(Int, "workers", doc="jobs per perturbation set, spread over workers", default=1),
     input(

@@ -26,11 +26,12 @@ from inputs import (
     shape_inputs,
 )
 from simulation import PoseGrasp, simulate
-from whiskers import whisker_svg
+from whiskers import Diagram, diagram, whisker_png, whisker_svg
 
 from brass import (
     Array,
     Bool,
+    Bytes,
     Float,
     Int,
     List,
@@ -72,9 +73,23 @@ class Grasping(Service):
     @output(String, "svg", doc="an SVG picture")
     def whiskerDiagram(self, **inputs: Any) -> str:
         """The part with every candidate as a whisker along its approach line, length
-        proportional to Q; the best labelled, with its jaws (Figures 3.9 and 3.10)."""
+        proportional to Q and coloured by its push mode on the nominal part; the best
+        labelled, with its two jaws where they first touch the part (Figures 3.9 and 3.10)."""
+        return whisker_svg(self._diagram(**inputs))
+
+    @shape_inputs
+    @output(Bytes, "png", doc="a PNG picture")
+    def whiskerImage(self, **inputs: Any) -> bytes:
+        """``whiskerDiagram``'s picture as a PNG."""
+        return whisker_png(self._diagram(**inputs))
+
+    def _diagram(self, **inputs: Any) -> Diagram:
         result, grasps, width = self._shape(**inputs)
-        return whisker_svg(result["points"], result["center"], grasps, result["quality"], width)
+        points, center = result["points"], result["center"]
+        _, modes = analysis.success(
+            grasps, points, center, width, inputs["friction"], inputs["push_model"], detail=True
+        )
+        return diagram(points, center, grasps, result["quality"], width, modes)
 
     def _shape(
         self,
@@ -92,12 +107,16 @@ class Grasping(Service):
         perturbations: list[int],
         elimination: float,
         weighting: str,
+        push_model: str,
         seed: int,
         workers: int,
         spare: int,
     ) -> tuple[dict[str, Any], Candidates, float]:
         check_seed(seed)
         points, center, order = part(polygon, center_of_mass)
+        # The analysis runs in the centre of mass's frame: a part far from the origin is
+        # analysed exactly as the same part at it.
+        shift, points, center = center, points - center, np.zeros(2)
         radius = analysis.max_radius(points, center)
         diameter = diameter_of(points)
         stds: float | np.ndarray = non_negative(vertex_std, "vertex_std")
@@ -135,6 +154,8 @@ class Grasping(Service):
             raise InputError("elimination", "must be in [0, 1)")
         if weighting not in WEIGHTINGS:
             raise InputError("weighting", f"must be one of {', '.join(WEIGHTINGS)}")
+        if push_model not in analysis.PUSH_MODELS:
+            raise InputError("push_model", f"must be one of {', '.join(analysis.PUSH_MODELS)}")
         if not 1 <= workers <= 256:
             raise InputError("workers", "must be in [1, 256]")
         if not 0 <= spare <= 256:
@@ -150,6 +171,7 @@ class Grasping(Service):
             "gripper_width": width,
             "friction": friction,
             "weighting": weighting,
+            "push_model": push_model,
             "seed": seed,
         }
         evaluate = self._fanned_evaluator(common, workers, spare)
@@ -162,14 +184,14 @@ class Grasping(Service):
         # over the sets it saw).
         best = int(alive[np.argmax(quality[alive])])
         columns = {
-            "points": grasps.points,
+            "points": grasps.points + shift,
             "edges": grasps.edges.astype(np.int64),
             "angles": np.degrees(grasps.angles),
             "quality": quality,
             "eliminated": ~surviving,
         }
         chosen = {
-            "point": grasps.points[best],
+            "point": grasps.points[best] + shift,
             "edge": int(grasps.edges[best]),
             "angle": float(np.degrees(grasps.angles[best])),
             "quality": float(quality[best]),
@@ -180,7 +202,7 @@ class Grasping(Service):
             "best": chosen,
             "evaluations": int(evaluations),
             "perturbations_used": int(used),
-            "filtered": grasps.filtered,
+            "filtered": grasps.filtered + shift,
             # for whiskerDiagram
             "points": points,
             "center": center,
@@ -249,6 +271,7 @@ class Grasping(Service):
     @input(Float, "gripper_width")
     @input(Float, "friction")
     @input(String, "weighting")
+    @input(String, "push_model")
     @input(Int, "seed")
     @input(Float[None, 2], "points", doc="candidates' nominal contact points")
     @input(Float[None, 2], "directions", doc="candidates' approach directions")
@@ -266,6 +289,7 @@ class Grasping(Service):
         gripper_width: float,
         friction: float,
         weighting: str,
+        push_model: str,
         seed: int,
         points: np.ndarray,
         directions: np.ndarray,
@@ -275,6 +299,8 @@ class Grasping(Service):
     ) -> dict[str, Any]:
         """A share of a perturbation set (the fan-out's sub-call): chunks of perturbations,
         each drawn from its own seed sequence, against the given candidates."""
+        if push_model not in analysis.PUSH_MODELS:
+            raise InputError("push_model", f"must be one of {', '.join(analysis.PUSH_MODELS)}")
         grasps = Candidates(points, directions, angles, np.zeros(len(angles), dtype=int), polygon)
         wins = np.zeros((len(chunk_sizes), len(angles)))
         weights = np.zeros(len(chunk_sizes))
@@ -291,6 +317,7 @@ class Grasping(Service):
                 int(size),
                 seed,
                 weighting,
+                push_model,
             )
         return {"wins": wins, "weights": weights}
 
