@@ -131,6 +131,14 @@ def test_parts_dataset_recipe(cluster: Cluster):
         ({"polygon": RECTANGLE, "push_model": "any_slip"}, "push_model"),
         ({"polygon": RECTANGLE, "seed": -1}, "seed"),
         ({"polygon": RECTANGLE, "center_of_mass": [9, 9]}, "center_of_mass"),
+        # Too many candidates: refused before they are made (1,000 vertices x 1,000 each).
+        (
+            {
+                "polygon": [[np.cos(t), np.sin(t)] for t in np.linspace(0, 6.28, 1000)],
+                "density": 1000,
+            },
+            "density",
+        ),
         # 10,000 vertices: refused before any work that grows with their square.
         (
             {"polygon": [[np.cos(t), np.sin(t)] for t in np.linspace(0, 6.28, 10_000)]},

@@ -151,6 +151,7 @@ function shapeInputs() {
     relative,
     friction: Number($("friction").value),
     perturbations: [Number($("perturbations").value)],
+    push_model: $("push-model").value,
   };
   // relative: the service reads the jaw width in units of the part's diameter
   if (Number($("width").value) > 0) inputs.gripper_width = jawWidth() / (relative ? diameter() : 1);

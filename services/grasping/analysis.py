@@ -197,20 +197,28 @@ class Candidates:
 
 
 def candidates(
-    points: np.ndarray, filter_distance: float, density: float, approach_angles: np.ndarray
+    points: np.ndarray,
+    filter_distance: float,
+    density: float,
+    approach_angles: np.ndarray,
+    limit: int | None = None,
 ) -> Candidates:
     """Algorithm 2's candidates: on each filtered edge, density x (length / mean length)
     points evenly spaced inside the edge, mapped to the nearest point of the original
-    polygon's boundary; each with every approach angle."""
+    polygon's boundary; each with every approach angle. More than ``limit`` is a
+    ValueError("density", reason), raised before any work that grows with the count."""
     filtered = filter_polygon(points, filter_distance)
     starts, ends = filtered, np.roll(filtered, -1, axis=0)
     lengths = np.linalg.norm(ends - starts, axis=1)
     mean = lengths.mean()
+    # Halves round up, judged within the tolerance (1.5 may come out as 1.4999999999999998
+    # for a scaled or moved copy of the part).
+    counts = np.maximum(1, np.floor(density * lengths / mean + 0.5 + TOLERANCE)).astype(int)
+    total = int(counts.sum()) * len(approach_angles)
+    if limit is not None and total > limit:
+        raise ValueError("density", f"gives {total} candidates; at most {limit}")
     nominal, normals, edges = [], [], []
-    for e, (a, b, length) in enumerate(zip(starts, ends, lengths, strict=True)):
-        # Halves round up, judged within the tolerance (1.5 may come out as 1.4999999999999998
-        # for a scaled or moved copy of the part).
-        count = max(1, math.floor(density * length / mean + 0.5 + TOLERANCE))
+    for e, (a, b, length, count) in enumerate(zip(starts, ends, lengths, counts, strict=True)):
         tangent = (b - a) / length
         inward = np.array([-tangent[1], tangent[0]])  # counter-clockwise: left is inside
         for s in (np.arange(count) + 0.5) / count:
@@ -232,15 +240,20 @@ def candidates(
 
 
 def _nearest_on_boundary(polygon: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """The nearest point of the polygon's boundary to each point (M x 2), vectorised."""
+    """The nearest point of the polygon's boundary to each point (M x 2), vectorised over
+    blocks of points (memory stays bounded)."""
     a, b = polygon, np.roll(polygon, -1, axis=0)
     ab = b - a
-    rel = points[:, None, :] - a[None, :, :]  # M x E x 2
-    t = np.clip(np.einsum("mek,ek->me", rel, ab) / np.einsum("ek,ek->e", ab, ab), 0.0, 1.0)
-    nearest = a[None] + t[..., None] * ab[None]
-    distance = np.linalg.norm(points[:, None, :] - nearest, axis=2)
-    pick = np.argmin(distance, axis=1)
-    return np.asarray(nearest[np.arange(len(points)), pick])
+    out = np.empty_like(points)
+    block = max(1, _BATCH_ELEMENTS // len(polygon))
+    for start in range(0, len(points), block):
+        some = points[start : start + block]
+        rel = some[:, None, :] - a[None, :, :]  # M x E x 2
+        t = np.clip(np.einsum("mek,ek->me", rel, ab) / np.einsum("ek,ek->e", ab, ab), 0.0, 1.0)
+        nearest = a[None] + t[..., None] * ab[None]
+        distance = np.linalg.norm(some[:, None, :] - nearest, axis=2)
+        out[start : start + block] = nearest[np.arange(len(some)), np.argmin(distance, axis=1)]
+    return out
 
 
 def perturb(
@@ -510,16 +523,21 @@ def success(
     one = parts.ndim == 2
     parts = parts[None] if one else parts
     centers = np.asarray(center, dtype=float).reshape(-1, 2)
-    g = len(grasps)
-    # A few parts at a time: every candidate on every part is one row.
-    step = max(1, _BATCH_ELEMENTS // max(1, g * parts.shape[1]))
+    g, n = len(grasps), parts.shape[1]
+    # Every candidate on every part is one row, with arrays of a row per edge: a few parts
+    # and a block of candidates at a time, so memory stays bounded for any input.
+    block = max(1, min(g, _BATCH_ELEMENTS // n))
+    step = max(1, _BATCH_ELEMENTS // (block * n))
     won = np.zeros((len(parts), g), dtype=bool)
     modes = np.zeros((len(parts), g), dtype=np.int64)
     for first in range(0, len(parts), step):
         batch = slice(first, first + step)
-        won[batch], modes[batch] = _success_rows(
-            grasps, parts[batch], centers[batch], width, friction, push_model
-        )
+        for start in range(0, g, block):
+            some = slice(start, start + block)
+            subset = grasps if block >= g else grasps.subset(np.arange(g)[some])
+            won[batch, some], modes[batch, some] = _success_rows(
+                subset, parts[batch], centers[batch], width, friction, push_model
+            )
     if one:
         won, modes = won[0], modes[0]
     return (won, modes) if detail else won

@@ -24,6 +24,7 @@ __all__ = [
     "check_seed",
     "diameter_of",
     "non_negative",
+    "one_of",
     "part",
     "shape_inputs",
 ]
@@ -72,6 +73,12 @@ def check_seed(seed: int, field: str = "seed") -> int:
     if not 0 <= seed < 2**63:
         raise InputError(field, f"must be a whole number from 0 to 2^63 - 1, got {seed}")
     return seed
+
+
+def one_of(value: str, choices: tuple[str, ...], field: str) -> str:
+    if value not in choices:
+        raise InputError(field, f"must be one of {', '.join(choices)}")
+    return value
 
 
 def non_negative(value: float, field: str) -> float:

@@ -22,6 +22,7 @@ from inputs import (
     check_seed,
     diameter_of,
     non_negative,
+    one_of,
     part,
     shape_inputs,
 )
@@ -152,17 +153,16 @@ class Grasping(Service):
             raise InputError("perturbations", f"at most {MAX_SAMPLES} in all")
         if not 0 <= elimination < 1:
             raise InputError("elimination", "must be in [0, 1)")
-        if weighting not in WEIGHTINGS:
-            raise InputError("weighting", f"must be one of {', '.join(WEIGHTINGS)}")
-        if push_model not in analysis.PUSH_MODELS:
-            raise InputError("push_model", f"must be one of {', '.join(analysis.PUSH_MODELS)}")
+        one_of(weighting, WEIGHTINGS, "weighting")
+        one_of(push_model, analysis.PUSH_MODELS, "push_model")
         if not 1 <= workers <= 256:
             raise InputError("workers", "must be in [1, 256]")
         if not 0 <= spare <= 256:
             raise InputError("spare", "must be in [0, 256]")
-        grasps = analysis.candidates(points, filter_distance, density, angles)
-        if len(grasps) > MAX_CANDIDATES:
-            raise InputError("density", f"gives {len(grasps)} candidates; at most {MAX_CANDIDATES}")
+        try:
+            grasps = analysis.candidates(points, filter_distance, density, angles, MAX_CANDIDATES)
+        except ValueError as exc:
+            raise InputError(*exc.args) from None
         common = {
             "polygon": points,
             "center_of_mass": center,
@@ -299,8 +299,7 @@ class Grasping(Service):
     ) -> dict[str, Any]:
         """A share of a perturbation set (the fan-out's sub-call): chunks of perturbations,
         each drawn from its own seed sequence, against the given candidates."""
-        if push_model not in analysis.PUSH_MODELS:
-            raise InputError("push_model", f"must be one of {', '.join(analysis.PUSH_MODELS)}")
+        one_of(push_model, analysis.PUSH_MODELS, "push_model")
         grasps = Candidates(points, directions, angles, np.zeros(len(angles), dtype=int), polygon)
         wins = np.zeros((len(chunk_sizes), len(angles)))
         weights = np.zeros(len(chunk_sizes))
@@ -536,7 +535,10 @@ class Grasping(Service):
             raise InputError("density", "must be in (0, 50]")
         diameter = diameter_of(points)
         width = 0.25 * diameter if gripper_width is None else gripper_width
-        grasps = analysis.candidates(points, 0.0, density, np.array([0.0]))
+        try:
+            grasps = analysis.candidates(points, 0.0, density, np.array([0.0]), MAX_CANDIDATES)
+        except ValueError as exc:
+            raise InputError(*exc.args) from None
         u = np.stack([-grasps.directions[:, 1], grasps.directions[:, 0]], axis=1)
         # The jaw lies left of the approach line through the point: its centre w/2 further.
         offsets = np.einsum("ij,ij->i", grasps.points - center, u) + width / 2
