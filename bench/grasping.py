@@ -128,22 +128,37 @@ def bench_push(proxy: Any) -> None:
     print("|---|---|---|---|")
     for label, (vertex, com) in TOLERANCES.items():
         for model in ("zero_slip", "conservative_slip"):
-            result = proxy.analyzeShapeUncertainty(
-                **part_args(part),
-                **{**SHAPE, "vertex_std": vertex, "com_std": com},
-                **fig38,
-                push_model=model,
-                perturbations=[100],
-            )
-            grasps = result.grasps
-            quality = np.asarray(grasps["quality"])
-            edges = np.asarray(grasps["edges"])
-            horizontal = np.isin(edges, [0, 2])
+            best = best_by_edge(proxy, part, vertex, com, {**fig38, "push_model": model})
             print(
-                f"| {label} | {model} | {quality[horizontal].max():.3f} "
-                f"| {quality[~horizontal].max():.3f} |",
+                f"| {label} | {model} | {max(best[0], best[2]):.3f} "
+                f"| {max(best[1], best[3]):.3f} |",
                 flush=True,
             )
+    part = parts()["fig3_10_part_B_like"]
+    names = part["edges"]
+    print("\nPart-B-like, best Q per edge (the paper: alpha and beta very low, gamma high)")
+    print("| tolerances | rho | " + " | ".join(names) + " |")
+    print("|---|---|" + "---|" * len(names))
+    for label, (vertex, com) in TOLERANCES.items():
+        for density in (1.5, 7.5):
+            best = best_by_edge(proxy, part, vertex, com, {**fig38, "density": density})
+            cells = " | ".join(f"{best[edge]:.3f}" for edge in names.values())
+            print(f"| {label} | {density} | {cells} |", flush=True)
+
+
+def best_by_edge(
+    proxy: Any, part: dict[str, Any], vertex: float, com: float, settings: dict[str, Any]
+) -> dict[int, float]:
+    """The best Q among each filtered edge's candidates."""
+    result = proxy.analyzeShapeUncertainty(
+        **part_args(part),
+        **{**SHAPE, "vertex_std": vertex, "com_std": com},
+        **settings,
+        perturbations=[100],
+    )
+    quality = np.asarray(result.grasps["quality"])
+    edges = np.asarray(result.grasps["edges"])
+    return {int(e): float(quality[edges == e].max()) for e in np.unique(edges)}
 
 
 #: The paper's adaptive-elimination study (section 3.5): d_C 0.06, rho 6, 5 angles, N = 70.

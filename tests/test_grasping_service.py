@@ -113,7 +113,7 @@ def test_parts_dataset_recipe(cluster: Cluster):
     assert info["latest"] >= 1
     root = cluster.data_dir / "datasets" / "parts" / "brackets" / "versions" / str(info["latest"])
     names = sorted(p.stem for p in root.glob("*.json"))
-    assert len(names) == 17 and "tape_dispenser" in names and "tol_rectangle" in names
+    assert len(names) == 18 and "tape_dispenser" in names and "tol_rectangle" in names
 
 
 @pytest.mark.parametrize(

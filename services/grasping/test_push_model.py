@@ -304,6 +304,36 @@ def test_slip_lifts_the_edges_near_the_centre_of_mass_of_part_d():
     assert np.all(slip >= zero - 1e-12)  # slip only adds ways to succeed
 
 
+def test_part_b_scores_its_slanted_edges_low_and_closes_its_base_against_the_apex():
+    """Section 3.5 on Part B (Figure 3.10): edges alpha and beta, mostly outside the inverse
+    friction cone from the centre of mass and at a large angle to gamma, score low; pushes
+    on gamma fail friction closure on them but close against the convex vertex tau."""
+    part, center = _part("fig3_10_part_B_like")
+    data = json.loads((PARTS / "fig3_10_part_B_like.json").read_text())["edges"]
+    radius = analysis.max_radius(part, center)
+    width = 0.25 * float(np.max(np.linalg.norm(part[:, None] - part[None], axis=2)))
+    for name in ("alpha", "beta"):  # more than half of each edge outside the cone
+        a, b = part[data[name]], part[(data[name] + 1) % len(part)]
+        t = (b - a) / np.linalg.norm(b - a)
+        r, foot = float((center - a) @ np.array([-t[1], t[0]])), float((center - a) @ t)
+        covered = min(np.linalg.norm(b - a), foot + 0.7 * r) - max(0.0, foot - 0.7 * r)
+        assert covered < 0.5 * np.linalg.norm(b - a)
+    quality, grasps = _quality(
+        part, width, 0.05 * radius, 0.15 * radius, center=center, density=7.5, seed=0
+    )
+    best = {name: quality[grasps.edges == edge].max() for name, edge in data.items()}
+    assert best["gamma"] > 0.7 and best["alpha"] < 0.3 and best["beta"] < 0.3, best
+    # The best grasp on gamma: its second jaw meets tau, the apex.
+    on_gamma = np.flatnonzero(grasps.edges == data["gamma"])
+    pick = grasps.subset(np.array([on_gamma[np.argmax(quality[on_gamma])]]))
+    local = part - center  # the frame _quality's candidates are in
+    _, second = analysis.jaw_faces(pick, local, width)
+    tau = local[np.argmax(local[:, 1])]
+    (x0, y0), (x1, y1) = second[0]
+    assert abs(y0 - tau[1]) < 1e-9 and abs(y1 - tau[1]) < 1e-9
+    assert min(x0, x1) <= tau[0] <= max(x0, x1)
+
+
 def test_whisker_diagram_geometry():
     """A whisker per candidate; the best grasp's jaws outside the part and touching it; the
     same picture as SVG and PNG."""
