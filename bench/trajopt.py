@@ -3,14 +3,15 @@ three scenes (a tabletop with clutter, a bookshelf, a kitchen counter with an ov
 cabinet), planned through a real gateway and worker.
 
     python bench/trajopt.py [--per-scene 35] [--in-process] [--robots Panda,PR2]
+                            [--time-limit 10] [--margin 0.025]
 
 Problems: start and goal configurations drawn by inverse kinematics to random tip positions in
 two regions of the scene (random seeds), each kept only when it is 3 cm clear of everything,
 the two tips 20 cm apart or more; every fourth problem asks for the goal's full tip pose
 instead of its joints. Success = the plan reaches the goal (1e-3) and an independent dense
 check, 100 interpolated configurations per segment, finds it collision-free (the optimiser's
-own flag is not used). Prints success, median and p95 time per problem, mean iterations, and
-every failure with its status.
+own flag is not used). Prints success, median and p95 time per problem, mean iterations, how
+far past the time limit the planner ran, the statuses, and every failure with its status.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -200,6 +202,7 @@ def main() -> None:
     parser.add_argument("--robots", default="Panda,PR2")
     parser.add_argument("--in-process", action="store_true", help="no gateway: call the planner")
     parser.add_argument("--time-limit", type=float, default=10.0)
+    parser.add_argument("--margin", type=float, default=0.025, help="safety_margin (m)")
     args = parser.parse_args()
     robots = args.robots.split(",")
     began = time.perf_counter()
@@ -229,7 +232,7 @@ def main() -> None:
                     f"{cluster.url}/services/{service}", robot=f"robots/{r}", format="msgpack"
                 )
             call = service_planner(proxies)
-        report(suite, call, robots, args.time_limit)
+        report(suite, call, robots, args.time_limit, args.margin)
     finally:
         if cluster is not None:
             cluster.close()
@@ -243,7 +246,7 @@ def in_process_planner() -> Any:
 
     planners: dict[str, Any] = {}
 
-    def call(problem: dict[str, Any], time_limit: float) -> dict[str, Any]:
+    def call(problem: dict[str, Any], time_limit: float, margin: float) -> dict[str, Any]:
         name = problem["robot"]
         if name not in planners:
             root = recipe.robots_root()
@@ -258,7 +261,7 @@ def in_process_planner() -> Any:
             goal_pose=args.pop("goal_pose", None),
             goal_position=None,
             n_steps=20,
-            safety_margin=0.025,
+            safety_margin=margin,
             time_limit_s=time_limit,
             seed=0,
             **{**args, "obstacles": _coerced(args["obstacles"])},
@@ -287,20 +290,27 @@ def _coerced(obstacles: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def service_planner(proxies: dict[str, Any]) -> Any:
-    def call(problem: dict[str, Any], time_limit: float) -> dict[str, Any]:
+    def call(problem: dict[str, Any], time_limit: float, margin: float) -> dict[str, Any]:
         args = {k: v for k, v in problem.items() if k not in ("robot", "scene")}
-        result = proxies[problem["robot"]].plan(**args, time_limit_s=time_limit, _timeout_s=120)
+        result = proxies[problem["robot"]].plan(
+            **args, safety_margin=margin, time_limit_s=time_limit, _timeout_s=120
+        )
         return dict(result._asdict())
 
     return call
 
 
-def report(suite: list[dict[str, Any]], call: Any, robots: list[str], limit: float) -> None:
+def report(
+    suite: list[dict[str, Any]], call: Any, robots: list[str], limit: float, margin: float
+) -> None:
     checkers = {name: load(name)[1] for name in robots}
     times, iterations, failures, claims_wrong = [], [], [], 0
+    over, statuses = [], Counter()
     for i, problem in enumerate(suite):
         began = time.perf_counter()
-        result = call(problem, limit)
+        result = call(problem, limit, margin)
+        over.append(result["time_s"] - limit)
+        statuses[result["status"]] += 1
         times.append(time.perf_counter() - began)
         iterations.append(result["iterations"])
         checker = checkers[problem["robot"]].scene(problem["obstacles"])
@@ -318,7 +328,7 @@ def report(suite: list[dict[str, Any]], call: Any, robots: list[str], limit: flo
             failures.append(
                 f"  #{i} {problem['robot']}/{problem['scene']}: goal_reached="
                 f"{result['goal_reached']} dense clearance {clearance:.4f} m, "
-                f"status: {result['status']}"
+                f"status: {result['status']} ({result.get('detail', '')})"
             )
     t = np.array(times)
     print(f"problems: {len(suite)}")
@@ -328,6 +338,8 @@ def report(suite: list[dict[str, Any]], call: Any, robots: list[str], limit: flo
         f"mean {t.mean():.3f} s, max {t.max():.3f} s"
     )
     print(f"mean iterations: {np.mean(iterations):.1f}")
+    print(f"planner time past the limit ({limit} s): max {max(over):+.3f} s (goal <= +0.2 s)")
+    print("statuses: " + ", ".join(f"{name} {count}" for name, count in statuses.most_common()))
     print(f"claimed collision-free but not (dense check): {claims_wrong}")
     for scene_name in SCENES:
         for name in robots:

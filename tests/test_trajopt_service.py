@@ -106,4 +106,4 @@ def test_start_in_collision_is_a_status(cluster: Cluster, trajopt: str):
     }
     status, result = _error(cluster, trajopt, body)
     assert status == 200
-    assert result["status"] == "start in collision" and result["collision_free"] is False
+    assert result["status"] == "start_in_collision" and result["collision_free"] is False

@@ -17,6 +17,7 @@ Jacobians of the witness points on the two bodies.
 from __future__ import annotations
 
 import math
+import time
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from typing import Any
@@ -391,6 +392,18 @@ class Scene:
         """How far any point of the manipulator can move along a straight joint-space step."""
         return float(self.collision.radii @ np.abs(delta))
 
+    def closest_pair(self, distances: Distances) -> str:
+        """The names of the pair with the least signed distance ("link / link" or "link /
+        obstacle i", obstacles numbered as given); "nothing" with no pairs to check."""
+        if not len(distances.sd):
+            return "nothing"
+        a, b = self.pairs[int(np.argmin(distances.sd))]
+        return f"{self._name(int(a))} / {self._name(int(b))}"
+
+    def _name(self, index: int) -> str:
+        links = self.collision.link_of
+        return str(links[index]) if index < len(links) else f"obstacle {index - len(links)}"
+
     def provable(self, bound: float, at_a: Distances, at_b: Distances, slack: float = 0.0) -> bool:
         """Whether a motion that moves no point farther than ``bound`` between two
         configurations with these clearances is collision-free (with ``slack`` to spare)."""
@@ -406,11 +419,14 @@ class Scene:
         at_a: Distances | None = None,
         at_b: Distances | None = None,
         max_depth: int = 12,
+        deadline: float | None = None,
     ) -> tuple[bool, float, list[float]]:
         """Whether the straight motion a -> b is collision-free, proven by subdivision: with
         clearances d_a, d_b at the ends and no point moving farther than L between them, the
         motion is free when L < d_a + d_b (2L for self pairs, where both links move).
-        Returns (free, smallest clearance seen, where along the segment it found contact)."""
+        Returns (free, smallest clearance seen, where along the segment it found contact).
+        Past ``deadline`` (``time.perf_counter()``) the pieces not yet proven count as
+        contact: the answer is never "free" without a proof."""
         at_a = at_a or self.distances(a)
         at_b = at_b or self.distances(b)
         smallest = min(at_a.clearance, at_b.clearance)
@@ -418,6 +434,9 @@ class Scene:
         stack = [(0.0, 1.0, a, b, at_a, at_b, 0)]
         while stack:
             s0, s1, qa, qb, da, db, depth = stack.pop()
+            if deadline is not None and time.perf_counter() > deadline:
+                contacts.extend((piece[0] + piece[1]) / 2 for piece in [*stack, (s0, s1)])
+                break
             if da.clearance <= 0:
                 contacts.append(s0)
                 continue

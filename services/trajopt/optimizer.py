@@ -17,6 +17,11 @@ straight segment by subdivision with a bound on how far the links can move. A se
 proof rejects gets swept-volume terms (the hull of each link over quarter-segments, TrajOpt's
 continuous cost) and point terms where contact was found, and the optimisation resumes.
 Initialisations: the straight line, then paths through seeded random via-points.
+
+A plan ends with one status word (STATUSES) and a detail naming the closest pair. The time
+limit is checked between SQP iterations, between initialisations and inside the proof, which
+counts a segment it had no time to finish as unproven: at the limit the best attempt so far
+comes back as ``timed_out`` unless it is already proven and at the goal.
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ import pinocchio as pin
 import scipy.sparse as sp
 from collision import Scene
 
-__all__ = ["Goal", "PlanResult", "Planner"]
+__all__ = ["STATUSES", "Goal", "PlanResult", "Planner"]
 
 # Constants of the SQP, TrajOpt's defaults where it has them.
 INITIAL_TRUST = 0.1  # rad (or m) per joint
@@ -52,6 +57,24 @@ VIA_POINT_TRIES = 5
 SWEEP_PIECES = 4  # swept-volume terms per segment that failed a proof
 STALL_FRACTION = 0.8  # grow the penalty only while each growth cuts the violation by 20%
 _INFINITY = 1e20
+
+# What a plan's status says: one word each (``PlanResult.detail`` says more).
+CONVERGED = "converged"  # at the goal, proven collision-free, the margin kept everywhere
+MARGIN_NOT_MET = "proven_free_margin_not_met"  # at the goal and proven free; closer than the margin
+GOAL_NOT_REACHED = "goal_not_reached"  # proven free, but it ends short of the goal
+NOT_PROVEN = "not_proven"  # no proof that the path is free (it may still be)
+TIMED_OUT = "timed_out"  # the time limit came first; the best attempt is returned
+START_IN_COLLISION = "start_in_collision"
+GOAL_IN_COLLISION = "goal_in_collision"
+STATUSES = (
+    CONVERGED,
+    MARGIN_NOT_MET,
+    GOAL_NOT_REACHED,
+    NOT_PROVEN,
+    TIMED_OUT,
+    START_IN_COLLISION,
+    GOAL_IN_COLLISION,
+)
 
 
 @dataclass(frozen=True)
@@ -77,8 +100,9 @@ class PlanResult:
     min_distance: float
     iterations: int
     time_s: float
-    status: str
+    status: str  # one of STATUSES
     initialisations: int = 1
+    detail: str = ""  # the closest pair and its distance, what stopped the optimisation
 
 
 @dataclass
@@ -104,7 +128,10 @@ class Planner:
         margin: float,
         time_limit_s: float,
         seed: int,
+        started: float | None = None,
     ) -> None:
+        """``time_limit_s`` counts from ``started`` (``time.perf_counter()``; default: now),
+        so work done before planning (inverse kinematics) counts too."""
         self.scene = scene
         self.k = scene.collision.size
         self.lower = scene.collision.lower
@@ -113,7 +140,8 @@ class Planner:
         self.goal = goal
         self.steps = n_steps
         self.margin = margin
-        self.deadline = time.perf_counter() + time_limit_s
+        self.started = time.perf_counter() if started is None else started
+        self.deadline = self.started + time_limit_s
         self.rng = np.random.default_rng(seed)
         self.iterations = 0
         self.swept: set[int] = set()  # segments with swept-volume terms
@@ -127,29 +155,35 @@ class Planner:
     # --- the plan ----------------------------------------------------------------------
 
     def plan(self) -> PlanResult:
-        began = time.perf_counter()
+        began = self.started
         first = self.scene.distances(self.start)
         if first.clearance <= 0:
-            return self._stopped(self._straight(self._goal_guess(0)), "start in collision", began)
+            result = self._stopped(self._straight(self._goal_guess(0)), START_IN_COLLISION, began)
+            result.detail = f"{self.scene.closest_pair(first)} at {first.clearance:.3g} m"
+            return result
         if self.goal.joints is not None:
             at_goal = self.scene.distances(self.goal.joints)
             if at_goal.clearance <= 0:
-                return self._stopped(self._straight(self.goal.joints), "goal in collision", began)
+                result = self._stopped(self._straight(self.goal.joints), GOAL_IN_COLLISION, began)
+                result.detail = f"{self.scene.closest_pair(at_goal)} at {at_goal.clearance:.3g} m"
+                return result
         best: PlanResult | None = None
         tries = 0
         for initial in self._initialisations():
+            if tries and time.perf_counter() > self.deadline:
+                break
             tries += 1
             result = self._optimise(initial, began)
             result.initialisations = tries
             if result.collision_free and result.goal_reached:
-                return result
+                return result  # proven and at the goal (the margin kept or not: its status)
             if best is None or _rank(result) > _rank(best):
                 best = result
-            if time.perf_counter() > self.deadline:
-                break
         assert best is not None
         if time.perf_counter() > self.deadline and not (best.collision_free and best.goal_reached):
-            best.status = f"time limit reached; best attempt: {best.status}"
+            if best.status != TIMED_OUT:  # an earlier attempt, finished, was the best
+                best.detail = f"best attempt: {best.status}; {best.detail}"
+            best.status = TIMED_OUT
         best.time_s = time.perf_counter() - began
         best.initialisations = tries
         return best
@@ -208,22 +242,21 @@ class Planner:
         last_violation = math.inf
         penalty = INITIAL_PENALTY
         trust = INITIAL_TRUST
-        status = "converged"
+        stopped = ""  # what ended the optimisation early, if anything
         growths = 0
         terms = self._terms(x, extra)
         proof: _Proof | None = None  # of the current x
         while True:
-            x, trust, status = self._penalty_round(x, terms, extra, penalty, trust)
+            x, trust, stopped = self._penalty_round(x, terms, extra, penalty, trust)
             proof = None
-            terms = self._terms(x, extra)
-            if status in ("time limit", "iteration limit"):
+            if stopped:
                 break
+            terms = self._terms(x, extra)
             violation = self._violation(x, terms)
             if violation <= CONSTRAINT_TOLERANCE:
                 # The penalties hold at the sampled points: prove the segments between.
                 proof = self._prove(x)
-                if not proof.contacts:
-                    status = "converged"
+                if not proof.contacts or not proof.complete:
                     break
                 # Where contact is possible, sample that place and sweep the segment.
                 for t, places in proof.contacts.items():
@@ -235,7 +268,7 @@ class Planner:
                 continue
             if growths >= MAX_PENALTY_GROWTHS or violation > STALL_FRACTION * last_violation:
                 # A larger penalty no longer helps: a local minimum, for another start.
-                status = f"penalties not satisfied (largest violation {violation:.2g} m)"
+                stopped = f"penalties not satisfied (largest violation {violation:.2g} m)"
                 break
             last_violation = violation
             growths += 1
@@ -243,20 +276,34 @@ class Planner:
             trust = max(trust, INITIAL_TRUST)
         if proof is None:
             proof = self._prove(x)
-        free = not proof.contacts
-        goal_error = self._goal_error(x[-1])
-        if not free and status == "converged":
-            status = "no proof of a collision-free path"
+        free = proof.complete and not proof.contacts
+        reached = self._goal_error(x[-1]) <= GOAL_TOLERANCE
+        closest = self._closest(x)
+        if not free:
+            status = TIMED_OUT if not proof.complete else NOT_PROVEN
+        elif not reached:
+            status = GOAL_NOT_REACHED
+        elif proof.clearance < self.margin - CONSTRAINT_TOLERANCE:
+            status = MARGIN_NOT_MET
+        else:
+            status = CONVERGED
+        detail = f"closest: {closest}" + (f"; {stopped}" if stopped else "")
         return PlanResult(
             x,
             free,
-            goal_error <= GOAL_TOLERANCE,
+            reached,
             self._smoothness(x),
             proof.clearance,
             self.iterations,
             time.perf_counter() - began,
             status,
+            detail=detail,
         )
+
+    def _closest(self, x: np.ndarray) -> str:
+        """The pair nearest contact over the waypoints, and how near."""
+        nearest = min((self.scene.distances(q) for q in x), key=lambda d: d.clearance)
+        return f"{self.scene.closest_pair(nearest)} at {nearest.clearance:.3g} m"
 
     def _penalty_round(
         self,
@@ -266,7 +313,8 @@ class Planner:
         penalty: float,
         trust: float,
     ) -> tuple[np.ndarray, float, str]:
-        """Trust-region SQP at a fixed penalty until the steps stop paying."""
+        """Trust-region SQP at a fixed penalty until the steps stop paying; what stopped it
+        early ("" when the steps stopped paying)."""
         merit = self._merit(x, terms, penalty)
         while True:
             if time.perf_counter() > self.deadline:
@@ -279,7 +327,7 @@ class Planner:
             if improvement < MIN_APPROX_IMPROVE or improvement < MIN_APPROX_IMPROVE_FRAC * abs(
                 merit
             ):
-                return x, trust, "converged"
+                return x, trust, ""
             new_terms = self._terms(candidate, extra)
             new_merit = self._merit(candidate, new_terms, penalty)
             ratio = (merit - new_merit) / improvement
@@ -289,7 +337,7 @@ class Planner:
             else:
                 trust *= TRUST_SHRINK
                 if trust < MIN_TRUST:
-                    return x, trust, "converged"
+                    return x, trust, ""
 
     # --- pieces of the SQP ----------------------------------------------------------------
 
@@ -504,17 +552,22 @@ class Planner:
         contacts: dict[int, list[float]] = {}
         smallest = math.inf
         for t in range(self.steps - 1):
-            free, clearance, places = self.scene.check_segment(x[t], x[t + 1])
+            if time.perf_counter() > self.deadline:
+                return _Proof(contacts, smallest, complete=False)
+            free, clearance, places = self.scene.check_segment(
+                x[t], x[t + 1], deadline=self.deadline
+            )
             smallest = min(smallest, clearance)
             if not free:
                 contacts[t] = places
-        return _Proof(contacts, smallest)
+        return _Proof(contacts, smallest, complete=time.perf_counter() <= self.deadline)
 
 
 @dataclass(frozen=True)
 class _Proof:
     contacts: dict[int, list[float]]  # segment -> where along it contact may be
     clearance: float
+    complete: bool = True  # False: the time limit came before every segment was checked
 
 
 def _rank(result: PlanResult) -> tuple[bool, bool, float]:

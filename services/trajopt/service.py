@@ -3,6 +3,7 @@ sequential convex optimisation in the style of TrajOpt (see optimizer.py)."""
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
@@ -93,7 +94,13 @@ class Trajopt(Service):
     @output(Int, "iterations", doc="convex subproblems solved")
     @output(Int, "initialisations", doc="initial paths tried")
     @output(Float, "time_s", doc="planning time")
-    @output(String, "status", doc="why the optimisation stopped")
+    @output(
+        String,
+        "status",
+        doc="converged, proven_free_margin_not_met, goal_not_reached, not_proven, timed_out, "
+        "start_in_collision or goal_in_collision",
+    )
+    @output(String, "detail", doc="the closest pair and its distance; what stopped the plan")
     def plan(
         self,
         manipulator: str,
@@ -110,7 +117,9 @@ class Trajopt(Service):
         """A smooth path from ``start`` to the goal (``goal_joints``, ``goal_pose`` or
         ``goal_position``: exactly one) that keeps ``safety_margin`` from the obstacles and
         between the robot's links where it can; ``collision_free`` says whether the whole
-        path, including between waypoints, is proven free of contact."""
+        path, including between waypoints, is proven free of contact. ``time_limit_s``
+        counts from the call's start and is kept to within a fraction of a second."""
+        started = time.perf_counter()
         manip, chain = self.robot.chain(manipulator)
         collision = self.collision.get(manip.name)
         if collision is None:
@@ -155,7 +164,7 @@ class Trajopt(Service):
                 jacobian=chain.jacobian,
                 candidates=tuple(candidates),
             )
-        planner = Planner(scene, start, goal, n_steps, safety_margin, time_limit_s, seed)
+        planner = Planner(scene, start, goal, n_steps, safety_margin, time_limit_s, seed, started)
         result = planner.plan()
         return {
             "trajectory": result.trajectory,
@@ -167,6 +176,7 @@ class Trajopt(Service):
             "initialisations": result.initialisations,
             "time_s": result.time_s,
             "status": result.status,
+            "detail": result.detail,
         }
 
 

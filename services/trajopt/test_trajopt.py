@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import itertools
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,7 @@ from brass.errors import InputError
 HERE = Path(__file__).resolve().parent
 sys.path[:0] = [str(HERE)]
 from collision import CollisionModel, Scene, convex_geometry, disabled_pairs  # noqa: E402
-from optimizer import Goal, Planner  # noqa: E402
+from optimizer import MARGIN_NOT_MET, STATUSES, TIMED_OUT, Goal, Planner  # noqa: E402
 from robot import Robot  # noqa: E402
 
 _recipe_spec = importlib.util.spec_from_file_location(
@@ -164,7 +165,9 @@ def test_pose_goal_through_the_kinematics_chain(panda: tuple[Robot, CollisionMod
 def test_start_in_collision_is_a_status_not_a_crash(point: CollisionModel):
     scene = point.scene([_box(-1, 0, 0, [0.3, 0.3, 0.3])])
     result = _plan(scene, [-1, 0], [1, 0])
-    assert not result.collision_free and result.status == "start in collision"
+    assert (
+        not result.collision_free and result.status == "start_in_collision" and "/" in result.detail
+    )
 
 
 @pytest.mark.parametrize(
@@ -191,3 +194,37 @@ def test_mesh_obstacles_are_their_convex_hull(point: CollisionModel):
     mesh = {"type": "mesh", "pose": np.eye(4), "vertices": corners, "faces": None}
     scene = point.scene([mesh])
     assert scene.distances(np.array([0.5, 0.0])).obstacle_min == pytest.approx(0.3, abs=1e-6)
+
+
+def test_the_time_limit_holds_inside_the_optimisation_and_the_proof(
+    panda: tuple[Robot, CollisionModel],
+):
+    """A cluttered reach at margin 0 that one initialisation cannot finish in 0.3 s: the plan
+    comes back at the limit (not after the initialisation or the proof ends), says
+    ``timed_out`` and claims no proof it did not finish."""
+    _, collision = panda
+    boxes = [
+        _box(0.5, 0, 0.3, [0.2, 0.05, 0.6]),
+        _box(0.45, 0.25, 0.5, [0.1, 0.1, 0.1]),
+        _box(0.45, -0.25, 0.5, [0.1, 0.1, 0.1]),
+        _box(0.3, 0, 0.8, [0.6, 0.6, 0.05]),
+    ]
+    scene = collision.scene(boxes)
+    start, goal = [-1.0, 0.3, 0, -1.8, 0, 2.0, 0.8], [1.0, 0.3, 0, -1.8, 0, 2.0, 0.8]
+    began = time.perf_counter()
+    planner = Planner(scene, np.array(start), Goal(joints=np.array(goal)), 30, 0.0, 0.3, 0, began)
+    result = planner.plan()
+    elapsed = time.perf_counter() - began
+    assert elapsed < 0.3 + 0.5, elapsed  # bench/trajopt.py measures the 0.2 s goal
+    assert result.status == TIMED_OUT and result.detail
+    if result.collision_free:
+        assert _dense_clearance(scene, result.trajectory) > 0
+
+
+def test_a_proven_path_closer_than_the_margin_says_so_and_names_the_pair(point: CollisionModel):
+    # A corridor 0.015 m wider than the disc on each side, walls across the whole workspace.
+    walls = [_box(0, 1.365, 0, [1.2, 2.5, 0.3]), _box(0, -1.365, 0, [1.2, 2.5, 0.3])]
+    result = _plan(point.scene(walls), [-1, 0], [1, 0])
+    assert result.collision_free and result.goal_reached
+    assert result.status == MARGIN_NOT_MET and result.status in STATUSES
+    assert "body / obstacle" in result.detail and "0.015" in result.detail
