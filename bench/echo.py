@@ -1,6 +1,6 @@
 """Core figures with ``example/Echo``: latency, throughput, large arrays.
 
-    python bench/echo.py [--calls 3000] [--duration-s 10] [--workers 2]
+    python bench/echo.py [--calls 3000] [--duration-s 10] [--workers 2] [--gateway-processes 1]
 
 Starts its own Valkey, gateway and workers (real processes, loopback only), then prints:
 - ``echo`` over HTTP JSON, one client in a loop: p50 / p99 end to end;
@@ -127,10 +127,13 @@ def main() -> int:
     parser.add_argument("--duration-s", type=int, default=10)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--repeat", type=int, default=3, help="throughput runs (median shown)")
+    parser.add_argument(
+        "--gateway-processes", type=int, default=1, help="BRASS_GATEWAY_PROCESSES (SO_REUSEPORT)"
+    )
     args = parser.parse_args()
     valkey = EmbeddedValkey(persist=False).start()
     data = tempfile.mkdtemp(prefix="brass-bench-")
-    cluster = LocalCluster(valkey.url, Path(data))
+    cluster = LocalCluster(valkey.url, Path(data), gateway_processes=args.gateway_processes)
     try:
         service = cluster.load(ECHO, "bench/Echo")
         for _ in range(args.workers):

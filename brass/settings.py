@@ -84,6 +84,10 @@ class Settings:
     shutdown_grace_s: float = 30.0
     #: The listen backlog (connections the kernel queues before the gateway accepts them).
     listen_backlog: int = 1024
+    #: Gateway processes sharing the port (``SO_REUSEPORT``: the kernel spreads connections
+    #: over them; Linux). One is best on a 2-core machine (``bench/RESULTS.md``); more pay
+    #: where cores are spare. Each serves its own ``/metrics``.
+    gateway_processes: int = 1
     #: Calls per second one key (or one anonymous address) may make; 0: unlimited. A key's own
     #: ``rate_per_s`` overrides it. Bursts of twice the rate (at least 1) pass.
     call_rate_per_s: float = 0.0
@@ -162,6 +166,10 @@ class Settings:
             )
         if self.backend not in ("process", "docker"):
             raise SettingsError(f"BRASS_BACKEND={self.backend!r}: must be process or docker")
+        if not 1 <= self.gateway_processes <= 256:
+            raise SettingsError(
+                f"BRASS_GATEWAY_PROCESSES={self.gateway_processes}: must be from 1 to 256"
+            )
 
     def replace(self, **changes: Any) -> Settings:
         return dataclasses.replace(self, **changes)

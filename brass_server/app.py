@@ -121,7 +121,12 @@ async def serve(
         body_timeout=settings.body_timeout_s,
     )
     server.max_connections = raise_open_file_limit(settings.max_connections)
-    server.listen(settings.port, settings.host, backlog=settings.listen_backlog)
+    server.listen(
+        settings.port,
+        settings.host,
+        backlog=settings.listen_backlog,
+        reuse_port=settings.gateway_processes > 1,  # the others bind the same port
+    )
     log.info("gateway listening on http://%s:%d", settings.host, settings.port)
     if stop is None:
         stop = asyncio.Event()

@@ -11,11 +11,12 @@ fresh.
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Iterator
 from typing import Any
 
-from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client import CollectorRegistry, Counter, Histogram, Info, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 
 __all__ = ["CONTENT_TYPE", "GatewayMetrics"]
@@ -40,6 +41,10 @@ class GatewayMetrics:
             "Calls answered with an error, by service, method and error type",
             ["service", "method", "type"],
             registry=self.registry,
+        )
+        # Which process answered (BRASS_GATEWAY_PROCESSES: each serves its own metrics).
+        Info("brass_gateway", "This gateway process", registry=self.registry).info(
+            {"pid": str(os.getpid())}
         )
 
     def observe(self, service: str, method: str, seconds: float, error: str | None) -> None:
