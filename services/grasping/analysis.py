@@ -505,6 +505,20 @@ def _edge_frames(
     return starts, tangent, np.stack([-tangent[:, 1], tangent[:, 0]], axis=1), lengths
 
 
+def _edge_span(
+    starts: np.ndarray,
+    tangent: np.ndarray,
+    normal: np.ndarray,
+    lengths: np.ndarray,
+    one: np.ndarray,
+    two: np.ndarray,
+) -> _Jaw:
+    """The first jaw flush on an edge (per row), spanning arc lengths ``one`` to ``two`` (in
+    either order) from the edge's start."""
+    low, high = np.minimum(one, two), np.maximum(one, two)
+    return _Jaw(starts, tangent, normal, np.zeros(len(starts)), lengths, low, high)
+
+
 def success(
     grasps: Candidates,
     vertices: np.ndarray,
@@ -617,21 +631,8 @@ def _success_rows(
             if not len(sub):
                 continue
             corner = s_p + k * np.where(slip, fraction * (sigma - mu * r), 0.0)
-            ends = corner + k * width
-            aligned.setdefault(j, []).append(
-                (
-                    _Jaw(
-                        starts[sub],
-                        tangent[sub],
-                        normal[sub],
-                        np.zeros(len(sub)),
-                        lengths[sub],
-                        np.minimum(corner, ends)[sub],
-                        np.maximum(corner, ends)[sub],
-                    ),
-                    rows[sub],
-                )
-            )
+            jaw = _edge_span(starts, tangent, normal, lengths, corner, corner + k * width)
+            aligned.setdefault(j, []).append((jaw.take(sub), rows[sub]))
 
     # A vertex of the part on the jaw's face, the contact normal the jaw's. The votes of
     # the cone's edges and the push turn the part about it toward the centre of mass's
@@ -689,21 +690,10 @@ def _success_rows(
             if not len(sub):
                 continue
             back = back_start + fraction * (back_stop - back_start)
-            one, two = s_v + k * back, s_v + k * (back + width)
-            aligned.setdefault(j, []).append(
-                (
-                    _Jaw(
-                        starts[sub],
-                        tangent[sub],
-                        normal[sub],
-                        np.zeros(len(sub)),
-                        lengths[sub],
-                        np.minimum(one, two)[sub],
-                        np.maximum(one, two)[sub],
-                    ),
-                    rows[sub],
-                )
+            jaw = _edge_span(
+                starts, tangent, normal, lengths, s_v + k * back, s_v + k * (back + width)
             )
+            aligned.setdefault(j, []).append((jaw.take(sub), rows[sub]))
 
     result = np.zeros(len(d), dtype=bool)
     if aligned and alpha > 0:  # two frictionless contacts never close
