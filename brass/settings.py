@@ -85,8 +85,9 @@ class Settings:
     #: The listen backlog (connections the kernel queues before the gateway accepts them).
     listen_backlog: int = 1024
     #: Gateway processes sharing the port (``SO_REUSEPORT``: the kernel spreads connections
-    #: over them; Linux). One is best on a 2-core machine (``bench/RESULTS.md``); more pay
-    #: where cores are spare. Each serves its own ``/metrics``.
+    #: over them; Linux). On 2 cores a second adds 7-9% throughput and ~0.1 ms of latency
+    #: (``bench/RESULTS.md``); more pay where cores are spare. Each serves its own
+    #: ``/metrics``.
     gateway_processes: int = 1
     #: Calls per second one key (or one anonymous address) may make; 0: unlimited. A key's own
     #: ``rate_per_s`` overrides it. Bursts of twice the rate (at least 1) pass.
