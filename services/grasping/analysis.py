@@ -55,7 +55,6 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from shapely.geometry import LinearRing, LineString, Polygon
@@ -328,21 +327,19 @@ class _Touch:
     vertex: np.ndarray
 
 
-def _touch(
+def _clip(
     parts: np.ndarray,
     depth_axis: np.ndarray,
     lateral_axis: np.ndarray,
     lo: np.ndarray,
     hi: np.ndarray,
     tol: np.ndarray,
-    depth_only: bool = False,
-) -> Any:
-    """The first contact of R jaws (axes R x 2, spans and tolerances R) each with its own
-    polygon (``parts``, R x N x 2, or K x N x 2 for K blocks of jaws on one part each):
-    every edge clipped to the jaw's strip, its nearest
-    clipped end, and every end within the tolerance of the nearest overall. Ties are
-    decided by geometry alone (the extent of what touches), never by vertex order. With
-    ``depth_only``, just the depths."""
+) -> tuple[np.ndarray, ...]:
+    """Every edge of R jaws' polygons clipped to the jaw's strip [lo, hi] (axes R x 2,
+    spans and tolerances R; ``parts`` R x N x 2, or K x N x 2 for K blocks of jaws on one
+    part each): the clipped ends' parameters t0, t1, lateral coordinates l0, l1 and depths
+    d0, d1 (R x E), each edge's nearest depth in the strip (inf outside it), the nearest
+    overall (R), and each row's part."""
     count, n = len(lo), parts.shape[1]
     if len(parts) == count:  # each vertex's coordinates
         lateral = np.einsum("rk,rek->re", lateral_axis, parts)
@@ -371,9 +368,37 @@ def _touch(
     rise = he - hs
     d0, d1 = hs + t0 * rise, hs + t1 * rise
     nearest = np.where(inside, np.minimum(d0, d1), np.inf)
-    depth = nearest.min(axis=1)
-    if depth_only:
-        return depth
+    return t0, t1, l0, l1, d0, d1, nearest, nearest.min(axis=1), part_of
+
+
+def _depth(
+    parts: np.ndarray,
+    depth_axis: np.ndarray,
+    lateral_axis: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    tol: np.ndarray,
+) -> np.ndarray:
+    """How deep each jaw gets before it first touches its polygon (``_clip``)."""
+    return _clip(parts, depth_axis, lateral_axis, lo, hi, tol)[7]
+
+
+def _touch(
+    parts: np.ndarray,
+    depth_axis: np.ndarray,
+    lateral_axis: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    tol: np.ndarray,
+) -> _Touch:
+    """The first contact of each jaw with its polygon (``_clip``): every clipped end within
+    the tolerance of the nearest. Ties are decided by geometry alone (the extent of what
+    touches), never by vertex order."""
+    count, n = len(lo), parts.shape[1]
+    t0, t1, l0, l1, d0, d1, nearest, depth, part_of = _clip(
+        parts, depth_axis, lateral_axis, lo, hi, tol
+    )
+    slack = tol[:, None]
     # What touches is a few edges per jaw: resolve the ties on those alone.
     r, e = np.nonzero((nearest <= depth[:, None] + slack) & np.isfinite(nearest))
     limit, s = depth[r] + tol[r], tol[r]
@@ -488,9 +513,7 @@ class _Jaw:
             jaw = self.take(rows)
             base = _dot(jaw.origin, jaw.tangent)
             t = tol[rows]
-            under = _touch(
-                parts[rows], jaw.normal, jaw.tangent, base + jaw.a, base + jaw.b, t, True
-            )
+            under = _depth(parts[rows], jaw.normal, jaw.tangent, base + jaw.a, base + jaw.b, t)
             ok[rows] = under >= _dot(jaw.origin, jaw.normal) - t
         return ok
 
@@ -730,7 +753,7 @@ def jaw_faces(
     hi = lo + width
     faces = []
     for depth_axis, sign in ((d, 1.0), (-d, -1.0)):
-        depth = sign * _touch(parts, depth_axis, u, lo, hi, tol).depth
+        depth = sign * _depth(parts, depth_axis, u, lo, hi, tol)
         depth = np.where(np.isfinite(depth), depth, np.nan)
         faces.append(
             np.stack(
