@@ -1,5 +1,6 @@
 """``example/Trajopt`` through a real gateway and workers, on the recipe's robot datasets
-(Panda, and the planar robots with the kinematics service too)."""
+(Panda, the PR2 with the convex pieces its dataset ships, and the planar robots with the
+kinematics service too)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ TRAJOPT = ROOT / "services" / "trajopt" / "service.py"
 @pytest.fixture(scope="module")
 def trajopt(cluster: Cluster, robot_datasets: None) -> str:
     service = cluster.load(TRAJOPT)
-    for robot in ("Panda", "PlanarArm", "PointRobot"):
+    for robot in ("Panda", "PR2", "PlanarArm", "PointRobot"):
         cluster.worker(service, f"robot=robots/{robot}@1")
     return service
 
@@ -107,3 +108,14 @@ def test_start_in_collision_is_a_status(cluster: Cluster, trajopt: str):
     status, result = _error(cluster, trajopt, body)
     assert status == 200
     assert result["status"] == "start_in_collision" and result["collision_free"] is False
+
+
+def test_pr2_starts_beside_its_base_inside_the_base_hull(cluster: Cluster, trajopt: str):
+    """The PR2's forearm 4 cm from its base: inside the base's one convex hull, clear of the
+    pieces the dataset ships at /collision, so the worker plans instead of refusing."""
+    planner = brass.connect(f"{cluster.url}/services/{trajopt}", robot="robots/PR2")
+    start = np.array([-0.209, 1.05, -1.91, -1.699, -3.053, -0.105, -2.959])
+    goal = start + np.array([-0.3, -0.5, 0.0, 0.5, 0.0, 0.0, 0.0])
+    result = planner.plan("rightarm", start.tolist(), goal_joints=goal.tolist())
+    assert result.collision_free and result.goal_reached, (result.status, result.detail)
+    assert result.status in ("converged", "proven_free_margin_not_met")

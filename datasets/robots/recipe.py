@@ -1,13 +1,15 @@
 """Robot datasets from the ``example-robot-data`` wheel, and two planar robots shipped here.
 
     python datasets/robots/recipe.py                   # PR2, Panda, UR5, PlanarArm, PointRobot
-    python datasets/robots/recipe.py --robot Z1 --urdf z1_description/urdf/z1.urdf
+    python datasets/robots/recipe.py --robot Z1 --urdf z1_description/urdf/z1.urdf [--decompose]
     python datasets/robots/recipe.py --list            # the wheel's robot folders
 
 Each dataset holds the URDF at ``/model``, the SRDF at ``/srdf`` (where the robot has one),
 every mesh the URDF names under ``/packages/<package>/...`` (so ``package://`` paths resolve
 with ``packages/`` as the package directory) and, where the names differ from the SRDF's,
-``/manipulators`` (JSON aliases). Then it snapshots a version.
+``/manipulators`` (JSON aliases) and, at ``/collision``, the convex pieces of its collision
+meshes (``services/trajopt/decomposition.py``: computed once here for the robots above, with
+``--decompose`` for a new one; CoACD takes seconds to minutes). Then it snapshots a version.
 """
 
 from __future__ import annotations
@@ -34,12 +36,14 @@ ROBOTS: dict[str, dict[str, Any]] = {
             "rightarm": {"group": "right_arm", "tip": "r_gripper_tool_frame"},
             "leftarm": {"group": "left_arm", "tip": "l_gripper_tool_frame"},
         },
+        "collision": "collision/PR2.npz",
     },
     "Panda": {
         "urdf": "panda_description/urdf/panda.urdf",
         "srdf": "panda_description/srdf/panda.srdf",
+        "collision": "collision/Panda.npz",
     },
-    "UR5": {"urdf": "ur_description/urdf/ur5_robot.urdf"},
+    "UR5": {"urdf": "ur_description/urdf/ur5_robot.urdf", "collision": "collision/UR5.npz"},
     # Planar robots for the web demo, shipped beside this recipe (no meshes, no SRDF).
     "PlanarArm": {"urdf": "planar/PlanarArm.urdf", "local": True},
     "PointRobot": {"urdf": "planar/PointRobot.urdf", "local": True},
@@ -74,6 +78,9 @@ def files_of(robot: dict[str, Any], root: Path) -> dict[str, Path | bytes]:
         files["/srdf"] = root / robot["srdf"]
     if robot.get("manipulators"):
         files["/manipulators"] = json.dumps(robot["manipulators"], indent=1).encode()
+    collision = robot.get("collision")
+    if collision is not None:
+        files["/collision"] = collision if isinstance(collision, bytes) else HERE / collision
     for package, relative in sorted(set(_MESH.findall(urdf.read_text()))):
         if package != PACKAGE:
             raise ValueError(f"{urdf}: mesh in unknown package {package!r}")
@@ -83,6 +90,23 @@ def files_of(robot: dict[str, Any], root: Path) -> dict[str, Path | bytes]:
             raise FileNotFoundError(f"{urdf} names a missing mesh {relative}")
         files[f"/packages/{package}/{relative}"] = local
     return files
+
+
+def decompose(urdf: Path) -> bytes:
+    """The convex pieces of a URDF's collision meshes, as the trajopt service reads them."""
+    import importlib.util
+
+    import pinocchio as pin
+
+    path = HERE.parent.parent / "services" / "trajopt" / "decomposition.py"
+    spec = importlib.util.spec_from_file_location("decomposition", path)
+    module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
+    spec.loader.exec_module(module)  # type: ignore[union-attr]
+    model = pin.buildModelFromUrdf(str(urdf))
+    packages = [str(robots_root().parent.parent)]
+    geometry = pin.buildGeomFromUrdf(model, str(urdf), pin.GeometryType.COLLISION, packages)
+    print(f"decomposing the collision meshes of {urdf.name} (CoACD) ...", flush=True)
+    return bytes(module.save(module.build(geometry)))
 
 
 def build(name: str, robot: dict[str, Any], url: str | None, if_missing: bool) -> str:
@@ -96,6 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--robot", action="append", help="robot name (default: all known)")
     parser.add_argument("--urdf", help="URDF path inside the wheel's robots/, for a new robot")
     parser.add_argument("--srdf", help="SRDF path inside the wheel's robots/, for a new robot")
+    parser.add_argument(
+        "--decompose", action="store_true", help="for --urdf: ship its meshes' convex pieces"
+    )
     parser.add_argument("--if-missing", action="store_true", help="skip datasets that exist")
     parser.add_argument("--list", action="store_true", help="list the wheel's robot folders")
     args = parser.parse_args(argv)
@@ -108,6 +135,8 @@ def main(argv: list[str] | None = None) -> int:
             if not args.robot or len(args.robot) != 1:
                 parser.error("--urdf needs exactly one --robot NAME")
             robots[args.robot[0]] = {"urdf": args.urdf, "srdf": args.srdf}
+            if args.decompose:
+                robots[args.robot[0]]["collision"] = decompose(robots_root() / args.urdf)
         for name in args.robot or list(ROBOTS):
             if name not in robots:
                 parser.error(f"unknown robot {name!r}; known: {', '.join(robots)} (or give --urdf)")

@@ -1,12 +1,20 @@
 """Collision geometry of one manipulator among obstacles: signed distances with their gradients,
 and a certified check of straight-line motions.
 
-The robot's collision meshes become convex hulls once, at startup (coal's qhull): signed
-distances between convex shapes are what GJK/EPA give cheaply and what a linearisation needs.
-Pinocchio's geometry model is reduced to the manipulator's joints (the rest of the robot is
+Each collision mesh is held three ways (``RobotGeometry``): as loaded (the raw triangles, for
+coal's BVH distance), as its convex hull (one GJK query per pair: the broad phase) and as the
+convex pieces of a decomposition (``decomposition.py``, shipped by the robot dataset). A pair's
+signed distance is its hulls' unless the hulls come within ``REFINE_BELOW`` (or the gradient
+threshold asked for) of each other, when it is the least over the pieces' pairs: tight on
+concave links, at the price of the few pairs near contact. Every distance used is a lower
+bound on the raw meshes' (hulls and pieces contain the raw surface), so proofs stay sound.
+Whether a configuration is in collision at all is decided on the raw meshes: a start or goal
+that only a piece's or hull's slack touches is free.
+
+Pinocchio's geometry models are reduced to the manipulator's joints (the rest of the robot is
 fixed geometry); the pairs checked are the manipulator's links against every obstacle and
 against every other link, less the pairs the SRDF disables and adjacent links (which touch
-at their joint). Obstacles are added per call to a clone of the model, so calls share
+at their joint). Obstacles are added per call to clones of the models, so calls share
 nothing mutable.
 
 Signed distances ``sd`` come with coal's witness points and normal (from the link to the other
@@ -23,6 +31,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import coal
+import decomposition
 import numpy as np
 import pinocchio as pin
 
@@ -31,27 +40,70 @@ from brass.errors import InputError
 __all__ = [
     "CollisionModel",
     "Distances",
+    "RobotGeometry",
     "Scene",
-    "convex_geometry",
     "disabled_pairs",
     "obstacle_geometry",
+    "robot_geometry",
 ]
 
-_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 OBSTACLE_TYPES = ("box", "sphere", "cylinder", "mesh")
+REFINE_BELOW = 0.05  # m: hulls nearer than this are measured by their pieces
 
 
-def convex_geometry(model: pin.Model, urdf: str, package_dirs: list[str]) -> pin.GeometryModel:
-    """The robot's collision geometry with every mesh replaced by its convex hull."""
-    geometry = pin.buildGeomFromUrdf(
-        model, urdf, pin.GeometryType.COLLISION, package_dirs=package_dirs
-    )
-    for obj in geometry.geometryObjects:
+@dataclass
+class RobotGeometry:
+    """A robot's collision geometry three ways; ``raw`` and ``hulls`` hold the same objects in
+    the same order, ``pieces`` one or more per object (``piece_of``: the object's index)."""
+
+    raw: pin.GeometryModel
+    hulls: pin.GeometryModel
+    pieces: pin.GeometryModel
+    piece_of: list[int]
+    undecomposed: list[str]  # objects whose meshes had no pieces shipped (their hull serves)
+
+
+def robot_geometry(
+    model: pin.Model,
+    urdf: str,
+    package_dirs: list[str],
+    pieces: dict[str, list[np.ndarray]] | None = None,
+) -> RobotGeometry:
+    """The URDF's collision meshes as loaded, as convex hulls, and as the convex ``pieces``
+    (by mesh key, ``decomposition.load``) where given."""
+    raw = pin.buildGeomFromUrdf(model, urdf, pin.GeometryType.COLLISION, package_dirs=package_dirs)
+    hulls, parts = pin.GeometryModel(), pin.GeometryModel()
+    piece_of, undecomposed = [], []
+    for index, obj in enumerate(raw.geometryObjects):
         shape = obj.geometry
+        split: list[coal.CollisionGeometry] = []
         if isinstance(shape, coal.BVHModelBase):
-            shape.buildConvexHull(True, "Qt")
-            obj.geometry = shape.convex
-    return geometry
+            vertices, triangles = decomposition.mesh_arrays(shape)
+            found = (pieces or {}).get(decomposition.mesh_key(vertices, triangles))
+            if found is None:
+                undecomposed.append(obj.name)
+            elif len(found) > 1:
+                split = [_hull(points) for points in found]
+            hull = shape.clone()
+            hull.buildConvexHull(True, "Qt")
+            shape = hull.convex
+        hulls.addGeometryObject(_placed(obj, obj.name, shape))
+        for k, piece in enumerate(split or [shape]):
+            parts.addGeometryObject(_placed(obj, f"{obj.name}#{k}", piece))
+            piece_of.append(index)
+    return RobotGeometry(raw, hulls, parts, piece_of, undecomposed)
+
+
+def _placed(
+    obj: pin.GeometryObject, name: str, shape: coal.CollisionGeometry
+) -> pin.GeometryObject:
+    return pin.GeometryObject(name, obj.parentJoint, obj.parentFrame, obj.placement, shape)
+
+
+def _hull(points: np.ndarray) -> coal.ConvexBase:
+    vector = coal.StdVec_Vec3s()
+    vector.extend(list(np.asarray(points, dtype=float)))
+    return coal.Convex.convexHull(vector, False, "Qt")
 
 
 def disabled_pairs(srdf: str | None) -> set[frozenset[str]]:
@@ -70,14 +122,19 @@ class CollisionModel:
     def __init__(
         self,
         model: pin.Model,
-        geometry: pin.GeometryModel,
+        robot: RobotGeometry,
         joint_ids: tuple[int, ...],
         disabled: set[frozenset[str]],
     ) -> None:
         locked = [j for j in range(1, model.njoints) if j not in joint_ids]
-        self.model, self.geometry = pin.buildReducedModel(
-            model, geometry, locked, pin.neutral(model)
+        self.model, (self.geometry, self.raw, self.pieces) = pin.buildReducedModel(
+            model, [robot.hulls, robot.raw, robot.pieces], locked, pin.neutral(model)
         )
+        self.undecomposed = robot.undecomposed
+        # pieces_of[i]: the indices of object i's pieces.
+        self.pieces_of: list[list[int]] = [[] for _ in range(self.geometry.ngeoms)]
+        for piece, index in enumerate(robot.piece_of):
+            self.pieces_of[index].append(piece)
         joints = [self.model.joints[j] for j in range(1, self.model.njoints)]
         self.size = len(joints)
         self.idx_q = np.array([j.idx_q for j in joints])
@@ -109,6 +166,8 @@ class CollisionModel:
                 if self.model.parents[ja] == jb or self.model.parents[jb] == ja:
                     continue  # adjacent links touch at their joint
                 self.self_pairs.append((a, b))
+        # Each self pair's pairs of pieces, registered once (empty where neither is split).
+        self.piece_pairs = [self.add_piece_pairs(self.pieces, a, b) for a, b in self.self_pairs]
         self.radii = self._motion_radii(objects)
         self.hull_points = [_shape_points(o.geometry) for o in objects]
         # support[j, i]: whether joint i moves the body of joint j (row 0: the fixed world).
@@ -116,6 +175,20 @@ class CollisionModel:
         for j in range(1, self.model.njoints):
             for i in self.model.supports[j][1:]:
                 self.support[j, self.model.joints[i].idx_v] = 1.0
+
+    def add_piece_pairs(
+        self, pieces: pin.GeometryModel, a: int, b: int, b_pieces: list[int] | None = None
+    ) -> list[int]:
+        """Register the piece pairs of objects ``a`` and ``b`` (or of ``a`` and the pieces
+        ``b_pieces``) in ``pieces``; their indices, none when each side is one piece."""
+        first, second = self.pieces_of[a], b_pieces or self.pieces_of[b]
+        if len(first) * len(second) <= 1:
+            return []
+        start = len(pieces.collisionPairs)
+        for i in first:
+            for j in second:
+                pieces.addCollisionPair(pin.CollisionPair(i, j))
+        return list(range(start, len(pieces.collisionPairs)))
 
     def _motion_radii(self, objects: list[pin.GeometryObject]) -> np.ndarray:
         """For each joint, a bound on how far any point of the geometry it carries moves per
@@ -252,41 +325,98 @@ class Scene:
 
     def __init__(self, collision: CollisionModel, obstacles: list[dict[str, Any]]) -> None:
         self.collision = collision
-        geometry = collision.geometry.clone()
-        first = geometry.ngeoms
+        geometry, raw, pieces = (
+            g.clone() for g in (collision.geometry, collision.raw, collision.pieces)
+        )
+        first, first_piece = geometry.ngeoms, pieces.ngeoms
         for i, obstacle in enumerate(obstacles):
             shape = obstacle_geometry(obstacle, f"obstacles[{i}]")
             pose = pin.SE3(np.asarray(obstacle["pose"], dtype=float))
-            geometry.addGeometryObject(pin.GeometryObject(f"obstacle_{i}", 0, 0, pose, shape))
+            for model in (geometry, raw, pieces):
+                model.addGeometryObject(pin.GeometryObject(f"obstacle_{i}", 0, 0, pose, shape))
         pairs = [(a, first + i) for a in collision.moving for i in range(len(obstacles))]
         self.obstacle_count = len(pairs)
+        # refine[k]: pair k's piece pairs (empty: its hulls are its pieces).
+        refine = [
+            collision.add_piece_pairs(pieces, a, -1, [first_piece + i])
+            for a in collision.moving
+            for i in range(len(obstacles))
+        ]
         pairs += collision.self_pairs
+        refine += collision.piece_pairs
         for a, b in pairs:
             geometry.addCollisionPair(pin.CollisionPair(a, b))
+            raw.addCollisionPair(pin.CollisionPair(a, b))
         self.pairs = np.array(pairs, dtype=int).reshape(-1, 2)
-        self.geometry = geometry
+        self.refine = refine
+        self.refinable = np.array([bool(r) for r in refine], dtype=bool)
+        self.geometry, self.raw, self.pieces = geometry, raw, pieces
         self.data = collision.model.createData()
         self.geometry_data = pin.GeometryData(geometry)
-        for request in self.geometry_data.distanceRequests:
-            request.enable_signed_distance = True
+        self.raw_data = pin.GeometryData(raw)
+        self.pieces_data = pin.GeometryData(pieces)
+        for data in (self.geometry_data, self.pieces_data):
+            for request in data.distanceRequests:
+                request.enable_signed_distance = True
         joint_of = np.concatenate([collision.joint_of, np.zeros(len(obstacles), dtype=int)])
         self.joint_a = joint_of[self.pairs[:, 0]]
         self.joint_b = joint_of[self.pairs[:, 1]]
 
     def distances(self, values: np.ndarray, within: float | None = None) -> Distances:
-        """Signed distances of every pair at ``values``, and the gradients of those below
-        ``within`` (none when ``within`` is None)."""
+        """Signed distances of every pair at ``values`` (hulls, or pieces near contact), and
+        the gradients of those below ``within`` (none when ``within`` is None)."""
         model, data = self.collision.model, self.data
         q = self.collision.q(values)
         pin.computeDistances(model, data, self.geometry, self.geometry_data, q)
-        results = self.geometry_data.distanceResults
-        count = len(self.pairs)
-        sd = np.fromiter((r.min_distance for r in results), float, count)
-        obstacles = self.obstacle_count
+        results = list(self.geometry_data.distanceResults)
+        sd = np.fromiter((r.min_distance for r in results), float, len(self.pairs))
+        closer = np.flatnonzero(self.refinable & (sd < max(within or 0.0, REFINE_BELOW)))
+        if len(closer):
+            # computeDistances left the joints' placements in data: place the pieces.
+            pin.updateGeometryPlacements(model, data, self.pieces, self.pieces_data)
+            for k in closer:
+                best = None
+                for pair in self.refine[k]:
+                    found = pin.computeDistance(self.pieces, self.pieces_data, pair)
+                    if best is None or found.min_distance < best.min_distance:
+                        best = found
+                results[k] = best
+                sd[k] = best.min_distance
+        return self._summary(q, sd, results, within)
+
+    def raw_distances(self, values: np.ndarray) -> Distances:
+        """Distances between the raw meshes (coal's BVH distance; 0 or less in contact) for
+        the pairs whose pieces come within ``REFINE_BELOW``, and the pieces' (or hulls')
+        distance, a lower bound, for the rest; no gradients. Slower than ``distances``: the
+        truth that the hulls and pieces bound from below."""
+        found = self.distances(values)
+        sd = found.sd.copy()
+        closer = np.flatnonzero(sd < REFINE_BELOW)
+        if len(closer):
+            # distances() left the joints' placements in data: place the raw meshes.
+            collision = self.collision
+            pin.updateGeometryPlacements(collision.model, self.data, self.raw, self.raw_data)
+            for k in closer:
+                sd[k] = pin.computeDistance(self.raw, self.raw_data, int(k)).min_distance
+        return self._summary(np.empty(0), sd, None, None)
+
+    def colliding(self, values: np.ndarray) -> Distances | None:
+        """The raw meshes' distances where ``values`` is in collision; None where it is free
+        (decided on the hulls and pieces where they clear it, else on the raw meshes)."""
+        if self.distances(values).clearance > 0:
+            return None
+        found = self.raw_distances(values)
+        return found if found.clearance <= 0 else None
+
+    def _summary(
+        self, q: np.ndarray, sd: np.ndarray, results: Any, within: float | None
+    ) -> Distances:
+        obstacles, count = self.obstacle_count, len(sd)
         obstacle_min = float(sd[:obstacles].min()) if obstacles else math.inf
         self_min = float(sd[obstacles:].min()) if count > obstacles else math.inf
         near = np.empty(0, dtype=int) if within is None else np.flatnonzero(sd < within)
-        gradient = self._gradients(q, results, near) if len(near) else np.zeros((0, model.nv))
+        nv = self.collision.model.nv
+        gradient = self._gradients(q, results, near) if len(near) else np.zeros((0, nv))
         return Distances(sd, near, gradient, obstacle_min, self_min)
 
     def _gradients(self, q: np.ndarray, results: Any, near: np.ndarray) -> np.ndarray:
@@ -420,15 +550,18 @@ class Scene:
         at_b: Distances | None = None,
         max_depth: int = 12,
         deadline: float | None = None,
+        raw: bool = False,
     ) -> tuple[bool, float, list[float]]:
         """Whether the straight motion a -> b is collision-free, proven by subdivision: with
         clearances d_a, d_b at the ends and no point moving farther than L between them, the
         motion is free when L < d_a + d_b (2L for self pairs, where both links move).
         Returns (free, smallest clearance seen, where along the segment it found contact).
         Past ``deadline`` (``time.perf_counter()``) the pieces not yet proven count as
-        contact: the answer is never "free" without a proof."""
-        at_a = at_a or self.distances(a)
-        at_b = at_b or self.distances(b)
+        contact: the answer is never "free" without a proof. ``raw``: on the raw meshes
+        (slower; for what the hulls and pieces cannot prove)."""
+        measure = self.raw_distances if raw else self.distances
+        at_a = at_a or measure(a)
+        at_b = at_b or measure(b)
         smallest = min(at_a.clearance, at_b.clearance)
         contacts: list[float] = []
         stack = [(0.0, 1.0, a, b, at_a, at_b, 0)]
@@ -449,7 +582,7 @@ class Scene:
                 contacts.append((s0 + s1) / 2)  # not provable at this resolution: treat as contact
                 continue
             mid = (qa + qb) / 2
-            dm = self.distances(mid)
+            dm = measure(mid)
             smallest = min(smallest, dm.clearance)
             sm = (s0 + s1) / 2
             stack.append((sm, s1, mid, qb, dm, db, depth + 1))

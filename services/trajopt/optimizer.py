@@ -13,7 +13,9 @@ the box shrinks. When the steps stop paying, the penalty grows tenfold until eve
 satisfied.
 
 Nothing is called collision-free until it is proven: ``Scene.check_segment`` certifies each
-straight segment by subdivision with a bound on how far the links can move. A segment the
+straight segment by subdivision with a bound on how far the links can move, on the convex
+pieces of the links and, for a segment they cannot prove, on the raw meshes. The start and
+goal are in collision only if their raw meshes are. A segment the
 proof rejects gets swept-volume terms (the hull of each link over quarter-segments, TrajOpt's
 continuous cost) and point terms where contact was found, and the optimisation resumes.
 Initialisations: the straight line, then paths through seeded random via-points.
@@ -156,16 +158,17 @@ class Planner:
 
     def plan(self) -> PlanResult:
         began = self.started
-        first = self.scene.distances(self.start)
-        if first.clearance <= 0:
+        # In collision means on the raw meshes, never by a hull's or piece's slack.
+        contact = self.scene.colliding(self.start)
+        if contact is not None:
             result = self._stopped(self._straight(self._goal_guess(0)), START_IN_COLLISION, began)
-            result.detail = f"{self.scene.closest_pair(first)} at {first.clearance:.3g} m"
+            result.detail = f"{self.scene.closest_pair(contact)} in contact (raw meshes)"
             return result
         if self.goal.joints is not None:
-            at_goal = self.scene.distances(self.goal.joints)
-            if at_goal.clearance <= 0:
+            contact = self.scene.colliding(self.goal.joints)
+            if contact is not None:
                 result = self._stopped(self._straight(self.goal.joints), GOAL_IN_COLLISION, began)
-                result.detail = f"{self.scene.closest_pair(at_goal)} at {at_goal.clearance:.3g} m"
+                result.detail = f"{self.scene.closest_pair(contact)} in contact (raw meshes)"
                 return result
         best: PlanResult | None = None
         tries = 0
@@ -276,6 +279,8 @@ class Planner:
             trust = max(trust, INITIAL_TRUST)
         if proof is None:
             proof = self._prove(x)
+        if proof.contacts and proof.complete:
+            proof = self._prove_raw(x, proof)
         free = proof.complete and not proof.contacts
         reached = self._goal_error(x[-1]) <= GOAL_TOLERANCE
         closest = self._closest(x)
@@ -550,24 +555,42 @@ class Planner:
         """Check every segment (``Scene.check_segment``): where contact may be, and the
         smallest clearance seen. No contacts: the path is proven collision-free."""
         contacts: dict[int, list[float]] = {}
-        smallest = math.inf
+        clearances: dict[int, float] = {}
         for t in range(self.steps - 1):
             if time.perf_counter() > self.deadline:
-                return _Proof(contacts, smallest, complete=False)
-            free, clearance, places = self.scene.check_segment(
+                return _Proof(contacts, clearances, complete=False)
+            free, clearances[t], places = self.scene.check_segment(
                 x[t], x[t + 1], deadline=self.deadline
             )
-            smallest = min(smallest, clearance)
             if not free:
                 contacts[t] = places
-        return _Proof(contacts, smallest, complete=time.perf_counter() <= self.deadline)
+        return _Proof(contacts, clearances, complete=time.perf_counter() <= self.deadline)
+
+    def _prove_raw(self, x: np.ndarray, proof: _Proof) -> _Proof:
+        """The segments ``proof`` could not prove, checked again on the raw meshes: a path
+        that only the hulls' or pieces' slack touches is free."""
+        contacts: dict[int, list[float]] = {}
+        clearances = dict(proof.clearances)
+        for t, places in proof.contacts.items():
+            free, clearance, _ = self.scene.check_segment(
+                x[t], x[t + 1], deadline=self.deadline, raw=True
+            )
+            if free:
+                clearances[t] = clearance
+            else:
+                contacts[t] = places
+        return _Proof(contacts, clearances, complete=time.perf_counter() <= self.deadline)
 
 
 @dataclass(frozen=True)
 class _Proof:
     contacts: dict[int, list[float]]  # segment -> where along it contact may be
-    clearance: float
+    clearances: dict[int, float]  # segment -> the smallest clearance its check saw
     complete: bool = True  # False: the time limit came before every segment was checked
+
+    @property
+    def clearance(self) -> float:
+        return min(self.clearances.values(), default=math.inf)
 
 
 def _rank(result: PlanResult) -> tuple[bool, bool, float]:

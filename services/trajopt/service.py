@@ -3,15 +3,17 @@ sequential convex optimisation in the style of TrajOpt (see optimizer.py)."""
 
 from __future__ import annotations
 
+import sys
 import time
 from typing import Any
 
+import decomposition
 import numpy as np
+from collision import CollisionModel, disabled_pairs, robot_geometry
+from optimizer import Goal, Planner
 
 # robot.py and chain.py (loading robot models) are the kinematics service's, shared here as
 # symbolic links: one source, and an image of this folder holds copies of them.
-from collision import CollisionModel, convex_geometry, disabled_pairs
-from optimizer import Goal, Planner
 from robot import Robot, load_overrides
 
 from brass import (
@@ -52,7 +54,9 @@ class Trajopt(Service):
     boxes (``size``: full side lengths), spheres (``radius``), cylinders along their local z
     (``radius``, ``length``) and meshes (``vertices``; checked as their convex hull, so split
     a concave obstacle into convex pieces), each placed by a 4x4 ``pose`` in the robot's root
-    frame."""
+    frame. The robot's own links are checked as the convex pieces the dataset ships at
+    ``/collision`` (one hull per link without it), and whether a configuration is in
+    collision is decided on the raw meshes."""
 
     @startup
     def load_robot(self) -> None:
@@ -68,8 +72,17 @@ class Trajopt(Service):
             package_dirs=packages,
             manipulators=load_overrides(overrides) if overrides.exists() else None,
         )
-        # Convex hulls of every collision mesh, once; each manipulator's reduced model.
-        geometry = convex_geometry(self.robot.model, urdf, packages)
+        # Hulls and convex pieces of every collision mesh, once (the pieces as the dataset
+        # ships them at /collision); each manipulator's reduced model.
+        shipped = dataset.root / "collision"
+        pieces = decomposition.load(shipped) if shipped.exists() else None
+        geometry = robot_geometry(self.robot.model, urdf, packages, pieces)
+        if geometry.undecomposed:
+            print(
+                f"trajopt: no convex pieces shipped for {', '.join(geometry.undecomposed)}: "
+                "one hull each (see datasets/robots/recipe.py --decompose)",
+                file=sys.stderr,
+            )
         disabled = disabled_pairs(srdf)
         self.collision = {
             name: CollisionModel(self.robot.model, geometry, m.joint_ids, disabled)
@@ -148,7 +161,7 @@ class Trajopt(Service):
                 solved = chain.inverse(
                     target, guess, 1e-5, 1e-5, 0.02, rng, position_only=position_only
                 )
-                if solved.success and scene.distances(solved.joints).clearance > 0:
+                if solved.success and scene.colliding(solved.joints) is None:
                     candidates.append(solved.joints)
                 if len(candidates) >= 3:
                     break

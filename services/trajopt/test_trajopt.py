@@ -10,13 +10,15 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from brass.errors import InputError
 
 HERE = Path(__file__).resolve().parent
 sys.path[:0] = [str(HERE)]
-from collision import CollisionModel, Scene, convex_geometry, disabled_pairs  # noqa: E402
+import decomposition  # noqa: E402
+from collision import CollisionModel, Scene, disabled_pairs, robot_geometry  # noqa: E402
 from optimizer import MARGIN_NOT_MET, STATUSES, TIMED_OUT, Goal, Planner  # noqa: E402
 from robot import Robot  # noqa: E402
 
@@ -36,7 +38,9 @@ def _collision(name: str, manipulator: str = "arm") -> tuple[Robot, CollisionMod
     packages = [str(recipe.robots_root().parent.parent)]
     robot = Robot(urdf, srdf, package_dirs=packages, manipulators=spec.get("manipulators"))
     joints = robot.manipulator(manipulator).joint_ids
-    geometry = convex_geometry(robot.model, urdf, packages)
+    shipped = spec.get("collision")
+    pieces = decomposition.load(recipe.HERE / shipped) if shipped else None
+    geometry = robot_geometry(robot.model, urdf, packages, pieces)
     return robot, CollisionModel(robot.model, geometry, joints, disabled_pairs(srdf))
 
 
@@ -228,3 +232,85 @@ def test_a_proven_path_closer_than_the_margin_says_so_and_names_the_pair(point: 
     assert result.collision_free and result.goal_reached
     assert result.status == MARGIN_NOT_MET and result.status in STATUSES
     assert "body / obstacle" in result.detail and "0.015" in result.detail
+
+
+# The PR2's right forearm beside its base, 4 cm clear on the raw meshes: inside the base's
+# (concave) hull, clear of its convex pieces.
+PR2_BESIDE_BASE = [-0.209, 1.05, -1.91, -1.699, -3.053, -0.105, -2.959]
+
+
+@pytest.fixture(scope="module")
+def pr2() -> tuple[Robot, CollisionModel]:
+    return _collision("PR2", "rightarm")
+
+
+def _every_pair(scene: Scene, geometry, values: np.ndarray) -> np.ndarray:
+    """Distances of every pair of ``geometry`` (scene.geometry: hulls; scene.raw: the raw
+    meshes), straight from Pinocchio and coal."""
+    collision = scene.collision
+    data = pin.GeometryData(geometry)
+    pin.computeDistances(
+        collision.model, collision.model.createData(), geometry, data, collision.q(values)
+    )
+    return np.array([r.min_distance for r in data.distanceResults])
+
+
+def _raw_contact_free(scene: Scene, path: np.ndarray, per_segment: int = 100) -> bool:
+    collision = scene.collision
+    data, geometry_data = collision.model.createData(), pin.GeometryData(scene.raw)
+    s = np.linspace(0, 1, per_segment + 1)[:, None]
+    return not any(
+        pin.computeCollisions(collision.model, data, scene.raw, geometry_data, collision.q(q), True)
+        for a, b in itertools.pairwise(path)
+        for q in (1 - s) * a + s * b
+    )
+
+
+def test_a_start_inside_a_hull_but_clear_of_the_mesh_is_planned_from(pr2):
+    _, collision = pr2
+    assert not collision.undecomposed  # the recipe ships the PR2's pieces
+    scene = collision.scene([])
+    start = np.array(PR2_BESIDE_BASE)
+    assert _every_pair(scene, scene.geometry, start).min() < -0.03  # one hull per link
+    assert _every_pair(scene, scene.raw, start).min() > 0.03
+    assert scene.distances(start).clearance > 0.02  # the pieces see the gap
+    assert scene.colliding(start) is None
+    goal = start + np.array([-0.3, -0.5, 0.0, 0.5, 0.0, 0.0, 0.0])  # up and away
+    assert np.all((goal >= collision.lower) & (goal <= collision.upper))
+    result = _plan(scene, start, goal)
+    assert result.status != "start_in_collision"
+    assert result.collision_free and result.goal_reached, (result.status, result.detail)
+    assert _raw_contact_free(scene, result.trajectory)
+
+
+def test_pieces_and_hulls_never_overstate_the_raw_distance(pr2):
+    """Soundness of every proof: each pair's distance is a lower bound on its raw meshes'."""
+    _, collision = pr2
+    scene = collision.scene([_box(0.6, -0.3, 0.8, [0.3, 0.3, 0.3])])
+    rng = np.random.default_rng(3)
+    lower = np.where(np.isfinite(collision.lower), collision.lower, -np.pi)
+    upper = np.where(np.isfinite(collision.upper), collision.upper, np.pi)
+    refined = 0
+    for _ in range(60):
+        q = rng.uniform(lower, upper)
+        pieces, raw = scene.distances(q).sd, _every_pair(scene, scene.raw, q)
+        separated = raw > 0
+        assert np.all(pieces[separated] <= raw[separated] + 1e-6)
+        near = scene.raw_distances(q).sd < 0.05  # exact on the raw meshes near contact
+        assert np.allclose(scene.raw_distances(q).sd[near], raw[near], atol=1e-9)
+        refined += int(np.sum(scene.refinable & (pieces < 0.05)))
+    assert refined > 0  # some pairs were measured by their pieces
+
+
+def test_a_start_whose_raw_meshes_touch_is_refused_naming_the_pair(pr2):
+    _, collision = pr2
+    start = np.array(PR2_BESIDE_BASE)
+    pose = np.eye(4)
+    scene = collision.scene([])
+    pin.forwardKinematics(collision.model, scene.data, collision.q(start))
+    wrist = scene.data.oMi[collision.model.njoints - 2].translation
+    pose[:3, 3] = wrist
+    blocked = collision.scene([{"type": "sphere", "pose": pose, "radius": 0.05}])
+    result = _plan(blocked, start, start + 0.1)
+    assert result.status == "start_in_collision"
+    assert "obstacle 0" in result.detail and "raw meshes" in result.detail
