@@ -14,7 +14,9 @@ Problems: start and goal configurations drawn by inverse kinematics to random ti
 two regions of the scene (random seeds), each kept only when it is 3 cm clear of everything
 (on the links' hulls for ``standard``, as before; on the raw meshes for ``hard``, so the hulls'
 slack is the planner's problem), the two tips 20 cm apart or more; every fourth problem asks
-for the goal's full tip pose instead of its joints. Success = the plan reaches the goal (1e-3)
+for the goal's full tip pose instead of its joints. ``hard`` draws the IK seeds within one
+turn of zero (a UR5's joints span two turns each way; seeds across them make problems that
+turn a joint by 10 rad). Success = the plan reaches the goal (1e-3)
 and an independent dense check finds it collision-free: ``standard`` checks 100 interpolated
 configurations per segment on the hulls; ``hard`` checks joint limits and 100 per segment with
 coal's collision test on the raw meshes, and plans the planner calls collision-free again at
@@ -41,6 +43,7 @@ import numpy as np
 import pinocchio as pin
 
 import brass
+from brass.errors import BrassError
 from brass.service import DataResource
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -219,7 +222,10 @@ def sample(
     raw meshes; or None."""
     target = np.eye(4)
     target[:3, 3] = [rng.uniform(*span) for span in region]
-    seed = rng.uniform(chain.sample_lower, chain.sample_upper)
+    lower, upper = chain.sample_lower, chain.sample_upper
+    if raw:  # hard suite: seeds within one turn (a UR5's joints span two each way)
+        lower, upper = np.maximum(lower, -np.pi), np.minimum(upper, np.pi)
+    seed = rng.uniform(lower, upper)
     solved = chain.inverse(target, seed, 1e-4, 1.0, 0.01, rng, position_only=True)
     if not solved.success:
         return None
@@ -418,7 +424,17 @@ def report(
     over, statuses = [], Counter()
     for i, problem in enumerate(suite):
         began = time.perf_counter()
-        result = call(problem, limit, margin)
+        try:
+            result = call(problem, limit, margin)
+        except BrassError as exc:  # in process; through the service, a 400
+            result = {
+                "trajectory": np.array([problem["start"]]),
+                "time_s": time.perf_counter() - began,
+                "status": f"error: {exc}",
+                "iterations": 0,
+                "collision_free": False,
+                "goal_reached": False,
+            }
         over.append(result["time_s"] - limit)
         statuses[result["status"]] += 1
         times.append(time.perf_counter() - began)

@@ -43,7 +43,11 @@ ROBOTS: dict[str, dict[str, Any]] = {
         "srdf": "panda_description/srdf/panda.srdf",
         "collision": "collision/Panda.npz",
     },
-    "UR5": {"urdf": "ur_description/urdf/ur5_robot.urdf", "collision": "collision/UR5.npz"},
+    "UR5": {
+        "urdf": "ur_description/urdf/ur5_robot.urdf",
+        "srdf": "ur_description/srdf/ur5.srdf",  # only its disabled pairs: no groups
+        "collision": "collision/UR5.npz",
+    },
     # Planar robots for the web demo, shipped beside this recipe (no meshes, no SRDF).
     "PlanarArm": {"urdf": "planar/PlanarArm.urdf", "local": True},
     "PointRobot": {"urdf": "planar/PointRobot.urdf", "local": True},

@@ -6,7 +6,9 @@ coal's BVH distance), as its convex hull (one GJK query per pair: the broad phas
 convex pieces of a decomposition (``decomposition.py``, shipped by the robot dataset). A pair's
 signed distance is its hulls' unless the hulls come within ``REFINE_BELOW`` (or the gradient
 threshold asked for) of each other, when it is the least over the pieces' pairs: tight on
-concave links, at the price of the few pairs near contact. Every distance used is a lower
+concave links, at the price of the few pairs near contact. The optimiser gets one term per
+pair of pieces near contact (each smooth, as TrajOpt treats compound shapes), not their
+minimum, whose gradient jumps where the nearest pieces change. Every distance used is a lower
 bound on the raw meshes' (hulls and pieces contain the raw surface), so proofs stay sound.
 Whether a configuration is in collision at all is decided on the raw meshes: a start or goal
 that only a piece's or hull's slack touches is free.
@@ -310,7 +312,8 @@ class Distances:
     joints) of the pairs nearer than the threshold asked for."""
 
     sd: np.ndarray  # (m,) every pair
-    near: np.ndarray  # indices of the pairs with gradients
+    near: np.ndarray  # per gradient row, its pair (a pair measured by pieces may have several)
+    near_sd: np.ndarray  # per gradient row, its signed distance
     gradient: np.ndarray  # (len(near), k)
     obstacle_min: float  # over link-obstacle pairs (inf without obstacles)
     self_min: float  # over self pairs
@@ -371,18 +374,17 @@ class Scene:
         results = list(self.geometry_data.distanceResults)
         sd = np.fromiter((r.min_distance for r in results), float, len(self.pairs))
         closer = np.flatnonzero(self.refinable & (sd < max(within or 0.0, REFINE_BELOW)))
+        pieces: dict[int, list[Any]] = {}
         if len(closer):
             # computeDistances left the joints' placements in data: place the pieces.
             pin.updateGeometryPlacements(model, data, self.pieces, self.pieces_data)
             for k in closer:
-                best = None
-                for pair in self.refine[k]:
-                    found = pin.computeDistance(self.pieces, self.pieces_data, pair)
-                    if best is None or found.min_distance < best.min_distance:
-                        best = found
-                results[k] = best
-                sd[k] = best.min_distance
-        return self._summary(q, sd, results, within)
+                found = [
+                    pin.computeDistance(self.pieces, self.pieces_data, p) for p in self.refine[k]
+                ]
+                pieces[int(k)] = found
+                sd[k] = min(r.min_distance for r in found)
+        return self._summary(q, sd, results, pieces, within)
 
     def raw_distances(self, values: np.ndarray) -> Distances:
         """Distances between the raw meshes (coal's BVH distance; 0 or less in contact) for
@@ -398,7 +400,7 @@ class Scene:
             pin.updateGeometryPlacements(collision.model, self.data, self.raw, self.raw_data)
             for k in closer:
                 sd[k] = pin.computeDistance(self.raw, self.raw_data, int(k)).min_distance
-        return self._summary(np.empty(0), sd, None, None)
+        return self._summary(np.empty(0), sd, None, {}, None)
 
     def colliding(self, values: np.ndarray) -> Distances | None:
         """The raw meshes' distances where ``values`` is in collision; None where it is free
@@ -409,24 +411,43 @@ class Scene:
         return found if found.clearance <= 0 else None
 
     def _summary(
-        self, q: np.ndarray, sd: np.ndarray, results: Any, within: float | None
+        self,
+        q: np.ndarray,
+        sd: np.ndarray,
+        results: Any,
+        pieces: dict[int, list[Any]],
+        within: float | None,
     ) -> Distances:
+        """Per-pair minima, and a gradient row for each pair below ``within``: for a pair
+        measured by its pieces, one row per pair of pieces below it (each smooth, as TrajOpt
+        treats compound shapes; their minimum is not)."""
         obstacles, count = self.obstacle_count, len(sd)
         obstacle_min = float(sd[:obstacles].min()) if obstacles else math.inf
         self_min = float(sd[obstacles:].min()) if count > obstacles else math.inf
-        near = np.empty(0, dtype=int) if within is None else np.flatnonzero(sd < within)
         nv = self.collision.model.nv
-        gradient = self._gradients(q, results, near) if len(near) else np.zeros((0, nv))
-        return Distances(sd, near, gradient, obstacle_min, self_min)
+        if within is None:
+            return Distances(
+                sd, np.empty(0, dtype=int), np.empty(0), np.zeros((0, nv)), obstacle_min, self_min
+            )
+        rows, chosen = [], []
+        for k in np.flatnonzero(sd < within):
+            for result in pieces.get(int(k), (results[k],)):
+                if result.min_distance < within:
+                    rows.append(k)
+                    chosen.append(result)
+        near = np.array(rows, dtype=int)
+        near_sd = np.array([r.min_distance for r in chosen])
+        gradient = self._gradients(q, chosen, near) if rows else np.zeros((0, nv))
+        return Distances(sd, near, near_sd, gradient, obstacle_min, self_min)
 
-    def _gradients(self, q: np.ndarray, results: Any, near: np.ndarray) -> np.ndarray:
-        """Rows d sd / dq for the pairs ``near``, vectorised over pairs: with the joints'
-        Jacobians in the world frame (spatial velocity at the origin: v + w x p at point p),
-        n . v_p = n . v + (p x n) . w, restricted to the joints that move the body."""
+    def _gradients(self, q: np.ndarray, chosen: list[Any], near: np.ndarray) -> np.ndarray:
+        """Rows d sd / dq for the distance results ``chosen`` of the pairs ``near``,
+        vectorised: with the joints' Jacobians in the world frame (spatial velocity at the
+        origin: v + w x p at point p), n . v_p = n . v + (p x n) . w, restricted to the joints
+        that move the body."""
         model, data = self.collision.model, self.data
         pin.computeJointJacobians(model, data, q)
         linear, angular = data.J[:3], data.J[3:]
-        chosen = [results[int(k)] for k in near]
         normal = np.array([r.normal for r in chosen])
         point_a = np.array([r.getNearestPoint1() for r in chosen])
         point_b = np.array([r.getNearestPoint2() for r in chosen])
@@ -466,16 +487,17 @@ class Scene:
         request, result = coal.DistanceRequest(), coal.DistanceResult()
         request.enable_signed_distance = True
         sds, normals, supports, links = [], [], [], []
+        swept_hulls: dict[int, tuple[list[np.ndarray], coal.ConvexBase]] = {}
         for k in candidates:
             a, b = int(self.pairs[k, 0]), int(self.pairs[k, 1])
-            local = collision.hull_points[a]
-            ends = [
-                p.rotation @ local.T + p.translation[:, None]
-                for p in (placements[0][a], placements[1][a])
-            ]
-            points = coal.StdVec_Vec3s()
-            points.extend(list(np.hstack(ends).T))
-            hull = coal.Convex.convexHull(points, False, "Qt")
+            if a not in swept_hulls:  # one per link, for every obstacle near it
+                local = collision.hull_points[a]
+                placed = [
+                    p.rotation @ local.T + p.translation[:, None]
+                    for p in (placements[0][a], placements[1][a])
+                ]
+                swept_hulls[a] = (placed, _hull(np.hstack(placed).T))
+            ends, hull = swept_hulls[a]
             other = placements[0][b]
             result.clear()
             sd = coal.distance(

@@ -3,14 +3,15 @@ IJRR 2014).
 
 The variables are the waypoints q_1 .. q_{T-1} (q_0 is the start; with a joint goal, q_{T-1}
 is fixed too). The cost is the sum of squared joint steps. Collisions enter as hinge penalties
-max(0, margin - sd) on the signed distance of every checked pair near contact, at each
-waypoint and at points between waypoints (q_t + s (q_{t+1} - q_t)); a pose goal enters as the
-l1 norm of the pose error. Both are made exact by the l1 penalty method: each convex
-subproblem linearises sd (through the witness points' Jacobians) and the pose error, adds a
-box trust region, and is solved as a sparse QP by OSQP; a step is accepted when the true
-merit improves by at least a quarter of what the model promised (the box then grows), else
-the box shrinks. When the steps stop paying, the penalty grows tenfold until every penalty is
-satisfied.
+max(0, m - sd) on the signed distance of every checked pair near contact, at each waypoint
+and at points between waypoints (q_t + s (q_{t+1} - q_t)), where m is the safety margin but at
+least MIN_AIM (a path that only grazes cannot be proven; the status still measures the margin
+asked for); a pose goal enters as the l1 norm of the pose error. Both are made exact by the
+l1 penalty method: each convex subproblem linearises sd (through the witness points'
+Jacobians) and the pose error, adds a box trust region, and is solved as a sparse QP by OSQP;
+a step is accepted when the true merit improves by at least a quarter of what the model
+promised (the box then grows), else the box shrinks. When the steps stop paying, the penalty
+grows tenfold until every penalty is satisfied.
 
 Nothing is called collision-free until it is proven: ``Scene.check_segment`` certifies each
 straight segment by subdivision with a bound on how far the links can move, on the convex
@@ -54,10 +55,12 @@ MAX_PENALTY_GROWTHS = 4
 CONSTRAINT_TOLERANCE = 1e-4
 MAX_ITERATIONS = 60  # convex subproblems per initialisation
 NEAR_BUFFER = 0.05  # m: pairs within margin + this are linearised
+MIN_AIM = 0.01  # m: the clearance the penalties aim for when the safety margin is smaller
 GOAL_TOLERANCE = 1e-3  # m and rad
 VIA_POINT_TRIES = 5
 SWEEP_PIECES = 4  # swept-volume terms per segment that failed a proof
 STALL_FRACTION = 0.8  # grow the penalty only while each growth cuts the violation by 20%
+QP_TOLERANCE = 1e-4  # OSQP's absolute and relative tolerances (1e-5: 1.5x slower, no better)
 _INFINITY = 1e20
 
 # What a plan's status says: one word each (``PlanResult.detail`` says more).
@@ -141,7 +144,10 @@ class Planner:
         self.start = start
         self.goal = goal
         self.steps = n_steps
-        self.margin = margin
+        self.margin = margin  # what the status holds the path to
+        # What the penalties aim for: a path that only grazes (margin 0) cannot be proven,
+        # since the proof needs clearance at the ends of each piece it checks.
+        self.aim = max(margin, MIN_AIM)
         self.started = time.perf_counter() if started is None else started
         self.deadline = self.started + time_limit_s
         self.rng = np.random.default_rng(seed)
@@ -218,11 +224,12 @@ class Planner:
         """The straight line, then paths through seeded random via-points (as TrajOpt's
         multiple initialisations); for a pose goal, each ends at another IK solution."""
         paths = [self._straight(self._goal_guess(0))]
-        sample_lower = np.where(np.isfinite(self.lower), self.lower, -np.pi)
-        sample_upper = np.where(np.isfinite(self.upper), self.upper, np.pi)
         for attempt in range(VIA_POINT_TRIES):
             end = self._goal_guess(attempt + 1)
             middle = (self.start + end) / 2
+            # Within half a turn of the middle (a UR5's joints span two turns each way).
+            sample_lower = np.maximum(self.lower, middle - np.pi)
+            sample_upper = np.minimum(self.upper, middle + np.pi)
             if attempt < 2:
                 via = middle + self.rng.normal(0.0, 0.6, self.k)
             else:
@@ -349,7 +356,7 @@ class Planner:
     def _terms(self, x: np.ndarray, extra: dict[int, set[float]]) -> _Terms:
         """Linearised collision terms at every waypoint but the start, at the sampled points
         between waypoints, and of the swept volumes of the segments that failed a proof."""
-        within = self.margin + NEAR_BUFFER
+        within = self.aim + NEAR_BUFFER
         k = self.k
         first, second, sds, grads_first, grads_second = [], [], [], [], []
 
@@ -366,11 +373,11 @@ class Planner:
             found = self.scene.distances(x[t], within if t else None)
             waypoints.append(found)
             if t:
-                add(t, t, found.sd[found.near], found.gradient, np.zeros_like(found.gradient))
+                add(t, t, found.near_sd, found.gradient, np.zeros_like(found.gradient))
         for t, places in extra.items():
             for s in sorted(places):
                 found = self.scene.distances((1 - s) * x[t] + s * x[t + 1], within)
-                add(t, t + 1, found.sd[found.near], (1 - s) * found.gradient, s * found.gradient)
+                add(t, t + 1, found.near_sd, (1 - s) * found.gradient, s * found.gradient)
         for t in sorted(self.swept):
             # Hulls of a rotating link at two ends miss the bulge of its arc: sweep the
             # segment in SWEEP_PIECES pieces, each gradient carried back to q_t and q_t+1.
@@ -414,14 +421,19 @@ class Planner:
         return float(np.abs(self._pose_error(q)).max())
 
     def _merit(self, x: np.ndarray, terms: _Terms, penalty: float) -> float:
-        hinge = np.maximum(0.0, self.margin - terms.sd).sum()
+        hinge = np.maximum(0.0, self.aim - terms.sd).sum()
         merit = self._smoothness(x) + penalty * hinge
         if self.goal.joints is None:
             merit += penalty * np.abs(self._pose_error(x[-1])).sum()
         return float(merit)
 
     def _violation(self, x: np.ndarray, terms: _Terms) -> float:
-        worst = float(np.maximum(0.0, self.margin - terms.sd).max(initial=0.0))
+        """The largest penalty violation the optimisation can change: terms at a fixed
+        waypoint alone (a joint goal nearer than the margin to something) do not count."""
+        movable = ((terms.first >= 1) & (terms.first <= self.free)) | (
+            (terms.second >= 1) & (terms.second <= self.free)
+        )
+        worst = float(np.maximum(0.0, self.aim - terms.sd[movable]).max(initial=0.0))
         if self.goal.joints is None:
             worst = max(worst, float(np.abs(self._pose_error(x[-1])).max()))
         return worst
@@ -488,7 +500,7 @@ class Planner:
             blocks_rows.append(term_rows)
             blocks_cols.append(n_step + np.arange(m))
             blocks_vals.append(np.ones(m))
-            lower_bounds.append(self.margin - terms.sd)
+            lower_bounds.append(self.aim - terms.sd)
             upper_bounds.append(np.full(m, _INFINITY))
             row += m
         if pose_rows:
@@ -520,8 +532,8 @@ class Planner:
             np.concatenate(lower_bounds),
             np.concatenate(upper_bounds),
             verbose=False,
-            eps_abs=1e-5,
-            eps_rel=1e-5,
+            eps_abs=QP_TOLERANCE,
+            eps_rel=QP_TOLERANCE,
             polishing=False,
             max_iter=4000,
         )
@@ -543,7 +555,7 @@ class Planner:
             ):
                 delta = candidate[waypoint] - x[waypoint]
                 moved += np.einsum("ij,ij->i", gradient, delta)
-            model += penalty * np.maximum(0.0, self.margin - terms.sd - moved).sum()
+            model += penalty * np.maximum(0.0, self.aim - terms.sd - moved).sum()
         if pose_rows:
             linear = h + dh @ (candidate[-1] - x[-1])
             model += penalty * np.abs(linear).sum()

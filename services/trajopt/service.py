@@ -45,6 +45,7 @@ Obstacle = Record(
     faces=Optional[Array("int64", (None, 3))],
 )
 MAX_OBSTACLES = 500
+IK_ATTEMPTS = 200  # inverse kinematics runs for a pose goal, until three are collision-free
 
 
 @data_resource("robot", type="binary")
@@ -155,21 +156,27 @@ class Trajopt(Service):
                 target[:3, 3] = goal_position
             position_only = goal_pose is None
             rng = np.random.default_rng(seed)
-            candidates = []
-            for attempt in range(6):
+            candidates, colliding = [], []
+            for attempt in range(IK_ATTEMPTS):
+                if attempt and time.perf_counter() - started > time_limit_s / 4:
+                    break
                 guess = start if attempt == 0 else None
                 solved = chain.inverse(
                     target, guess, 1e-5, 1e-5, 0.02, rng, position_only=position_only
                 )
-                if solved.success and scene.colliding(solved.joints) is None:
-                    candidates.append(solved.joints)
+                if solved.success:
+                    free = scene.colliding(solved.joints) is None
+                    (candidates if free else colliding).append(solved.joints)
                 if len(candidates) >= 3:
                     break
-            if not candidates:
+            if not candidates and not colliding:
                 raise InputError(
                     "goal_pose" if goal_pose is not None else "goal_position",
-                    "no collision-free inverse kinematics solution reaches it",
+                    "no inverse kinematics solution reaches it (within the joint limits)",
                 )
+            # Solutions in collision still seed paths: the pose goal is a penalty, so the
+            # optimiser may move the end out of contact (the proof decides the status).
+            candidates = candidates or colliding[:3]
             goal = Goal(
                 pose=target,
                 position_only=position_only,

@@ -314,3 +314,32 @@ def test_a_start_whose_raw_meshes_touch_is_refused_naming_the_pair(pr2):
     result = _plan(blocked, start, start + 0.1)
     assert result.status == "start_in_collision"
     assert "obstacle 0" in result.detail and "raw meshes" in result.detail
+
+
+def test_gradients_of_pairs_measured_by_their_pieces_match_finite_differences():
+    """A UR5 (7 of its 8 meshes split into pieces) near a box: each pair of pieces below the
+    threshold is its own row, smooth while they are apart, so its gradient matches the finite
+    difference."""
+    _, collision = _collision("UR5")
+    scene = collision.scene([_box(0.4, 0.1, 0.3, [0.1, 0.1, 0.1])])
+    rng = np.random.default_rng(2)
+    errors, pieces_rows = [], 0
+    for _ in range(30):
+        q = rng.uniform(-np.pi, np.pi, collision.size)
+        found = scene.distances(q, within=0.1)
+        columns = []
+        for j in range(collision.size):
+            step = np.zeros(collision.size)
+            step[j] = 1e-5
+            ahead, behind = scene.distances(q + step, 0.1), scene.distances(q - step, 0.1)
+            if not (
+                np.array_equal(ahead.near, found.near) and np.array_equal(behind.near, found.near)
+            ):
+                break  # a row crossed the threshold: compare elsewhere
+            columns.append((ahead.near_sd - behind.near_sd) / 2e-5)
+        else:
+            apart = found.near_sd > 1e-3  # separated: GJK's distance is smooth there
+            errors += list(np.abs(np.array(columns).T - found.gradient)[apart].max(axis=1))
+            pieces_rows += int(np.sum(scene.refinable[found.near[apart]]))
+    assert pieces_rows > 20
+    assert np.median(errors) < 1e-5 and np.percentile(errors, 80) < 1e-3
