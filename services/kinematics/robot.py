@@ -51,9 +51,6 @@ class Robot:
         # Scratch space for forward(), one per thread: creating it per call cost more than
         # the kinematics (~150 us for the PR2). It holds nothing between calls that matters.
         self._scratch = threading.local()
-        # Scratch space for forward(), one per thread: creating it per call cost more than
-        # the kinematics (~150 us for the PR2). It holds nothing between calls that matters.
-        self._scratch = threading.local()
         self.name = self.model.name
         self.package_dirs = package_dirs or []
         groups, effectors = _read_srdf(srdf) if srdf else ({}, {})

@@ -19,7 +19,8 @@ pieces of the links and, for a segment they cannot prove, on the raw meshes. The
 goal are in collision only if their raw meshes are. A segment the
 proof rejects gets swept-volume terms (the hull of each link over quarter-segments, TrajOpt's
 continuous cost) and point terms where contact was found, and the optimisation resumes.
-Initialisations: the straight line, then paths through seeded random via-points.
+Initialisations: the straight line, then paths through seeded random via-points (the later
+ones the clearest of several candidates), each tried only if the ones before it failed.
 
 A plan ends with one status word (STATUSES) and a detail naming the closest pair. The time
 limit is checked between SQP iterations, between initialisations and inside the proof, which
@@ -31,6 +32,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,6 +60,7 @@ NEAR_BUFFER = 0.05  # m: pairs within margin + this are linearised
 MIN_AIM = 0.01  # m: the clearance the penalties aim for when the safety margin is smaller
 GOAL_TOLERANCE = 1e-3  # m and rad
 VIA_POINT_TRIES = 5
+VIA_POINT_CANDIDATES = 24  # random via points scored for each of the later initialisations
 SWEEP_PIECES = 4  # swept-volume terms per segment that failed a proof
 STALL_FRACTION = 0.8  # grow the penalty only while each growth cuts the violation by 20%
 QP_TOLERANCE = 1e-4  # OSQP's absolute and relative tolerances (1e-5: 1.5x slower, no better)
@@ -220,10 +223,12 @@ class Planner:
         s = np.linspace(0.0, 1.0, self.steps)[:, None]
         return (1 - s) * self.start + s * end
 
-    def _initialisations(self) -> list[np.ndarray]:
+    def _initialisations(self) -> Iterator[np.ndarray]:
         """The straight line, then paths through seeded random via-points (as TrajOpt's
-        multiple initialisations); for a pose goal, each ends at another IK solution."""
-        paths = [self._straight(self._goal_guess(0))]
+        multiple initialisations); for a pose goal, each ends at another IK solution. The
+        later via points are the clearest of VIA_POINT_CANDIDATES random ones (their paths
+        sampled coarsely): made only if the earlier paths fail."""
+        yield self._straight(self._goal_guess(0))
         for attempt in range(VIA_POINT_TRIES):
             end = self._goal_guess(attempt + 1)
             middle = (self.start + end) / 2
@@ -231,16 +236,28 @@ class Planner:
             sample_lower = np.maximum(self.lower, middle - np.pi)
             sample_upper = np.minimum(self.upper, middle + np.pi)
             if attempt < 2:
-                via = middle + self.rng.normal(0.0, 0.6, self.k)
+                via = np.clip(middle + self.rng.normal(0.0, 0.6, self.k), self.lower, self.upper)
             else:
-                via = self.rng.uniform(sample_lower, sample_upper)
-            via = np.clip(via, self.lower, self.upper)
-            half = self.steps // 2
-            s1 = np.linspace(0.0, 1.0, half + 1)[:, None]
-            s2 = np.linspace(0.0, 1.0, self.steps - half)[1:, None]
-            path = np.vstack([(1 - s1) * self.start + s1 * via, (1 - s2) * via + s2 * end])
-            paths.append(path)
-        return paths
+                candidates = self.rng.uniform(
+                    sample_lower, sample_upper, (VIA_POINT_CANDIDATES, self.k)
+                )
+                via = max(candidates, key=lambda v: self._coarse_clearance(v, end))
+            yield self._through(via, end)
+
+    def _through(self, via: np.ndarray, end: np.ndarray) -> np.ndarray:
+        half = self.steps // 2
+        s1 = np.linspace(0.0, 1.0, half + 1)[:, None]
+        s2 = np.linspace(0.0, 1.0, self.steps - half)[1:, None]
+        return np.vstack([(1 - s1) * self.start + s1 * via, (1 - s2) * via + s2 * end])
+
+    def _coarse_clearance(self, via: np.ndarray, end: np.ndarray) -> float:
+        """The least clearance at a few points of the path through ``via`` (-inf past the
+        deadline, so the search stops costing time)."""
+        if time.perf_counter() > self.deadline:
+            return -math.inf
+        path = self._through(via, end)
+        picks = np.linspace(1, self.steps - 2, 6).round().astype(int)
+        return min(self.scene.distances(path[t]).clearance for t in picks)
 
     # --- one initialisation --------------------------------------------------------------
 
