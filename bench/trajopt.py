@@ -12,13 +12,14 @@ goal through the window.
 
 Problems: start and goal configurations drawn by inverse kinematics to random tip positions in
 two regions of the scene (random seeds), each kept only when it is 3 cm clear of everything
-(on the links' hulls for ``standard``, as before; on the raw meshes for ``hard``, so the hulls'
-slack is the planner's problem), the two tips 20 cm apart or more; every fourth problem asks
-for the goal's full tip pose instead of its joints. ``hard`` draws the IK seeds within one
-turn of zero (a UR5's joints span two turns each way; seeds across them make problems that
-turn a joint by 10 rad). Success = the plan reaches the goal (1e-3)
-and an independent dense check finds it collision-free: ``standard`` checks 100 interpolated
-configurations per segment on the hulls; ``hard`` checks joint limits and 100 per segment with
+(``standard``: by ``Scene.distances``, the hulls and, near contact, the convex pieces; ``hard``:
+on the raw meshes, so the hulls' slack is the planner's problem), the two tips 20 cm apart or
+more; every fourth problem asks for the goal's full tip pose instead of its joints. ``hard``
+draws the IK seeds within one turn of zero (a UR5's joints span two turns each way; seeds
+across them make problems that turn a joint by 10 rad). Success = the plan reaches the goal
+(1e-3) and an independent dense check finds it collision-free: ``standard`` checks 100
+interpolated configurations per segment by ``Scene.distances``; ``hard`` checks joint limits
+and 100 per segment with
 coal's collision test on the raw meshes, and plans the planner calls collision-free again at
 500 (the optimiser's own flag is not used). Prints success, median and p95 time per problem,
 mean iterations, how far past the time limit the planner ran, the statuses, and every failure

@@ -16,9 +16,9 @@ grows tenfold until every penalty is satisfied.
 Nothing is called collision-free until it is proven: ``Scene.check_segment`` certifies each
 straight segment by subdivision with a bound on how far the links can move, on the convex
 pieces of the links and, for a segment they cannot prove, on the raw meshes. The start and
-goal are in collision only if their raw meshes are. A segment the
-proof rejects gets swept-volume terms (the hull of each link over quarter-segments, TrajOpt's
-continuous cost) and point terms where contact was found, and the optimisation resumes.
+goal are in collision only if their raw meshes are. A segment the proof rejects gets
+swept-volume terms (the hull of each link over quarter-segments, TrajOpt's continuous cost)
+and point terms where contact was found, and the optimisation resumes.
 Initialisations: the straight line, then paths through seeded random via-points (the later
 ones the clearest of several candidates), each tried only if the ones before it failed.
 
