@@ -51,6 +51,7 @@ __all__ = [
 
 OBSTACLE_TYPES = ("box", "sphere", "cylinder", "mesh")
 REFINE_BELOW = 0.05  # m: hulls nearer than this are measured by their pieces
+_SIGNED_BY_DEFAULT = bool(coal.DistanceRequest().enable_signed_distance)
 
 
 @dataclass
@@ -358,9 +359,10 @@ class Scene:
         self.geometry_data = pin.GeometryData(geometry)
         self.raw_data = pin.GeometryData(raw)
         self.pieces_data = pin.GeometryData(pieces)
-        for data in (self.geometry_data, self.pieces_data):
-            for request in data.distanceRequests:
-                request.enable_signed_distance = True
+        if not _SIGNED_BY_DEFAULT:  # coal 3 signs by default; a loop over 3,000+ requests
+            for data in (self.geometry_data, self.pieces_data):
+                for request in data.distanceRequests:
+                    request.enable_signed_distance = True
         joint_of = np.concatenate([collision.joint_of, np.zeros(len(obstacles), dtype=int)])
         self.joint_a = joint_of[self.pairs[:, 0]]
         self.joint_b = joint_of[self.pairs[:, 1]]
@@ -391,7 +393,10 @@ class Scene:
         the pairs whose pieces come within ``REFINE_BELOW``, and the pieces' (or hulls')
         distance, a lower bound, for the rest; no gradients. Slower than ``distances``: the
         truth that the hulls and pieces bound from below."""
-        found = self.distances(values)
+        return self._raw_near(self.distances(values))
+
+    def _raw_near(self, found: Distances) -> Distances:
+        """``raw_distances`` from ``distances`` just taken at the same configuration."""
         sd = found.sd.copy()
         closer = np.flatnonzero(sd < REFINE_BELOW)
         if len(closer):
@@ -405,10 +410,11 @@ class Scene:
     def colliding(self, values: np.ndarray) -> Distances | None:
         """The raw meshes' distances where ``values`` is in collision; None where it is free
         (decided on the hulls and pieces where they clear it, else on the raw meshes)."""
-        if self.distances(values).clearance > 0:
+        found = self.distances(values)
+        if found.clearance > 0:
             return None
-        found = self.raw_distances(values)
-        return found if found.clearance <= 0 else None
+        raw = self._raw_near(found)
+        return raw if raw.clearance <= 0 else None
 
     def _summary(
         self,

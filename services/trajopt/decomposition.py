@@ -155,7 +155,7 @@ def load(path: Path) -> dict[str, list[np.ndarray]]:
     """The pieces a dataset ships; ``ValueError`` for a file of another format."""
     with np.load(path) as archive:
         if int(archive.get("format", -1)) != FORMAT:
-            raise ValueError(f"{path}: not a format-{FORMAT} decomposition")
+            raise ValueError(f"{path.name}: not a format-{FORMAT} decomposition")
         names = [n.split("/") for n in archive.files if "/" in n]
         pieces: dict[str, list[np.ndarray]] = {}
         for key, index in sorted(names, key=lambda n: (n[0], int(n[1]))):
