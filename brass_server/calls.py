@@ -27,13 +27,12 @@ from brass.errors import (
     NoWorkerAvailable,
 )
 from brass.settings import Settings
+from brass_server.link import Batch, open_link
 
 __all__ = ["CallBroker"]
 
 log = logging.getLogger("brass.gateway")
 
-#: Connections of the reply reader's own pool (it blocks in XREAD; the trimmer shares it).
-_READER_POOL_SIZE = 2
 #: Entries read off the reply stream at once.
 _REPLY_BATCH = 1000
 _REPLY_BLOCK_MS = 1000
@@ -52,8 +51,6 @@ class CallBroker:
         self.reply_stream = p.reply_stream(self.owner)
         self._waiters: dict[str, asyncio.Future[p.CallResult]] = {}
         self._reader: asyncio.Task[None] | None = None
-        self._trimmer: asyncio.Task[None] | None = None
-        self._trim_after = "0-0"
         self._registrations = core.QueueRegistrations()
         #: Synchronous calls withdrawn because no worker took them in time (``/metrics``).
         self.withdrawn = 0
@@ -67,42 +64,60 @@ class CallBroker:
         self._entries: dict[str, tuple[p.CallEnvelope, str]] = {}
 
     async def start(self) -> None:
-        # The reader gets a connection of its own: it blocks in XREAD most of the time.
-        self._reader_redis: Any = aioredis.Redis.from_pool(
-            aioredis.ConnectionPool.from_url(
-                self.settings.redis_url, max_connections=_READER_POOL_SIZE
-            )
-        )
+        # The call path's own connections (``link``): one shared by every submit, and one
+        # for the reader, which blocks in XREAD most of the time.
+        self._link = open_link(self.settings.redis_url)
+        self._reader_link = open_link(self.settings.redis_url, max_connections=1)
         self._reader = asyncio.create_task(self._read_replies())
 
     async def stop(self) -> None:
         if self._reader is not None:
-            # Cancelled again until it ends: redis-py may turn a cancellation that lands while
-            # it connects into a ConnectionError, which the reader survives on purpose.
+            # Cancelled again until it ends: a cancellation that lands while it connects
+            # may turn into a ConnectionError, which the reader survives on purpose.
             while not self._reader.done():
                 self._reader.cancel()
                 await asyncio.wait([self._reader], timeout=0.1)
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 self._reader.result()
-            await self._reader_redis.aclose()
+            await self._reader_link.aclose()
+            await self._link.aclose()
 
     @property
     def in_flight(self) -> int:
         return len(self._waiters)
 
     async def _read_replies(self) -> None:
-        last_id = "0-0"  # the stream is this process's own: read it all
+        stream = self.reply_stream
+        last_id = b"0-0"  # the stream is this process's own: read it all
+        trim_to: str | None = None
         last_expire = float("-inf")  # monotonic time starts near 0 on a fresh host
         while True:
-            try:
-                if time.monotonic() - last_expire > p.REPLY_STREAM_TTL_S / 4:
-                    # Refreshed while this gateway lives; the stream vanishes after it dies.
-                    await self._reader_redis.xadd(self.reply_stream, {b"hello": b"1"})
-                    await self._reader_redis.expire(self.reply_stream, p.REPLY_STREAM_TTL_S)
-                    last_expire = time.monotonic()
-                replies = await self._reader_redis.xread(
-                    {self.reply_stream: last_id}, count=_REPLY_BATCH, block=_REPLY_BLOCK_MS
+            commands: list[tuple[Any, ...]] = []
+            keep_alive = time.monotonic() - last_expire > p.REPLY_STREAM_TTL_S / 4
+            if keep_alive:
+                # Refreshed while this gateway lives; the stream vanishes after it dies.
+                commands += [
+                    ("XADD", stream, "*", "hello", "1"),
+                    ("EXPIRE", stream, p.REPLY_STREAM_TTL_S),
+                ]
+            if trim_to is not None:
+                # Entries read are dropped at once (results can be large), in the same round
+                # trip as the next read.
+                commands.append(("XTRIM", stream, "MINID", trim_to))
+            commands.append(
+                (
+                    "XREAD",
+                    "COUNT",
+                    _REPLY_BATCH,
+                    "BLOCK",
+                    _REPLY_BLOCK_MS,
+                    "STREAMS",
+                    stream,
+                    last_id,
                 )
+            )
+            try:
+                replies = await self._reader_link.execute(commands)
             except asyncio.CancelledError:
                 raise
             except Exception as exc:  # Redis restarting: keep the waiting calls, retry
@@ -112,42 +127,40 @@ class CallBroker:
                 last_expire = float("-inf")
                 await asyncio.sleep(0.5)
                 continue
-            if not replies:
+            if keep_alive:
+                last_expire = time.monotonic()
+            trim_to = None
+            got = replies[-1]  # nil, or [[stream, [[id, [field, value, ...]], ...]]]
+            if not got:
                 continue
-            entries = replies[0][1]
-            for result in core.results_from_entries(entries):
+            entries = got[0][1]
+            for result in core.results_from_entries(
+                (entry_id, dict(zip(flat[::2], flat[1::2], strict=True)))
+                for entry_id, flat in entries
+            ):
                 waiter = self._waiters.get(result.id)
                 if waiter is not None and not waiter.done():
                     waiter.set_result(result)
-            last_id = entries[-1][0].decode()
-            self._trim_after = last_id
-            if self._trimmer is None or self._trimmer.done():
-                # Off the critical path: read entries are trimmed at once (results can be
-                # large), while the next XREAD already waits.
-                self._trimmer = asyncio.create_task(self._trim())
-
-    async def _trim(self) -> None:
-        with contextlib.suppress(Exception):
-            await self.redis.xtrim(self.reply_stream, minid=core.trim_minid(self._trim_after))
+            last_id = entries[-1][0]
+            trim_to = core.trim_minid(last_id)
 
     async def submit(self, envelope: p.CallEnvelope) -> str:
         """Queue a call; returns its queue entry's id. An asynchronous call's record keeps
         it too (a cancellation from anywhere needs it), at the cost of one more round trip."""
         now = core.now_ms()
         s = self.settings
-        pipe = self.redis.pipeline(transaction=False)
+        batch = Batch()
         ttl = core.record_ttl_s(envelope, s.result_ttl_s, s.sync_result_ttl_s, now)
         register = self._registrations.due(envelope.queue, now / 1000)
-        position = p.stage_submit(pipe, envelope, ttl, now, register)
+        position = p.stage_submit(batch, envelope, ttl, now, register)
         try:
-            replies = await pipe.execute()
+            replies = await self._link.execute(batch.commands)
         except BaseException:
             self._registrations.forget(envelope.queue)
             raise
-        entry = replies[position]
-        entry_id = entry.decode() if isinstance(entry, bytes) else str(entry)
+        entry_id = bytes(replies[position]).decode()
         if envelope.is_async:
-            await self.redis.hset(p.call_key(envelope.id), "entry", entry_id)
+            await self._link.execute([("HSET", p.call_key(envelope.id), "entry", entry_id)])
         else:
             self._entries[envelope.id] = (envelope, entry_id)
         return entry_id

@@ -1,0 +1,125 @@
+"""The gateway's lean Valkey connection (``brass_server.link``) against a real server."""
+
+from __future__ import annotations
+
+import asyncio
+import secrets
+
+import pytest
+import redis.exceptions
+
+from brass_server.link import Batch, Link, PooledLink, open_link
+from orchestrator.acl import with_user
+from orchestrator.embedded import EmbeddedValkey
+
+
+def run(coro):  # type: ignore[no-untyped-def]
+    return asyncio.run(coro)
+
+
+def test_concurrent_batches_get_their_own_replies_in_order(valkey):
+    async def main() -> None:
+        link = Link(valkey.url)
+        key = f"test:link:{secrets.token_hex(4)}"
+
+        async def one(i: int) -> list[object]:
+            return await link.execute([("SET", f"{key}:{i}", i), ("GET", f"{key}:{i}")])
+
+        answers = await asyncio.gather(*(one(i) for i in range(500)))
+        assert answers == [[b"OK", str(i).encode()] for i in range(500)]
+        await link.execute([("DEL", *(f"{key}:{i}" for i in range(500)))])
+        await link.aclose()
+
+    run(main())
+
+
+def test_error_replies_are_raised_or_returned_in_place(valkey):
+    async def main() -> None:
+        link = Link(valkey.url)
+        with pytest.raises(redis.exceptions.ResponseError, match="unknown command"):
+            await link.execute([("PING",), ("NOSUCHCOMMAND",)])
+        replies = await link.execute([("NOSUCHCOMMAND",), ("PING",)], raise_on_error=False)
+        assert isinstance(replies[0], redis.exceptions.ResponseError)
+        assert replies[1] == b"PONG"  # the connection is still in step
+        await link.aclose()
+
+    run(main())
+
+
+def test_a_caller_that_gives_up_does_not_shift_the_replies_of_others(valkey):
+    async def main() -> None:
+        link = Link(valkey.url)
+        key = f"test:link:{secrets.token_hex(4)}"
+        await link.execute([("PING",)])
+        slow = asyncio.ensure_future(link.execute([("BLPOP", key, 0.3)]))
+        await asyncio.sleep(0.05)
+        slow.cancel()
+        # The next batch on the same connection waits behind BLPOP and gets its own reply.
+        assert await link.execute([("ECHO", "mine")]) == [b"mine"]
+        await link.aclose()
+
+    run(main())
+
+
+def test_credentials_and_a_refusal(valkey):
+    async def main() -> None:
+        link = Link(valkey.url)  # the session's server needs a password
+        assert await link.execute([("PING",)]) == [b"PONG"]
+        await link.aclose()
+        wrong = Link(with_user(valkey.url, "default", "not-the-password"))
+        with pytest.raises(redis.exceptions.AuthenticationError, match="refused"):
+            await wrong.execute([("PING",)])
+        await wrong.aclose()
+
+    run(main())
+
+
+def test_a_lost_server_fails_the_batches_in_flight_then_connects_again(tmp_path):
+    server = EmbeddedValkey(persist=False).start()
+
+    async def main() -> None:
+        link = Link(server.url)
+        assert await link.execute([("SET", "k", "1")]) == [b"OK"]
+        blocked = asyncio.ensure_future(link.execute([("BLPOP", "nothing", 0)]))
+        await asyncio.sleep(0.05)
+        server.stop()
+        with pytest.raises(redis.exceptions.ConnectionError):
+            await blocked
+        with pytest.raises(redis.exceptions.ConnectionError, match="cannot connect"):
+            await link.execute([("PING",)])
+        server.start()
+        assert await link.execute([("PING",)]) == [b"PONG"]
+        await link.aclose()
+        with pytest.raises(redis.exceptions.ConnectionError, match="closed"):
+            await link.execute([("PING",)])
+
+    try:
+        run(main())
+    finally:
+        server.stop()
+
+
+def test_batch_and_pooled_twin_give_the_same_raw_replies(valkey):
+    batch = Batch()
+    key = f"test:link:{secrets.token_hex(4)}"
+    batch.hset(key, mapping={"a": 1, "b": "x"})
+    batch.hset(key, "c", b"\x00")
+    batch.expire(key, 60)
+    batch.xadd(f"{key}:s", {b"f": b"v"})
+    assert len(batch) == 4
+
+    async def main(link: Link | PooledLink) -> list[object]:
+        replies = await link.execute(
+            [*batch.commands, ("HGETALL", key), ("XLEN", f"{key}:s"), ("DEL", key, f"{key}:s")]
+        )
+        await link.aclose()
+        return replies
+
+    lean = run(main(Link(valkey.url)))
+    pooled = run(main(PooledLink(valkey.url, 2)))
+    assert lean[0] == pooled[0] == 2 and lean[1] == pooled[1] == 1
+    assert lean[4] == pooled[4] == [b"a", b"1", b"b", b"x", b"c", b"\x00"]
+    assert lean[5] == pooled[5] == 1
+    assert isinstance(lean[3], bytes) and isinstance(pooled[3], bytes)
+    assert isinstance(open_link(valkey.url), Link)
+    assert isinstance(open_link(valkey.url.replace("redis://", "rediss://")), PooledLink)
