@@ -26,8 +26,8 @@ from brass.errors import (
     GatewayStopping,
     NoWorkerAvailable,
 )
+from brass.link import Batch, open_link
 from brass.settings import Settings
-from brass_server.link import Batch, open_link
 
 __all__ = ["CallBroker"]
 

@@ -17,14 +17,28 @@ from dataclasses import dataclass
 from typing import Any
 
 import redis
-from redis.exceptions import NoScriptError
+from redis.exceptions import ResponseError
 
 from brass import core
 from brass import protocol as p
 from brass.errors import BrassError, CallCancelled
+from brass.link import PooledSyncLink, SyncLink, open_sync_link
 from brass.settings import Settings
 
-__all__ = ["CallRef", "Outcome", "QueueOps", "Verdict"]
+__all__ = ["CallRef", "Entries", "Outcome", "QueueOps", "Verdict"]
+
+#: Stream entries as read: ``(entry id, fields)``; fields None for an entry deleted since.
+Entries = list[tuple[bytes, "dict[bytes, bytes] | None"]]
+
+
+def _entries(reply: Any) -> Entries:
+    """The entries of a raw ``XREADGROUP`` reply (nil, or ``[[stream, [[id, flat]]]]``)."""
+    if not reply:
+        return []
+    return [
+        (entry_id, dict(zip(flat[::2], flat[1::2], strict=True)) if flat else None)
+        for entry_id, flat in reply[0][1]
+    ]
 
 
 class Verdict(enum.Enum):
@@ -96,6 +110,7 @@ class QueueOps:
         self.queue = queue
         self.stream = p.queue_stream(queue)
         self.worker_id = worker_id
+        self._link: SyncLink | PooledSyncLink | None = None
         self._start = redis.register_script(p.START_SCRIPT)
         self._finish = redis.register_script(p.FINISH_SCRIPT)
         # Loaded now: finishing sends EVALSHA by hand inside a pipeline (a Script object in a
@@ -111,10 +126,38 @@ class QueueOps:
             if "BUSYGROUP" not in str(exc):
                 raise
 
-    def read(self, cursor: str, count: int = 1, block_ms: int | None = None) -> Any:
-        """``XREADGROUP`` for this worker: ``">"`` new entries, ``"0"`` its own pending."""
-        return self.redis.xreadgroup(
-            p.GROUP, self.worker_id, {self.stream: cursor}, count=count, block=block_ms
+    @property
+    def link(self) -> SyncLink | PooledSyncLink:
+        """The call path's connection (read, finish): a lean one of its own, raw replies."""
+        if self._link is None:
+            self._link = open_sync_link(self.settings.redis_url)
+        return self._link
+
+    def close(self) -> None:
+        if self._link is not None:
+            self._link.close()
+
+    def read(self, cursor: str, count: int = 1, block_ms: int | None = None) -> Entries:
+        """``XREADGROUP`` for this worker: ``">"`` new entries, ``"0"`` its own pending (an
+        entry deleted since has no fields)."""
+        block_s = (block_ms or 0) / 1000
+        return _entries(
+            self.link.execute([self._read_command(cursor, count, block_ms)], block_s=block_s)[0]
+        )
+
+    def _read_command(self, cursor: str, count: int, block_ms: int | None) -> tuple[Any, ...]:
+        block = () if block_ms is None else ("BLOCK", block_ms)
+        return (
+            "XREADGROUP",
+            "GROUP",
+            p.GROUP,
+            self.worker_id,
+            "COUNT",
+            count,
+            *block,
+            "STREAMS",
+            self.stream,
+            cursor,
         )
 
     def deliveries(self, entry_id: bytes | str) -> int:
@@ -163,7 +206,7 @@ class QueueOps:
         outcome: Outcome,
         elapsed_ms: float = 0.0,
         read_next: bool = False,
-    ) -> Any:
+    ) -> Entries:
         """Store a call's result, send it to its caller, ack and drop its entry: one round
         trip, which with ``read_next`` also takes the next waiting call (returned)."""
         result = p.CallResult(
@@ -180,48 +223,37 @@ class QueueOps:
         ttl = core.result_ttl_s(call.is_async, s.result_ttl_s, s.sync_result_ttl_s)
         keys = [p.call_key(call.call_id), p.result_key(call.call_id)]
         args = [outcome.final, result, ttl, core.now_ms()]
-        pipe = self.redis.pipeline(transaction=False)
-        pipe.evalsha(self._finish.sha, len(keys), *keys, *args)
+        commands: list[tuple[Any, ...]] = [("EVALSHA", self._finish.sha, len(keys), *keys, *args)]
         if call.reply:
-            pipe.xadd(
-                call.reply,
-                {p.REPLY_FIELD: result},
-                maxlen=p.REPLY_STREAM_MAXLEN,
-                approximate=True,
-                nomkstream=True,
-            )
-        self._stage_ack(pipe, call.entry_id, read_next)
-        replies = pipe.execute(raise_on_error=False)
+            commands.append(self._reply_command(call.reply, result))
+        replies = self.link.execute(
+            commands + self._ack_commands(call.entry_id, read_next), raise_on_error=False
+        )
         if isinstance(replies[0], Exception):
             # The server lost its scripts (restarted, flushed): store the result again,
             # loading the script (it is idempotent), and surface any other error.
-            if not isinstance(replies[0], NoScriptError):
+            if not (
+                isinstance(replies[0], ResponseError) and str(replies[0]).startswith("NOSCRIPT")
+            ):
                 raise replies[0]
             self._finish(keys=keys, args=args)
         for reply in replies[1:]:
             if isinstance(reply, Exception):
                 raise reply
-        return replies[-1] if read_next else None
+        return _entries(replies[-1]) if read_next else []
 
-    def fail(self, call: CallRef, error: BrassError, read_next: bool = False) -> Any:
+    def fail(self, call: CallRef, error: BrassError, read_next: bool = False) -> Entries:
         return self.finish(call, Outcome.failure(error), read_next=read_next)
 
-    def skip(self, call: CallRef, read_next: bool = False) -> Any:
+    def skip(self, call: CallRef, read_next: bool = False) -> Entries:
         """Drop an entry whose call already has its final result, re-sending that result to
         the caller (its worker may have died before replying; callers keep the first reply)."""
         stored = self.redis.get(p.result_key(call.call_id))
-        pipe = self.redis.pipeline(transaction=False)
-        if stored is not None and call.reply:
-            pipe.xadd(
-                call.reply,
-                {p.REPLY_FIELD: stored},
-                maxlen=p.REPLY_STREAM_MAXLEN,
-                approximate=True,
-                nomkstream=True,
-            )
-        self._stage_ack(pipe, call.entry_id, read_next)
-        replies = pipe.execute()
-        return replies[-1] if read_next else None
+        commands = (
+            [self._reply_command(call.reply, stored)] if stored is not None and call.reply else []
+        )
+        replies = self.link.execute(commands + self._ack_commands(call.entry_id, read_next))
+        return _entries(replies[-1]) if read_next else []
 
     def dead_letter(self, entry: bytes, reason: str) -> None:
         """Keep an entry that every worker died on (the stream is capped)."""
@@ -232,11 +264,29 @@ class QueueOps:
             approximate=True,
         )
 
-    def _stage_ack(self, pipe: Any, entry_id: str, read_next: bool) -> None:
-        pipe.xack(self.stream, p.GROUP, entry_id)
-        pipe.xdel(self.stream, entry_id)
+    @staticmethod
+    def _reply_command(reply: str, result: bytes) -> tuple[Any, ...]:
+        return (
+            "XADD",
+            reply,
+            "NOMKSTREAM",
+            "MAXLEN",
+            "~",
+            p.REPLY_STREAM_MAXLEN,
+            "*",
+            p.REPLY_FIELD,
+            result,
+        )
+
+    def _ack_commands(self, entry_id: str, read_next: bool) -> list[tuple[Any, ...]]:
+        """Ack and drop an entry; with ``read_next``, take the next waiting one too."""
+        commands: list[tuple[Any, ...]] = [
+            ("XACK", self.stream, p.GROUP, entry_id),
+            ("XDEL", self.stream, entry_id),
+        ]
         if read_next:
-            pipe.xreadgroup(p.GROUP, self.worker_id, {self.stream: ">"}, count=1)
+            commands.append(self._read_command(">", 1, None))
+        return commands
 
     # --- presence -----------------------------------------------------------------------
 

@@ -152,7 +152,7 @@ class ServiceProcess:
         # Calls this consumer took but did not finish (its previous process was killed while
         # running them, e.g. just after finishing a call that then passed its deadline).
         own = retrying(lambda: self.ops.read("0", count=_OWN_PENDING_BATCH))
-        for entry_id, fields in own[0][1] if own else []:
+        for entry_id, fields in own or []:
             if fields:
                 attempt = retrying(lambda e=entry_id: self.ops.deliveries(e))
                 self._take(entry_id, fields, attempt, read_next=False)
@@ -162,7 +162,7 @@ class ServiceProcess:
             return self.slot.stopping
 
         while not self.slot.stopping:
-            if not pending or not pending[0][1]:
+            if not pending:
                 if retrying(self._reclaim, until=draining):
                     continue
                 pending = retrying(
@@ -172,8 +172,8 @@ class ServiceProcess:
                     if self.burst and not retrying(self.ops.has_pending, until=draining):
                         return
                     continue
-            entry_id, fields = pending[0][1][0]
-            pending = self._take(entry_id, fields, 1)
+            entry_id, fields = pending[0]
+            pending = self._take(entry_id, fields, 1) if fields else None
 
     def _reclaim(self) -> bool:
         """Take over one call whose worker stopped extending its lease; True if one ran."""

@@ -456,8 +456,7 @@ class Orchestrator:
         failed = 0
         try:
             while True:
-                taken = ops.read(">", count=100)
-                entries = taken[0][1] if taken else []
+                entries = ops.read(">", count=100)
                 if not entries:
                     return failed
                 for entry_id, fields in entries:
@@ -466,6 +465,7 @@ class Orchestrator:
                         ops.fail(CallRef.of(entry_id, envelope), error)
                         failed += 1
         finally:
+            ops.close()
             self.redis.xgroup_delconsumer(p.queue_stream(queue), p.GROUP, p.ORCHESTRATOR_CONSUMER)
 
     def _sweep_consumers(self) -> None:

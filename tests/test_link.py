@@ -1,14 +1,23 @@
-"""The gateway's lean Valkey connection (``brass_server.link``) against a real server."""
+"""The call path's lean Valkey connections (``brass.link``) against a real server."""
 
 from __future__ import annotations
 
 import asyncio
 import secrets
+import time
 
 import pytest
 import redis.exceptions
 
-from brass_server.link import Batch, Link, PooledLink, open_link
+from brass.link import (
+    Batch,
+    Link,
+    PooledLink,
+    PooledSyncLink,
+    SyncLink,
+    open_link,
+    open_sync_link,
+)
 from orchestrator.acl import with_user
 from orchestrator.embedded import EmbeddedValkey
 
@@ -123,3 +132,44 @@ def test_batch_and_pooled_twin_give_the_same_raw_replies(valkey):
     assert isinstance(lean[3], bytes) and isinstance(pooled[3], bytes)
     assert isinstance(open_link(valkey.url), Link)
     assert isinstance(open_link(valkey.url.replace("redis://", "rediss://")), PooledLink)
+
+
+def test_sync_link_round_trips_blocks_and_connects_again(tmp_path):
+    server = EmbeddedValkey(persist=False, password=secrets.token_hex(8)).start()
+    try:
+        link = SyncLink(server.url, timeout_s=2)
+        assert link.execute([("SET", "k", "v"), ("GET", "k")]) == [b"OK", b"v"]
+        began = time.monotonic()
+        # Blocking past the link's own timeout is fine when the command says it blocks.
+        assert link.execute([("BLPOP", "nothing", 2.5)], block_s=2.5) == [None]
+        assert time.monotonic() - began >= 2.4
+        with pytest.raises(redis.exceptions.ResponseError):
+            link.execute([("NOSUCHCOMMAND",)])
+        assert link.execute([("PING",)]) == [b"PONG"]
+        server.stop()
+        with pytest.raises(redis.exceptions.ConnectionError):
+            link.execute([("PING",)])
+        server.start()
+        assert link.execute([("GET", "k")]) == [None]  # a fresh server (no persistence)
+        wrong = SyncLink(with_user(server.url, "default", "wrong"))
+        with pytest.raises(redis.exceptions.AuthenticationError, match="refused"):
+            wrong.execute([("PING",)])
+        link.close()
+    finally:
+        server.stop()
+
+
+def test_sync_link_silence_is_a_connection_error():
+    import socket as socket_module
+
+    listener = socket_module.socket()
+    listener.bind(("127.0.0.1", 0))
+    listener.listen(1)
+    port = listener.getsockname()[1]
+    try:
+        link = SyncLink(f"redis://127.0.0.1:{port}/0", timeout_s=0.3)
+        with pytest.raises(redis.exceptions.ConnectionError, match="did not answer"):
+            link.execute([("PING",)])  # accepted by the kernel, never answered
+    finally:
+        listener.close()
+    assert isinstance(open_sync_link("rediss://127.0.0.1:1/0"), PooledSyncLink)

@@ -1,4 +1,5 @@
-"""A lean Valkey connection for the gateway's call path.
+"""Lean Valkey connections for the call path: ``Link`` (asyncio, the gateway) and
+``SyncLink`` (blocking, the worker's service process).
 
 Profiled under load, redis-py's asyncio client was half of the gateway's CPU per call (its
 connection pool, retry wrapper and per-command parsing around each pipeline), more than
@@ -19,15 +20,26 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import socket
 from collections.abc import Sequence
 from typing import Any
 
 import hiredis
+import redis
 import redis.asyncio as aioredis
 import redis.exceptions
 from redis.connection import UnixDomainSocketConnection, parse_url
 
-__all__ = ["Batch", "Link", "PooledLink", "open_link"]
+__all__ = [
+    "Batch",
+    "Link",
+    "PooledLink",
+    "PooledSyncLink",
+    "SyncLink",
+    "handshake",
+    "open_link",
+    "open_sync_link",
+]
 
 Command = Sequence[Any]
 
@@ -64,6 +76,28 @@ class Batch:
         self.commands.append(("XADD", name, "*", *pairs))
 
 
+def handshake(options: dict[str, Any]) -> list[tuple[Any, ...]]:
+    """The commands that open a connection: ``AUTH`` and ``SELECT`` as the URL says."""
+    hello: list[tuple[Any, ...]] = []
+    if options.get("password") is not None:
+        user = options.get("username")
+        password = options["password"]
+        hello.append(("AUTH", user, password) if user else ("AUTH", password))
+    if options.get("db"):
+        hello.append(("SELECT", options["db"]))
+    return hello
+
+
+def _reader() -> Any:
+    return hiredis.Reader(replyError=redis.exceptions.ResponseError)
+
+
+def _first_error(replies: list[Any]) -> None:
+    for reply in replies:
+        if isinstance(reply, Exception):
+            raise reply
+
+
 class _Waiting:
     __slots__ = ("count", "future", "replies")
 
@@ -85,7 +119,7 @@ class Link(asyncio.Protocol):
         #: Whether the handshake (AUTH, SELECT) is done: until then only it is sent.
         self._ready = False
         self._connecting: asyncio.Future[None] | None = None
-        self._reader = hiredis.Reader(replyError=redis.exceptions.ResponseError)
+        self._reader = _reader()
         self._waiting: collections.deque[_Waiting] = collections.deque()
         self._out: list[bytes] = []
         self._flush_soon = False
@@ -119,7 +153,7 @@ class Link(asyncio.Protocol):
         self._fail(redis.exceptions.ConnectionError(f"the connection to Valkey was lost: {exc}"))
 
     def _fail(self, error: Exception) -> None:
-        self._reader = hiredis.Reader(replyError=redis.exceptions.ResponseError)
+        self._reader = _reader()
         self._out.clear()
         while self._waiting:
             head = self._waiting.popleft()
@@ -135,9 +169,7 @@ class Link(asyncio.Protocol):
             await self._connect()
         replies = await self._send(commands)
         if raise_on_error:
-            for reply in replies:
-                if isinstance(reply, Exception):
-                    raise reply
+            _first_error(replies)
         return replies
 
     def _send(self, commands: Sequence[Command]) -> asyncio.Future[list[Any]]:
@@ -186,16 +218,11 @@ class Link(asyncio.Protocol):
             raise redis.exceptions.ConnectionError(
                 f"cannot connect to Valkey at {o.get('path') or o.get('host')}: {exc}"
             ) from exc
-        hello: list[tuple[Any, ...]] = []
-        if o.get("password") is not None:
-            user = o.get("username")
-            hello.append(("AUTH", user, o["password"]) if user else ("AUTH", o["password"]))
-        if o.get("db"):
-            hello.append(("SELECT", o["db"]))
-        refused = [reply for reply in await self._send(hello) if isinstance(reply, Exception)]
+        replies = await self._send(handshake(o))
+        refused = [reply for reply in replies if isinstance(reply, Exception)]
         if refused:
             self.close_transport()
-            raise redis.exceptions.AuthenticationError(f"Valkey refused the gateway: {refused[0]}")
+            raise redis.exceptions.AuthenticationError(f"Valkey refused the link: {refused[0]}")
         self._ready = True
 
     def close_transport(self) -> None:
@@ -212,12 +239,12 @@ class Link(asyncio.Protocol):
 
 
 class PooledLink:
-    """``Link``'s interface over redis-py, for the URLs ``Link`` does not serve (TLS): raw
+    """``Link``'s interface over redis-py, for the URLs it does not serve (TLS, ...): raw
     RESP2 replies, as ``Link`` gives (no response callbacks)."""
 
     def __init__(self, url: str, max_connections: int) -> None:
         self.redis: Any = aioredis.Redis.from_url(url, max_connections=max_connections, protocol=2)
-        self.redis.response_callbacks = {}
+        self.redis.response_callbacks.clear()  # its own copy: raw replies
 
     async def execute(self, commands: Sequence[Command], raise_on_error: bool = True) -> list[Any]:
         pipe = self.redis.pipeline(transaction=False)
@@ -233,3 +260,110 @@ class PooledLink:
 def open_link(url: str, max_connections: int = 64) -> Link | PooledLink:
     """A ``Link`` where it serves ``url``, else the pooled redis-py twin."""
     return Link(url) if Link.supports(url) else PooledLink(url, max_connections)
+
+
+class SyncLink:
+    """A blocking connection for one thread: ``execute`` sends its commands in one write and
+    reads their replies. A socket error or silence closes it (raised as redis-py's
+    ``ConnectionError``); the next ``execute`` connects again. ``timeout_s`` bounds each
+    read beyond a command's own blocking time (``execute(..., block_s=)``)."""
+
+    def __init__(self, url: str, timeout_s: float = 10.0) -> None:
+        if not Link.supports(url):
+            raise ValueError(f"SyncLink serves redis:// and unix:// URLs, not {url.split(':')[0]}")
+        self.options: dict[str, Any] = parse_url(url)
+        self.timeout_s = timeout_s
+        self._sock: socket.socket | None = None
+        self._reader = _reader()
+
+    def _open(self) -> socket.socket:
+        o = self.options
+        try:
+            if o.get("connection_class") is UnixDomainSocketConnection:
+                sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+                sock.settimeout(self.timeout_s)
+                sock.connect(o["path"])
+            else:
+                address = (o.get("host", "localhost"), o.get("port", 6379))
+                sock = socket.create_connection(address, self.timeout_s)
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        except OSError as exc:
+            raise redis.exceptions.ConnectionError(
+                f"cannot connect to Valkey at {o.get('path') or o.get('host')}: {exc}"
+            ) from exc
+        self._sock, self._reader = sock, _reader()
+        refused = [r for r in self._roundtrip(handshake(o), 0.0) if isinstance(r, Exception)]
+        if refused:
+            self.close()
+            raise redis.exceptions.AuthenticationError(f"Valkey refused the link: {refused[0]}")
+        return sock
+
+    def execute(
+        self, commands: Sequence[Command], raise_on_error: bool = True, block_s: float = 0.0
+    ) -> list[Any]:
+        """Send ``commands`` in one round trip; their replies, in order (see ``Link``).
+        ``block_s``: how long a blocking command among them may wait on the server."""
+        if self._sock is None:
+            self._open()
+        replies = self._roundtrip(commands, block_s)
+        if raise_on_error:
+            _first_error(replies)
+        return replies
+
+    def _roundtrip(self, commands: Sequence[Command], block_s: float) -> list[Any]:
+        sock = self._sock
+        assert sock is not None
+        replies: list[Any] = []
+        if not commands:
+            return replies
+        try:
+            sock.settimeout(self.timeout_s + block_s)
+            sock.sendall(b"".join(hiredis.pack_command(tuple(c)) for c in commands))
+            reader = self._reader
+            while True:
+                while (reply := reader.gets()) is not False:
+                    replies.append(reply)
+                    if len(replies) == len(commands):
+                        return replies
+                data = sock.recv(65536)
+                if not data:
+                    raise ConnectionResetError("Valkey closed the connection")
+                reader.feed(data)
+        except TimeoutError as exc:  # a ConnectionError: callers retry those
+            self.close()
+            raise redis.exceptions.ConnectionError(f"Valkey did not answer: {exc}") from exc
+        except (OSError, hiredis.ProtocolError) as exc:
+            self.close()
+            raise redis.exceptions.ConnectionError(
+                f"the connection to Valkey failed: {exc}"
+            ) from exc
+
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+
+class PooledSyncLink:
+    """``SyncLink``'s interface over redis-py's blocking client (raw RESP2 replies)."""
+
+    def __init__(self, url: str) -> None:
+        self.redis: Any = redis.Redis.from_url(url, protocol=2)
+        self.redis.response_callbacks.clear()  # its own copy: raw replies
+
+    def execute(
+        self, commands: Sequence[Command], raise_on_error: bool = True, block_s: float = 0.0
+    ) -> list[Any]:
+        pipe = self.redis.pipeline(transaction=False)
+        for command in commands:
+            pipe.execute_command(*command)
+        replies: list[Any] = pipe.execute(raise_on_error=raise_on_error)
+        return replies
+
+    def close(self) -> None:
+        self.redis.close()
+
+
+def open_sync_link(url: str) -> SyncLink | PooledSyncLink:
+    """A ``SyncLink`` where it serves ``url``, else the redis-py twin."""
+    return SyncLink(url) if Link.supports(url) else PooledSyncLink(url)
