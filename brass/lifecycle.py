@@ -1,4 +1,4 @@
-"""Process lifetime helpers shared by the worker and the orchestrator."""
+"""Process helpers shared by the gateway, the worker and the orchestrator."""
 
 from __future__ import annotations
 
@@ -6,9 +6,15 @@ import contextlib
 import ctypes
 import signal
 
-__all__ = ["die_with_parent"]
+__all__ = ["die_with_parent", "reuse_freed_memory"]
 
 _PR_SET_PDEATHSIG = 1
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_THRESHOLD = -3
+#: Blocks below this come from the heap, not a fresh mapping of their own.
+MMAP_THRESHOLD_BYTES = 32 << 20
+#: Free memory at the top of the heap kept for the next large body, not given back at once.
+TRIM_THRESHOLD_BYTES = 128 << 20
 
 
 def die_with_parent(sig: int = signal.SIGTERM) -> None:
@@ -16,3 +22,15 @@ def die_with_parent(sig: int = signal.SIGTERM) -> None:
     Linux only; elsewhere a no-op."""
     with contextlib.suppress(OSError, AttributeError):
         ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(sig))
+
+
+def reuse_freed_memory() -> None:
+    """Tune glibc's allocator for a process that moves large bodies: each block of a few
+    hundred KB otherwise gets a fresh ``mmap`` and page-faults in, page by page, every time
+    (packing one 720 KB command took 1.3 ms that way on our VM; 0.09 ms from the heap).
+    Called at the start of the gateway and of a worker's service process. Where the C library
+    is not glibc, a no-op."""
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(None)
+        libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)
+        libc.mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES)

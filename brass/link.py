@@ -262,6 +262,9 @@ def open_link(url: str, max_connections: int = 64) -> Link | PooledLink:
     return Link(url) if Link.supports(url) else PooledLink(url, max_connections)
 
 
+_READ_BYTES = 1 << 20
+
+
 class SyncLink:
     """A blocking connection for one thread: ``execute`` sends its commands in one write and
     reads their replies. A socket error or silence closes it (raised as redis-py's
@@ -275,6 +278,8 @@ class SyncLink:
         self.timeout_s = timeout_s
         self._sock: socket.socket | None = None
         self._reader = _reader()
+        #: Read into, reused: a large reply comes in few reads and no new buffers.
+        self._buffer = bytearray(_READ_BYTES)
 
     def _open(self) -> socket.socket:
         o = self.options
@@ -325,10 +330,10 @@ class SyncLink:
                     replies.append(reply)
                     if len(replies) == len(commands):
                         return replies
-                data = sock.recv(65536)
-                if not data:
+                got = sock.recv_into(self._buffer)
+                if not got:
                     raise ConnectionResetError("Valkey closed the connection")
-                reader.feed(data)
+                reader.feed(self._buffer, 0, got)
         except TimeoutError as exc:  # a ConnectionError: callers retry those
             self.close()
             raise redis.exceptions.ConnectionError(f"Valkey did not answer: {exc}") from exc

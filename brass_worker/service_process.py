@@ -34,7 +34,7 @@ from brass.errors import (
     ServiceError,
     WorkerLost,
 )
-from brass.lifecycle import die_with_parent
+from brass.lifecycle import die_with_parent, reuse_freed_memory
 from brass.loading import load_class
 from brass.service import DataResource, Service, shutdown_hooks, spec_of, startup_hooks
 from brass.settings import Settings
@@ -286,6 +286,7 @@ def service_process_main(
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     die_with_parent(signal.SIGKILL)
+    reuse_freed_memory()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     try:
         host = ServiceHost(launch, mounts, settings.debug)
