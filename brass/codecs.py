@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import base64
 import json
+import math
 import re
+import sys
 import urllib.parse
 from collections.abc import Callable
 from typing import Any
@@ -75,6 +77,12 @@ _WIRE_DTYPES = {
     "complex64",
     "complex128",
 }
+#: Each wire dtype as sent (little-endian), by name.
+_WIRE_LITTLE = {name: np.dtype(name).newbyteorder("<") for name in _WIRE_DTYPES}
+#: A wire dtype's name by its ``dtype.str`` (a C attribute; ``dtype.name`` is slow Python),
+#: for arrays already in the wire's byte order.
+_WIRE_NAME_BY_STR = {dtype.str: name for name, dtype in _WIRE_LITTLE.items()}
+_NATIVE_IS_LITTLE = sys.byteorder == "little"
 
 
 def format_for_content_type(header: str | None) -> str:
@@ -121,35 +129,35 @@ def format_for_accept(header: str | None, default: str) -> str:
 
 
 def _array_to_map(array: np.ndarray) -> dict[str, Any]:
-    if array.dtype.name not in _WIRE_DTYPES:
-        raise TypeError(f"cannot send an array of dtype {array.dtype}")
-    little = array.astype(array.dtype.newbyteorder("<"), copy=False)
-    return {
-        ARRAY_MARKER: array.dtype.name,
-        "shape": list(array.shape),
-        "data": np.ascontiguousarray(little).tobytes(),
-    }
+    name = _WIRE_NAME_BY_STR.get(array.dtype.str)
+    if name is None:  # big-endian, or not a wire dtype at all
+        name = array.dtype.name
+        if name not in _WIRE_DTYPES:
+            raise TypeError(f"cannot send an array of dtype {array.dtype}")
+        array = array.astype(_WIRE_LITTLE[name])
+    if not array.flags.c_contiguous:
+        array = np.ascontiguousarray(array)
+    # The array's own memory (msgpack and BSON copy it once, into the body).
+    data = array.reshape(-1).data.cast("B") if array.size else b""
+    return {ARRAY_MARKER: name, "shape": list(array.shape), "data": data}
 
 
 def _map_to_array(obj: dict[str, Any]) -> np.ndarray:
     dtype_name, shape, data = obj.get(ARRAY_MARKER), obj.get("shape"), obj.get("data")
-    if dtype_name not in _WIRE_DTYPES or not isinstance(shape, list):
+    dtype = _WIRE_LITTLE.get(dtype_name) if isinstance(dtype_name, str) else None
+    if dtype is None or not isinstance(shape, list):
         raise MalformedBody(f"bad array: dtype {dtype_name!r}, shape {shape!r}")
     if not isinstance(data, (bytes, bytearray)):
         raise MalformedBody("bad array: 'data' must be binary")
-    dtype = np.dtype(str(dtype_name)).newbyteorder("<")
-    try:
-        count = int(np.prod(shape, dtype=np.int64)) if shape else 1
-        if any(not isinstance(d, int) or d < 0 for d in shape) or count * dtype.itemsize != len(
-            data
-        ):
-            raise ValueError
-    except (ValueError, TypeError):
+    if not all(type(d) is int and d >= 0 for d in shape) or math.prod(
+        shape
+    ) * dtype.itemsize != len(data):
         raise MalformedBody(
             f"bad array: {len(data)} bytes do not fill shape {shape} of {dtype_name}"
-        ) from None
+        )
     # A copy: services may write into their inputs, and frombuffer views are read-only.
-    return np.frombuffer(data, dtype=dtype).reshape(shape).astype(dtype.newbyteorder("="))
+    wire = np.frombuffer(data, dtype=dtype).reshape(shape)
+    return wire.copy() if _NATIVE_IS_LITTLE else wire.astype(dtype.newbyteorder("="))
 
 
 def _plain(value: Any) -> Any:

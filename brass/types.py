@@ -258,7 +258,8 @@ class Array(Type):
     kind = "array"
 
     def __init__(self, dtype: str, shape: Shape = None) -> None:
-        self.dtype = np.dtype(dtype).name
+        self._target = np.dtype(dtype)
+        self.dtype = self._target.name
         self.shape = shape
 
     def descriptor(self) -> dict[str, Any]:
@@ -272,7 +273,7 @@ class Array(Type):
         return f"an array of {self.dtype} with {_shape_text(self.shape)}"
 
     def coerce(self, value: Any, field: str) -> np.ndarray:
-        target = np.dtype(self.dtype)
+        target = self._target
         if isinstance(value, np.ndarray):
             array = value
         elif isinstance(value, (list, tuple, int, float, np.number)) and not isinstance(
@@ -306,12 +307,12 @@ class Array(Type):
         if (
             target.kind in "iu"
             and array.dtype.kind == "f"
-            and not (np.all(np.isfinite(array)) and np.all(array == np.round(array)))
+            and not (np.isfinite(array).all() and (array == np.round(array)).all())
         ):
             raise InputError(field, f"expected {self.expected()}, got non-integer numbers")
         self._check_shape(array, field)
         array = np.ascontiguousarray(array, dtype=target)
-        if target.kind == "f" and not np.all(np.isfinite(array)):
+        if target.kind == "f" and not np.isfinite(array).all():
             raise InputError(field, "expected finite numbers, got NaN or infinity")
         return array
 
@@ -358,11 +359,21 @@ class _Pose(Array):
 
     def coerce(self, value: Any, field: str) -> np.ndarray:
         array = super().coerce(value, field)
-        rotation = array[:3, :3]
-        if np.max(np.abs(array[3] - (0.0, 0.0, 0.0, 1.0))) > self.tolerance:
+        # Sixteen numbers: plain Python floats check them faster than numpy's small-array calls.
+        rows = array.tolist()
+        if max(abs(a - b) for a, b in zip(rows[3], (0.0, 0.0, 0.0, 1.0), strict=True)) > (
+            self.tolerance
+        ):
             raise InputError(field, "not a rigid transform: the last row must be [0, 0, 0, 1]")
-        error = float(np.max(np.abs(rotation.T @ rotation - np.eye(3))))
-        if error > self.tolerance or np.linalg.det(rotation) < 0:
+        columns = [[rows[i][j] for i in range(3)] for j in range(3)]
+        error = max(
+            abs(sum(a * b for a, b in zip(columns[i], columns[j], strict=True)) - (i == j))
+            for i in range(3)
+            for j in range(i, 3)
+        )
+        (a, b, c), (d, e, f), (g, h, i) = (row[:3] for row in rows[:3])
+        determinant = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+        if error > self.tolerance or determinant < 0:
             raise InputError(
                 field,
                 "not a rigid transform: the upper-left 3x3 block must be a rotation "
