@@ -46,6 +46,22 @@ def make_app(gateway: Gateway) -> tornado.web.Application:
 
     segment = r"[^/]+"
     routes: list[Any] = [
+        (
+            # First, for speed (Tornado tries the routes in order), and the scaling route
+            # before the call route: a method name never starts with "_".
+            rf"/services/({segment})/({segment})/_scaling",
+            ScalingHandler,
+            kw(
+                "scaling",
+                scopes={"PUT": "services:load", "DELETE": "services:load"},
+                namespace=namespace_is_first,
+            ),
+        ),
+        (
+            rf"/services/({segment})/({segment})/({segment})",
+            CallHandler,
+            kw("call", scopes={"POST": "call"}, max_body_bytes=gateway.settings.max_body_bytes),
+        ),
         (r"/", WebPageHandler, {**kw("index", page=True), "page": "index.html"}),
         (
             r"/apps/kinematics/?",
@@ -75,21 +91,6 @@ def make_app(gateway: Gateway) -> tornado.web.Application:
             ),
         ),
         (
-            # Before the call route: a method name never starts with "_".
-            rf"/services/({segment})/({segment})/_scaling",
-            ScalingHandler,
-            kw(
-                "scaling",
-                scopes={"PUT": "services:load", "DELETE": "services:load"},
-                namespace=namespace_is_first,
-            ),
-        ),
-        (
-            rf"/services/({segment})/({segment})/({segment})",
-            CallHandler,
-            kw("call", scopes={"POST": "call"}, max_body_bytes=gateway.settings.max_body_bytes),
-        ),
-        (
             r"/calls/([0-9a-f]+)",
             CallStatusHandler,
             kw("call_status", scopes={"GET": "call", "DELETE": "call"}),
@@ -117,8 +118,8 @@ async def serve(
     server = BoundedHTTPServer(
         make_app(gateway),
         max_body_size=max(settings.max_body_bytes, settings.max_upload_bytes),
-        idle_connection_timeout=settings.idle_connection_timeout_s,
-        body_timeout=settings.body_timeout_s,
+        idle_timeout_s=settings.idle_connection_timeout_s,
+        body_timeout_s=settings.body_timeout_s,
     )
     server.max_connections = raise_open_file_limit(settings.max_connections)
     server.listen(

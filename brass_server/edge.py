@@ -7,19 +7,22 @@
 - ``BoundedHTTPServer``: at most ``max_connections`` open connections. When full, a new
   connection evicts the connection that has been idle longest (waiting between requests); with
   none idle, the newcomer is answered 503 and closed, so the accept loop never spins on
-  ``EMFILE``. Slow or idle clients are closed after ``idle_connection_timeout_s``.
+  ``EMFILE``. Idle clients, and those slow to send their headers, are closed after
+  ``idle_connection_timeout_s``; a body still coming after ``body_timeout_s`` is cut off.
 """
 
 from __future__ import annotations
 
 import logging
 import resource
+import time
 from collections import OrderedDict
 from typing import TYPE_CHECKING, Any
 from urllib.parse import urlsplit
 
 import tornado.httpserver
 import tornado.httputil
+import tornado.ioloop
 import tornado.iostream
 
 from brass.errors import Forbidden
@@ -96,15 +99,51 @@ def _same_origin(origin: str, handler: BaseHandler) -> bool:
 
 
 class BoundedHTTPServer(tornado.httpserver.HTTPServer):
-    """An ``HTTPServer`` with a cap on open connections (see the module docstring)."""
+    """An ``HTTPServer`` with a cap on open connections and its own timeouts (see the module
+    docstring). ``idle_timeout_s``: a connection waiting for (the rest of) a request's headers;
+    ``body_timeout_s``: from a request's headers to the end of its body. Tornado's own
+    timeouts put two timers around every request; one sweep a moment does the same here."""
 
     max_connections: int = 10_000
     evicted: int = 0
     refused: int = 0
 
+    def initialize(
+        self,
+        *args: Any,
+        idle_timeout_s: float = 3600.0,
+        body_timeout_s: float = 3600.0,
+        **kw: Any,
+    ) -> None:
+        super().initialize(*args, **kw)
+        self.conn_params.header_timeout = None  # the sweep below keeps it
+        self.conn_params.body_timeout = None
+        self.idle_timeout_s, self.body_timeout_s = idle_timeout_s, body_timeout_s
+        #: Connections waiting for a request's headers, and those reading its body: since when.
+        self._idle: OrderedDict[Any, float] = OrderedDict()
+        self._reading: OrderedDict[Any, float] = OrderedDict()
+        every_s = min(1.0, idle_timeout_s / 4, body_timeout_s / 4)
+        self._sweeper = tornado.ioloop.PeriodicCallback(self._sweep, every_s * 1000)
+        self._sweeper.start()
+
+    def _sweep(self) -> None:
+        now = time.monotonic()
+        for waiting, limit in (
+            (self._idle, self.idle_timeout_s),
+            (self._reading, self.body_timeout_s),
+        ):
+            while waiting:
+                conn, since = next(iter(waiting.items()))
+                if now - since <= limit:
+                    break  # in order of arrival: the rest came later
+                del waiting[conn]
+                conn.stream.close()
+
+    def stop(self) -> None:
+        self._sweeper.stop()
+        super().stop()
+
     def handle_stream(self, stream: tornado.iostream.IOStream, address: tuple[Any, ...]) -> None:
-        if not hasattr(self, "_idle"):
-            self._idle: OrderedDict[Any, None] = OrderedDict()
         if len(self._connections) >= self.max_connections:
             if self._idle:
                 oldest, _ = self._idle.popitem(last=False)
@@ -120,33 +159,37 @@ class BoundedHTTPServer(tornado.httpserver.HTTPServer):
         self, server_conn: object, request_conn: tornado.httputil.HTTPConnection
     ) -> tornado.httputil.HTTPMessageDelegate:
         # Called when a connection begins to wait for its next request: idle until headers.
-        self._idle[server_conn] = None
-        return _Busy(super().start_request(server_conn, request_conn), self._idle, server_conn)
+        self._idle[server_conn] = time.monotonic()
+        return _Busy(super().start_request(server_conn, request_conn), self, server_conn)
 
     def on_close(self, server_conn: object) -> None:
         self._idle.pop(server_conn, None)
+        self._reading.pop(server_conn, None)
         super().on_close(server_conn)
 
 
 class _Busy(tornado.httputil.HTTPMessageDelegate):
-    """Marks its connection busy once request headers arrive."""
+    """Moves its connection from idle to reading its body, and out once the body is in."""
 
     def __init__(
-        self, inner: tornado.httputil.HTTPMessageDelegate, idle: OrderedDict[Any, None], conn: Any
+        self, inner: tornado.httputil.HTTPMessageDelegate, server: BoundedHTTPServer, conn: Any
     ) -> None:
-        self.inner, self.idle, self.conn = inner, idle, conn
+        self.inner, self.server, self.conn = inner, server, conn
 
     def headers_received(self, start_line: Any, headers: Any) -> Any:
-        self.idle.pop(self.conn, None)
+        self.server._idle.pop(self.conn, None)
+        self.server._reading[self.conn] = time.monotonic()
         return self.inner.headers_received(start_line, headers)
 
     def data_received(self, chunk: bytes) -> Any:
         return self.inner.data_received(chunk)
 
     def finish(self) -> None:
+        self.server._reading.pop(self.conn, None)
         self.inner.finish()
 
     def on_connection_close(self) -> None:
+        self.server._reading.pop(self.conn, None)
         self.inner.on_connection_close()
 
 

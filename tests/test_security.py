@@ -262,7 +262,9 @@ def test_bodies_over_a_routes_limit_are_not_buffered(cluster: Cluster, admin_key
 
 
 def test_slow_and_idle_connections_are_closed_and_capped(valkey, tmp_path):
-    edge = Cluster(valkey, tmp_path, idle_connection_timeout_s=1, max_connections=8)
+    edge = Cluster(
+        valkey, tmp_path, idle_connection_timeout_s=1, body_timeout_s=1.5, max_connections=8
+    )
     try:
         # Headers that never finish: dropped after the idle timeout.
         slow = socket.create_connection(("127.0.0.1", edge.port))
@@ -271,6 +273,22 @@ def test_slow_and_idle_connections_are_closed_and_capped(valkey, tmp_path):
         began = time.monotonic()
         assert slow.recv(100) == b"" and time.monotonic() - began < 3
         slow.close()
+        # A body that stops coming: cut off after the body timeout, while a connection that
+        # keeps being used is not (each request starts its idle time again).
+        trickle = socket.create_connection(("127.0.0.1", edge.port))
+        trickle.sendall(
+            b"POST /datasets/tmp/slow HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+            b"Content-Length: 100\r\n\r\n0123456789"
+        )
+        trickle.settimeout(5)
+        began = time.monotonic()
+        with httpx.Client(base_url=edge.url, timeout=5) as busy:
+            while time.monotonic() - began < 1.2:
+                assert busy.get("/healthz").status_code == 200
+                time.sleep(0.3)
+        assert trickle.recv(100) == b""
+        assert 1.4 < time.monotonic() - began < 3.5
+        trickle.close()
         # Idle connections fill the cap; a real client is still served (the oldest idle one
         # makes way), and the gateway does not spin.
         idle = [socket.create_connection(("127.0.0.1", edge.port)) for _ in range(20)]
