@@ -24,6 +24,7 @@ from brass_server.handlers import (
     ServiceHandler,
     StatusHandler,
 )
+from brass_server.lane import CallLane
 from brass_server.middleware import Route, access_log, namespace_is_first
 from brass_server.web import (
     WEB_DIR,
@@ -45,6 +46,7 @@ def make_app(gateway: Gateway) -> tornado.web.Application:
         return {"gateway": gateway, "route": Route(name, **needs)}
 
     segment = r"[^/]+"
+    call = kw("call", scopes={"POST": "call"}, max_body_bytes=gateway.settings.max_body_bytes)
     routes: list[Any] = [
         (
             # First, for speed (Tornado tries the routes in order), and the scaling route
@@ -57,11 +59,7 @@ def make_app(gateway: Gateway) -> tornado.web.Application:
                 namespace=namespace_is_first,
             ),
         ),
-        (
-            rf"/services/({segment})/({segment})/({segment})",
-            CallHandler,
-            kw("call", scopes={"POST": "call"}, max_body_bytes=gateway.settings.max_body_bytes),
-        ),
+        (rf"/services/({segment})/({segment})/({segment})", CallHandler, call),
         (r"/", WebPageHandler, {**kw("index", page=True), "page": "index.html"}),
         (
             r"/apps/kinematics/?",
@@ -106,6 +104,7 @@ def make_app(gateway: Gateway) -> tornado.web.Application:
         debug=False,
         log_function=access_log,
         brass_debug=gateway.settings.debug,
+        brass_call_route=call["route"],  # the call lane's too (``serve``)
     )
 
 
@@ -115,13 +114,15 @@ async def serve(
     """Run the gateway until ``stop`` is set (or SIGTERM/SIGINT when run standalone)."""
     gateway = Gateway.create(settings)
     await gateway.start()
+    app = make_app(gateway)
     server = BoundedHTTPServer(
-        make_app(gateway),
+        app,
         max_body_size=max(settings.max_body_bytes, settings.max_upload_bytes),
         idle_timeout_s=settings.idle_connection_timeout_s,
         body_timeout_s=settings.body_timeout_s,
     )
     server.max_connections = raise_open_file_limit(settings.max_connections)
+    server.lane = CallLane(gateway, app.settings["brass_call_route"], app)
     server.listen(
         settings.port,
         settings.host,

@@ -25,7 +25,7 @@ from brass.keys import ANONYMOUS, KeyRecord, Principal, new_key, parse_token, st
 from brass_server.middleware import Middleware
 
 if TYPE_CHECKING:
-    from brass_server.handlers import BaseHandler
+    from brass_server.middleware import Exchange
 
 __all__ = ["Authenticate", "KeyStore", "RateLimit"]
 
@@ -95,7 +95,7 @@ class KeyStore:
 
 
 class Authenticate(Middleware):
-    async def before_request(self, handler: BaseHandler) -> None:
+    async def before_request(self, handler: Exchange) -> None:
         gateway = handler.gateway
         token = _bearer(handler.request.headers.get("Authorization"))
         principal = ANONYMOUS if token is None else await gateway.keys.principal(token)
@@ -127,7 +127,7 @@ class RateLimit(Middleware):
 
     _bucket: Any = None
 
-    async def before_request(self, handler: BaseHandler) -> None:
+    async def before_request(self, handler: Exchange) -> None:
         if handler.route.scope(handler.request.method or "") != "call":
             return
         principal = handler.principal

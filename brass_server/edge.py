@@ -17,6 +17,7 @@ import logging
 import resource
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 from urllib.parse import urlsplit
 
@@ -29,7 +30,7 @@ from brass.errors import Forbidden
 from brass_server.middleware import Middleware
 
 if TYPE_CHECKING:
-    from brass_server.handlers import BaseHandler
+    from brass_server.middleware import Exchange
 
 __all__ = ["BoundedHTTPServer", "HostCheck", "OriginCheck", "raise_open_file_limit"]
 
@@ -55,7 +56,7 @@ def _host_name(host: str) -> str:
 
 
 class HostCheck(Middleware):
-    async def before_request(self, handler: BaseHandler) -> None:
+    async def before_request(self, handler: Exchange) -> None:
         names = handler.gateway.host_names
         if names is None:
             return
@@ -69,7 +70,7 @@ class HostCheck(Middleware):
 
 
 class OriginCheck(Middleware):
-    async def before_request(self, handler: BaseHandler) -> None:
+    async def before_request(self, handler: Exchange) -> None:
         origin = handler.request.headers.get("Origin")
         if origin is None:
             return  # not sent by a browser page: nothing to forge with
@@ -93,7 +94,7 @@ class OriginCheck(Middleware):
         )
 
 
-def _same_origin(origin: str, handler: BaseHandler) -> bool:
+def _same_origin(origin: str, handler: Exchange) -> bool:
     parts = urlsplit(origin)
     return bool(parts.netloc) and parts.netloc.lower() == (handler.request.host or "").lower()
 
@@ -155,12 +156,16 @@ class BoundedHTTPServer(tornado.httpserver.HTTPServer):
                 return
         super().handle_stream(stream, address)
 
+    #: Set by ``serve``: given a request's connection, start line and headers, the delegate
+    #: that answers it without Tornado's application (``lane.CallLane``), or None.
+    lane: Callable[[Any, Any, Any], tornado.httputil.HTTPMessageDelegate | None] | None = None
+
     def start_request(
         self, server_conn: object, request_conn: tornado.httputil.HTTPConnection
     ) -> tornado.httputil.HTTPMessageDelegate:
         # Called when a connection begins to wait for its next request: idle until headers.
         self._idle[server_conn] = time.monotonic()
-        return _Busy(super().start_request(server_conn, request_conn), self, server_conn)
+        return _Busy(self, server_conn, request_conn)
 
     def on_close(self, server_conn: object) -> None:
         self._idle.pop(server_conn, None)
@@ -169,28 +174,39 @@ class BoundedHTTPServer(tornado.httpserver.HTTPServer):
 
 
 class _Busy(tornado.httputil.HTTPMessageDelegate):
-    """Moves its connection from idle to reading its body, and out once the body is in."""
+    """Moves its connection from idle to reading its body, and out once the body is in; hands
+    the request to the server's lane if that takes it, else to Tornado's application."""
 
-    def __init__(
-        self, inner: tornado.httputil.HTTPMessageDelegate, server: BoundedHTTPServer, conn: Any
-    ) -> None:
-        self.inner, self.server, self.conn = inner, server, conn
+    inner: tornado.httputil.HTTPMessageDelegate | None = None
+
+    def __init__(self, server: BoundedHTTPServer, conn: Any, request_conn: Any) -> None:
+        self.server, self.conn, self.request_conn = server, conn, request_conn
 
     def headers_received(self, start_line: Any, headers: Any) -> Any:
-        self.server._idle.pop(self.conn, None)
-        self.server._reading[self.conn] = time.monotonic()
+        server = self.server
+        server._idle.pop(self.conn, None)
+        server._reading[self.conn] = time.monotonic()
+        if server.lane is not None:
+            self.inner = server.lane(self.request_conn, start_line, headers)
+        if self.inner is None:
+            self.inner = tornado.httpserver.HTTPServer.start_request(
+                server, self.conn, self.request_conn
+            )
         return self.inner.headers_received(start_line, headers)
 
     def data_received(self, chunk: bytes) -> Any:
+        assert self.inner is not None  # Tornado sends a body only after its headers
         return self.inner.data_received(chunk)
 
     def finish(self) -> None:
         self.server._reading.pop(self.conn, None)
+        assert self.inner is not None
         self.inner.finish()
 
     def on_connection_close(self) -> None:
         self.server._reading.pop(self.conn, None)
-        self.inner.on_connection_close()
+        if self.inner is not None:
+            self.inner.on_connection_close()
 
 
 def raise_open_file_limit(wanted_connections: int) -> int:

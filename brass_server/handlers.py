@@ -50,108 +50,14 @@ _REPLAY_POLL_S = 0.05
 CALL_OPTIONS = ("async", "timeout_s")
 
 
-@tornado.web.stream_request_body
-class BaseHandler(tornado.web.RequestHandler):
-    """Every route's base: the middleware chain around each request, the body streamed in
-    under the route's limit (``body``), formats by ``Content-Type``/``Accept``, and errors as
-    structured bodies."""
+class Formats:
+    """Formats by ``Content-Type``/``Accept``, for anything with a Tornado ``request`` and
+    ``set_status``/``set_header``/``finish``: the handlers, and the call lane (``lane.py``)."""
 
-    gateway: Gateway
-    route: Route
-    #: Who sent the request (set by the ``Authenticate`` middleware).
-    principal: Principal = ANONYMOUS
-    #: The route's body limit (its own, else ``max_request_bytes``), and whether this
-    #: request's body went over it (set while it streams in, or by ``BodyLimit``).
-    body_limit_bytes: int
-    body_too_large: bool
-
-    def initialize(self, gateway: Gateway, route: Route) -> None:
-        self.gateway = gateway
-        self.route = route
-        self.body_limit_bytes = route.max_body_bytes or gateway.settings.max_request_bytes
-        self.body_too_large = False
-        self._chunks: list[bytes] = []
-        self._size = 0
-
-    def set_default_headers(self) -> None:
-        self.set_header("Server", "brass")
-        self.set_header("X-Content-Type-Options", "nosniff")
-
-    async def options(self, *args: Any, **kwargs: Any) -> None:
-        """CORS preflight: the origin check (middleware) has set what is allowed."""
-        if self.refused is not None:
-            raise self.refused
-        self.set_status(204)
-        self.finish()
-
-    #: A middleware's refusal, answered once the body is read (see ``prepare``).
-    refused: BrassError | None = None
-    #: Whether the request's body has been read (the method runs only after it has).
-    body_read = False
-
-    def __init_subclass__(cls, **kw: Any) -> None:
-        super().__init_subclass__(**kw)
-        for name in _HTTP_METHODS:
-            method = cls.__dict__.get(name)
-            if method is not None and not getattr(method, "_checks_refusal", False):
-                setattr(cls, name, _answer_refusal_first(method))
-
-    #: Whether this route answers in the negotiated formats (JSON, msgpack, BSON): then an
-    #: ``Accept`` that allows none of them is a 406. Pages, files and metrics answer in their own.
-    negotiated = True
-
-    async def prepare(self) -> None:
-        if self.gateway.stopping:
-            self.set_header("Connection", "close")
-            raise GatewayStopping("the gateway is stopping: send the request again")
-        if self.negotiated:
-            self.answer_format()  # a 406 now, before any work
-        try:
-            await self.gateway.middleware.before(self)
-        except BrassError as exc:
-            if not self._body_affordable():
-                raise
-            # Answering now would close a socket that still holds the body, and the client
-            # would see a reset instead of this answer: read the body, drop it, then answer.
-            # (A chunked body past the route's limit ends the connection instead.)
-            self.refused = exc
-            connection: Any = self.request.connection
-            if connection is not None and hasattr(connection, "set_max_body_size"):
-                connection.set_max_body_size(self.body_limit_bytes)
-
-    def _body_affordable(self) -> bool:
-        length = self.request.headers.get("Content-Length", "")
-        chunked = "chunked" in self.request.headers.get("Transfer-Encoding", "").lower()
-        if not is_digits(length) and not chunked:
-            return False
-        return chunked or 0 < int(length) <= self.body_limit_bytes
-
-    def on_finish(self) -> None:
-        self.gateway.middleware.after(self)
-
-    def data_received(self, chunk: bytes) -> None:
-        if self.refused is not None:
-            return
-        self._size += len(chunk)
-        if self._size > self.body_limit_bytes:
-            self.body_too_large = True
-            self._chunks = []
-        elif not self.body_too_large:
-            self._chunks.append(chunk)
-
-    def check_body_size(self) -> None:
-        """413 if the body was over the route's limit (it was read and dropped)."""
-        if self.body_too_large:
-            limit = self.body_limit_bytes
-            raise PayloadTooLarge(f"the body is over the limit of {limit} bytes", limit_bytes=limit)
-
-    @property
-    def body(self) -> bytes:
-        """The request body, read under the route's limit."""
-        self.check_body_size()
-        return b"".join(self._chunks)
-
-    # --- formats ----------------------------------------------------------------------------
+    request: Any
+    set_status: Any
+    set_header: Any
+    finish: Any
 
     def request_format(self) -> str:
         return codecs.format_for_content_type(self.request.headers.get("Content-Type"))
@@ -196,34 +102,129 @@ class BaseHandler(tornado.web.RequestHandler):
         self.set_header("Content-Type", fmt)
         self.finish(body)
 
-    # --- errors -----------------------------------------------------------------------------
+
+class StreamedBody:
+    """A request body read as it streams in, under ``body_limit_bytes`` (over it, the body is
+    dropped and ``body`` raises 413); chunks after a refusal are dropped too."""
+
+    body_limit_bytes: int
+    body_too_large: bool = False
+    #: A middleware's refusal, answered once the body is read.
+    refused: BrassError | None = None
+    _size = 0
+
+    def data_received(self, chunk: bytes) -> None:
+        if self.refused is not None:
+            return
+        self._size += len(chunk)
+        if self._size > self.body_limit_bytes:
+            self.body_too_large = True
+            self._chunks = []
+        elif not self.body_too_large:
+            self._chunks.append(chunk)
+
+    def check_body_size(self) -> None:
+        """413 if the body was over the route's limit (it was read and dropped)."""
+        if self.body_too_large:
+            limit = self.body_limit_bytes
+            raise PayloadTooLarge(f"the body is over the limit of {limit} bytes", limit_bytes=limit)
+
+    @property
+    def body(self) -> bytes:
+        """The request body, read under the route's limit."""
+        self.check_body_size()
+        return b"".join(self._chunks)
+
+
+@tornado.web.stream_request_body
+class BaseHandler(StreamedBody, Formats, tornado.web.RequestHandler):
+    """Every route's base: the middleware chain around each request, the body streamed in
+    under the route's limit (``body``), formats by ``Content-Type``/``Accept``, and errors as
+    structured bodies."""
+
+    gateway: Gateway
+    route: Route
+    #: Who sent the request (set by the ``Authenticate`` middleware).
+    principal: Principal = ANONYMOUS
+    #: The route's body limit (its own, else ``max_request_bytes``), and whether this
+    #: request's body went over it (set while it streams in, or by ``BodyLimit``).
+    body_limit_bytes: int
+    body_too_large: bool
+
+    def initialize(self, gateway: Gateway, route: Route) -> None:
+        self.gateway = gateway
+        self.route = route
+        self.body_limit_bytes = route.max_body_bytes or gateway.settings.max_request_bytes
+        self.body_too_large = False
+        self._chunks: list[bytes] = []
+        self._size = 0
+
+    def set_default_headers(self) -> None:
+        self.set_header("Server", "brass")
+        self.set_header("X-Content-Type-Options", "nosniff")
+
+    async def options(self, *args: Any, **kwargs: Any) -> None:
+        """CORS preflight: the origin check (middleware) has set what is allowed."""
+        if self.refused is not None:
+            raise self.refused
+        self.set_status(204)
+        self.finish()
+
+    #: Whether the request's body has been read (the method runs only after it has).
+    body_read = False
+
+    def __init_subclass__(cls, **kw: Any) -> None:
+        super().__init_subclass__(**kw)
+        for name in _HTTP_METHODS:
+            method = cls.__dict__.get(name)
+            if method is not None and not getattr(method, "_checks_refusal", False):
+                setattr(cls, name, _answer_refusal_first(method))
+
+    #: Whether this route answers in the negotiated formats (JSON, msgpack, BSON): then an
+    #: ``Accept`` that allows none of them is a 406. Pages, files and metrics answer in their own.
+    negotiated = True
+
+    async def prepare(self) -> None:
+        if self.gateway.stopping:
+            self.set_header("Connection", "close")
+            raise GatewayStopping("the gateway is stopping: send the request again")
+        if self.negotiated:
+            self.answer_format()  # a 406 now, before any work
+        try:
+            await self.gateway.middleware.before(self)
+        except BrassError as exc:
+            if not self._body_affordable():
+                raise
+            # Answering now would close a socket that still holds the body, and the client
+            # would see a reset instead of this answer: read the body, drop it, then answer.
+            # (A chunked body past the route's limit ends the connection instead.)
+            self.refused = exc
+            connection: Any = self.request.connection
+            if connection is not None and hasattr(connection, "set_max_body_size"):
+                connection.set_max_body_size(self.body_limit_bytes)
+
+    def _body_affordable(self) -> bool:
+        length = self.request.headers.get("Content-Length", "")
+        chunked = "chunked" in self.request.headers.get("Transfer-Encoding", "").lower()
+        if not is_digits(length) and not chunked:
+            return False
+        return chunked or 0 < int(length) <= self.body_limit_bytes
+
+    def on_finish(self) -> None:
+        self.gateway.middleware.after(self)
 
     def write_error(self, status_code: int, **kwargs: Any) -> None:
         exc = kwargs.get("exc_info", (None, None, None))[1]
-        if isinstance(exc, BrassError):
-            error = exc
-        elif isinstance(exc, redis.exceptions.ConnectionError | redis.exceptions.TimeoutError):
-            error = StoreUnavailable(
-                "the gateway cannot reach Valkey (restarting?); try again in a moment",
-                retry_after_s=1,
-            )
-        elif isinstance(exc, tornado.web.HTTPError):
+        if isinstance(exc, tornado.web.HTTPError):
             error = _http_error(exc.status_code, exc.log_message or self._reason)
         else:
-            # The exception's text may name server paths or internals: it goes to the log
-            # (log_exception), and to the client only in debug mode.
-            error = BrassError("internal error in the gateway (see its log)")
-            if self.gateway.settings.debug and exc is not None:
-                error = BrassError(f"internal error in the gateway: {exc}")
-                error.details["traceback"] = "".join(traceback.format_exception(exc))
+            error = error_for(exc, self.gateway.settings.debug)
         if not self.body_read:
             # Answered from ``prepare``, before the body was read (every route streams its
             # body): Tornado then closes the connection, so the client must not send its next
             # request on it (it would meet a reset).
             self.set_header("Connection", "close")
-        if isinstance(error, TooManyRequests | StoreUnavailable):
-            self.set_header("Retry-After", str(error.details.get("retry_after_s", 1)))
-        self.send({"error": error.to_dict()}, error.status, self.response_format())
+        send_error(self, error)
 
     def log_exception(self, typ: Any, value: Any, tb: Any) -> None:
         if isinstance(value, BrassError):
@@ -235,6 +236,31 @@ class BaseHandler(tornado.web.RequestHandler):
 
 
 _HTTP_METHODS = ("get", "head", "post", "put", "delete", "patch", "options")
+
+
+def error_for(exc: BaseException | None, debug: bool) -> BrassError:
+    """What a request that raised ``exc`` answers: its own error if it is a ``BrassError``."""
+    if isinstance(exc, BrassError):
+        return exc
+    if isinstance(exc, redis.exceptions.ConnectionError | redis.exceptions.TimeoutError):
+        return StoreUnavailable(
+            "the gateway cannot reach Valkey (restarting?); try again in a moment",
+            retry_after_s=1,
+        )
+    # The exception's text may name server paths or internals: it goes to the log, and to
+    # the client only in debug mode.
+    error = BrassError("internal error in the gateway (see its log)")
+    if debug and exc is not None:
+        error = BrassError(f"internal error in the gateway: {exc}")
+        error.details["traceback"] = "".join(traceback.format_exception(exc))
+    return error
+
+
+def send_error(answer: Formats, error: BrassError) -> None:
+    """Answer with ``error``'s structured body (and ``Retry-After`` where it has one)."""
+    if isinstance(error, TooManyRequests | StoreUnavailable):
+        answer.set_header("Retry-After", str(error.details.get("retry_after_s", 1)))
+    answer.send({"error": error.to_dict()}, error.status, answer.response_format())
 
 
 def _answer_refusal_first(method: Any) -> Any:
@@ -336,7 +362,7 @@ class ServiceHandler(BaseHandler):
 
 
 def seconds_argument(
-    handler: BaseHandler, name: str, default: float, most: float, zero_ok: bool = False
+    handler: Any, name: str, default: float, most: float, zero_ok: bool = False
 ) -> float:
     """The query argument ``name``: seconds in (0, ``most``] (``[0, most]`` with
     ``zero_ok``), else a 400 naming it; ``default`` when absent."""
@@ -353,8 +379,15 @@ def seconds_argument(
     return value
 
 
-class CallHandler(BaseHandler):
-    """``POST /services/{ns}/{name}[@{version}]/{method}``: one call."""
+class CallLogic(StreamedBody, Formats):
+    """What ``POST /services/{ns}/{name}[@{version}]/{method}`` does: one call. Shared by
+    ``CallHandler`` and the call lane (``lane.py``), which give it the same few attributes
+    and methods of a Tornado handler."""
+
+    gateway: Gateway
+    principal: Principal
+    get_query_argument: Any
+    request: Any
 
     async def post(self, ns: str, name: str, method: str) -> None:
         began = time.perf_counter()
@@ -515,6 +548,13 @@ class CallHandler(BaseHandler):
             resource: await self.gateway.datasets.resolve(ref, resource)
             for resource, ref in given.items()
         }
+
+
+class CallHandler(CallLogic, BaseHandler):
+    """``POST /services/{ns}/{name}[@{version}]/{method}`` through Tornado's handlers: the
+    requests the call lane leaves to them (see ``lane.py``)."""
+
+    post = CallLogic.post  # here, so the refusal check wraps it
 
 
 #: The longest ``GET /calls/{id}?wait_s=`` waits for a call to finish, and how often it looks.

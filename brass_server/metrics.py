@@ -42,6 +42,11 @@ class GatewayMetrics:
             ["service", "method", "type"],
             registry=self.registry,
         )
+        self.lane = Counter(
+            "brass_call_lane_requests",
+            "Call requests answered by the call lane (the others went through the handlers)",
+            registry=self.registry,
+        )
         # Which process answered (BRASS_GATEWAY_PROCESSES: each serves its own metrics).
         Info("brass_gateway", "This gateway process", registry=self.registry).info(
             {"pid": str(os.getpid())}

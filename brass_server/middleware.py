@@ -1,9 +1,10 @@
 """The gateway's middleware chain and the routes' declared needs.
 
 Every request passes the chain: ``before_request`` hooks run in order from
-``BaseHandler.prepare`` (before the body is read: every route streams its body), and
-``after_request`` hooks run in reverse from ``on_finish``, for errors as for successes. A
-hook that raises a ``BrassError`` answers the request with that error. Cross-cutting features
+``BaseHandler.prepare`` (or the call lane's ``CallExchange.begin``), before the body is read:
+every route streams its body; ``after_request`` hooks run in reverse once the answer is sent,
+for errors as for successes. A hook that raises a ``BrassError`` answers the request with that
+error. A hook sees an ``Exchange``: a handler, or a call in the lane. Cross-cutting features
 (authentication, ``Host``/``Origin`` checks, rate limits, request metrics) are middleware, not
 edits to the handlers; what a route needs of them (its scope per HTTP method, its body limit)
 is declared once, on its ``Route``, in ``make_app``::
@@ -20,18 +21,19 @@ import logging
 from collections import Counter, defaultdict
 from collections.abc import Awaitable, Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from brass.errors import PayloadTooLarge
 from brass.keys import SCOPES
 from brass.names import is_digits
 
-if TYPE_CHECKING:  # the handlers import this module
-    from brass_server.handlers import BaseHandler
+if TYPE_CHECKING:  # the gateway imports this module
+    from brass_server.gateway import Gateway
 
 __all__ = [
     "BodyLimit",
     "Chain",
+    "Exchange",
     "Middleware",
     "RequestStats",
     "Route",
@@ -84,13 +86,32 @@ class Route:
         return None if self.namespace is None else self.namespace(args, kwargs)
 
 
+class Exchange(Protocol):
+    """What middleware reads and sets of a request being answered: a handler
+    (``handlers.Exchange``), or a call in the call lane (``lane.CallExchange``)."""
+
+    gateway: Gateway
+    route: Route
+    request: Any  # tornado.httputil.HTTPServerRequest
+    principal: Any  # brass.keys.Principal
+    body_limit_bytes: int
+    body_too_large: bool
+    path_args: Any
+    path_kwargs: Any
+    SUPPORTED_METHODS: Any
+
+    def set_header(self, name: str, value: Any) -> None: ...
+
+    def get_status(self) -> int: ...
+
+
 class Middleware:
     """No-op hooks; a middleware overrides the ones its feature needs."""
 
-    async def before_request(self, handler: BaseHandler) -> None:
+    async def before_request(self, handler: Exchange) -> None:
         """Called before the body is read; raise a ``BrassError`` to answer with it."""
 
-    def after_request(self, handler: BaseHandler) -> None:
+    def after_request(self, handler: Exchange) -> None:
         """Called once the response is finished (also after errors)."""
 
 
@@ -99,18 +120,18 @@ class Chain:
 
     def __init__(self, middlewares: Iterable[Middleware]) -> None:
         self.middlewares = tuple(middlewares)
-        self._before: tuple[Callable[[BaseHandler], Awaitable[None]], ...] = tuple(
+        self._before: tuple[Callable[[Exchange], Awaitable[None]], ...] = tuple(
             m.before_request for m in self.middlewares if _overrides(m, "before_request")
         )
-        self._after: tuple[Callable[[BaseHandler], None], ...] = tuple(
+        self._after: tuple[Callable[[Exchange], None], ...] = tuple(
             m.after_request for m in reversed(self.middlewares) if _overrides(m, "after_request")
         )
 
-    async def before(self, handler: BaseHandler) -> None:
+    async def before(self, handler: Exchange) -> None:
         for hook in self._before:
             await hook(handler)
 
-    def after(self, handler: BaseHandler) -> None:
+    def after(self, handler: Exchange) -> None:
         for hook in self._after:
             try:
                 hook(handler)
@@ -130,7 +151,7 @@ class BodyLimit(Middleware):
     and dropped first (closing on a client that is still sending resets the connection, and it
     would never see the answer). Bodies without a length are counted as they stream in."""
 
-    async def before_request(self, handler: BaseHandler) -> None:
+    async def before_request(self, handler: Exchange) -> None:
         limit = handler.body_limit_bytes
         length = handler.request.headers.get("Content-Length", "")
         declared = int(length) if is_digits(length) else 0
@@ -154,7 +175,7 @@ class RequestStats(Middleware):
         self.count: Counter[tuple[str, str, int]] = Counter()
         self.seconds: defaultdict[tuple[str, str, int], float] = defaultdict(float)
 
-    def after_request(self, handler: BaseHandler) -> None:
+    def after_request(self, handler: Exchange) -> None:
         method = handler.request.method or ""
         if method not in handler.SUPPORTED_METHODS:
             method = "OTHER"  # a client chooses the method: keep the key space bounded

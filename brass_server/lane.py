@@ -1,0 +1,210 @@
+"""The call lane: plain calls answered on Tornado's HTTP/1 connection, without
+``RequestHandler``.
+
+On our VM a bare Tornado ``RequestHandler`` costs 0.17-0.23 ms of CPU per request more than an
+``HTTPMessageDelegate`` answering the same bytes, more than a call's own work in the gateway.
+The lane takes the requests most calls are: ``POST /services/{ns}/{name}/{method}`` with a
+``Content-Length`` within the call route's limit, a path without escapes, a method name not
+starting with ``_``, and no ``Origin`` (browsers' CORS), ``Expect`` or ``Transfer-Encoding``.
+Every other request goes through the handlers as before.
+
+Nothing about a call differs between the two ways: ``CallExchange`` has what the middleware
+chain and ``CallLogic`` (the call handler's own code) read of a handler: ``request``,
+``route``, ``principal``, ``set_header``, ``get_query_argument``, ``finish`` and so on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import re
+import time
+from email.utils import formatdate
+from typing import Any
+
+import redis.exceptions
+import tornado.httputil
+import tornado.iostream
+import tornado.web
+
+from brass.errors import BrassError, InputError
+from brass.keys import ANONYMOUS, Principal
+from brass.names import is_digits
+from brass_server.gateway import Gateway
+from brass_server.handlers import CallLogic, error_for, send_error
+from brass_server.middleware import Route, access_log
+
+__all__ = ["CallExchange", "CallLane"]
+
+log = logging.getLogger("brass.gateway")
+
+#: The call route's path; a method starting with "_" is another route's (``_scaling``).
+CALL_PATH = re.compile(r"/services/([^/%]+)/([^/%]+)/([^/%_][^/%]*)")
+_MISSING = object()
+#: What Tornado's ``get_argument`` replaces with spaces (control characters but tab/newline).
+_CONTROL = re.compile(r"[\x00-\x08\x0e-\x1f]")
+_date: tuple[int, str] = (0, "")
+
+
+def _http_date() -> str:
+    global _date
+    now = int(time.time())
+    if _date[0] != now:
+        _date = (now, formatdate(now, usegmt=True))
+    return _date[1]
+
+
+class CallLane:
+    """Decides, from a request's start line and headers, whether the lane takes it; if so,
+    the delegate that answers it (``BoundedHTTPServer.lane``)."""
+
+    def __init__(self, gateway: Gateway, route: Route, application: tornado.web.Application):
+        self.gateway, self.route, self.application = gateway, route, application
+        self.limit = route.max_body_bytes or gateway.settings.max_request_bytes
+
+    def __call__(
+        self,
+        request_conn: Any,
+        start_line: tornado.httputil.RequestStartLine,
+        headers: tornado.httputil.HTTPHeaders,
+    ) -> tornado.httputil.HTTPMessageDelegate | None:
+        if start_line.method != "POST" or self.gateway.stopping:
+            return None
+        match = CALL_PATH.fullmatch(start_line.path.partition("?")[0])
+        length = headers.get("Content-Length", "")
+        if match is None or not is_digits(length) or int(length) > self.limit:
+            return None
+        if "Origin" in headers or "Expect" in headers or "Transfer-Encoding" in headers:
+            return None
+        self.gateway.metrics.lane.inc()
+        exchange = CallExchange(self, request_conn, start_line, headers, match.groups())
+        return _Delegate(exchange)
+
+
+class _Delegate(tornado.httputil.HTTPMessageDelegate):
+    def __init__(self, exchange: CallExchange) -> None:
+        self.exchange = exchange
+        self.running: asyncio.Future[None] | None = None
+
+    def headers_received(self, start_line: Any, headers: Any) -> Any:
+        return self.exchange.begin()  # the body is read once the middleware has run
+
+    def data_received(self, chunk: bytes) -> None:
+        self.exchange.data_received(chunk)
+
+    def finish(self) -> None:
+        self.running = asyncio.ensure_future(self.exchange.run())
+
+    def on_connection_close(self) -> None:
+        self.exchange.closed = True
+
+
+class CallExchange(CallLogic):
+    """One call through the lane: a request, its middleware, ``CallLogic``, the answer."""
+
+    SUPPORTED_METHODS = ("POST",)
+    path_kwargs: dict[str, str] = {}
+
+    def __init__(
+        self,
+        lane: CallLane,
+        request_conn: Any,
+        start_line: tornado.httputil.RequestStartLine,
+        headers: tornado.httputil.HTTPHeaders,
+        path_args: tuple[str, ...],
+    ) -> None:
+        self.gateway, self.route, self.application = lane.gateway, lane.route, lane.application
+        self.request = tornado.httputil.HTTPServerRequest(
+            connection=request_conn, start_line=start_line, headers=headers
+        )
+        self.path_args = list(path_args)
+        self.body_limit_bytes = lane.limit
+        self._chunks: list[bytes] = []
+        self.principal: Principal = ANONYMOUS
+        self._status = 200
+        self._headers: dict[str, str] = {"Server": "brass", "X-Content-Type-Options": "nosniff"}
+        self._finished = False
+        self.closed = False
+
+    # --- what a handler offers ------------------------------------------------------------
+
+    def set_status(self, status: int) -> None:
+        self._status = status
+
+    def get_status(self) -> int:
+        return self._status
+
+    def set_header(self, name: str, value: Any) -> None:
+        self._headers[name] = str(value)
+
+    def get_query_argument(self, name: str, default: Any = _MISSING) -> Any:
+        values = self.request.query_arguments.get(name)
+        if not values:
+            if default is _MISSING:
+                raise InputError(name, "missing")
+            return default
+        try:
+            text = values[-1].decode("utf-8")
+        except UnicodeDecodeError:
+            raise InputError(name, "must be UTF-8 text") from None
+        return _CONTROL.sub(" ", text).strip()
+
+    def finish(self, chunk: bytes = b"") -> None:
+        if self._finished:
+            raise RuntimeError("the call was answered already")
+        self._finished = True
+        headers = tornado.httputil.HTTPHeaders(self._headers)
+        headers["Content-Length"] = str(len(chunk))
+        headers["Date"] = _http_date()
+        if not self.closed:
+            connection = self.request.connection
+            start = tornado.httputil.ResponseStartLine("", self._status, _reason(self._status))
+            try:
+                written = connection.write_headers(start, headers, chunk)
+                connection.finish()
+                written.add_done_callback(_quiet)
+            except tornado.iostream.StreamClosedError:
+                pass
+        self.gateway.middleware.after(self)
+        access_log(self)
+
+    # --- its life -------------------------------------------------------------------------
+
+    async def begin(self) -> None:
+        """The middleware chain, before the body is read (a refusal is answered after)."""
+        try:
+            self.answer_format()  # a 406 now, before any work
+            await self.gateway.middleware.before(self)
+        except Exception as exc:  # answered once the body is in, which is within the limit
+            self.refused = exc if isinstance(exc, BrassError) else error_for(exc, False)
+
+    async def run(self) -> None:
+        try:
+            if self.refused is not None:
+                raise self.refused
+            await self.post(*self.path_args)
+        except Exception as exc:
+            _log_failure(self, exc)
+            if not self._finished:
+                send_error(self, error_for(exc, self.gateway.settings.debug))
+
+
+def _reason(status: int) -> str:
+    return tornado.httputil.responses.get(status, "Unknown")
+
+
+def _quiet(future: Any) -> None:
+    if not future.cancelled():
+        future.exception()  # retrieved: a client gone before its answer is not an error
+
+
+def _log_failure(exchange: CallExchange, exc: BaseException) -> None:
+    """As ``BaseHandler.log_exception``: a client's mistake is not logged, Valkey away is a
+    warning, anything else an error with its traceback."""
+    if isinstance(exc, BrassError):
+        return
+    request = exchange.request
+    if isinstance(exc, redis.exceptions.ConnectionError | redis.exceptions.TimeoutError):
+        log.warning("%s %s: Valkey is away: %s", request.method, request.path, exc)
+        return
+    log.error("uncaught exception %s %s", request.method, request.uri, exc_info=exc)
