@@ -2,7 +2,7 @@
 this machine, the same clients for all: the JSON echo and the PR2 right arm's forward
 kinematics, each served with 2 workers (replicas), measured by one sequential ``http.client``
 (p50, p99) and ``wrk -t2 -c64`` (calls/s); plus the floor of our HTTP layer (a bare Tornado
-handler answering itself).
+handler answering itself) and that of a queued call (``bench/floor.py``), in the same run.
 
     pip install -e ".[bench]"   # or into another virtualenv: --peers-python PATH
     python bench/peers/run.py [--systems brass,bentoml,ray,celery,bare] [--duration-s 10]
@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -153,9 +154,23 @@ def measure(port: int, echo: str, fk: str, duration_s: int, calls: int, has_fk: 
     return result
 
 
+def floor(calls: int) -> dict:
+    """``bench/floor.py`` (a queued call with no HTTP) in this run, as a latency row."""
+    out = subprocess.run(
+        [sys.executable, str(HERE.parent / "floor.py"), "--calls", str(calls)],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    found = re.search(r"p50 ([0-9.]+) ms, p99 ([0-9.]+) ms", out)
+    if found is None:
+        raise RuntimeError(f"bench/floor.py printed no figures: {out!r}")
+    return {"echo": {"p50_ms": float(found.group(1)), "p99_ms": float(found.group(2))}}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--systems", default="bare,brass,bentoml,celery,ray")
+    parser.add_argument("--systems", default="bare,brass,floor,bentoml,celery,ray")
     parser.add_argument(
         "--peers-python", default=os.environ.get("BRASS_PEERS_PYTHON", sys.executable)
     )
@@ -171,7 +186,9 @@ def main() -> None:
         with brass(env, Path(tmp)) as (port, echo, fk):
             if "brass" in systems:
                 rows["Brass"] = measure(port, echo, fk, args.duration_s, args.calls, True)
-        for name in [s for s in systems if s != "brass"]:
+        if "floor" in systems:  # next to Brass's, as the VM's speed drifts
+            rows["floor (queued, no HTTP)"] = floor(args.calls)
+        for name in [s for s in systems if s not in ("brass", "floor")]:
             print(f"starting {name} ...", file=sys.stderr, flush=True)
             with peer(name, args.peers_python, env) as (port, echo, fk):
                 rows[name] = measure(port, echo, fk, args.duration_s, args.calls, name != "bare")
@@ -183,11 +200,11 @@ def main() -> None:
             if "fk" in r
             else "— | —"
         )
-        errors = r["echo_64"]["non_2xx"] + (r["fk_64"]["non_2xx"] if "fk_64" in r else 0)
+        rate = f"{r['echo_64']['calls_per_s']:,.0f}" if "echo_64" in r else "—"
+        errors = sum(r[k]["non_2xx"] for k in ("echo_64", "fk_64") if k in r)
         print(
             f"| {name} | {r['echo']['p50_ms']:.2f} ms | {r['echo']['p99_ms']:.2f} ms | "
-            f"{r['echo_64']['calls_per_s']:,.0f} | {fk_cells} |"
-            + (f" {errors} errors" if errors else "")
+            f"{rate} | {fk_cells} |" + (f" {errors} errors" if errors else "")
         )
     print(json.dumps(rows), file=sys.stderr)
 
