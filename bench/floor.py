@@ -1,6 +1,7 @@
 """The floor of a queued call on this machine (issue 15): a minimal asyncio client ``XADD``s a
 message to a Valkey stream, a consumer process (``XREADGROUP``, blocking) ``XADD``s the answer to
-the client's reply stream, and the client, blocked in ``XREAD``, takes it. No HTTP, no
+the client's reply stream, and the client, blocked in ``XREAD``, takes it. Both use the leanest
+clients we have (``brass.link``: hiredis packing and parsing, no pool), not redis-py's. No HTTP, no
 validation, no call record: the two process wake-ups each way every queued call pays.
 Prints p50/p99 of sequential round trips; Brass's echo p50 minus this is Brass's own cost.
 
@@ -18,40 +19,42 @@ import time
 from pathlib import Path
 
 import redis
-import redis.asyncio as aioredis
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from brass.link import Link, SyncLink
 from orchestrator.embedded import EmbeddedValkey
 
 STREAM, GROUP, REPLY = "floor:queue", "workers", "floor:reply"
 
 
 def consumer(url: str) -> None:
-    r = redis.Redis.from_url(url)
+    link = SyncLink(url, timeout_s=3600)
+    read = ("XREADGROUP", "GROUP", GROUP, "c1", "COUNT", 1, "BLOCK", 0, "STREAMS", STREAM, ">")
     while True:
-        got = r.xreadgroup(GROUP, "c1", {STREAM: ">"}, count=1, block=0)
-        for _, entries in got:
-            for entry_id, fields in entries:
-                pipe = r.pipeline(transaction=False)
-                pipe.xadd(REPLY, {b"r": fields[b"m"]})
-                pipe.xack(STREAM, GROUP, entry_id)
-                pipe.xdel(STREAM, entry_id)
-                pipe.execute()
+        (got,) = link.execute([read], block_s=3600)
+        for entry_id, fields in got[0][1]:
+            link.execute(
+                [
+                    ("XADD", REPLY, "*", "r", fields[1]),
+                    ("XACK", STREAM, GROUP, entry_id),
+                    ("XDEL", STREAM, entry_id),
+                ]
+            )
 
 
 async def client(url: str, calls: int) -> list[float]:
-    r = aioredis.Redis.from_url(url)
-    last = "$"
+    link = Link(url)
+    (last,) = await link.execute([("XADD", REPLY, "*", "hello", "1")])
     times = []
     for i in range(calls + 200):
         began = time.perf_counter()
-        await r.xadd(STREAM, {b"m": b'{"value": 42}'})
-        got = await r.xread({REPLY: last}, count=1, block=0)
+        await link.execute([("XADD", STREAM, "*", "m", b'{"value": 42}')])
+        (got,) = await link.execute([("XREAD", "COUNT", 1, "BLOCK", 0, "STREAMS", REPLY, last)])
         last = got[0][1][0][0]
         if i >= 200:
             times.append((time.perf_counter() - began) * 1000)
-    await r.aclose()
+    await link.aclose()
     return times
 
 
