@@ -51,6 +51,7 @@ __all__ = [
     "decode_outputs",
     "decode_service_hash",
     "describe_call",
+    "diff_manifests",
     "limits_for",
     "new_envelope",
     "now_ms",
@@ -157,6 +158,8 @@ class DatasetEntry:
     latest: int | None
     versions: tuple[dict[str, Any], ...] = ()
     created_ms: int = 0
+    #: ``name@version`` this dataset was forked from ("" if it was not).
+    forked_from: str = ""
 
     @property
     def numbers(self) -> frozenset[int]:
@@ -179,12 +182,33 @@ class DatasetEntry:
         return f"{self.name}@{version}"
 
     def describe(self) -> dict[str, Any]:
-        return {
+        described = {
             "name": self.name,
             "kind": self.kind,
             "latest": self.latest,
             "versions": [dict(v) for v in self.versions],
         }
+        if self.forked_from:
+            described["forked_from"] = self.forked_from
+        return described
+
+
+def diff_manifests(
+    old: Mapping[str, Mapping[str, Any]], new: Mapping[str, Mapping[str, Any]]
+) -> dict[str, Any]:
+    """What changed between two versions' file listings (path -> ``{"sha256", "bytes"}``):
+    paths added, removed and changed (by content), and how many are the same."""
+    changed = [
+        {"path": "/" + path, "bytes": [old[path]["bytes"], new[path]["bytes"]]}
+        for path in sorted(old.keys() & new.keys())
+        if old[path]["sha256"] != new[path]["sha256"]
+    ]
+    return {
+        "added": [{"path": "/" + k, "bytes": new[k]["bytes"]} for k in sorted(new.keys() - old)],
+        "removed": [{"path": "/" + k, "bytes": old[k]["bytes"]} for k in sorted(old.keys() - new)],
+        "changed": changed,
+        "unchanged": len(old.keys() & new.keys()) - len(changed),
+    }
 
 
 def decode_dataset_hash(name: str, raw: Mapping[bytes, bytes]) -> DatasetEntry:
@@ -209,6 +233,7 @@ def decode_dataset_hash(name: str, raw: Mapping[bytes, bytes]) -> DatasetEntry:
         latest=int(fields.get("latest", 0)) or None,
         versions=tuple(versions),
         created_ms=int(fields.get("created_ms", 0)),
+        forked_from=fields.get("forked_from", ""),
     )
 
 

@@ -280,6 +280,16 @@ def cmd_datasets(args: argparse.Namespace) -> int:
         print(f"uploaded to the draft of {args.name}")
     elif args.action == "version":
         _print(_dataset(args).create_version())
+    elif args.action == "fork":
+        if len(args.files) != 1:
+            raise SystemExit("brass datasets fork SOURCE[@V] NEW: name the new dataset")
+        source, _, version = args.name.partition("@")
+        _dataset(args, source).fork(args.files[0], int(version) if version else args.version)
+        print(f"forked {args.name} into {args.files[0]}")
+    elif args.action == "diff":
+        if not 1 <= len(args.files) <= 2:
+            raise SystemExit("brass datasets diff NAME FROM [TO]: versions, or ns/name@v")
+        _print(_dataset(args).diff(*args.files))
     return 0
 
 
@@ -452,12 +462,19 @@ def main(argv: list[str] | None = None) -> int:
     _load_parser(load, name_optional=True)
     load.set_defaults(run=_guarded(cmd_load))
 
-    datasets = sub.add_parser("datasets", help="list, show, create, put, version")
+    datasets = sub.add_parser("datasets", help="list, show, create, put, version, fork, diff")
     datasets.add_argument(
-        "action", nargs="?", default="list", choices=["list", "show", "create", "put", "version"]
+        "action",
+        nargs="?",
+        default="list",
+        choices=["list", "show", "create", "put", "version", "fork", "diff"],
     )
     datasets.add_argument("name", nargs="?")
-    datasets.add_argument("files", nargs="*", help="for put: files or folders to upload")
+    datasets.add_argument(
+        "files",
+        nargs="*",
+        help="put: files or folders to upload; fork: the new dataset; diff: FROM [TO]",
+    )
     datasets.add_argument("--prefix", default="", help="for put: folder inside the dataset")
     datasets.add_argument("--version", type=int)
     datasets.add_argument("--kind", default="binary", help=argparse.SUPPRESS)

@@ -18,7 +18,8 @@ Version = int | Literal["latest", "draft"]
 
 
 class DatasetClient:
-    """Files of one dataset: upload into its draft, snapshot versions, download, list."""
+    """Files of one dataset: upload into its draft, snapshot versions, download, list, fork
+    into a new dataset, diff two versions."""
 
     def __init__(self, name: str, transport: HTTPTransport) -> None:
         self.name = check_name(name, "dataset")
@@ -74,6 +75,21 @@ class DatasetClient:
         """Snapshot the draft as a new immutable version (an unchanged draft returns the
         newest version, with ``created: False``)."""
         return self._http.request("POST", f"{self._base}/versions")
+
+    def fork(self, into: str, version: int | None = None) -> DatasetClient:
+        """A new dataset ``into`` (another namespace, say) whose version 1 is this dataset's
+        newest version (or ``version``); files are shared, not copied. Returns its client."""
+        source = self.name if version is None else f"{self.name}@{int(version)}"
+        target = DatasetClient(into, self._http)
+        self._http.request("POST", f"{target._base}/fork", json={"from": source})
+        return target
+
+    def diff(self, old: int | str, new: int | str | None = None) -> dict[str, Any]:
+        """Files added, removed and changed from version ``old`` to ``new`` (the newest if
+        None). Either may be another dataset's ``"ns/name@v"``: a fork against its origin.
+        ``{"from", "to", "added", "removed", "changed", "unchanged"}``."""
+        params = {"from": str(old)} | ({} if new is None else {"to": str(new)})
+        return self._http.get(f"{self._base}/diff", **params)
 
     def publish(self, files: Mapping[str, bytes | str | Path], if_missing: bool = False) -> str:
         """Create the dataset, upload ``files`` (dataset path -> bytes or local file) and

@@ -136,6 +136,34 @@ class VersionsHandler(BaseHandler):
         self.send(described, 201 if described["created"] else 200)
 
 
+class ForkHandler(BaseHandler):
+    async def post(self, name: str) -> None:
+        """Fork: ``{"from": "ns/name[@v]"}`` becomes the new dataset ``name``'s version 1."""
+        body = self.decode_body(self.body)
+        source = body.get("from") if isinstance(body, dict) else None
+        if not isinstance(source, str):
+            raise InputError("from", "the dataset to fork, as 'ns/name' or 'ns/name@version'")
+        self.send(await self.gateway.datasets.fork(name, source), 201)
+
+
+class DiffHandler(BaseHandler):
+    async def get(self, name: str) -> None:
+        """``?from=V&to=W``: files added, removed and changed between two versions; each a
+        version of this dataset or another's ``ns/name@v`` (``to``: the newest if left out)."""
+        old = self.get_query_argument("from", None)
+        if old is None:
+            raise InputError("from", "the version to compare from, as a number or ns/name@v")
+        new = self.get_query_argument("to", None)
+        self.send(await self.gateway.datasets.diff(_ref(name, old), _ref(name, new)))
+
+
+def _ref(name: str, version: str | None) -> str:
+    """A version of ``name`` (``3``), the newest (None), or another dataset's ``ns/name@v``."""
+    if version is None:
+        return name
+    return f"{name}@{version}" if is_digits(version) else version
+
+
 class VersionHandler(BaseHandler):
     async def get(self, name: str, version: str) -> None:
         info = await self.gateway.datasets.info(name)
@@ -166,4 +194,10 @@ def routes(gateway: Gateway) -> list[Any]:
         ),
         (rf"/datasets/{name}/versions/?", VersionsHandler, kw("dataset_versions", scopes=write)),
         (rf"/datasets/{name}/versions/(?P<version>[0-9]+)", VersionHandler, kw("dataset_version")),
+        (
+            rf"/datasets/{name}/fork",
+            ForkHandler,
+            kw("dataset_fork", scopes={"POST": "datasets:write"}),
+        ),
+        (rf"/datasets/{name}/diff", DiffHandler, kw("dataset_diff")),
     ]

@@ -21,7 +21,7 @@ from typing import IO, Any
 import redis.asyncio as aioredis
 
 from brass import protocol as p
-from brass.core import DatasetEntry, decode_dataset_hash, now_ms
+from brass.core import DatasetEntry, decode_dataset_hash, diff_manifests, now_ms
 from brass.datasets import (
     blob_dir,
     clean_path,
@@ -166,6 +166,69 @@ class DatasetStore:
             return [{"path": "/" + k, **v} for k, v in sorted(manifest["files"].items())]
         root = self._root(name, None)
         return await asyncio.to_thread(_walk, root)
+
+    # --- fork and diff ---------------------------------------------------------------------
+
+    async def _version_of(self, ref: str, field: str) -> tuple[str, int]:
+        """``ns/name[@v]`` -> the dataset and the version it means (the newest if none)."""
+        name, version = parse_ref(ref, field)
+        bound = (await self._entry(name, refresh=True)).resolve(version)
+        return name, int(bound.rpartition("@")[2])
+
+    def _manifest(self, name: str, version: int) -> dict[str, dict[str, Any]]:
+        files: dict[str, dict[str, Any]] = json.loads(
+            version_manifest(self.data_dir, name, version).read_text()
+        )["files"]
+        return files
+
+    async def fork(self, name: str, source: str) -> dict[str, Any]:
+        """A new dataset ``name`` whose version 1 is ``source`` (``ns/name[@v]``): its files
+        shared (hard links to the same blobs), its origin recorded (``forked_from``)."""
+        check_name(name, "name")
+        origin, version = await self._version_of(source, "from")
+        kind = (await self._entry(origin)).kind
+        key = p.dataset_key(name)
+        if not await self.redis.hsetnx(key, "kind", kind):
+            raise Conflict(
+                f"dataset {name} exists already: fork into a new name", dataset=name, field="name"
+            )
+        forked_from = f"{origin}@{version}"
+        try:
+            await self.redis.hset(key, mapping={"created_ms": now_ms(), "forked_from": forked_from})
+            await self.redis.sadd(p.DATASETS_KEY, name)
+            await asyncio.to_thread(self._link_into_draft, origin, version, name)
+            self.forget(name)
+            described = await self.create_version(name)
+        except BaseException:  # no half-made fork left behind
+            await self.redis.delete(key)
+            await self.redis.srem(p.DATASETS_KEY, name)
+            shutil.rmtree(dataset_dir(self.data_dir, name), ignore_errors=True)
+            self.forget(name)
+            raise
+        return {**described, "forked_from": forked_from}
+
+    def _link_into_draft(self, origin: str, version: int, name: str) -> None:
+        draft = draft_dir(self.data_dir, name)
+        draft.mkdir(parents=True, exist_ok=True)
+        source = version_dir(self.data_dir, origin, version)
+        for relative in self._manifest(origin, version):
+            target = draft / relative
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.link(source / relative, target)
+
+    async def diff(self, old: str, new: str) -> dict[str, Any]:
+        """Files added, removed and changed from version ``old`` to ``new`` (each
+        ``ns/name[@v]``: two versions of one dataset, or a fork and its origin)."""
+        old_name, old_version = await self._version_of(old, "from")
+        new_name, new_version = await self._version_of(new, "to")
+        listing = await asyncio.to_thread(
+            lambda: (self._manifest(old_name, old_version), self._manifest(new_name, new_version))
+        )
+        return {
+            "from": f"{old_name}@{old_version}",
+            "to": f"{new_name}@{new_version}",
+            **diff_manifests(*listing),
+        }
 
     # --- versions -------------------------------------------------------------------------
 

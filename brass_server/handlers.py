@@ -188,9 +188,9 @@ class BaseHandler(StreamedBody, Formats, tornado.web.RequestHandler):
         if self.gateway.stopping:
             self.set_header("Connection", "close")
             raise GatewayStopping("the gateway is stopping: send the request again")
-        if self.negotiated:
-            self.answer_format()  # a 406 now, before any work
         try:
+            if self.negotiated:
+                self.answer_format()  # a 406 now, before any work
             await self.gateway.middleware.before(self)
         except BrassError as exc:
             if not self._body_affordable():

@@ -57,6 +57,30 @@ def test_a_dataset_hash_resolves_bindings_to_versions():
         empty.resolve(None)
     with pytest.raises(DatasetNotFound):
         core.decode_dataset_hash("robots/None", {})
+    assert "forked_from" not in entry.describe()
+    forked = core.decode_dataset_hash("lab/PR2", {**raw, b"forked_from": b"robots/PR2@1"})
+    assert forked.describe()["forked_from"] == "robots/PR2@1"
+
+
+def test_a_diff_names_what_was_added_removed_and_changed_by_content():
+    old = {
+        "a": {"sha256": "1", "bytes": 1},
+        "b": {"sha256": "2", "bytes": 2},
+        "c": {"sha256": "3", "bytes": 3},
+    }
+    new = {
+        "a": {"sha256": "1", "bytes": 1},
+        "b": {"sha256": "9", "bytes": 5},
+        "d": {"sha256": "4", "bytes": 4},
+    }
+    assert core.diff_manifests(old, new) == {
+        "added": [{"path": "/d", "bytes": 4}],
+        "removed": [{"path": "/c", "bytes": 3}],
+        "changed": [{"path": "/b", "bytes": [2, 5]}],
+        "unchanged": 1,
+    }
+    same = core.diff_manifests(old, old)
+    assert same["added"] == same["removed"] == same["changed"] == [] and same["unchanged"] == 3
 
 
 def test_an_envelope_from_a_newer_sender_or_an_older_one_still_unpacks():

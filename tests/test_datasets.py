@@ -127,3 +127,81 @@ def test_a_version_made_through_another_gateway_is_bound_at_once(
         assert wait_for(lambda: read.read("/greeting") == "two", timeout_s=5, what="version 2")
     finally:
         other.close()
+
+
+def test_fork_shares_files_records_its_origin_and_diffs(cluster: Cluster):
+    origin = brass.connect_to_dataset(_name(), url=cluster.url, create=True)
+    origin.put("/model", b"<robot/>")
+    origin.put("/meshes/a.stl", b"solid a")
+    origin.put("/meshes/b.stl", b"solid b")
+    origin.create_version()
+    origin.put("/model", b"<robot name='v2'/>")
+    origin.delete("/meshes/b.stl")
+    origin.put("/meshes/c.stl", b"solid c")
+    origin.create_version()
+
+    diff = origin.diff(1, 2)
+    assert diff["from"] == f"{origin.name}@1" and diff["to"] == f"{origin.name}@2"
+    assert [f["path"] for f in diff["added"]] == ["/meshes/c.stl"]
+    assert [f["path"] for f in diff["removed"]] == ["/meshes/b.stl"]
+    assert diff["changed"] == [{"path": "/model", "bytes": [8, 18]}]
+    assert diff["unchanged"] == 1
+    assert origin.diff(2)["added"] == origin.diff(2, 2)["changed"] == []  # to: the newest
+
+    # Version 1 of the origin into another namespace: the same files, on the same blobs.
+    fork = origin.fork(f"forks/{origin.name.split('/')[1]}", version=1)
+    info = fork.info()
+    assert info["latest"] == 1 and info["forked_from"] == f"{origin.name}@1"
+    assert fork.get("/model") == b"<robot/>"
+    root = cluster.data_dir / "datasets"
+    assert (
+        os.stat(root / fork.name / "versions/1/model").st_ino
+        == os.stat(root / origin.name / "versions/1/model").st_ino
+    )
+    same = fork.diff(f"{origin.name}@1")
+    assert same["added"] == same["removed"] == same["changed"] == [] and same["unchanged"] == 3
+    # The fork changes on its own; its origin does not.
+    fork.put("/model", b"<robot name='mine'/>")
+    fork.create_version()
+    assert fork.diff(f"{origin.name}@1")["changed"][0]["path"] == "/model"
+    assert origin.get("/model", version=1) == b"<robot/>"
+
+    # Errors name their field; a refused fork leaves nothing behind.
+    with pytest.raises(brass.BrassError, match="exists already"):
+        origin.fork(fork.name)
+    with pytest.raises(DatasetNotFound):
+        origin.fork(_name(), version=9)
+    with pytest.raises(DatasetNotFound):
+        brass.connect_to_dataset(_name(), url=cluster.url).fork(_name())
+    unnamed = cluster.http.get(f"/datasets/{origin.name}/diff")
+    assert unnamed.status_code == 400 and unnamed.json()["error"]["field"] == "from"
+    bad = cluster.http.get(f"/datasets/{origin.name}/diff", params={"from": "nope"})
+    assert bad.status_code == 400 and bad.json()["error"]["field"] == "from"
+
+
+def test_fork_and_diff_from_the_shell(cluster: Cluster):
+    import json
+    import subprocess
+    import sys
+
+    origin = brass.connect_to_dataset(_name(), url=cluster.url, create=True)
+    origin.put("/model", b"<robot/>")
+    origin.create_version()
+    fork = f"forks/{origin.name.split('/')[1]}_cli"
+
+    def cli(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "brass_client.cli", "datasets", *args, "--url", cluster.url],
+            capture_output=True,
+            text=True,
+        )
+
+    made = cli("fork", f"{origin.name}@1", fork)
+    assert made.returncode == 0 and f"into {fork}" in made.stdout, made.stderr
+    brass.connect_to_dataset(fork, url=cluster.url).put("/extra", b"x")
+    brass.connect_to_dataset(fork, url=cluster.url).create_version()
+    shown = cli("diff", fork, f"{origin.name}@1", "2")
+    assert shown.returncode == 0, shown.stderr
+    assert [f["path"] for f in json.loads(shown.stdout)["added"]] == ["/extra"]
+    wrong = cli("fork", origin.name)
+    assert wrong.returncode != 0 and "name the new dataset" in wrong.stderr
