@@ -49,6 +49,8 @@ BSON = "application/bson"
 MSGPACK = "application/msgpack"
 #: Accepted for requests only (``curl -d`` sends it): a JSON body, or ``name=value`` pairs.
 FORM = "application/x-www-form-urlencoded"
+#: A web form with files (``curl -F``): decoded by the gateway against the method's spec.
+MULTIPART = "multipart/form-data"
 FORMATS = (JSON, BSON, MSGPACK)
 _ALIASES = {
     "application/json": JSON,
@@ -58,6 +60,7 @@ _ALIASES = {
     "application/x-msgpack": MSGPACK,
     "application/vnd.msgpack": MSGPACK,
     FORM: FORM,
+    MULTIPART: MULTIPART,
 }
 ARRAY_MARKER = "__ndarray__"
 # Only plain numeric dtypes cross the wire: never object arrays.
@@ -116,7 +119,7 @@ def format_for_accept(header: str | None, default: str) -> str:
             continue
         if mime in ("*/*", "application/*"):
             choices.append((quality, position, default))
-        elif mime in _ALIASES and _ALIASES[mime] != FORM:
+        elif mime in _ALIASES and _ALIASES[mime] not in (FORM, MULTIPART):
             choices.append((quality, position, _ALIASES[mime]))
     if not choices:
         raise NotAcceptable(

@@ -40,6 +40,7 @@ from brass.spec import ServiceSpec
 from brass_server.gateway import Gateway
 from brass_server.metrics import CONTENT_TYPE as METRICS_TYPE
 from brass_server.middleware import Route
+from brass_server.multipart import Parts
 from brass_server.openapi import openapi_document
 
 log = logging.getLogger("brass.gateway")
@@ -72,7 +73,7 @@ class Formats:
                 default = self.request_format()
             except UnsupportedFormat:
                 default = codecs.JSON
-            if default == codecs.FORM:
+            if default in (codecs.FORM, codecs.MULTIPART):
                 default = codecs.JSON
             self._answer_format = codecs.format_for_accept(
                 self.request.headers.get("Accept"), default
@@ -86,10 +87,20 @@ class Formats:
         except UnsupportedFormat:
             return codecs.JSON
 
-    def decode_body(self, body: bytes) -> Any:
+    def decode_body(self, body: bytes, parts: bool = False) -> Any:
+        """The body by its ``Content-Type``; with ``parts``, a multipart body as ``Parts``
+        (the call route: what a part becomes depends on the method's inputs)."""
+        fmt = self.request_format()
+        if fmt == codecs.MULTIPART:
+            if not parts:
+                raise UnsupportedFormat(
+                    "multipart/form-data is for calls; send JSON, msgpack or BSON here",
+                    supported=list(codecs.FORMATS),
+                )
+            return Parts.parse(body, self.request.headers.get("Content-Type", ""))
         if not body.strip():
             return {}
-        return codecs.decode(body, self.request_format())
+        return codecs.decode(body, fmt)
 
     def send(self, obj: Any, status: int = 200, fmt: str | None = None) -> None:
         fmt = fmt or self.response_format()
@@ -407,13 +418,15 @@ class CallLogic(StreamedBody, Formats):
     async def _call(self, ns: str, name: str, method: str) -> p.CallResult | None:
         """Run one call; its result (None for an asynchronous call, answered 202)."""
         fmt_out = self.response_format()
-        body = self.decode_body(self.body)
-        if not isinstance(body, dict):
+        body = self.decode_body(self.body, parts=True)
+        if not isinstance(body, dict | Parts):
             raise MalformedBody("the body must be an object of inputs by name")
         service_name, version = _service_ref(ns, name)
         found = await self.gateway.registry.get(service_name, version)
         spec = found.spec
         method_spec = spec.method(method)
+        if isinstance(body, Parts):
+            body = body.inputs(method_spec)
         bindings = await self._bindings(spec, body.pop("_datasets", None))
         inputs = method_spec.validate_inputs(body)
         is_async = self.get_query_argument("async", "0") not in ("0", "false", "")
