@@ -334,6 +334,67 @@ def cmd_call(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import Progress
+    from rich.table import Table
+
+    from brass_client import bench
+
+    bindings = dict(b.split("=", 1) for b in args.bind)
+    base = args.service.partition("@")[0]
+    targets = (
+        [f"{base}@{v.strip()}" for v in args.versions.split(",")]
+        if args.versions
+        else [args.service]
+    )
+    targets += args.compare
+    inputs = bench.load_inputs(args.inputs, lambda name: _dataset(args, name))
+    proxies = {
+        t: connect(f"{_url(args)}/services/{t}", api_key=_key(args), **bindings) for t in targets
+    }
+    first = proxies[targets[0]].spec.method(args.method)  # MethodNotFound names the methods
+    quality = bench.quality_path(first, args.quality)
+    runs = []
+    with Progress(transient=True, disable=args.json) as progress:
+        for target, proxy in proxies.items():
+            spec = proxy.spec.method(args.method)
+            fn = getattr(proxy, args.method)
+            names = [o.name for o in spec.outputs]
+
+            def call(item: dict[str, Any], fn: Any = fn, names: list[str] = names) -> Any:
+                result = fn(**item)
+                if len(names) == 1:
+                    return {names[0]: result}
+                return result._asdict() if hasattr(result, "_asdict") else {}
+
+            task = progress.add_task(target, total=len(inputs) * args.repeat)
+
+            def advance(n: int, task: Any = task) -> None:
+                progress.advance(task, n)
+
+            runs.append(
+                bench.bench(call, target, inputs, args.repeat, args.concurrency, quality, advance)
+            )
+    if args.json:
+        print(json.dumps([r.summary() for r in runs], indent=2))
+    else:
+        header, *rows = bench.table(runs)
+        shown = Table(title=f"{args.method}: {len(inputs)} inputs, {args.repeat} times each")
+        for name in header:
+            shown.add_column(name, no_wrap=name in ("target", "errors"))
+        for row in rows:
+            shown.add_row(*row)
+        Console().print(shown)
+        if quality is not None:
+            print(f"quality: output {'.'.join(quality)}")
+    if args.plot is not None:
+        bench.plot(runs, args.plot)
+        if not args.json:
+            print(f"plot: {args.plot}")
+    return 0
+
+
 def cmd_new(args: argparse.Namespace) -> int:
     from brass_client.scaffold import scaffold
 
@@ -434,6 +495,29 @@ def main(argv: list[str] | None = None) -> int:
     call.add_argument("--timeout-s", type=float)
     _client_flags(call)
     call.set_defaults(run=_guarded(cmd_call))
+
+    bn = sub.add_parser(
+        "bench",
+        help="a method over many inputs, on versions or services side by side: "
+        "brass bench NAME METHOD --inputs FILE|DIR|DATASET [--versions 1,2]",
+    )
+    bn.add_argument("service", help="the service, as example/Grasping (or NAME@VERSION)")
+    bn.add_argument("method")
+    bn.add_argument(
+        "--inputs", required=True, help=".jsonl/.json file, folder of .json, or dataset"
+    )
+    bn.add_argument("--versions", help="versions to compare, as 1,2")
+    bn.add_argument(
+        "--compare", action="append", default=[], metavar="SERVICE", help="another service"
+    )
+    bn.add_argument("--bind", action="append", default=[], metavar="RESOURCE=DATASET")
+    bn.add_argument("--repeat", type=int, default=1, help="calls per input and target")
+    bn.add_argument("--concurrency", type=int, default=1, help="calls in flight at once")
+    bn.add_argument("--quality", help="output (or output.key) holding a quality figure")
+    bn.add_argument("--plot", type=Path, help="box plots to FILE.svg or FILE.png")
+    bn.add_argument("--json", action="store_true", help="the summaries as JSON")
+    _client_flags(bn)
+    bn.set_defaults(run=_guarded(cmd_bench))
 
     new = sub.add_parser("new", help="make a service folder: brass new ns/Name [--dir DIR]")
     new.add_argument("name", help="the service's name, as lab/Stats")
