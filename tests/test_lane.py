@@ -139,3 +139,36 @@ def test_the_lane_keeps_async_calls_options_and_keep_alive(cluster, echo, admin_
         answer = connection.getresponse()
         assert answer.status == 200 and json.loads(answer.read()) == {"value": i}
     connection.close()
+
+
+def test_a_client_gone_mid_call_and_http_1_0(cluster, echo, admin_key):
+    import socket
+
+    key = f"Authorization: Bearer {admin_key}\r\n".encode()
+    body = b'{"seconds": 0.3}'
+    # Sends a call and hangs up before its answer: the gateway answers the next ones.
+    gone = socket.create_connection(("127.0.0.1", cluster.port))
+    gone.sendall(
+        f"POST /services/{echo}/sleep HTTP/1.1\r\nHost: 127.0.0.1\r\n".encode()
+        + key
+        + f"Content-Length: {len(body)}\r\n\r\n".encode()
+        + body
+    )
+    gone.close()
+    # HTTP/1.0, no keep-alive: answered, then closed by the gateway.
+    old = socket.create_connection(("127.0.0.1", cluster.port))
+    old.sendall(
+        f"POST /services/{echo}/echo HTTP/1.0\r\nHost: 127.0.0.1\r\n".encode()
+        + key
+        + b"Content-Length: 12\r\n\r\n"
+        + b'{"value": 5}'
+    )
+    old.settimeout(10)
+    received = b""
+    while chunk := old.recv(4096):
+        received += chunk
+    old.close()
+    head, _, answer = received.partition(b"\r\n\r\n")
+    assert head.startswith(b"HTTP/1.1 200") and json.loads(answer) == {"value": 5}
+    for i in range(3):
+        assert cluster.post(echo, "echo", {"value": i}).json() == {"value": i}
