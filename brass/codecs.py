@@ -51,6 +51,8 @@ MSGPACK = "application/msgpack"
 FORM = "application/x-www-form-urlencoded"
 #: A web form with files (``curl -F``): decoded by the gateway against the method's spec.
 MULTIPART = "multipart/form-data"
+#: A ROS 2 message (``brass.ros``): calls only, decoded by the gateway against the spec.
+ROS_CDR = "application/x-ros2-cdr"
 FORMATS = (JSON, BSON, MSGPACK)
 _ALIASES = {
     "application/json": JSON,
@@ -61,6 +63,7 @@ _ALIASES = {
     "application/vnd.msgpack": MSGPACK,
     FORM: FORM,
     MULTIPART: MULTIPART,
+    ROS_CDR: ROS_CDR,
 }
 ARRAY_MARKER = "__ndarray__"
 # Only plain numeric dtypes cross the wire: never object arrays.

@@ -15,7 +15,7 @@ from typing import Any
 import redis.exceptions
 import tornado.web
 
-from brass import codecs, core
+from brass import codecs, core, ros
 from brass import protocol as p
 from brass.errors import (
     BrassError,
@@ -27,6 +27,7 @@ from brass.errors import (
     InputError,
     MalformedBody,
     MethodNotAllowed,
+    NotAcceptable,
     NotFound,
     PayloadTooLarge,
     ServiceUnavailable,
@@ -36,11 +37,11 @@ from brass.errors import (
 )
 from brass.keys import ANONYMOUS, Principal
 from brass.names import is_digits, parse_ref
-from brass.spec import ServiceSpec
+from brass.spec import MethodSpec, ServiceSpec
 from brass_server.gateway import Gateway
 from brass_server.metrics import CONTENT_TYPE as METRICS_TYPE
 from brass_server.middleware import Route
-from brass_server.multipart import Parts
+from brass_server.multipart import Parts, RosBody
 from brass_server.openapi import openapi_document
 
 log = logging.getLogger("brass.gateway")
@@ -73,7 +74,7 @@ class Formats:
                 default = self.request_format()
             except UnsupportedFormat:
                 default = codecs.JSON
-            if default in (codecs.FORM, codecs.MULTIPART):
+            if default in (codecs.FORM, codecs.MULTIPART, codecs.ROS_CDR):
                 default = codecs.JSON
             self._answer_format = codecs.format_for_accept(
                 self.request.headers.get("Accept"), default
@@ -91,19 +92,24 @@ class Formats:
         """The body by its ``Content-Type``; with ``parts``, a multipart body as ``Parts``
         (the call route: what a part becomes depends on the method's inputs)."""
         fmt = self.request_format()
-        if fmt == codecs.MULTIPART:
+        if fmt in (codecs.MULTIPART, codecs.ROS_CDR):
             if not parts:
                 raise UnsupportedFormat(
-                    "multipart/form-data is for calls; send JSON, msgpack or BSON here",
+                    f"{fmt} is for calls; send JSON, msgpack or BSON here",
                     supported=list(codecs.FORMATS),
                 )
-            return Parts.parse(body, self.request.headers.get("Content-Type", ""))
+            content_type = self.request.headers.get("Content-Type", "")
+            if fmt == codecs.ROS_CDR:
+                return RosBody.parse(body, content_type, self.request.headers.get("X-Brass-Inputs"))
+            return Parts.parse(body, content_type)
         if not body.strip():
             return {}
         return codecs.decode(body, fmt)
 
     def send(self, obj: Any, status: int = 200, fmt: str | None = None) -> None:
         fmt = fmt or self.response_format()
+        if fmt not in codecs.FORMATS:  # a ROS message answers calls' results only
+            fmt = codecs.JSON
         self.set_status(status)
         self.set_header("Content-Type", fmt)
         self.finish(codecs.encode(obj, fmt))
@@ -390,6 +396,21 @@ def seconds_argument(
     return value
 
 
+def ros_answer(method: MethodSpec) -> tuple[str, str]:
+    """The output a call answered as a ROS message sends, and its message type; else 406."""
+    if len(method.outputs) == 1:
+        output = method.outputs[0]
+        kind = getattr(output.type, "kind", "")
+        type_name = ros.output_type(kind, getattr(output.type, "shape", None))
+        if type_name is not None:
+            return output.name, type_name
+    raise NotAcceptable(
+        f"{method.name} cannot answer as a ROS message: that needs one output that is a Pose, "
+        "a PointCloud or a 1-D or 2-D array",
+        supported=list(codecs.FORMATS),
+    )
+
+
 class CallLogic(StreamedBody, Formats):
     """What ``POST /services/{ns}/{name}[@{version}]/{method}`` does: one call. Shared by
     ``CallHandler`` and the call lane (``lane.py``), which give it the same few attributes
@@ -399,6 +420,8 @@ class CallLogic(StreamedBody, Formats):
     principal: Principal
     get_query_argument: Any
     request: Any
+    #: The called method's spec, once known.
+    method_spec: MethodSpec
 
     async def post(self, ns: str, name: str, method: str) -> None:
         began = time.perf_counter()
@@ -419,14 +442,16 @@ class CallLogic(StreamedBody, Formats):
         """Run one call; its result (None for an asynchronous call, answered 202)."""
         fmt_out = self.response_format()
         body = self.decode_body(self.body, parts=True)
-        if not isinstance(body, dict | Parts):
+        if not isinstance(body, dict | Parts | RosBody):
             raise MalformedBody("the body must be an object of inputs by name")
         service_name, version = _service_ref(ns, name)
         found = await self.gateway.registry.get(service_name, version)
         spec = found.spec
-        method_spec = spec.method(method)
-        if isinstance(body, Parts):
+        method_spec = self.method_spec = spec.method(method)
+        if isinstance(body, Parts | RosBody):
             body = body.inputs(method_spec)
+        if fmt_out == codecs.ROS_CDR:
+            ros_answer(method_spec)  # a 406 now, before the call runs
         bindings = await self._bindings(spec, body.pop("_datasets", None))
         inputs = method_spec.validate_inputs(body)
         is_async = self.get_query_argument("async", "0") not in ("0", "false", "")
@@ -521,6 +546,10 @@ class CallLogic(StreamedBody, Formats):
     def send_result(self, result: p.CallResult, fmt: str) -> None:
         if not result.ok:
             self.send({"error": result.error}, result.status, fmt)
+        elif fmt == codecs.ROS_CDR:
+            name, type_name = ros_answer(self.method_spec)
+            body = ros.encode(core.decode_outputs(result)[name], type_name)
+            self.send_encoded(body, f"{codecs.ROS_CDR}; type={type_name}")
         elif fmt == codecs.MSGPACK:
             self.send_encoded(result.outputs or codecs.encode({}, fmt), fmt)
         else:

@@ -23,18 +23,26 @@ import numpy as np
 import tornado.httputil
 from PIL import Image, UnidentifiedImageError
 
-from brass import codecs
+from brass import codecs, ros
 from brass.errors import InputError, MalformedBody
 from brass.spec import MethodSpec
 from brass.types import Array, OptionalOf
 
-__all__ = ["MULTIPART", "Parts"]
+__all__ = ["MULTIPART", "Parts", "RosBody"]
 
 MULTIPART = "multipart/form-data"
 #: The most pixels an uploaded image may decode to (its file is bounded by the body limit;
 #: what it decodes to is bounded here: a small PNG can hold gigapixels of zeros).
 MAX_IMAGE_PIXELS = 50_000_000
 _BOUNDARY = re.compile(r'boundary=(?:"([^"]+)"|([^\s;]+))', re.IGNORECASE)
+
+
+def _param(content_type: str, name: str) -> str | None:
+    """A media type's parameter (``type`` of ``application/x-ros2-cdr; type=...``)."""
+    found = re.search(rf'(?:^|;)\s*{name}=(?:"([^"]*)"|([^\s;]+))', content_type, re.IGNORECASE)
+    return None if found is None else (found.group(1) or found.group(2))
+
+
 _NPY_MAGIC = b"\x93NUMPY"
 
 
@@ -82,6 +90,11 @@ def _part(name: str, data: bytes, kind: Any, file: tornado.httputil.HTTPFile | N
             return None
         kind = kind.inner
     what = getattr(kind, "kind", None)
+    if file is not None and file.content_type.lower().startswith(ros.ROS_CDR):
+        type_name = _param(file.content_type, "type")
+        if type_name is None:
+            raise InputError(name, f"a {ros.ROS_CDR} part needs its message type: ;type=...")
+        return ros.decode(data, ros.message_type(type_name, name), name)
     if what == "bytes":
         return data
     if what == "image" and file is not None:
@@ -129,3 +142,52 @@ def _npy(name: str, data: bytes) -> np.ndarray:
     if not isinstance(array, np.ndarray):
         raise InputError(name, "a .npy file holds one array")
     return array
+
+
+def _kind(kind: Any) -> str:
+    while isinstance(kind, OptionalOf):
+        kind = kind.inner
+    return str(getattr(kind, "kind", ""))
+
+
+class RosBody:
+    """A call whose body is one ROS 2 message (``application/x-ros2-cdr; type=T``): it fills
+    the method's one input of the kind ``T`` maps to (or the one named by ``;input=NAME``);
+    the other inputs, if any, come as a JSON object in the ``X-Brass-Inputs`` header."""
+
+    def __init__(self, body: bytes, type_name: str, target: str | None, others: dict[str, Any]):
+        self.body, self.type_name, self.target, self.others = body, type_name, target, others
+
+    @classmethod
+    def parse(cls, body: bytes, content_type: str, others: str | None) -> RosBody:
+        given = _param(content_type, "type")
+        if given is None:
+            raise InputError("Content-Type", f"{ros.ROS_CDR} needs the message type: ;type=...")
+        extra: Any = {}
+        if others:
+            try:
+                extra = codecs.decode(others.encode(), codecs.JSON)
+            except MalformedBody as exc:
+                raise InputError("X-Brass-Inputs", str(exc)) from None
+            if not isinstance(extra, dict):
+                raise InputError("X-Brass-Inputs", "must be a JSON object of inputs by name")
+        type_name = ros.message_type(given, "Content-Type")
+        return cls(body, type_name, _param(content_type, "input"), extra)
+
+    def inputs(self, method: MethodSpec) -> dict[str, Any]:
+        wanted = ros.TYPES[self.type_name]
+        if self.target is not None:
+            name = self.target
+        else:
+            fits = [i.name for i in method.inputs if _kind(i.type) == wanted]
+            if len(fits) != 1:
+                found = ", ".join(fits) or "none"
+                raise InputError(
+                    "input",
+                    f"a {self.type_name} fills an input of kind {wanted} ({found} here): "
+                    "name it in the Content-Type, ;input=NAME",
+                )
+            name = fits[0]
+        if name in self.others:
+            raise InputError(name, "given both as the message and in X-Brass-Inputs")
+        return {**self.others, name: ros.decode(self.body, self.type_name, name)}
