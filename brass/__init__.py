@@ -61,13 +61,14 @@ __all__ = [
     "errors",
     "input",
     "output",
+    "pipeline",
     "shutdown",
     "startup",
 ]
 
 __version__ = "0.1.0"
 
-_CLIENT_NAMES = ("connect", "connect_async", "connect_to_dataset")
+_CLIENT_NAMES = ("connect", "connect_async", "connect_to_dataset", "pipeline")
 
 
 def __getattr__(name: str) -> Any:

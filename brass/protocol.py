@@ -140,6 +140,13 @@ def result_key(call_id: str) -> str:
     return f"{PREFIX}:result:{{{call_id}}}"
 
 
+def pipeline_key(pipeline_id: str) -> str:
+    """Hash: a pipeline's ``status``, ``steps`` (JSON: each step's status, call id, time),
+    ``principal``, ``created_ms``, ``cancel`` (set to ask it to stop) and, once final,
+    ``result`` (msgpack: ``{"outputs": ...}`` or ``{"error": ...}``); with the results' TTL."""
+    return f"{PREFIX}:pipeline:{{{pipeline_id}}}"
+
+
 def worker_key(worker_id: str) -> str:
     return f"{PREFIX}:worker:{{{worker_id}}}"
 

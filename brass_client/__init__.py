@@ -10,7 +10,9 @@ cluster's Redis directly.
 from __future__ import annotations
 
 import threading
+from typing import Any
 
+from brass import codecs
 from brass.context import current_cluster
 from brass.names import parse_ref
 from brass.settings import Settings
@@ -26,6 +28,7 @@ __all__ = [
     "connect",
     "connect_async",
     "connect_to_dataset",
+    "pipeline",
 ]
 
 _cluster: ClusterTransport | None = None
@@ -123,3 +126,35 @@ def connect_to_dataset(
     if create:
         client.create()
     return client
+
+
+def pipeline(
+    steps: list[dict[str, Any]],
+    inputs: dict[str, Any] | None = None,
+    outputs: list[str] | None = None,
+    *,
+    url: str | None = None,
+    api_key: str | None = None,
+    wait: bool = True,
+    timeout_s: float | None = None,
+) -> Any:
+    """Run ``steps`` server-side (``POST /pipelines``: see ``brass.pipelines`` for the shape):
+    each step's outputs go on to the next in the cluster, never through this client. Returns
+    the ``outputs`` asked for (``{"STEP.OUTPUT": value}``), raising the failed step's error
+    (it names the step); with ``wait=False``, the pipeline's id (``GET /pipelines/{id}``)."""
+    base = _default_url(url)
+    transport = HTTPTransport(base, "msgpack", api_key=_default_key(api_key, base))
+    body: dict[str, Any] = {"steps": steps, "inputs": inputs or {}}
+    if outputs:
+        body["outputs"] = outputs
+    params = {} if wait else {"async": "1"}
+    if timeout_s is not None:
+        params["timeout_s"] = str(timeout_s)
+    answer = transport.request(
+        "POST",
+        "/pipelines",
+        content=codecs.encode(body, codecs.MSGPACK),
+        headers={"Content-Type": codecs.MSGPACK, "Accept": codecs.MSGPACK},
+        params=params,
+    )
+    return answer["outputs"] if wait else answer["pipeline_id"]

@@ -10,7 +10,7 @@ from typing import Any
 import tornado.web
 
 from brass.settings import Settings
-from brass_server import dataset_handlers, key_handlers
+from brass_server import dataset_handlers, key_handlers, pipeline_handlers
 from brass_server.edge import BoundedHTTPServer, raise_open_file_limit
 from brass_server.gateway import Gateway
 from brass_server.handlers import (
@@ -94,6 +94,7 @@ def make_app(gateway: Gateway) -> tornado.web.Application:
             kw("call_status", scopes={"GET": "call", "DELETE": "call"}),
         ),
         *dataset_handlers.routes(gateway),
+        *pipeline_handlers.routes(gateway),
         *key_handlers.routes(gateway),
     ]
     return tornado.web.Application(

@@ -19,6 +19,7 @@ from brass_server.datasets import DatasetStore
 from brass_server.edge import HostCheck, OriginCheck
 from brass_server.metrics import GatewayMetrics
 from brass_server.middleware import BodyLimit, Chain, Middleware, RequestStats
+from brass_server.pipelines import PipelineRunner
 from brass_server.registry import Registry
 
 __all__ = ["Gateway", "default_middleware"]
@@ -61,7 +62,13 @@ class Gateway:
     stopping: bool = False
     #: Queues whose service cannot start (the orchestrator says so): their calls fail at once.
     unavailable: dict[str, dict[str, Any]] = field(default_factory=dict)
+    #: Pipelines this gateway checks and runs (``brass_server/pipelines.py``).
+    pipelines: PipelineRunner = field(init=False)
     _listener: asyncio.Task[None] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.pipelines = PipelineRunner(self)
+
     _pubsub: Any = field(init=False)
 
     @classmethod
