@@ -100,6 +100,7 @@ class Gateway:
         await self.broker.start()
 
     async def stop(self) -> None:
+        await self.pipelines.stop()
         await self.broker.stop()
         self._listener.cancel()
         with contextlib.suppress(asyncio.CancelledError):

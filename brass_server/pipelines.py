@@ -24,7 +24,14 @@ import numpy as np
 
 from brass import codecs, core, pipelines
 from brass import protocol as p
-from brass.errors import BrassError, CallCancelled, CallNotFound, DeadlineExceeded, InputError
+from brass.errors import (
+    BrassError,
+    CallCancelled,
+    CallNotFound,
+    DeadlineExceeded,
+    GatewayStopping,
+    InputError,
+)
 from brass.names import parse_ref
 from brass.pipelines import Pipeline, Ref, Step
 from brass.spec import MethodSpec
@@ -145,6 +152,14 @@ class PipelineRunner:
 
     # --- running ------------------------------------------------------------------------
 
+    async def stop(self) -> None:
+        """At the gateway's stop: the asynchronous pipelines still running end, marked so."""
+        running = list(self._running.values())
+        for task in running:
+            task.cancel()
+        if running:
+            await asyncio.wait(running, timeout=5.0)
+
     def start(self, pipeline_id: str, planned: _Planned, principal: str, timeout_s: float) -> None:
         """Run in the background (an asynchronous pipeline)."""
         task = asyncio.create_task(self.run(pipeline_id, planned, principal, timeout_s))
@@ -176,6 +191,12 @@ class PipelineRunner:
                     status=p.DONE, elapsed_ms=round((time.perf_counter() - began) * 1000, 2)
                 )
             outcome = {"outputs": _select(pipeline, values)}
+        except asyncio.CancelledError:  # the gateway is stopping: say so, then stop
+            stopped = GatewayStopping("the gateway running the pipeline stopped; send it again")
+            with _quiet():
+                result = codecs.encode({"error": stopped.to_dict()}, codecs.MSGPACK)
+                await self._update(pipeline_id, p.FAILED, states, result)
+            raise
         except BrassError as exc:
             status = p.CANCELLED if isinstance(exc, CallCancelled) else p.FAILED
             for state in states:
@@ -193,7 +214,11 @@ class PipelineRunner:
         fields: dict[str, Any] = {"status": status, "steps": json.dumps(states)}
         if result:
             fields["result"] = result
-        await self.redis.hset(p.pipeline_key(pipeline_id), mapping=fields)
+        key = p.pipeline_key(pipeline_id)
+        pipe = self.redis.pipeline(transaction=False)
+        pipe.hset(key, mapping=fields)
+        pipe.expire(key, self.gateway.settings.result_ttl_s)  # from its last change
+        await pipe.execute()
 
     async def _step(
         self,
@@ -254,7 +279,7 @@ class PipelineRunner:
             bindings=planned.bindings[step.name],
             reply=broker.reply_stream,
             timeout_s=min(remaining, p.MAX_CALL_TIMEOUT_S),
-            meta={"principal": principal, "pipeline": pipeline_id} if principal else None,
+            meta={"pipeline": pipeline_id, **({"principal": principal} if principal else {})},
         )
         state.setdefault("call_ids", []).append(envelope.id)
         call = asyncio.ensure_future(broker.call(envelope))
