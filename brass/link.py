@@ -5,10 +5,10 @@ Profiled under load, redis-py's asyncio client was half of the gateway's CPU per
 connection pool, retry wrapper and per-command parsing around each pipeline), more than
 Tornado. The call path needs little of it: a few commands per call, in order, on one
 connection. ``Link`` is that: one connection that every coroutine of the process shares.
-Commands are packed by hiredis and written at once; many calls in one event-loop tick share
-one ``write``; replies (RESP replies come back in the order sent) are parsed by hiredis and
-resolve each batch's future in turn. A blocking command (the reply reader's ``XREAD``) gets a
-``Link`` of its own.
+Commands are packed by hiredis; the first batch of an event-loop tick is written at once, the
+rest of that tick's in one ``write`` at its end; replies (RESP replies come back in the order
+sent) are parsed by hiredis and resolve each batch's future in turn. A blocking command (the
+reply reader's ``XREAD``) gets a ``Link`` of its own.
 
 What it does not do is on purpose: no retries (a lost connection fails the commands in flight
 with redis-py's ``ConnectionError``, which callers already answer as 503, and the next batch
@@ -178,11 +178,16 @@ class Link(asyncio.Protocol):
         if not commands:
             future.set_result([])
             return future
-        self._out.extend(hiredis.pack_command(tuple(command)) for command in commands)
+        packed = [hiredis.pack_command(tuple(command)) for command in commands]
         self._waiting.append(_Waiting(future, len(commands)))
-        if not self._flush_soon:
-            # Everything sent in this tick of the event loop goes out in one write.
+        if self._flush_soon:
+            self._out.extend(packed)
+        else:
+            # The first batch of a tick goes out at once; the batches after it in the same
+            # tick (a burst of calls) wait for one write at its end.
             self._flush_soon = True
+            if self._transport is not None:
+                self._transport.write(b"".join(packed))
             loop.call_soon(self._flush)
         return future
 
