@@ -245,7 +245,13 @@ class PipelineRunner:
                     pipeline_id, planned, step, inputs, principal, deadline, state, i
                 )
 
-        results = await asyncio.gather(*(one(i, e) for i, e in enumerate(elements)))
+        calls = [asyncio.ensure_future(one(i, e)) for i, e in enumerate(elements)]
+        try:
+            results = await asyncio.gather(*calls)
+        except BaseException:  # one element failed (or was cancelled): the rest need not run
+            for call in calls:
+                call.cancel()
+            raise
         names = [o.name for o in planned.methods[step.name].outputs]
         return {name: [r[name] for r in results] for name in names}
 
