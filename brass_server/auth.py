@@ -37,6 +37,8 @@ class KeyStore:
     def __init__(self, redis: aioredis.Redis) -> None:
         self.redis: Any = redis
         self._cache: dict[str, tuple[Principal, float]] = {}
+        #: Each caller's call-rate bucket (``take_call_token``).
+        self.bucket = redis.register_script(p.TOKEN_BUCKET_SCRIPT)
 
     def forget(self, key_id: str | None = None) -> None:
         if key_id is None:
@@ -123,28 +125,31 @@ class Authenticate(Middleware):
 
 class RateLimit(Middleware):
     """A token bucket in Redis per key (per address for anonymous callers), on calls only;
-    over it, 429 with ``Retry-After``. Off (no round trip) where no rate applies."""
-
-    _bucket: Any = None
+    over it, 429 with ``Retry-After``. Off (no round trip) where no rate applies. A pipeline
+    takes a token for itself here, and one for each of its steps' calls (``take_call_token``)."""
 
     async def before_request(self, handler: Exchange) -> None:
         if handler.route.scope(handler.request.method or "") != "call":
             return
-        principal = handler.principal
-        rate = principal.rate_per_s or handler.gateway.settings.call_rate_per_s
-        if rate <= 0:
-            return
-        who = principal.key_id or f"ip:{handler.request.remote_ip}"
-        burst = max(1.0, 2 * rate)
-        if self._bucket is None:
-            self._bucket = handler.gateway.redis.register_script(p.TOKEN_BUCKET_SCRIPT)
-        wait_ms = int(await self._bucket(keys=[p.rate_key(who)], args=[rate, burst, core.now_ms()]))
-        if wait_ms > 0:
-            retry_s = max(1, -(-wait_ms // 1000))
-            raise TooManyRequests(
-                f"over the call rate of {rate:g}/s for {principal.name}; retry in {retry_s} s",
-                retry_after_s=retry_s,
-            )
+        await take_call_token(handler.gateway, handler.principal, handler.request.remote_ip)
+
+
+async def take_call_token(gateway: Any, principal: Principal, remote_ip: str | None) -> None:
+    """One call's token from the caller's bucket, or ``TooManyRequests``."""
+    rate = principal.rate_per_s or gateway.settings.call_rate_per_s
+    if rate <= 0:
+        return
+    who = principal.key_id or f"ip:{remote_ip}"
+    burst = max(1.0, 2 * rate)
+    wait_ms = int(
+        await gateway.keys.bucket(keys=[p.rate_key(who)], args=[rate, burst, core.now_ms()])
+    )
+    if wait_ms > 0:
+        retry_s = max(1, -(-wait_ms // 1000))
+        raise TooManyRequests(
+            f"over the call rate of {rate:g}/s for {principal.name}; retry in {retry_s} s",
+            retry_after_s=retry_s,
+        )
 
 
 def _bearer(header: str | None) -> str | None:

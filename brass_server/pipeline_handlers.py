@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 from brass import protocol as p
-from brass.errors import Forbidden
+from brass.errors import Forbidden, error_from_dict
+from brass_server.auth import take_call_token
 from brass_server.gateway import Gateway
 from brass_server.handlers import BaseHandler, seconds_argument
 from brass_server.middleware import Route
+from brass_server.pipelines import Run
 
 
 class PipelinesHandler(BaseHandler):
@@ -23,24 +26,23 @@ class PipelinesHandler(BaseHandler):
         principal = self.principal.key_id or ""
         pipeline_id = await runner.open(planned, principal)
         self.set_header("Location", f"/pipelines/{pipeline_id}")
+        caller, address = self.principal, self.request.remote_ip
+
+        async def charge() -> None:
+            await take_call_token(self.gateway, caller, address)
+
+        run = Run(pipeline_id, planned, principal, time.time() + timeout_s, charge)
         if self.get_query_argument("async", "0") not in ("0", "false", ""):
-            runner.start(pipeline_id, planned, principal, timeout_s)
+            runner.start(run)
             self.send({"pipeline_id": pipeline_id, "status": p.QUEUED}, 202)
             return
-        outcome = await runner.run(pipeline_id, planned, principal, timeout_s)
+        outcome = await runner.run(run)
         body = runner.describe(pipeline_id, await runner.record(pipeline_id))
         status = 200
         if "error" in outcome:
             cause = outcome["error"].get("cause") or {}
-            status = int(cause.get("status") or 0) or _status(outcome["error"])
+            status = int(cause.get("status") or 0) or error_from_dict(outcome["error"]).status
         self.send(body, status)
-
-
-def _status(error: dict[str, Any]) -> int:
-    from brass import errors
-
-    kind = getattr(errors, str(error.get("type")), errors.BrassError)
-    return int(getattr(kind, "status", 500))
 
 
 class PipelineHandler(BaseHandler):

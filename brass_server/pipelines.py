@@ -18,6 +18,8 @@ import asyncio
 import json
 import logging
 import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -31,6 +33,7 @@ from brass.errors import (
     DeadlineExceeded,
     GatewayStopping,
     InputError,
+    TooManyRequests,
 )
 from brass.names import parse_ref
 from brass.pipelines import Pipeline, Ref, Step
@@ -39,7 +42,7 @@ from brass.spec import MethodSpec
 if TYPE_CHECKING:  # the gateway holds a runner
     from brass_server.gateway import Gateway
 
-__all__ = ["PipelineRunner"]
+__all__ = ["PipelineRunner", "Run"]
 
 log = logging.getLogger("brass.gateway")
 
@@ -64,6 +67,22 @@ class _Planned:
         self.versions: dict[str, tuple[str, int]] = {}
         self.methods: dict[str, MethodSpec] = {}
         self.bindings: dict[str, dict[str, str]] = {}
+
+
+Charge = Callable[[], Awaitable[None]]
+
+
+@dataclass(frozen=True)
+class Run:
+    """One run of a checked pipeline: its id, who runs it (key id, or ""), its deadline
+    (epoch seconds), and ``charge``, awaited before each call a step makes (the caller's call
+    rate: a pipeline is as many calls as its steps make)."""
+
+    id: str
+    planned: _Planned
+    principal: str
+    deadline: float
+    charge: Charge | None = None
 
 
 class PipelineRunner:
@@ -160,18 +179,15 @@ class PipelineRunner:
         if running:
             await asyncio.wait(running, timeout=5.0)
 
-    def start(self, pipeline_id: str, planned: _Planned, principal: str, timeout_s: float) -> None:
+    def start(self, run: Run) -> None:
         """Run in the background (an asynchronous pipeline)."""
-        task = asyncio.create_task(self.run(pipeline_id, planned, principal, timeout_s))
-        self._running[pipeline_id] = task
-        task.add_done_callback(lambda _: self._running.pop(pipeline_id, None))
+        task = asyncio.create_task(self.run(run))
+        self._running[run.id] = task
+        task.add_done_callback(lambda _: self._running.pop(run.id, None))
 
-    async def run(
-        self, pipeline_id: str, planned: _Planned, principal: str, timeout_s: float
-    ) -> dict[str, Any]:
+    async def run(self, run: Run) -> dict[str, Any]:
         """Run every step; the final ``{"outputs": ...}`` or ``{"error": ...}`` (stored)."""
-        pipeline = planned.pipeline
-        deadline = time.time() + timeout_s
+        pipeline = run.planned.pipeline
         states: list[dict[str, Any]] = [
             {"name": s.name, "status": p.QUEUED} for s in pipeline.steps
         ]
@@ -179,14 +195,12 @@ class PipelineRunner:
         outcome: dict[str, Any]
         status = p.DONE
         try:
-            await self._update(pipeline_id, p.RUNNING, states)
+            await self._update(run.id, p.RUNNING, states)
             for index, step in enumerate(pipeline.steps):
                 states[index]["status"] = p.RUNNING
-                await self._update(pipeline_id, p.RUNNING, states)
+                await self._update(run.id, p.RUNNING, states)
                 began = time.perf_counter()
-                values[step.name] = await self._step(
-                    pipeline_id, planned, step, values, principal, deadline, states[index]
-                )
+                values[step.name] = await self._step(run, step, values, states[index])
                 states[index].update(
                     status=p.DONE, elapsed_ms=round((time.perf_counter() - began) * 1000, 2)
                 )
@@ -195,7 +209,7 @@ class PipelineRunner:
             stopped = GatewayStopping("the gateway running the pipeline stopped; send it again")
             with _quiet():
                 result = codecs.encode({"error": stopped.to_dict()}, codecs.MSGPACK)
-                await self._update(pipeline_id, p.FAILED, states, result)
+                await self._update(run.id, p.FAILED, states, result)
             raise
         except BrassError as exc:
             status = p.CANCELLED if isinstance(exc, CallCancelled) else p.FAILED
@@ -205,7 +219,7 @@ class PipelineRunner:
                 elif state["status"] == p.QUEUED:
                     state["status"] = SKIPPED
             outcome = {"error": exc.to_dict()}
-        await self._update(pipeline_id, status, states, codecs.encode(outcome, codecs.MSGPACK))
+        await self._update(run.id, status, states, codecs.encode(outcome, codecs.MSGPACK))
         return outcome
 
     async def _update(
@@ -221,29 +235,18 @@ class PipelineRunner:
         await pipe.execute()
 
     async def _step(
-        self,
-        pipeline_id: str,
-        planned: _Planned,
-        step: Step,
-        values: dict[str, dict[str, Any]],
-        principal: str,
-        deadline: float,
-        state: dict[str, Any],
+        self, run: Run, step: Step, values: dict[str, dict[str, Any]], state: dict[str, Any]
     ) -> dict[str, Any]:
+        pipeline = run.planned.pipeline
         if step.each is None:
-            return await self._call(
-                pipeline_id, planned, step, _inputs(planned.pipeline, step, values), principal,
-                deadline, state,
-            )  # fmt: skip
+            return await self._call(run, step, _inputs(pipeline, step, values), state)
         elements = _elements(values[step.each.source][step.each.name], step)
         gate = asyncio.Semaphore(_FAN_OUT_AT_ONCE)
 
         async def one(i: int, element: Any) -> dict[str, Any]:
             async with gate:
-                inputs = _inputs(planned.pipeline, step, values, element)
-                return await self._call(
-                    pipeline_id, planned, step, inputs, principal, deadline, state, i
-                )
+                inputs = _inputs(pipeline, step, values, element)
+                return await self._call(run, step, inputs, state, i)
 
         calls = [asyncio.ensure_future(one(i, e)) for i, e in enumerate(elements)]
         try:
@@ -252,46 +255,50 @@ class PipelineRunner:
             for call in calls:
                 call.cancel()
             raise
-        names = [o.name for o in planned.methods[step.name].outputs]
+        names = [o.name for o in run.planned.methods[step.name].outputs]
         return {name: [r[name] for r in results] for name in names}
 
     async def _call(
         self,
-        pipeline_id: str,
-        planned: _Planned,
+        run: Run,
         step: Step,
         raw: dict[str, Any],
-        principal: str,
-        deadline: float,
         state: dict[str, Any],
         element: int | None = None,
     ) -> dict[str, Any]:
         where = f"steps.{step.name}" + ("" if element is None else f"[{element}]")
-        method = planned.methods[step.name]
+        method = run.planned.methods[step.name]
         try:
             inputs = method.validate_inputs(raw)
         except InputError as exc:  # a value only the run could check
             raise InputError(f"{where}.{exc.field}", exc.reason) from None
-        service, version = planned.versions[step.name]
-        remaining = deadline - time.time()
+        service, version = run.planned.versions[step.name]
+        remaining = run.deadline - time.time()
         if remaining <= 0:
             raise DeadlineExceeded(f"the pipeline reached its deadline before {where}")
+        if run.charge is not None:
+            try:
+                await run.charge()  # each step's call counts against the caller's call rate
+            except TooManyRequests as exc:
+                raise TooManyRequests(
+                    f"{where}: {exc.message}", step=step.name, **exc.details
+                ) from None
         broker = self.gateway.broker
         envelope = core.new_envelope(
             service=service,
             version=version,
             method=method.name,
             inputs=inputs,
-            bindings=planned.bindings[step.name],
+            bindings=run.planned.bindings[step.name],
             reply=broker.reply_stream,
             timeout_s=min(remaining, p.MAX_CALL_TIMEOUT_S),
-            meta={"pipeline": pipeline_id, **({"principal": principal} if principal else {})},
+            meta={"pipeline": run.id, **({"principal": run.principal} if run.principal else {})},
         )
         state.setdefault("call_ids", []).append(envelope.id)
         call = asyncio.ensure_future(broker.call(envelope))
         while not call.done():
             await asyncio.wait([call], timeout=_CANCEL_POLL_S)
-            if not call.done() and await self.redis.hget(p.pipeline_key(pipeline_id), "cancel"):
+            if not call.done() and await self.redis.hget(p.pipeline_key(run.id), "cancel"):
                 with _quiet():
                     record, _ = await broker.status(envelope.id)
                     await broker.cancel(envelope.id, record)

@@ -168,3 +168,23 @@ def test_cancelled_while_a_step_runs(cluster: Cluster, services):
     call = cluster.http.get(f"/calls/{call_id}?wait_s=10").json()
     assert call["status"] == "cancelled"
     assert cluster.http.get("/pipelines/00ff").status_code == 404
+
+
+def test_each_step_call_counts_against_the_call_rate(valkey, tmp_path):
+    limited = Cluster(valkey, tmp_path, call_rate_per_s=1)  # a burst of 2 calls, then 1/s
+    try:
+        echo, split = limited.load(ECHO), limited.load(SPLIT)
+        limited.worker(echo)
+        limited.worker(split)
+        steps = [
+            {"name": "list", "service": echo, "method": "echo", "inputs": {"value": [1, 2, 3]}},
+            {"name": "halves", "service": split, "method": "split",
+             "each": "list.value", "from": {"x": "each"}},
+        ]  # fmt: skip
+        answer = limited.http.post("/pipelines", json={"steps": steps})
+        assert answer.status_code == 429, answer.text
+        body = answer.json()
+        assert body["error"]["type"] == "TooManyRequests" and body["status"] == "failed"
+        assert body["error"]["step"] == "halves" and body["error"]["retry_after_s"] >= 1
+    finally:
+        limited.close()
