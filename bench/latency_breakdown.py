@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import argparse
 import http.client
-import shutil
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -23,8 +21,7 @@ import redis
 
 import brass
 from brass.context import ClusterContext, set_cluster
-from orchestrator.embedded import EmbeddedValkey
-from orchestrator.local import LocalCluster
+from orchestrator.local import scratch_cluster
 
 ECHO = Path(__file__).resolve().parent.parent / "services" / "echo" / "service.py"
 
@@ -43,10 +40,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--calls", type=int, default=2000)
     args = parser.parse_args()
-    valkey = EmbeddedValkey(persist=False).start()
-    data = tempfile.mkdtemp(prefix="brass-bench-")
-    cluster = LocalCluster(valkey.url, Path(data))
-    try:
+    with scratch_cluster() as (valkey, cluster):
         service = cluster.load(ECHO, "bench/Echo")
         cluster.worker(service)
         client = redis.Redis.from_url(valkey.url)
@@ -73,10 +67,6 @@ def main() -> None:
         print(f"echo over HTTP     {timed(echo_http, args.calls)}")
         connection.close()
         client.close()
-    finally:
-        cluster.close()
-        valkey.stop()
-        shutil.rmtree(data, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -12,10 +12,8 @@ again; in the pipeline it stays in the cluster.
 from __future__ import annotations
 
 import argparse
-import shutil
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -25,8 +23,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from brass import codecs
-from orchestrator.embedded import EmbeddedValkey
-from orchestrator.local import LocalCluster
+from orchestrator.local import scratch_cluster
 
 CLOUD = Path(__file__).resolve().parent / "services" / "cloud" / "service.py"
 MSGPACK = {"Content-Type": codecs.MSGPACK, "Accept": codecs.MSGPACK}
@@ -38,10 +35,7 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=30)
     args = parser.parse_args()
     cloud = np.random.default_rng(0).normal(size=(args.points, 3))
-    valkey = EmbeddedValkey(persist=False).start()
-    data = tempfile.mkdtemp(prefix="brass-bench-")
-    cluster = LocalCluster(valkey.url, Path(data))
-    try:
+    with scratch_cluster() as (_, cluster):
         service = cluster.load(CLOUD, "bench/Cloud")
         cluster.worker(service)
         cluster.worker(service)
@@ -82,10 +76,6 @@ def main() -> None:
         assert np.allclose(results["pipeline"][0], results["through the client"][0])
         for name, (_, ms, size) in results.items():
             print(f"{name:20} {size / 1024:8.1f} KiB over the client's link, p50 {ms:.1f} ms")
-    finally:
-        cluster.close()
-        valkey.stop()
-        shutil.rmtree(data, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -6,11 +6,15 @@ Unlike ``brass up`` it starts no orchestrator: the caller decides which workers 
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -21,9 +25,9 @@ from brass import protocol as p
 from brass.lifecycle import die_with_parent
 from orchestrator.acl import ensure_gateway_user, ensure_worker_user
 from orchestrator.admin import ensure_admin_key
-from orchestrator.embedded import free_port
+from orchestrator.embedded import EmbeddedValkey, free_port
 
-__all__ = ["LocalCluster"]
+__all__ = ["LocalCluster", "scratch_cluster"]
 
 
 def _wait(predicate: Any, timeout_s: float, what: str) -> None:
@@ -130,3 +134,20 @@ class LocalCluster:
             self.gateway.kill()
             self.gateway.wait()
         self.redis.close()
+
+
+@contextmanager
+def scratch_cluster(**settings: Any) -> Iterator[tuple[EmbeddedValkey, LocalCluster]]:
+    """A throwaway Valkey (no persistence) and a ``LocalCluster`` on a temporary data
+    folder, all gone after the block: what a benchmark starts from."""
+    valkey = EmbeddedValkey(persist=False).start()
+    data = Path(tempfile.mkdtemp(prefix="brass-bench-"))
+    try:
+        cluster = LocalCluster(valkey.url, data, **settings)
+        try:
+            yield valkey, cluster
+        finally:
+            cluster.close()
+    finally:
+        valkey.stop()
+        shutil.rmtree(data, ignore_errors=True)
