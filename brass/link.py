@@ -10,6 +10,9 @@ rest of that tick's in one ``write`` at its end; replies (RESP replies come back
 sent) are parsed by hiredis and resolve each batch's future in turn. A blocking command (the
 reply reader's ``XREAD``) gets a ``Link`` of its own.
 
+A batch that waits past ``timeout_s`` (beyond its own blocking time) drops the connection:
+nothing waits on a silent server forever.
+
 What it does not do is on purpose: no retries (a lost connection fails the commands in flight
 with redis-py's ``ConnectionError``, which callers already answer as 503, and the next batch
 connects again), no TLS, Sentinel or Cluster (``Link.supports`` says which URLs it serves; the
@@ -99,10 +102,10 @@ def _first_error(replies: list[Any]) -> None:
 
 
 class _Waiting:
-    __slots__ = ("count", "future", "replies")
+    __slots__ = ("count", "deadline", "future", "replies")
 
-    def __init__(self, future: asyncio.Future[list[Any]], count: int) -> None:
-        self.future, self.count = future, count
+    def __init__(self, future: asyncio.Future[list[Any]], count: int, deadline: float) -> None:
+        self.future, self.count, self.deadline = future, count, deadline
         self.replies: list[Any] = []
 
 
@@ -113,8 +116,14 @@ class Link(asyncio.Protocol):
     def supports(url: str) -> bool:
         return url.startswith(("redis://", "unix://"))
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, timeout_s: float = 10.0) -> None:
         self.options: dict[str, Any] = parse_url(url)
+        #: How long a batch may wait for its replies beyond its own blocking time; past it the
+        #: connection is dropped (its commands fail) and the next batch connects again.
+        self.timeout_s = timeout_s
+        self._watchdog: asyncio.TimerHandle | None = None
+        #: Set while a dropped connection is going: resolved when it is gone.
+        self._closing: asyncio.Future[None] | None = None
         self._transport: asyncio.Transport | None = None
         #: Whether the handshake (AUTH, SELECT) is done: until then only it is sent.
         self._ready = False
@@ -143,14 +152,23 @@ class Link(asyncio.Protocol):
                     if not head.future.done():  # its caller may have given up
                         head.future.set_result(head.replies)
         except (hiredis.ProtocolError, IndexError) as exc:  # garbage, or a reply nobody sent for
-            self._fail(redis.exceptions.ConnectionError(f"Valkey sent a reply out of turn: {exc}"))
-            if self._transport is not None:
-                self._transport.abort()
+            self._drop(redis.exceptions.ConnectionError(f"Valkey sent a reply out of turn: {exc}"))
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._transport = None
         self._ready = False
         self._fail(redis.exceptions.ConnectionError(f"the connection to Valkey was lost: {exc}"))
+        if self._closing is not None and not self._closing.done():
+            self._closing.set_result(None)
+
+    def _drop(self, error: Exception) -> None:
+        """Fail what waits and abort the connection; the next batch connects again once the
+        old connection is gone (so its loss cannot fail the new one's batches)."""
+        self._fail(error)
+        self._ready = False
+        if self._transport is not None:
+            self._closing = asyncio.get_running_loop().create_future()
+            self._transport.abort()
 
     def _fail(self, error: Exception) -> None:
         self._reader = _reader()
@@ -162,24 +180,30 @@ class Link(asyncio.Protocol):
 
     # --- commands ---------------------------------------------------------------------------
 
-    async def execute(self, commands: Sequence[Command], raise_on_error: bool = True) -> list[Any]:
+    async def execute(
+        self, commands: Sequence[Command], raise_on_error: bool = True, block_s: float = 0.0
+    ) -> list[Any]:
         """Send ``commands`` in one round trip; their replies, in order. An error reply is
-        raised (the first) with ``raise_on_error``, else returned in its place."""
+        raised (the first) with ``raise_on_error``, else returned in its place. ``block_s``:
+        how long a blocking command among them may wait on the server."""
         if not self._ready:
             await self._connect()
-        replies = await self._send(commands)
+        replies = await self._send(commands, block_s)
         if raise_on_error:
             _first_error(replies)
         return replies
 
-    def _send(self, commands: Sequence[Command]) -> asyncio.Future[list[Any]]:
+    def _send(self, commands: Sequence[Command], block_s: float = 0.0) -> asyncio.Future[list[Any]]:
         loop = asyncio.get_running_loop()
         future: asyncio.Future[list[Any]] = loop.create_future()
         if not commands:
             future.set_result([])
             return future
         packed = [hiredis.pack_command(tuple(command)) for command in commands]
-        self._waiting.append(_Waiting(future, len(commands)))
+        deadline = loop.time() + self.timeout_s + block_s
+        self._waiting.append(_Waiting(future, len(commands), deadline))
+        if self._watchdog is None:
+            self._watchdog = loop.call_later(1.0, self._watch)
         if self._flush_soon:
             self._out.extend(packed)
         else:
@@ -190,6 +214,22 @@ class Link(asyncio.Protocol):
                 self._transport.write(b"".join(packed))
             loop.call_soon(self._flush)
         return future
+
+    def _watch(self) -> None:
+        """Once a second while batches wait: replies come in order, so if the oldest batch is
+        past its deadline, Valkey is not answering (stopped, or the link is dead)."""
+        self._watchdog = None
+        if not self._waiting:
+            return
+        loop = asyncio.get_running_loop()
+        if self._waiting[0].deadline < loop.time():
+            self._drop(
+                redis.exceptions.ConnectionError(
+                    f"Valkey did not answer within {self.timeout_s:g} s"
+                )
+            )
+        else:
+            self._watchdog = loop.call_later(1.0, self._watch)
 
     def _flush(self) -> None:
         self._flush_soon = False
@@ -210,6 +250,9 @@ class Link(asyncio.Protocol):
                 self._connecting = None
 
     async def _open(self) -> None:
+        if self._closing is not None:
+            await self._closing
+            self._closing = None
         loop = asyncio.get_running_loop()
         o = self.options
         try:
@@ -251,7 +294,9 @@ class PooledLink:
         self.redis: Any = aioredis.Redis.from_url(url, max_connections=max_connections, protocol=2)
         self.redis.response_callbacks.clear()  # its own copy: raw replies
 
-    async def execute(self, commands: Sequence[Command], raise_on_error: bool = True) -> list[Any]:
+    async def execute(
+        self, commands: Sequence[Command], raise_on_error: bool = True, block_s: float = 0.0
+    ) -> list[Any]:
         pipe = self.redis.pipeline(transaction=False)
         for command in commands:
             pipe.execute_command(*command)

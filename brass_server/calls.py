@@ -117,7 +117,7 @@ class CallBroker:
                 )
             )
             try:
-                replies = await self._reader_link.execute(commands)
+                replies = await self._reader_link.execute(commands, block_s=_REPLY_BLOCK_MS / 1000)
             except asyncio.CancelledError:
                 raise
             except Exception as exc:  # Redis restarting: keep the waiting calls, retry

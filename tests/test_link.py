@@ -173,3 +173,31 @@ def test_sync_link_silence_is_a_connection_error():
     finally:
         listener.close()
     assert isinstance(open_sync_link("rediss://127.0.0.1:1/0"), PooledSyncLink)
+
+
+def test_a_silent_server_drops_the_link_after_its_timeout_not_before():
+    import os
+    import signal
+
+    server = EmbeddedValkey(persist=False).start()
+
+    async def main() -> None:
+        link = Link(server.url, timeout_s=1.0)
+        # Blocking longer than the timeout is fine when the command says it blocks.
+        assert await link.execute([("BLPOP", "nothing", 1.5)], block_s=1.5) == [None]
+        assert server.process is not None
+        os.kill(server.process.pid, signal.SIGSTOP)
+        try:
+            began = time.monotonic()
+            with pytest.raises(redis.exceptions.ConnectionError, match="did not answer"):
+                await link.execute([("PING",)])
+            assert 1.0 <= time.monotonic() - began < 3.5
+        finally:
+            os.kill(server.process.pid, signal.SIGCONT)
+        assert await link.execute([("PING",)]) == [b"PONG"]  # connected again
+        await link.aclose()
+
+    try:
+        run(main())
+    finally:
+        server.stop()
