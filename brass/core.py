@@ -384,6 +384,8 @@ def describe_call(
             body["outputs"] = decode_outputs(result)
         else:
             body["error"] = result.error
+        if result.meta.get("versions"):
+            body["versions"] = result.meta["versions"]
     return body
 
 

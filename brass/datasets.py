@@ -3,6 +3,11 @@
 Under ``<data_dir>/datasets/<ns>/<name>/``: ``draft/`` holds uploaded files, and
 ``versions/<N>/`` is the immutable tree of version N (hard links to content-addressed blobs in
 ``<data_dir>/blobs/``), with its manifest beside it as ``versions/<N>.json``.
+
+A binding of a *writable* data resource (``mode="rw"``) names no version: the call works on the
+newest one there is when it runs, and its changes become the next. Such a binding is written
+``<ns>/<name>@rw`` in envelopes and queue names (``writable_ref``, ``split_binding``), and its
+worker sees the dataset's whole ``versions/`` folder.
 """
 
 from __future__ import annotations
@@ -10,8 +15,24 @@ from __future__ import annotations
 from pathlib import Path, PurePosixPath
 
 from brass.errors import InputError
+from brass.names import check_name, parse_ref
+from brass.protocol import WRITABLE_SUFFIX
 
-__all__ = ["blob_dir", "clean_path", "dataset_dir", "draft_dir", "version_dir", "version_manifest"]
+__all__ = [
+    "WRITABLE",
+    "blob_dir",
+    "clean_path",
+    "dataset_dir",
+    "draft_dir",
+    "split_binding",
+    "version_dir",
+    "version_manifest",
+    "versions_dir",
+    "writable_ref",
+]
+
+#: What a writable binding carries where a version would be.
+WRITABLE = WRITABLE_SUFFIX.lstrip("@")
 
 
 def dataset_dir(data_dir: Path, name: str) -> Path:
@@ -22,8 +43,12 @@ def draft_dir(data_dir: Path, name: str) -> Path:
     return dataset_dir(data_dir, name) / "draft"
 
 
+def versions_dir(data_dir: Path, name: str) -> Path:
+    return dataset_dir(data_dir, name) / "versions"
+
+
 def version_dir(data_dir: Path, name: str, version: int) -> Path:
-    return dataset_dir(data_dir, name) / "versions" / str(version)
+    return versions_dir(data_dir, name) / str(version)
 
 
 def version_manifest(data_dir: Path, name: str, version: int) -> Path:
@@ -32,6 +57,24 @@ def version_manifest(data_dir: Path, name: str, version: int) -> Path:
 
 def blob_dir(data_dir: Path) -> Path:
     return Path(data_dir) / "blobs"
+
+
+def writable_ref(name: str) -> str:
+    """The binding of a writable resource to dataset ``name``."""
+    return name + WRITABLE_SUFFIX
+
+
+def split_binding(ref: str, field: str) -> tuple[str, int | None]:
+    """A bound ``name@version`` -> ``(name, version)``; a writable ``name@rw`` ->
+    ``(name, None)``."""
+    if ref.endswith(WRITABLE_SUFFIX):
+        name = ref.removesuffix(WRITABLE_SUFFIX)
+        check_name(name, field)
+        return name, None
+    name, version = parse_ref(ref, field)
+    if version is None:
+        raise InputError(field, f"binding {ref!r} must name a dataset version")
+    return name, version
 
 
 #: Longest name of one folder or file in a dataset path, and of a whole path, in UTF-8 bytes

@@ -38,6 +38,8 @@ __all__ = [
 ]
 
 PREFIX = "brass"
+#: How a writable binding ends (``brass.datasets.writable_ref``).
+WRITABLE_SUFFIX = "@rw"
 GROUP = "workers"
 ENTRY_FIELD = b"e"
 REPLY_FIELD = b"r"
@@ -205,6 +207,44 @@ def dataset_key(name: str) -> str:
     return f"{PREFIX}:dataset:{{{name}}}"
 
 
+# --- writable data resources (``brass_worker/writes.py``, ``brass_server/commits.py``) -----
+
+#: Stream of changes workers ask to commit as new dataset versions; gateways apply them
+#: (consumer group ``COMMITTERS``): a worker cannot write the store itself.
+COMMITS_STREAM = f"{PREFIX}:commits"
+COMMITTERS = "committers"
+COMMITS_MAXLEN = 10_000
+#: How long a worker waits for a gateway to apply its commit, past the call's deadline.
+COMMIT_WAIT_S = 30.0
+#: A commit nobody applied by its deadline is never applied (its call failed meanwhile).
+COMMIT_CLAIM_IDLE_MS = 5_000
+#: The writer lock's lifetime; its holder renews it every third of it.
+WRITER_LOCK_MS = 15_000
+#: How long a call's commit is remembered (a redelivered call commits once).
+COMMITTED_TTL_S = MAX_CALL_TIMEOUT_S
+
+
+def writer_lock_key(dataset: str) -> str:
+    """String: the call id that may write ``dataset`` now (one writer at a time)."""
+    return f"{PREFIX}:dataset:{{{dataset}}}:writer"
+
+
+def committed_key(dataset: str, call_id: str) -> str:
+    """String: the version a call's changes to ``dataset`` became."""
+    return f"{PREFIX}:dataset:{{{dataset}}}:call:{call_id}"
+
+
+def commit_reply_key(call_id: str) -> str:
+    """List: the outcome of a call's commit, pushed by the gateway that applied it."""
+    return f"{PREFIX}:commit:{{{call_id}}}"
+
+
+def grant_key(call_id: str) -> str:
+    """Hash: resource -> dataset a call may write, set by the gateway that checked the
+    caller's rights (workers cannot write it, so a service cannot grant itself writes)."""
+    return f"{PREFIX}:grant:{{{call_id}}}"
+
+
 # --- who may touch which keys -----------------------------------------------------------
 
 
@@ -254,8 +294,25 @@ def worker_acl_rules(queue: str, user: str) -> list[str]:
         f"%W~{_glob_literal(dead_letter_stream(queue))}",
         f"%R~{service_key('*')}",
         f"%R~{dataset_key('*')}",
+        *_writer_rules(queue),
         f"%W~{QUEUES_KEY}",
         f"(%W~{PREFIX}:q:* +xadd)",
+    ]
+
+
+def _writer_rules(queue: str) -> list[str]:
+    """The writer locks of the datasets ``queue`` writes, their commit stream, and commit
+    outcomes (unguessable call ids, as call records)."""
+    _, _, bindings = parse_queue_name(queue)
+    writes = sorted(
+        ref.rpartition("@")[0] for ref in bindings.values() if ref.endswith(WRITABLE_SUFFIX)
+    )
+    if not writes:
+        return []
+    return [
+        *(f"%RW~{_glob_literal(writer_lock_key(d))}" for d in writes),
+        f"%W~{COMMITS_STREAM}",
+        f"%RW~{commit_reply_key('*')}",
     ]
 
 
@@ -349,7 +406,8 @@ class CallEnvelope(_Message):
 
 @dataclass
 class CallResult(_Message):
-    """The outcome of a call. ``outputs`` stays msgpack-encoded so it can pass through."""
+    """The outcome of a call. ``outputs`` stays msgpack-encoded so it can pass through.
+    ``meta["versions"]``: resource -> ``name@version`` its writes became."""
 
     id: str
     ok: bool
@@ -364,6 +422,31 @@ class CallResult(_Message):
     @classmethod
     def failure(cls, call_id: str, error: Any, **kw: Any) -> CallResult:
         return cls(call_id, False, error=error.to_dict(), status=error.status, **kw)
+
+
+@dataclass
+class CommitRequest(_Message):
+    """A call's changes to one writable resource, on ``COMMITS_STREAM``: files to put (path ->
+    bytes) and to delete, on top of version ``base`` (0: the dataset had none)."""
+
+    call_id: str
+    resource: str
+    dataset: str
+    base: int
+    put: dict[str, bytes]
+    delete: list[str]
+    deadline_ms: int
+    worker: str = ""
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class CommitOutcome(_Message):
+    """What became of a ``CommitRequest``: the version made, or an error body."""
+
+    ok: bool
+    version: int = 0
+    error: dict[str, Any] | None = None
 
 
 @dataclass
@@ -420,6 +503,18 @@ def stage_submit(
         info = QueueInfo(envelope.service, envelope.version, envelope.bindings, now_ms)
         pipe.hset(QUEUES_KEY, queue, info.to_json())
     return position
+
+
+def stage_grant(pipe: Any, envelope: CallEnvelope, record_ttl_s: int) -> None:
+    """Add the grant of a call's writable bindings to a pipeline (gateways only)."""
+    writes = {
+        resource: ref.rpartition("@")[0]
+        for resource, ref in envelope.bindings.items()
+        if ref.endswith(WRITABLE_SUFFIX)
+    }
+    if writes:
+        pipe.hset(grant_key(envelope.id), mapping=writes)
+        pipe.expire(grant_key(envelope.id), record_ttl_s)
 
 
 # --- call-state scripts (each touches the keys of one call only) -------------------------
@@ -599,6 +694,55 @@ for _, f in ipairs(redis.call('HKEYS', KEYS[1])) do
 end
 redis.call('HSET', KEYS[1], 'counter', counter, 'latest', newest)
 return removed
+"""
+
+#: KEYS: writer lock. ARGV: call id, ms. Takes the lock if free or already this call's (a
+#: redelivery); returns 1 if held now.
+TAKE_WRITER_SCRIPT = """
+local holder = redis.call('GET', KEYS[1])
+if holder and holder ~= ARGV[1] then
+  return 0
+end
+redis.call('SET', KEYS[1], ARGV[1], 'PX', ARGV[2])
+return 1
+"""
+
+#: KEYS: writer lock. ARGV: call id, ms (0: release). Renews or releases the lock if this
+#: call holds it; returns 1 if it did.
+KEEP_WRITER_SCRIPT = """
+if redis.call('GET', KEYS[1]) ~= ARGV[1] then
+  return 0
+end
+if tonumber(ARGV[2]) > 0 then
+  redis.call('PEXPIRE', KEYS[1], ARGV[2])
+else
+  redis.call('DEL', KEYS[1])
+end
+return 1
+"""
+
+#: KEYS: dataset hash, writer lock, the call's committed key. ARGV: call id, base version,
+#: summary JSON, digest, ttl_s. Adds the call's version atomically: only while the call holds
+#: the writer lock and the newest version is still its base; once per call (a redelivered
+#: call gets the version it made). Releases the lock. Returns {version, created (1/0)}, or
+#: {0, 'lock'} / {0, 'moved'}.
+DATASET_COMMIT_SCRIPT = """
+local done = redis.call('GET', KEYS[3])
+if done then
+  return {tonumber(done), 0}
+end
+if redis.call('GET', KEYS[2]) ~= ARGV[1] then
+  return {0, 'lock'}
+end
+local latest = tonumber(redis.call('HGET', KEYS[1], 'latest') or '0')
+if latest ~= tonumber(ARGV[2]) then
+  return {0, 'moved'}
+end
+local v = latest + 1
+redis.call('HSET', KEYS[1], 'latest', v, 'digest', ARGV[4], 'v' .. v, ARGV[3])
+redis.call('SET', KEYS[3], v, 'EX', ARGV[5])
+redis.call('DEL', KEYS[2])
+return {v, 1}
 """
 
 #: KEYS: dataset hash. ARGV: summary JSON, digest. Adds a version unless the newest has

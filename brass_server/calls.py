@@ -152,6 +152,7 @@ class CallBroker:
         batch = Batch()
         ttl = core.record_ttl_s(envelope, s.result_ttl_s, s.sync_result_ttl_s, now)
         register = self._registrations.due(envelope.queue, now / 1000)
+        p.stage_grant(batch, envelope, ttl)  # before the entry: a worker may take it at once
         position = p.stage_submit(batch, envelope, ttl, now, register)
         try:
             replies = await self._link.execute(batch.commands)

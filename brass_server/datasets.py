@@ -4,6 +4,9 @@ Files are uploaded into a dataset's draft. ``create_version`` snapshots the draf
 stored once as a content-addressed, read-only blob, version N is a tree of hard links to the
 blobs with a manifest beside it, and Redis records the version. A snapshot identical to the
 newest version returns that version instead of making a new one. Versions never change.
+
+A call that writes a writable resource gets its changes committed by ``commit_call``: the next
+version, made from the call's base version and its changes, with the call in its summary.
 """
 
 from __future__ import annotations
@@ -15,7 +18,8 @@ import os
 import shutil
 import stat
 import tempfile
-from pathlib import Path
+from collections.abc import Callable, Mapping
+from pathlib import Path, PurePosixPath
 from typing import IO, Any
 
 import redis.asyncio as aioredis
@@ -29,10 +33,14 @@ from brass.datasets import (
     draft_dir,
     version_dir,
     version_manifest,
+    versions_dir,
+    writable_ref,
 )
-from brass.errors import Conflict, DatasetNotFound, FileNotFound, InputError
+from brass.errors import Conflict, DatasetNotFound, FileNotFound, Forbidden, InputError
+from brass.keys import Principal
 from brass.names import check_name, parse_ref
 from brass.service import RESOURCE_KINDS
+from brass.spec import ServiceSpec
 
 __all__ = ["DatasetStore"]
 
@@ -52,6 +60,7 @@ class DatasetStore:
         self.data_dir = Path(data_dir)
         self.redis: Any = redis  # redis-py's reply types are unions of every shape
         self._version_script = redis.register_script(p.DATASET_VERSION_SCRIPT)
+        self._commit_script = redis.register_script(p.DATASET_COMMIT_SCRIPT)
         self._locks: dict[str, asyncio.Lock] = {}
         # Calls resolve bindings from these, without Redis; dropped on announcements.
         self._entries: dict[str, DatasetEntry] = {}
@@ -105,6 +114,47 @@ class DatasetStore:
             # A version made a moment ago may not have reached this cache yet.
             entry = await self._entry(name, refresh=True)
         return entry.resolve(version)
+
+    async def resolve_bindings(
+        self,
+        spec: ServiceSpec,
+        given: Mapping[str, str],
+        principal: Principal,
+        field_of: Callable[[str], str] = str,
+    ) -> dict[str, str]:
+        """A call's bindings (resource -> ``ns/name[@v]``) as its envelope carries them: a
+        read-only resource's bound to a version (the newest where none is named), a
+        writable one's to its dataset (``name@rw``), if the caller may write it."""
+        modes = {r["name"]: r.get("mode", "r") for r in spec.data_resources}
+        bound: dict[str, str] = {}
+        writers: dict[str, str] = {}
+        for resource, ref in given.items():
+            field = field_of(resource)
+            if modes.get(resource) != "rw":
+                bound[resource] = await self.resolve(ref, field)
+                continue
+            name, version = parse_ref(ref, field)
+            if version is not None:
+                raise InputError(
+                    field,
+                    f"{resource!r} is writable: it works on the newest version of {name} and "
+                    f"its changes become the next; bind {name}, without @{version}",
+                )
+            if not (principal.can("datasets:write") and principal.owns(name.partition("/")[0])):
+                raise Forbidden(
+                    f"{resource!r} writes to {name}: that needs a key with the scope "
+                    f"'datasets:write' that owns the namespace {name.partition('/')[0]!r}",
+                    field=field,
+                    dataset=name,
+                )
+            if name in writers:
+                raise InputError(
+                    field, f"{name} is bound to the writable {writers[name]!r} already"
+                )
+            await self._entry(name)  # it must exist (a first version it may make itself)
+            writers[name] = resource
+            bound[resource] = writable_ref(name)
+        return bound
 
     # --- files ----------------------------------------------------------------------------
 
@@ -257,32 +307,147 @@ class DatasetStore:
         described = next(v for v in info["versions"] if v["version"] == version)
         return {"name": name, **described, "created": created}
 
-    def _snapshot(self, name: str) -> tuple[Path, dict[str, Any]]:
-        blobs = blob_dir(self.data_dir)
-        blobs.mkdir(parents=True, exist_ok=True)
-        versions = dataset_dir(self.data_dir, name) / "versions"
+    async def commit_call(self, request: p.CommitRequest) -> tuple[int, bool]:
+        """Make a call's changes to a writable resource the dataset's next version (see
+        ``protocol.DATASET_COMMIT_SCRIPT``); returns ``(version, created)``. ``Conflict``
+        if the call no longer holds the writer lock or the dataset moved past its base."""
+        name = request.dataset
+        entry = await self._entry(name, refresh=True)
+        if request.base and request.base not in entry.numbers:
+            raise DatasetNotFound(f"dataset {name} has no version {request.base}", dataset=name)
+        staging, manifest = await asyncio.to_thread(self._apply, request)
+        summary = {
+            "files": len(manifest["files"]),
+            "bytes": sum(f["bytes"] for f in manifest["files"].values()),
+            "digest": manifest["digest"],
+            "created_ms": now_ms(),
+            "base": request.base,
+            **request.meta,
+            "call": request.call_id,
+        }
+        try:
+            version, outcome = await self._commit_script(
+                keys=[
+                    p.dataset_key(name),
+                    p.writer_lock_key(name),
+                    p.committed_key(name, request.call_id),
+                ],
+                args=[
+                    request.call_id,
+                    request.base,
+                    json.dumps(summary),
+                    manifest["digest"],
+                    p.COMMITTED_TTL_S,
+                ],
+            )
+            version = int(version)
+            if version and int(outcome) == 1:
+                await asyncio.to_thread(self._publish, name, version, staging, manifest)
+                await self._announce(name)
+                return version, True
+        finally:
+            if staging.exists():
+                await asyncio.to_thread(shutil.rmtree, staging)
+        if version:  # committed before: a redelivered call
+            return version, False
+        if outcome == b"lock":
+            raise Conflict(
+                f"the call lost its hold on dataset {name} (its worker stopped renewing the "
+                "writer lock): its changes were not committed",
+                dataset=name,
+            )
+        latest = (await self._entry(name, refresh=True)).latest or 0
+        raise Conflict(
+            f"dataset {name} moved from version {request.base} to {latest} while the call "
+            "ran (a version was published outside calls): its changes were not committed; "
+            "call again",
+            dataset=name,
+        )
+
+    def _apply(self, request: p.CommitRequest) -> tuple[Path, dict[str, Any]]:
+        """A staging tree of version ``base`` with the call's changes, and its manifest."""
+        name, base = request.dataset, request.base
+        put = {clean_path(path): data for path, data in request.put.items()}
+        gone = {clean_path(path) for path in request.delete}
+        kept = {
+            relative: described
+            for relative, described in (self._manifest(name, base) if base else {}).items()
+            if relative not in put and relative not in gone
+        }
+        paths = kept.keys() | put.keys()
+        for relative in paths:  # a file where a folder must be: refused, as in uploads
+            for parent in PurePosixPath(relative).parents:
+                if str(parent) in paths:
+                    raise Conflict(
+                        f"{'/' + str(parent)!r} is a file in dataset {name}: it cannot hold "
+                        f"{'/' + relative!r}",
+                        dataset=name,
+                        path="/" + relative,
+                    )
+        staging = self._staging(name)
+        try:
+            source = version_dir(self.data_dir, name, base)
+            for relative in kept:
+                self._place(staging, relative, source / relative)
+            files = dict(kept)
+            for relative, data in put.items():
+                digest = self._keep(
+                    hashlib.sha256(data).hexdigest(),
+                    lambda partial, d=data: partial.write_bytes(d),
+                )
+                self._place(staging, relative, self._blob_path(digest))
+                files[relative] = {"sha256": digest, "bytes": len(data)}
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+        return staging, self._manifest_of(files)
+
+    def _staging(self, name: str) -> Path:
+        versions = versions_dir(self.data_dir, name)
         versions.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(dir=versions, prefix=".staging-"))
+        return Path(tempfile.mkdtemp(dir=versions, prefix=".staging-"))
+
+    def _blob_path(self, digest: str) -> Path:
+        return blob_dir(self.data_dir) / digest[:2] / digest
+
+    def _keep(self, digest: str, write: Any) -> str:
+        """Store content once, read-only, under its SHA-256 ``digest``: ``write(partial)``
+        writes it where no blob has it yet. Returns the digest."""
+        blob = self._blob_path(digest)
+        if not blob.exists():
+            blob.parent.mkdir(parents=True, exist_ok=True)
+            partial = blob.with_suffix(f".partial-{os.getpid()}")
+            write(partial)
+            partial.chmod(stat.S_IRUSR | stat.S_IRGRP | stat.S_IROTH)
+            os.replace(partial, blob)
+        return digest
+
+    @staticmethod
+    def _place(staging: Path, relative: str, blob: Path) -> None:
+        target = staging / relative
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.link(blob, target)
+
+    @staticmethod
+    def _manifest_of(files: dict[str, dict[str, Any]]) -> dict[str, Any]:
+        listing = json.dumps(files, sort_keys=True).encode()
+        return {"files": files, "digest": hashlib.sha256(listing).hexdigest()}
+
+    def _snapshot(self, name: str) -> tuple[Path, dict[str, Any]]:
+        staging = self._staging(name)
         files: dict[str, dict[str, Any]] = {}
         draft = draft_dir(self.data_dir, name)
         for source in sorted(draft.rglob("*")):
             relative = source.relative_to(draft).as_posix()
             if not source.is_file() or source.name.startswith(".brass-upload-"):
                 continue
-            digest = _sha256_file(source)
-            blob = blobs / digest[:2] / digest
-            if not blob.exists():
-                blob.parent.mkdir(exist_ok=True)
-                partial = blob.with_suffix(".partial")
-                shutil.copyfile(source, partial)
-                partial.chmod(stat.S_IRUSR | stat.S_IRGRP | stat.S_IROTH)
-                os.replace(partial, blob)
-            target = staging / relative
-            target.parent.mkdir(parents=True, exist_ok=True)
-            os.link(blob, target)
+            digest = self._keep(
+                _sha256_file(source), lambda partial, s=source: shutil.copyfile(s, partial)
+            )
+            blob = self._blob_path(digest)
+            self._place(staging, relative, blob)
             files[relative] = {"sha256": digest, "bytes": blob.stat().st_size}
-        listing = json.dumps(files, sort_keys=True).encode()
-        return staging, {"files": files, "digest": hashlib.sha256(listing).hexdigest()}
+        return staging, self._manifest_of(files)
 
     def _publish(self, name: str, version: int, staging: Path, manifest: dict[str, Any]) -> None:
         final = version_dir(self.data_dir, name, version)

@@ -15,6 +15,7 @@ from brass import protocol as p
 from brass.settings import Settings
 from brass_server.auth import Authenticate, KeyStore, RateLimit
 from brass_server.calls import CallBroker
+from brass_server.commits import Committer
 from brass_server.datasets import DatasetStore
 from brass_server.edge import HostCheck, OriginCheck
 from brass_server.metrics import GatewayMetrics
@@ -64,10 +65,13 @@ class Gateway:
     unavailable: dict[str, dict[str, Any]] = field(default_factory=dict)
     #: Pipelines this gateway checks and runs (``brass_server/pipelines.py``).
     pipelines: PipelineRunner = field(init=False)
+    #: Applies what calls wrote to writable resources (``brass_server/commits.py``).
+    committer: Committer = field(init=False)
     _listener: asyncio.Task[None] = field(init=False)
 
     def __post_init__(self) -> None:
         self.pipelines = PipelineRunner(self)
+        self.committer = Committer(self.redis, self.datasets)
 
     _pubsub: Any = field(init=False)
 
@@ -98,10 +102,12 @@ class Gateway:
         await self._load_unavailable()
         self._listener = asyncio.create_task(self._listen(self._pubsub))
         await self.broker.start()
+        await self.committer.start()
 
     async def stop(self) -> None:
         await self.pipelines.stop()
         await self.broker.stop()
+        await self.committer.stop()
         self._listener.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await self._listener

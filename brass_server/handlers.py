@@ -44,6 +44,9 @@ from brass_server.middleware import Route
 from brass_server.multipart import Parts, RosBody
 from brass_server.openapi import openapi_document
 
+#: The response header naming the dataset versions a call's writes became.
+VERSIONS_HEADER = "Brass-Dataset-Versions"
+
 log = logging.getLogger("brass.gateway")
 
 #: How often a repeated request (``Idempotency-Key``) looks whether the first one finished.
@@ -544,6 +547,11 @@ class CallLogic(StreamedBody, Formats):
             await asyncio.sleep(_REPLAY_POLL_S)
 
     def send_result(self, result: p.CallResult, fmt: str) -> None:
+        versions = result.meta.get("versions")
+        if versions:  # what its writes became: resource=name@version, ...
+            self.set_header(
+                VERSIONS_HEADER, ", ".join(f"{r}={ref}" for r, ref in sorted(versions.items()))
+            )
         if not result.ok:
             self.send({"error": result.error}, result.status, fmt)
         elif fmt == codecs.ROS_CDR:
@@ -586,10 +594,7 @@ class CallLogic(StreamedBody, Formats):
                 f"data resource not bound: add ?{missing[0]}=namespace/dataset to the URL "
                 "or a '_datasets' object to the body",
             )
-        return {
-            resource: await self.gateway.datasets.resolve(ref, resource)
-            for resource, ref in given.items()
-        }
+        return await self.gateway.datasets.resolve_bindings(spec, given, self.principal)
 
 
 class CallHandler(CallLogic, BaseHandler):

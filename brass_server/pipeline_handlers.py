@@ -19,7 +19,7 @@ class PipelinesHandler(BaseHandler):
         """Check a pipeline against every step's spec, then run it: the outputs (or the
         failed step's error) at once, or with ``?async=1`` a ``202`` and its id."""
         runner = self.gateway.pipelines
-        planned = await runner.plan(self.decode_body(self.body))
+        planned = await runner.plan(self.decode_body(self.body), self.principal)
         timeout_s = seconds_argument(
             self, "timeout_s", self.gateway.settings.call_timeout_s, p.MAX_CALL_TIMEOUT_S
         )

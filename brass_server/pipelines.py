@@ -35,6 +35,7 @@ from brass.errors import (
     InputError,
     TooManyRequests,
 )
+from brass.keys import Principal
 from brass.names import parse_ref
 from brass.pipelines import Pipeline, Ref, Step
 from brass.spec import MethodSpec
@@ -91,7 +92,7 @@ class PipelineRunner:
         self.redis: Any = gateway.redis
         self._running: dict[str, asyncio.Task[Any]] = {}
 
-    async def plan(self, body: Any) -> _Planned:
+    async def plan(self, body: Any, principal: Principal) -> _Planned:
         """Parse and check a pipeline against every step's spec, before anything runs."""
         planned = _Planned(pipelines.parse(body))
         for step in planned.pipeline.steps:
@@ -104,11 +105,13 @@ class PipelineRunner:
                 raise InputError(f"{where}.method", exc.message) from None
             planned.versions[step.name] = (name, found.version)
             planned.methods[step.name] = method
-            planned.bindings[step.name] = await self._bindings(found.spec, step, where)
+            planned.bindings[step.name] = await self._bindings(found.spec, step, where, principal)
         pipelines.check(planned.pipeline, planned.methods)
         return planned
 
-    async def _bindings(self, spec: Any, step: Step, where: str) -> dict[str, str]:
+    async def _bindings(
+        self, spec: Any, step: Step, where: str, principal: Principal
+    ) -> dict[str, str]:
         given = {**spec.binding_defaults, **step.bindings}
         for key in step.bindings:
             if key not in spec.resource_names:
@@ -117,10 +120,9 @@ class PipelineRunner:
         for resource in spec.resource_names:
             if resource not in given:
                 raise InputError(f"{where}.bindings.{resource}", "not bound to a dataset")
-        return {
-            resource: await self.gateway.datasets.resolve(ref, f"{where}.bindings.{resource}")
-            for resource, ref in given.items()
-        }
+        return await self.gateway.datasets.resolve_bindings(
+            spec, given, principal, lambda resource: f"{where}.bindings.{resource}"
+        )
 
     # --- the record ---------------------------------------------------------------------
 

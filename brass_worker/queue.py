@@ -11,6 +11,7 @@ be sent twice only in a kill race; callers keep the first.)
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import json
 from dataclasses import dataclass
@@ -66,10 +67,15 @@ class Outcome:
     error: dict[str, Any] | None = None
     status: int = 200
     final: str = p.DONE
+    #: Carried to the result's ``meta`` (the versions a call's writes became).
+    meta: dict[str, Any] | None = None
 
     @classmethod
     def success(cls, outputs: bytes) -> Outcome:
         return cls(True, outputs=outputs)
+
+    def with_meta(self, meta: dict[str, Any]) -> Outcome:
+        return dataclasses.replace(self, meta={**(self.meta or {}), **meta})
 
     @classmethod
     def failure(cls, error: BrassError) -> Outcome:
@@ -218,6 +224,7 @@ class QueueOps:
             worker=self.worker_id,
             attempt=call.attempt,
             elapsed_ms=elapsed_ms,
+            meta=outcome.meta or {},
         ).pack()
         s = self.settings
         ttl = core.result_ttl_s(call.is_async, s.result_ttl_s, s.sync_result_ttl_s)

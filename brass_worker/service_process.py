@@ -41,6 +41,7 @@ from brass.settings import Settings
 from brass.spec import ServiceSpec
 from brass_worker.queue import CallRef, Outcome, QueueOps, Verdict
 from brass_worker.slot import CallSlot
+from brass_worker.writes import Writes
 
 __all__ = ["ServiceHost", "ServiceProcess", "service_process_main"]
 
@@ -94,17 +95,61 @@ class ServiceHost:
         self.debug = debug
         self.cls = load_class(launch)
         self.spec = ServiceSpec.parse(spec_of(self.cls))
+        self.mounts = mounts
         resources = {
             name: DataResource(name, m["path"], m.get("mode", "r"), m.get("dataset", ""))
             for name, m in mounts.items()
+            if m.get("mode", "r") == "r"
         }
         self.instance: Service = self.cls(resources)
+        #: Resources the spec declares writable that this queue binds to a fixed version
+        #: (a call a service made straight through Valkey): their calls are refused.
+        self.pinned_writable = sorted(
+            r["name"]
+            for r in self.spec.data_resources
+            if r.get("mode") == "rw" and mounts.get(r["name"], {}).get("mode") == "r"
+        )
+
+    def call_writing(
+        self, method_name: str, raw_inputs: bytes, writes: Writes, deadline_ms: int
+    ) -> Outcome:
+        """``call`` with this call's working copies in place of the writable resources,
+        committed if it succeeds."""
+        try:
+            copies = writes.begin(deadline_ms)
+        except BrassError as exc:
+            writes.end()
+            return Outcome.failure(exc)
+        shared = self.instance.data_resources
+        self.instance.data_resources = {**shared, **copies}
+        try:
+            outcome = self.call(method_name, raw_inputs)
+            if outcome.ok:
+                try:
+                    outcome = outcome.with_meta({"versions": writes.commit()})
+                except BrassError as exc:
+                    outcome = Outcome.failure(exc)
+                except Exception as exc:
+                    outcome = Outcome.failure(service_error(exc, self.debug))
+            return outcome
+        finally:
+            self.instance.data_resources = shared
+            writes.end()
 
     def run_hooks(self, hooks: list[str]) -> None:
         for name in hooks:
             getattr(self.instance, name)()
 
     def call(self, method_name: str, raw_inputs: bytes) -> Outcome:
+        if self.pinned_writable:
+            resource = self.pinned_writable[0]
+            return Outcome.failure(
+                InputError(
+                    resource,
+                    "is writable, and bound here to a fixed dataset version: a call that "
+                    "writes must come through a gateway, which checks the caller may write",
+                )
+            )
         try:
             method = self.spec.method(method_name)
             inputs = method.validate_inputs(codecs.decode(raw_inputs, codecs.MSGPACK))
@@ -145,6 +190,7 @@ class ServiceProcess:
         self.ops = QueueOps(self.redis, settings, queue, worker_id)
         self._last_reclaim = 0.0
         self._reclaim_every_s = settings.lease_ms / 1000 / p.RECLAIM_CHECKS_PER_LEASE
+        self.writes_any = any(m.get("mode") == "rw" for m in host.mounts.values())
 
     # --- the loop -----------------------------------------------------------------------
 
@@ -219,7 +265,15 @@ class ServiceProcess:
         set_current_call(CurrentCall(call.call_id, call.method, attempt, self._reporter(call)))
         began = time.perf_counter()
         try:
-            outcome = self.host.call(envelope.method, envelope.inputs)
+            if self.writes_any:
+                writes = Writes(
+                    self.redis, self.id, call.call_id, self.host.mounts, self._commit_meta(envelope)
+                )
+                outcome = self.host.call_writing(
+                    envelope.method, envelope.inputs, writes, envelope.deadline_ms
+                )
+            else:
+                outcome = self.host.call(envelope.method, envelope.inputs)
         finally:
             set_current_call(None)
         elapsed_ms = (time.perf_counter() - began) * 1000
@@ -231,6 +285,14 @@ class ServiceProcess:
         )
         self.slot.end()
         return following
+
+    @staticmethod
+    def _commit_meta(envelope: p.CallEnvelope) -> dict[str, Any]:
+        """What a version a call makes records of it, besides its id."""
+        meta = {"service": f"{envelope.service}@{envelope.version}", "method": envelope.method}
+        if envelope.meta.get("principal"):
+            meta["principal"] = envelope.meta["principal"]
+        return meta
 
     def _reporter(self, call: CallRef) -> Any:
         """Progress reporting for an asynchronous call (None for a synchronous one)."""

@@ -44,9 +44,8 @@ import redis
 
 from brass import core
 from brass import protocol as p
-from brass.datasets import version_dir
+from brass.datasets import split_binding, version_dir, versions_dir
 from brass.errors import BrassError, CallCancelled, DeadlineExceeded, ServiceError
-from brass.names import parse_ref
 from brass.settings import Settings
 from brass_worker.queue import QueueOps, Verdict
 from brass_worker.service_process import service_process_main
@@ -135,15 +134,26 @@ class Supervisor:
     # --- setup ----------------------------------------------------------------------------
 
     def _mounts(self, given: Mapping[str, str]) -> dict[str, dict[str, str]]:
+        """resource -> ``path`` (a version's folder; for a writable binding, the dataset's
+        ``versions/``), ``mode`` and ``dataset`` (``name@version``, or the writable one's
+        name)."""
         mounts = {}
         for resource, ref in self.bindings.items():
-            name, version = parse_ref(ref, resource)
-            if version is None:
-                raise ValueError(f"binding {resource}={ref} must name a dataset version")
-            path = given.get(resource) or str(version_dir(self.settings.data_dir, name, version))
+            name, version = split_binding(ref, resource)
+            home = (
+                versions_dir(self.settings.data_dir, name)
+                if version is None
+                else version_dir(self.settings.data_dir, name, version)
+            )
+            path = given.get(resource) or str(home)
+            if version is None and resource not in given:
+                home.mkdir(parents=True, exist_ok=True)  # a dataset with no version yet
             if not Path(path).is_dir():
                 raise FileNotFoundError(f"dataset {ref} for {resource!r} is not at {path}")
-            mounts[resource] = {"path": path, "mode": "r", "dataset": ref}
+            if version is None:
+                mounts[resource] = {"path": path, "mode": "rw", "dataset": name}
+            else:
+                mounts[resource] = {"path": path, "mode": "r", "dataset": ref}
         return mounts
 
     def _launch(self) -> dict[str, Any]:

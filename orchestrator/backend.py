@@ -10,8 +10,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from brass import protocol as p
-from brass.datasets import version_dir
-from brass.names import parse_ref
+from brass.datasets import split_binding, version_dir, versions_dir
 
 __all__ = ["Backend", "Mount", "WorkerHandle", "WorkerSpec", "mounts_for"]
 
@@ -80,11 +79,16 @@ class Backend(Protocol):
 
 
 def mounts_for(data_dir: Path, bindings: dict[str, str]) -> tuple[Mount, ...]:
-    """The mounts of a queue's bindings (``resource -> name@version``) under ``data_dir``."""
+    """The mounts of a queue's bindings (``resource -> name@version``) under ``data_dir``: a
+    version's folder, or for a writable binding (``name@rw``) the dataset's ``versions/``
+    (made here if the dataset has none yet: a first call may make the first)."""
     mounts = []
     for resource, ref in sorted(bindings.items()):
-        name, version = parse_ref(ref, resource)
+        name, version = split_binding(ref, resource)
         if version is None:
-            raise ValueError(f"binding {resource}={ref} must name a dataset version")
-        mounts.append(Mount(resource, ref, version_dir(data_dir, name, version)))
+            source = versions_dir(data_dir, name)
+            source.mkdir(parents=True, exist_ok=True)
+        else:
+            source = version_dir(data_dir, name, version)
+        mounts.append(Mount(resource, ref, source))
     return tuple(mounts)

@@ -24,6 +24,7 @@ from orchestrator.local import LocalCluster
 ROOT = Path(__file__).resolve().parent.parent
 ECHO = ROOT / "services" / "echo" / "service.py"
 KINEMATICS = ROOT / "services" / "kinematics" / "service.py"
+LEARNING = ROOT / "services" / "learning" / "service.py"
 ROBOT_RECIPE = ROOT / "datasets" / "robots" / "recipe.py"
 
 

@@ -15,6 +15,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +29,7 @@ from brass import protocol as p
 from brass.settings import Settings
 from orchestrator.control import Orchestrator
 from orchestrator.embedded import EmbeddedValkey
-from tests.conftest import ECHO, KINEMATICS, ROBOT_RECIPE, ROOT, Cluster, wait_for
+from tests.conftest import ECHO, KINEMATICS, LEARNING, ROBOT_RECIPE, ROOT, Cluster, wait_for
 
 # The first test builds the images (on a fresh machine: debootstrap, base, Kinematics with
 # Pinocchio: a few minutes, once per run); the others reuse them.
@@ -51,13 +52,17 @@ def engine(tmp_path_factory: pytest.TempPathFactory) -> Any:
 
 @pytest.fixture(scope="module")
 def built(engine: Any, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """The Echo and Kinematics images, built once (offline, on our base)."""
+    """The Echo, Kinematics and GraspLearning images, built once (offline, on our base)."""
     from brass_client import images
 
     cache = tmp_path_factory.mktemp("image-cache")  # build contexts; the engine keeps images
     return {
         name: images.build_service(engine, f"example/{name}", folder, cache, progress=print)
-        for name, folder in (("Echo", ECHO.parent), ("Kinematics", KINEMATICS.parent))
+        for name, folder in (
+            ("Echo", ECHO.parent),
+            ("Kinematics", KINEMATICS.parent),
+            ("GraspLearning", LEARNING.parent),
+        )
     }
 
 
@@ -190,6 +195,50 @@ def test_kinematics_in_a_container_answers_as_the_process_worker(
     assert code != 0 and b"Read-only file system" in output
     code, output = container.exec_run(["python", "-c", "open('/opt/service/x', 'w')"])
     assert code != 0
+
+
+def test_containers_write_datasets_only_through_commits(
+    docker_cluster: DockerCluster, built: dict[str, Any]
+):
+    """A writable binding in a container: the dataset's versions mounted read-only, the
+    call's working copy in the container's /tmp, its changes committed by the gateway."""
+    c = docker_cluster
+    name = f"tests/w_{secrets.token_hex(4)}"
+    dataset = brass.connect_to_dataset(name, url=c.cluster.url, create=True, api_key=c.key)
+    service = c.load("example/GraspLearning", built["GraspLearning"])
+    queue = p.queue_name(
+        "example/GraspLearning", int(service.split("@")[1]), {"outcomes": f"{name}@rw"}
+    )
+    headers = {"Authorization": f"Bearer {c.key}"}
+    reports = 6
+
+    def report(i: int) -> httpx.Response:
+        body = {"part": "p1", "angle": 30.0 * i, "success": i % 2 == 0}
+        return c.cluster.http.post(
+            f"/services/{service}/report", json=body, params={"outcomes": name}, headers=headers
+        )
+
+    answers: list[httpx.Response] = []
+
+    def send_all() -> None:
+        with ThreadPoolExecutor(reports) as pool:
+            answers.extend(pool.map(report, range(reports)))
+
+    thread = threading.Thread(target=send_all)
+    thread.start()
+    c.step_until(lambda: len(_workers_of(c, queue)) == 2 or not thread.is_alive(), "containers")
+    thread.join(90)
+    assert [a.status_code for a in answers] == [200] * reports, answers[0].text
+    assert sorted(a.json()["reports"] for a in answers) == list(range(1, reports + 1))
+    assert dataset.info()["latest"] == reports
+    assert len(dataset.get("/parts/p1.jsonl").splitlines()) == reports
+    (container, *_) = [x for x in c.containers() if x.labels["io.brass.queue"] == queue]
+    mounts = {m["Destination"]: m for m in container.attrs["Mounts"]}
+    assert mounts["/datasets/outcomes"]["RW"] is False
+    code, output = container.exec_run(
+        ["python", "-c", "open('/datasets/outcomes/1/parts/p1.jsonl', 'a').write('x')"]
+    )
+    assert code != 0 and (b"Read-only file system" in output or b"Permission denied" in output)
 
 
 def test_a_killed_container_s_call_is_answered_once_and_sigterm_drains(

@@ -131,6 +131,13 @@ def test_brass_up_serves_the_paper_example_and_stops_cleanly(tmp_path):
         dataset = brass.connect_to_dataset("tests/upload", url=url, create=True, api_key=key)
         dataset.put("/note.txt", b"hello")
         assert dataset.create_version()["version"] == 1
+        # A writable resource: each report is the next version of outcomes/grasps (made empty
+        # by its recipe), and the prior is learnt from them.
+        learning = brass.connect(f"{url}/services/example/GraspLearning", api_key=key)
+        assert [learning.report("bracket-07", a, a > 90) for a in (100.0, 110.0, 20.0)] == [1, 2, 3]
+        outcomes = brass.connect_to_dataset("outcomes/grasps", url=url, api_key=key)
+        assert outcomes.info()["latest"] == 3
+        assert learning.prior("bracket-07", bins=4).trials.tolist() == [1, 2, 0, 0]
         # Its own service, by its manifest's name; the manifest's scaling limits were set.
         assert brass.connect(f"{url}/services/lab/Stats", api_key=key).mean([1, 2, 6]) == (3.0, 3)
         # The README's Python, verbatim, as a user on this machine runs it: no URL, no key
