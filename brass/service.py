@@ -126,7 +126,12 @@ def data_resource(
     name: str, type: str = "binary", mode: str = "r", default: str | None = None
 ) -> Callable[[C], C]:
     """Declare a data resource of the class: a dataset bound per call (``?robot=robots/PR2``),
-    or ``default`` (a dataset name, as ``"robots/PR2"``) where a call binds none."""
+    or ``default`` (a dataset name, as ``"robots/PR2"``) where a call binds none.
+
+    ``mode="rw"``: writable. A call sees the dataset's newest version through a private copy
+    (``brass_worker.writes.WorkingCopy``: ``get_file_path_for``, ``remove``, ``list``), and
+    what it wrote becomes the next version if it succeeds; calls writing one dataset run one
+    at a time. The binding names no version, and needs a caller who may write the dataset."""
     _check_name(name, "data resource")
     if type not in RESOURCE_KINDS:
         raise TypeError(f"data resource {name!r}: type must be one of {RESOURCE_KINDS}")
@@ -162,7 +167,8 @@ def shutdown(fn: F) -> F:
 
 
 class DataResource:
-    """A dataset version bound to a data resource, seen as a directory of files."""
+    """A dataset version bound to a data resource, seen as a directory of files (read-only;
+    a writable resource is a ``WorkingCopy`` of one, see ``data_resource``)."""
 
     def __init__(self, name: str, root: str | Path, mode: str = "r", dataset: str = "") -> None:
         self.name = name

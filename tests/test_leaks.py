@@ -24,6 +24,7 @@ OWNED = [
     r"brass:q:\{.+\}",  # queue streams: entries deleted when done, pruned with the queue
     r"brass:dlq:\{.+\}",  # dead letters, capped per queue
     r"brass:scaling",
+    r"brass:commits",  # writes to commit: entries deleted once applied, capped
 ]
 
 
