@@ -697,7 +697,8 @@ return removed
 """
 
 #: KEYS: writer lock. ARGV: call id, ms. Takes the lock if free or already this call's (a
-#: redelivery); returns 1 if held now.
+#: redelivery); returns 1 if held now. (Workers may read dataset hashes, not pass them to a
+#: script: a script's keys count as written.)
 TAKE_WRITER_SCRIPT = """
 local holder = redis.call('GET', KEYS[1])
 if holder and holder ~= ARGV[1] then
@@ -724,8 +725,9 @@ return 1
 #: KEYS: dataset hash, writer lock, the call's committed key. ARGV: call id, base version,
 #: summary JSON, digest, ttl_s. Adds the call's version atomically: only while the call holds
 #: the writer lock and the newest version is still its base; once per call (a redelivered
-#: call gets the version it made). Releases the lock. Returns {version, created (1/0)}, or
-#: {0, 'lock'} / {0, 'moved'}.
+#: call gets the version it made). The lock stays: it is released (``KEEP_WRITER_SCRIPT``)
+#: once the version's files are in place, so the next writer finds them. Returns {version,
+#: created (1/0)}, or {0, 'lock'} / {0, 'moved'}.
 DATASET_COMMIT_SCRIPT = """
 local done = redis.call('GET', KEYS[3])
 if done then
@@ -741,7 +743,6 @@ end
 local v = latest + 1
 redis.call('HSET', KEYS[1], 'latest', v, 'digest', ARGV[4], 'v' .. v, ARGV[3])
 redis.call('SET', KEYS[3], v, 'EX', ARGV[5])
-redis.call('DEL', KEYS[2])
 return {v, 1}
 """
 

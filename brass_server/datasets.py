@@ -61,6 +61,7 @@ class DatasetStore:
         self.redis: Any = redis  # redis-py's reply types are unions of every shape
         self._version_script = redis.register_script(p.DATASET_VERSION_SCRIPT)
         self._commit_script = redis.register_script(p.DATASET_COMMIT_SCRIPT)
+        self._keep_writer = redis.register_script(p.KEEP_WRITER_SCRIPT)
         self._locks: dict[str, asyncio.Lock] = {}
         # Calls resolve bindings from these, without Redis; dropped on announcements.
         self._entries: dict[str, DatasetEntry] = {}
@@ -151,7 +152,8 @@ class DatasetStore:
                 raise InputError(
                     field, f"{name} is bound to the writable {writers[name]!r} already"
                 )
-            await self._entry(name)  # it must exist (a first version it may make itself)
+            if name not in self._entries and not await self.redis.exists(p.dataset_key(name)):
+                raise DatasetNotFound(f"no dataset named {name!r}", dataset=name)
             writers[name] = resource
             bound[resource] = writable_ref(name)
         return bound
@@ -312,9 +314,8 @@ class DatasetStore:
         ``protocol.DATASET_COMMIT_SCRIPT``); returns ``(version, created)``. ``Conflict``
         if the call no longer holds the writer lock or the dataset moved past its base."""
         name = request.dataset
-        entry = await self._entry(name, refresh=True)
-        if request.base and request.base not in entry.numbers:
-            raise DatasetNotFound(f"dataset {name} has no version {request.base}", dataset=name)
+        # (No look at the dataset's versions first: the script adds one only on top of
+        # ``base`` as the newest, and ``_apply`` reads the base's files from disk.)
         staging, manifest = await asyncio.to_thread(self._apply, request)
         summary = {
             "files": len(manifest["files"]),
@@ -344,19 +345,19 @@ class DatasetStore:
             if version and int(outcome) == 1:
                 await asyncio.to_thread(self._publish, name, version, staging, manifest)
                 await self._announce(name)
-                return version, True
         finally:
             if staging.exists():
                 await asyncio.to_thread(shutil.rmtree, staging)
-        if version:  # committed before: a redelivered call
-            return version, False
+        if version:  # made now, or before (a redelivered call): the files are in place
+            await self._keep_writer(keys=[p.writer_lock_key(name)], args=[request.call_id, 0])
+            return version, int(outcome) == 1
         if outcome == b"lock":
             raise Conflict(
                 f"the call lost its hold on dataset {name} (its worker stopped renewing the "
                 "writer lock): its changes were not committed",
                 dataset=name,
             )
-        latest = (await self._entry(name, refresh=True)).latest or 0
+        latest = int(await self.redis.hget(p.dataset_key(name), "latest") or 0)
         raise Conflict(
             f"dataset {name} moved from version {request.base} to {latest} while the call "
             "ran (a version was published outside calls): its changes were not committed; "

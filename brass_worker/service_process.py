@@ -41,7 +41,7 @@ from brass.settings import Settings
 from brass.spec import ServiceSpec
 from brass_worker.queue import CallRef, Outcome, QueueOps, Verdict
 from brass_worker.slot import CallSlot
-from brass_worker.writes import Writes
+from brass_worker.writes import LockKeeper, Writes
 
 __all__ = ["ServiceHost", "ServiceProcess", "service_process_main"]
 
@@ -120,6 +120,9 @@ class ServiceHost:
         except BrassError as exc:
             writes.end()
             return Outcome.failure(exc)
+        except Exception as exc:  # Valkey away, a version's files unreadable
+            writes.end()
+            return Outcome.failure(service_error(exc, self.debug))
         shared = self.instance.data_resources
         self.instance.data_resources = {**shared, **copies}
         try:
@@ -191,6 +194,7 @@ class ServiceProcess:
         self._last_reclaim = 0.0
         self._reclaim_every_s = settings.lease_ms / 1000 / p.RECLAIM_CHECKS_PER_LEASE
         self.writes_any = any(m.get("mode") == "rw" for m in host.mounts.values())
+        self.keeper = LockKeeper(self.redis)
 
     # --- the loop -----------------------------------------------------------------------
 
@@ -267,7 +271,11 @@ class ServiceProcess:
         try:
             if self.writes_any:
                 writes = Writes(
-                    self.redis, self.id, call.call_id, self.host.mounts, self._commit_meta(envelope)
+                    self.keeper,
+                    self.id,
+                    call.call_id,
+                    self.host.mounts,
+                    self._commit_meta(envelope),
                 )
                 outcome = self.host.call_writing(
                     envelope.method, envelope.inputs, writes, envelope.deadline_ms

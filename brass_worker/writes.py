@@ -4,8 +4,8 @@ A call that binds a writable resource (``mode="rw"``, bound as ``name@rw``) runs
 
 1. The worker takes the dataset's writer lock (``protocol.TAKE_WRITER_SCRIPT``), waiting for
    another call that holds it, so writers to one dataset run one after another and each
-   starts from the version the one before made: no update is lost. A thread renews the lock
-   while the call runs.
+   starts from the version the one before made: no update is lost. A thread of the process
+   (``LockKeeper``) renews the lock while the call runs.
 2. The service sees a ``WorkingCopy``: reads find the newest version's files (copied into a
    private folder when first asked for, so a call pays only for the files it touches), writes
    land in that folder.
@@ -39,7 +39,7 @@ from brass.datasets import clean_path
 from brass.errors import BrassError, DeadlineExceeded, ServiceError, error_from_dict
 from brass.service import DataResource
 
-__all__ = ["MAX_COMMIT_BYTES", "WorkingCopy", "Writes"]
+__all__ = ["MAX_COMMIT_BYTES", "LockKeeper", "WorkingCopy", "Writes"]
 
 log = logging.getLogger("brass.worker")
 
@@ -133,18 +133,61 @@ class WorkingCopy(DataResource):
         shutil.rmtree(self.root, ignore_errors=True)
 
 
+class LockKeeper:
+    """Renews the writer locks this process holds, from one thread that lives as long as the
+    process (a thread per call cost more than the rest of its writes' bookkeeping)."""
+
+    def __init__(self, redis: Any) -> None:
+        self.redis = redis
+        self.take = redis.register_script(p.TAKE_WRITER_SCRIPT)
+        self._keep = redis.register_script(p.KEEP_WRITER_SCRIPT)
+        self._held: dict[str, str] = {}  # dataset -> call id
+        self._guard = threading.Lock()
+        self._thread: threading.Thread | None = None
+
+    def hold(self, dataset: str, call_id: str) -> None:
+        with self._guard:
+            self._held[dataset] = call_id
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, daemon=True, name="brass-locks")
+                self._thread.start()
+
+    def forget(self, dataset: str) -> None:
+        with self._guard:
+            self._held.pop(dataset, None)
+
+    def release(self, dataset: str, call_id: str) -> None:
+        self.forget(dataset)
+        try:
+            self._keep(keys=[p.writer_lock_key(dataset)], args=[call_id, 0])
+        except Exception as exc:  # it expires by itself
+            log.warning("releasing the writer lock of %s: %s", dataset, exc)
+
+    def _run(self) -> None:
+        while True:
+            time.sleep(p.WRITER_LOCK_MS / 3000)
+            with self._guard:
+                held = list(self._held.items())
+            for dataset, call_id in held:
+                try:
+                    self._keep(keys=[p.writer_lock_key(dataset)], args=[call_id, p.WRITER_LOCK_MS])
+                except Exception as exc:  # Valkey away: the commit will say if it was lost
+                    log.warning("renewing the writer lock of %s: %s", dataset, exc)
+
+
 class Writes:
     """The writable bindings of one call: locks, working copies, commits."""
 
     def __init__(
         self,
-        redis: Any,
+        keeper: LockKeeper,
         worker_id: str,
         call_id: str,
         mounts: Mapping[str, Mapping[str, str]],
         meta: dict[str, Any],
     ) -> None:
-        self.redis = redis
+        self.keeper = keeper
+        self.redis = keeper.redis
         self.worker_id = worker_id
         self.call_id = call_id
         #: resource -> (dataset, its ``versions/`` folder)
@@ -155,29 +198,22 @@ class Writes:
         }
         self.meta = meta
         self.copies: dict[str, WorkingCopy] = {}
-        self._take = redis.register_script(p.TAKE_WRITER_SCRIPT)
-        self._keep = redis.register_script(p.KEEP_WRITER_SCRIPT)
         self._held: list[str] = []
-        self._stop = threading.Event()
-        self._renewer: threading.Thread | None = None
 
     def begin(self, deadline_ms: int) -> dict[str, WorkingCopy]:
         """Take every writer lock (in name order: two calls writing the same two datasets
         cannot wait on each other) and open a working copy of each dataset's newest
         version. ``DeadlineExceeded`` if a lock stays taken until the deadline."""
-        for resource, (dataset, _) in sorted(self.targets.items(), key=lambda t: t[1][0]):
-            self._lock(resource, dataset, deadline_ms)
-        self._renewer = threading.Thread(target=self._renew, daemon=True, name="brass-writer")
-        self._renewer.start()
-        for resource, (dataset, versions) in self.targets.items():
-            latest = int(self.redis.hget(p.dataset_key(dataset), "latest") or 0)
+        for resource, (dataset, versions) in sorted(self.targets.items(), key=lambda t: t[1][0]):
+            latest = self._lock(resource, dataset, deadline_ms)
             self.copies[resource] = WorkingCopy(resource, versions, latest, dataset)
         return self.copies
 
-    def _lock(self, resource: str, dataset: str, deadline_ms: int) -> None:
+    def _lock(self, resource: str, dataset: str, deadline_ms: int) -> int:
+        """Take ``dataset``'s writer lock; returns its newest version then."""
         pause = _LOCK_PAUSE_FIRST_S
-        key = p.writer_lock_key(dataset)
-        while not self._take(keys=[key], args=[self.call_id, p.WRITER_LOCK_MS]):
+        keys = [p.writer_lock_key(dataset)]
+        while not self.keeper.take(keys=keys, args=[self.call_id, p.WRITER_LOCK_MS]):
             if core.now_ms() + pause * 1000 >= deadline_ms:
                 raise DeadlineExceeded(
                     f"{resource!r}: another call kept writing {dataset} until this call's deadline",
@@ -187,17 +223,8 @@ class Writes:
             time.sleep(pause)
             pause = min(pause * 2, _LOCK_PAUSE_LAST_S)
         self._held.append(dataset)
-
-    def _renew(self) -> None:
-        every_s = p.WRITER_LOCK_MS / 3000
-        while not self._stop.wait(every_s):
-            for dataset in list(self._held):
-                try:
-                    self._keep(
-                        keys=[p.writer_lock_key(dataset)], args=[self.call_id, p.WRITER_LOCK_MS]
-                    )
-                except Exception as exc:  # Valkey away: the commit will say if it was lost
-                    log.warning("renewing the writer lock of %s: %s", dataset, exc)
+        self.keeper.hold(dataset, self.call_id)
+        return int(self.redis.hget(p.dataset_key(dataset), "latest") or 0)
 
     def commit(self) -> dict[str, str]:
         """Send each working copy's changes to be committed and wait for the versions they
@@ -210,7 +237,8 @@ class Writes:
                     versions[resource] = f"{copy.dataset}@{copy.base}"
                 continue
             version = self._commit(resource, copy, put, delete)
-            self._held.remove(copy.dataset)  # the commit released it
+            self._held.remove(copy.dataset)  # released by the gateway, the files in place
+            self.keeper.forget(copy.dataset)
             versions[resource] = f"{copy.dataset}@{version}"
         return versions
 
@@ -251,15 +279,9 @@ class Writes:
         return outcome.version
 
     def end(self) -> None:
-        """Stop renewing, release the locks still held (a failed call's), drop the copies."""
-        self._stop.set()
-        if self._renewer is not None:
-            self._renewer.join()
+        """Release the locks still held (a failed or unchanged call's), drop the copies."""
         for dataset in self._held:
-            try:
-                self._keep(keys=[p.writer_lock_key(dataset)], args=[self.call_id, 0])
-            except Exception as exc:  # it expires by itself
-                log.warning("releasing the writer lock of %s: %s", dataset, exc)
+            self.keeper.release(dataset, self.call_id)
         self._held.clear()
         for copy in self.copies.values():
             copy.discard()
