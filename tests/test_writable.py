@@ -124,6 +124,10 @@ def test_a_first_call_makes_the_first_version(cluster: Cluster, writer: str):
     assert _versions(made) == {"store": f"{name}@1"}
     assert dataset.get("/new/file.txt") == b"hi"
     assert dataset.info()["versions"][0]["base"] == 0
+    proxy = brass.connect(f"{cluster.url}/services/{writer}", store=name, api_key=cluster.admin_key)
+    handle = proxy.append.submit("/new/file.txt", "!")
+    assert handle.result(timeout=30) == "hi!"
+    assert handle.status()["versions"] == {"store": f"{name}@2"}
 
 
 def test_pipeline_steps_write_one_after_another(cluster: Cluster, writer: str):
