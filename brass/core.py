@@ -149,6 +149,35 @@ def decode_service_hash(name: str, raw: Mapping[bytes, bytes]) -> ServiceEntry:
 # --- datasets ----------------------------------------------------------------------------
 
 
+#: What call bindings read of a dataset hash: not its version summaries, which grow with
+#: every version (a writable dataset makes one per call).
+DATASET_HEAD_FIELDS = ("kind", "latest")
+
+
+def dataset_head(name: str, values: list[Any]) -> int | None:
+    """The newest version from ``HMGET <dataset> kind latest`` (None: no version yet)."""
+    kind, latest = values
+    if kind is None:
+        raise DatasetNotFound(f"no dataset named {name!r}", dataset=name)
+    return int(latest or 0) or None
+
+
+def bound_version(name: str, latest: int | None, version: int | None) -> str:
+    """The ``name@version`` a binding to ``version`` (``None``: the latest) means, knowing
+    the newest version only: versions are numbered from 1 and never removed."""
+    if version is None:
+        if latest is None:
+            raise DatasetNotFound(
+                f"dataset {name} has no version yet; create one with "
+                f"POST /datasets/{name}/versions",
+                dataset=name,
+            )
+        return f"{name}@{latest}"
+    if not 1 <= version <= (latest or 0):
+        raise DatasetNotFound(f"dataset {name} has no version {version}", dataset=name)
+    return f"{name}@{version}"
+
+
 @dataclass(frozen=True)
 class DatasetEntry:
     """A dataset as its registry hash holds it: kind, newest version and version summaries."""
@@ -167,19 +196,7 @@ class DatasetEntry:
 
     def resolve(self, version: int | None) -> str:
         """The ``name@version`` a binding to ``version`` (``None``: the latest) means."""
-        if version is None:
-            if self.latest is None:
-                raise DatasetNotFound(
-                    f"dataset {self.name} has no version yet; create one with "
-                    f"POST /datasets/{self.name}/versions",
-                    dataset=self.name,
-                )
-            return f"{self.name}@{self.latest}"
-        if version not in self.numbers:
-            raise DatasetNotFound(
-                f"dataset {self.name} has no version {version}", dataset=self.name
-            )
-        return f"{self.name}@{version}"
+        return bound_version(self.name, self.latest, version)
 
     def describe(self) -> dict[str, Any]:
         described = {

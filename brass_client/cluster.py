@@ -61,9 +61,8 @@ class ClusterTransport:
 
     def _resolve(self, resource: str, ref: str) -> str:
         name, version = parse_ref(ref, resource)
-        return core.decode_dataset_hash(name, self.redis.hgetall(p.dataset_key(name))).resolve(
-            version
-        )
+        values = self.redis.hmget(p.dataset_key(name), core.DATASET_HEAD_FIELDS)
+        return core.bound_version(name, core.dataset_head(name, values), version)
 
     def submit(
         self,

@@ -25,7 +25,15 @@ from typing import IO, Any
 import redis.asyncio as aioredis
 
 from brass import protocol as p
-from brass.core import DatasetEntry, decode_dataset_hash, diff_manifests, now_ms
+from brass.core import (
+    DATASET_HEAD_FIELDS,
+    DatasetEntry,
+    bound_version,
+    dataset_head,
+    decode_dataset_hash,
+    diff_manifests,
+    now_ms,
+)
 from brass.datasets import (
     blob_dir,
     clean_path,
@@ -63,23 +71,29 @@ class DatasetStore:
         self._commit_script = redis.register_script(p.DATASET_COMMIT_SCRIPT)
         self._keep_writer = redis.register_script(p.KEEP_WRITER_SCRIPT)
         self._locks: dict[str, asyncio.Lock] = {}
-        # Calls resolve bindings from these, without Redis; dropped on announcements.
-        self._entries: dict[str, DatasetEntry] = {}
+        # Calls resolve bindings from the newest version of each dataset, without Redis;
+        # dropped on announcements.
+        self._latest: dict[str, int | None] = {}
 
     def forget(self, name: str | None = None) -> None:
         """Drop what is cached about ``name`` (about every dataset if None)."""
         if name is None:
-            self._entries.clear()
+            self._latest.clear()
         else:
-            self._entries.pop(name, None)
+            self._latest.pop(name, None)
 
-    async def _entry(self, name: str, refresh: bool = False) -> DatasetEntry:
-        cached = None if refresh else self._entries.get(name)
-        if cached is None:
+    async def _entry(self, name: str) -> DatasetEntry:
+        """The whole dataset hash, version summaries and all (to describe it)."""
+        check_name(name, "dataset")
+        return decode_dataset_hash(name, await self.redis.hgetall(p.dataset_key(name)))
+
+    async def _newest(self, name: str, refresh: bool = False) -> int | None:
+        """The dataset's newest version (None: none yet), cached for calls."""
+        if refresh or name not in self._latest:
             check_name(name, "dataset")
-            raw = await self.redis.hgetall(p.dataset_key(name))
-            cached = self._entries[name] = decode_dataset_hash(name, raw)
-        return cached
+            values = await self.redis.hmget(p.dataset_key(name), DATASET_HEAD_FIELDS)
+            self._latest[name] = dataset_head(name, values)
+        return self._latest[name]
 
     async def _announce(self, name: str) -> None:
         self.forget(name)
@@ -102,7 +116,7 @@ class DatasetStore:
         return info, bool(created)
 
     async def info(self, name: str) -> dict[str, Any]:
-        return (await self._entry(name, refresh=True)).describe()
+        return (await self._entry(name)).describe()
 
     async def names(self) -> list[str]:
         return sorted(n.decode() for n in await self.redis.smembers(p.DATASETS_KEY))
@@ -110,11 +124,11 @@ class DatasetStore:
     async def resolve(self, ref: str, field: str) -> str:
         """``robots/PR2`` or ``robots/PR2@3`` -> the ``name@version`` a call binds."""
         name, version = parse_ref(ref, field)
-        entry = await self._entry(name)
-        if version is not None and version not in entry.numbers:
+        latest = await self._newest(name)
+        if version is not None and version > (latest or 0):
             # A version made a moment ago may not have reached this cache yet.
-            entry = await self._entry(name, refresh=True)
-        return entry.resolve(version)
+            latest = await self._newest(name, refresh=True)
+        return bound_version(name, latest, version)
 
     async def resolve_bindings(
         self,
@@ -152,8 +166,7 @@ class DatasetStore:
                 raise InputError(
                     field, f"{name} is bound to the writable {writers[name]!r} already"
                 )
-            if name not in self._entries and not await self.redis.exists(p.dataset_key(name)):
-                raise DatasetNotFound(f"no dataset named {name!r}", dataset=name)
+            await self._newest(name)  # it must exist (a first version it may make itself)
             writers[name] = resource
             bound[resource] = writable_ref(name)
         return bound
@@ -224,7 +237,7 @@ class DatasetStore:
     async def _version_of(self, ref: str, field: str) -> tuple[str, int]:
         """``ns/name[@v]`` -> the dataset and the version it means (the newest if none)."""
         name, version = parse_ref(ref, field)
-        bound = (await self._entry(name, refresh=True)).resolve(version)
+        bound = bound_version(name, await self._newest(name, refresh=True), version)
         return name, int(bound.rpartition("@")[2])
 
     def _manifest(self, name: str, version: int) -> dict[str, dict[str, Any]]:
