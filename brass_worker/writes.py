@@ -48,6 +48,8 @@ MAX_COMMIT_BYTES = 64 << 20
 #: Waiting for the writer lock: from the first pause to the last, doubling.
 _LOCK_PAUSE_FIRST_S = 0.005
 _LOCK_PAUSE_LAST_S = 0.1
+#: Each wait for a commit's outcome (seconds; within any client's socket timeout).
+_OUTCOME_POLL_S = 2
 
 
 class WorkingCopy(DataResource):
@@ -264,7 +266,12 @@ class Writes:
             maxlen=p.COMMITS_MAXLEN,
             approximate=True,
         )
-        popped = self.redis.blpop([reply_key], timeout=wait_s + 5)
+        # In short waits: the client's socket timeout (redis-py's default 5 s) is shorter
+        # than a commit another gateway claims from a dead one may take.
+        until = time.monotonic() + wait_s + 5
+        while (popped := self.redis.blpop([reply_key], timeout=_OUTCOME_POLL_S)) is None:
+            if time.monotonic() > until:
+                break
         if popped is None:
             raise ServiceError(
                 f"{resource!r}: no gateway confirmed the commit to {copy.dataset} within "

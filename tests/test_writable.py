@@ -7,6 +7,7 @@ import dataclasses
 import json
 import math
 import random
+import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -265,6 +266,38 @@ def test_a_call_commits_once_and_never_over_a_version_it_did_not_see(cluster: Cl
     unlocked = _commit(r, dataclasses.replace(request, call_id=late, base=2))
     assert not unlocked.ok and "lost its hold" in unlocked.error["message"]
     assert dataset.info()["latest"] == 2
+
+
+def test_a_commit_a_dead_gateway_took_is_applied_by_another(cluster: Cluster):
+    """A gateway that read a commit and died before applying it: another claims it once it
+    has waited ``COMMIT_CLAIM_IDLE_MS`` and applies it; the worker's wait covers that."""
+    name, dataset = _dataset(cluster)
+    r = redis.Redis.from_url(cluster.redis_url, socket_timeout=60)
+    call_id = p.new_call_id()
+    r.hset(p.grant_key(call_id), "store", name)
+    r.set(p.writer_lock_key(name), call_id, px=30_000)
+    request = p.CommitRequest(
+        call_id=call_id,
+        resource="store",
+        dataset=name,
+        base=0,
+        put={"a.txt": b"claimed"},
+        delete=[],
+        deadline_ms=now_ms() + 30_000,
+    )
+    # Park the entry with a consumer that will never answer, as a gateway killed mid-commit:
+    # added and read in one transaction, so the live gateway's blocked read cannot take it.
+    parking = r.pipeline(transaction=True)
+    parking.xadd(p.COMMITS_STREAM, {p.ENTRY_FIELD: request.pack()})
+    parking.xreadgroup(p.COMMITTERS, "gw-dead", {p.COMMITS_STREAM: ">"}, count=1000)
+    parked, taken = parking.execute()
+    assert parked in [entry_id for _, entries in taken for entry_id, _ in entries]
+    began = time.monotonic()
+    popped = r.blpop([p.commit_reply_key(call_id)], timeout=30)
+    waited = time.monotonic() - began
+    assert popped is not None and p.CommitOutcome.unpack(popped[1]).ok
+    assert p.COMMIT_CLAIM_IDLE_MS / 1000 - 0.5 < waited < p.COMMIT_CLAIM_IDLE_MS / 1000 + 5
+    assert dataset.get("/a.txt") == b"claimed"
 
 
 def test_grasp_learning_learns_the_best_angle_from_many_robots(cluster: Cluster):
