@@ -1,5 +1,6 @@
 """Operators' commands of ``brass``: ``scale`` (a service's worker limits), ``status`` (a live
-table of queues and workers) and ``logs`` (the recent log of a service's workers)."""
+table of queues and workers), ``logs`` (the recent log of a service's workers) and ``deploy
+k8s`` (Kubernetes manifests of the queues a Brass serves)."""
 
 from __future__ import annotations
 
@@ -46,6 +47,28 @@ def add_commands(
     logs.add_argument("--lines", type=int, default=100, help="lines per worker (default 100)")
     logs.add_argument("--data-dir", type=Path, help="brass up's data folder (process backend)")
     logs.set_defaults(run=guarded(cmd_logs))
+
+    deploy = sub.add_parser(
+        "deploy", help="Kubernetes manifests (KEDA-scaled workers) of the queues Valkey holds"
+    )
+    deploy.add_argument("target", choices=["k8s"])
+    deploy.add_argument(
+        "--redis-url", help="the Valkey to read queues from (default $BRASS_REDIS_URL)"
+    )
+    deploy.add_argument("--namespace", default="brass")
+    deploy.add_argument(
+        "--out", type=Path, help="write the manifests here (default: standard output)"
+    )
+    deploy.add_argument("--gateway-image", default="brass/base:latest")
+    deploy.add_argument("--valkey-image", default="valkey/valkey:8")
+    deploy.add_argument("--gateways", type=int, default=2, help="gateway replicas")
+    deploy.add_argument("--public-calls", action="store_true", help="anyone may call services")
+    deploy.add_argument("--datasets-size", default="20Gi")
+    deploy.add_argument("--datasets-storage-class", help="a ReadWriteMany class (NFS, CephFS, ...)")
+    deploy.add_argument(
+        "--secret", help="seeds the Valkey passwords (default: random; $BRASS_K8S_SECRET)"
+    )
+    deploy.set_defaults(run=guarded(cmd_deploy))
 
 
 def cmd_scale(args: argparse.Namespace, http: Any) -> int:
@@ -144,3 +167,74 @@ def _docker_logs(service: str, lines: int) -> int:
         print(f"==> container {container.name} ({container.status}) <==")
         print(container.logs(tail=lines).decode(errors="replace").rstrip())
     return len(found[:5])
+
+
+def cmd_deploy(args: argparse.Namespace) -> int:
+    """``brass deploy k8s``: every registered queue whose service is an image, as a KEDA-scaled
+    Deployment, with Valkey, the gateways and their policies (``orchestrator/k8s.py``)."""
+    import os
+    import secrets
+
+    import redis
+
+    from brass import core
+    from brass import protocol as p
+    from orchestrator.k8s import Plan, QueuePlan, manifests
+
+    try:
+        import yaml
+    except ImportError:
+        raise ImportError("brass deploy k8s needs PyYAML: pip install 'brass[k8s]'") from None
+    settings = Settings.from_env()
+    url = args.redis_url or settings.redis_url
+    if not url:
+        raise ValueError(
+            "give --redis-url (or set BRASS_REDIS_URL): the Valkey whose queues to deploy"
+        )
+    client: Any = redis.Redis.from_url(url)
+    default = core.Limits(settings.min_workers, settings.max_workers, settings.target_per_worker)
+    scaling = client.hgetall(p.SCALING_KEY)
+    queues, skipped = [], []
+    for raw_queue, raw_info in sorted(client.hgetall(p.QUEUES_KEY).items()):
+        queue = raw_queue.decode()
+        info = p.QueueInfo.from_json(raw_info)
+        try:
+            entry = core.decode_service_hash(
+                info.service, client.hgetall(p.service_key(info.service))
+            )
+            launch = entry.record(info.version).launch
+        except Exception:  # the service or version was removed since
+            skipped.append((queue, "its service version is gone"))
+            continue
+        if launch.get("kind") != "image" or not launch.get("image"):
+            skipped.append((queue, "loaded from a host path, not an image (brass images build)"))
+            continue
+        limits, _ = core.limits_for(scaling, info.service, info.version, default)
+        queues.append(QueuePlan(queue, str(launch["image"]), limits))
+    for queue, why in skipped:
+        print(f"skipped {queue}: {why}", file=sys.stderr)
+    if not queues:
+        raise ValueError("no queue to deploy: call each service once (a call registers its queue)")
+    plan = Plan(
+        tuple(queues),
+        secret=args.secret or os.environ.get("BRASS_K8S_SECRET") or secrets.token_hex(32),
+        namespace=args.namespace,
+        gateway_image=args.gateway_image,
+        valkey_image=args.valkey_image,
+        gateways=args.gateways,
+        public_calls=args.public_calls,
+        datasets_size=args.datasets_size,
+        datasets_storage_class=args.datasets_storage_class,
+        worker_cpus=settings.worker_cpus,
+        worker_memory_mb=settings.worker_memory_mb,
+        call_timeout_s=settings.call_timeout_s,
+    )
+    objects = manifests(plan)
+    text = yaml.safe_dump_all(objects, sort_keys=False)
+    if args.out is None:
+        sys.stdout.write(text)
+    else:
+        args.out.write_text(text)
+        args.out.chmod(0o600)  # its Secrets hold the Valkey passwords
+        print(f"{len(queues)} queues, {len(objects)} objects: {args.out} (0600, it holds secrets)")
+    return 0
