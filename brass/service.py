@@ -186,7 +186,15 @@ class DataResource:
             raise FileNotFound(
                 f"dataset {self.dataset or self.name} has no file {path!r}", path=path
             )
+        if self.mode == "rw":  # about to be written, perhaps in a new folder
+            full.parent.mkdir(parents=True, exist_ok=True)
         return str(full)
+
+    def remove(self, path: str) -> None:
+        """Delete ``path`` (a file) from a writable resource."""
+        if self.mode != "rw":
+            raise InputError(self.name, "is read-only: nothing can be removed from it")
+        Path(self.get_file_path_for(path)).unlink(missing_ok=True)
 
     def list(self) -> list[str]:
         """Every file in the dataset, as ``/``-rooted paths."""

@@ -38,7 +38,8 @@ def run_local(
 ) -> dict[str, Any]:
     """Call ``method`` of the service ``target`` (``FILE.py[:Class]``, a module, or a folder
     with a ``service.toml``) in this process: its ``@startup`` hooks run first and its
-    ``@shutdown`` hooks after. ``datasets`` binds data resources to local folders. Returns
+    ``@shutdown`` hooks after. ``datasets`` binds data resources to local folders (a
+    writable one is written in place: no versions, no commit). Returns
     the outputs by name; a failure raises the error a caller would get."""
     from brass.loading import resolve_target
     from brass.manifest import Manifest
@@ -52,7 +53,12 @@ def run_local(
     for resource, folder in (datasets or {}).items():
         if not Path(folder).is_dir():
             raise InputError(resource, f"bind a data resource to a local folder: {folder} is none")
-        mounts[resource] = {"path": str(Path(folder).resolve()), "dataset": str(folder)}
+        # Used in place: a writable resource writes straight into the folder.
+        mounts[resource] = {
+            "path": str(Path(folder).resolve()),
+            "dataset": str(folder),
+            "local": True,
+        }
     host = ServiceHost(launch, mounts, debug=True)
     declared = host.spec.resource_names
     for resource in mounts:

@@ -96,18 +96,25 @@ class ServiceHost:
         self.cls = load_class(launch)
         self.spec = ServiceSpec.parse(spec_of(self.cls))
         self.mounts = mounts
-        resources = {
-            name: DataResource(name, m["path"], m.get("mode", "r"), m.get("dataset", ""))
-            for name, m in mounts.items()
-            if m.get("mode", "r") == "r"
-        }
+        declared = {r["name"]: r.get("mode", "r") for r in self.spec.data_resources}
+        resources = {}
+        for name, m in mounts.items():
+            mode = m.get("mode", "r")
+            if m.get("local"):  # an in-process run's own folder (run_local): used in place
+                mode = declared.get(name, "r")
+            elif mode == "rw":
+                continue  # a working copy per call (call_writing)
+            resources[name] = DataResource(name, m["path"], mode, m.get("dataset", ""))
         self.instance: Service = self.cls(resources)
         #: Resources the spec declares writable that this queue binds to a fixed version
         #: (a call a service made straight through Valkey): their calls are refused.
         self.pinned_writable = sorted(
-            r["name"]
-            for r in self.spec.data_resources
-            if r.get("mode") == "rw" and mounts.get(r["name"], {}).get("mode") == "r"
+            name
+            for name, mode in declared.items()
+            if mode == "rw"
+            and mounts.get(name, {}).get("mode", "r") == "r"
+            and name in mounts
+            and not mounts[name].get("local")
         )
 
     def call_writing(

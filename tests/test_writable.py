@@ -349,3 +349,17 @@ def test_grasp_learning_learns_the_best_angle_from_many_robots(cluster: Cluster)
         ).json()["error"]["field"]
         == "part"
     )
+
+
+def test_in_process_a_writable_resource_is_the_local_folder(tmp_path):
+    """``brass run`` / ``run_local``: no versions, no commit; the folder is written in place."""
+    from brass.testing import run_local
+
+    folder = str(LEARNING.parent)
+    for angle, held in ((100.0, True), (110.0, False)):
+        run_local(
+            folder, "report", {"part": "p", "angle": angle, "success": held}, {"outcomes": tmp_path}
+        )
+    assert len((tmp_path / "parts" / "p.jsonl").read_text().splitlines()) == 2
+    prior = run_local(folder, "prior", {"part": "p", "bins": 4}, {"outcomes": tmp_path})
+    assert prior["trials"].tolist() == [0, 2, 0, 0] and prior["reports"] == 2
