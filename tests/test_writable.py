@@ -178,20 +178,25 @@ def test_writing_needs_write_rights_and_no_pinned_version(cluster: Cluster, writ
     assert dataset.info()["latest"] == 1
 
 
+def _request(name: str, call_id: str, path: str, data: bytes) -> p.CommitRequest:
+    """A commit as a worker sends it: one file put on top of no version."""
+    return p.CommitRequest(
+        call_id=call_id,
+        resource="store",
+        dataset=name,
+        base=0,
+        put={path: data},
+        delete=[],
+        deadline_ms=now_ms() + 30_000,
+    )
+
+
 def test_a_commit_no_gateway_granted_is_refused(cluster: Cluster):
     """A service cannot commit for a call of its own making: the grant is the gateway's."""
     name, dataset = _dataset(cluster)
     r = redis.Redis.from_url(cluster.redis_url)
     call_id = p.new_call_id()
-    forged = p.CommitRequest(
-        call_id=call_id,
-        resource="store",
-        dataset=name,
-        base=0,
-        put={"evil.txt": b"x"},
-        delete=[],
-        deadline_ms=now_ms() + 30_000,
-    )
+    forged = _request(name, call_id, "evil.txt", b"x")
     r.set(p.writer_lock_key(name), call_id, px=10_000)  # even holding the lock
     r.xadd(p.COMMITS_STREAM, {p.ENTRY_FIELD: forged.pack()})
     popped = r.blpop([p.commit_reply_key(call_id)], timeout=10)
@@ -237,15 +242,7 @@ def test_a_call_commits_once_and_never_over_a_version_it_did_not_see(cluster: Cl
     r = redis.Redis.from_url(cluster.redis_url)  # the operator's connection: it may grant
     call_id = p.new_call_id()
     r.hset(p.grant_key(call_id), "store", name)
-    request = p.CommitRequest(
-        call_id=call_id,
-        resource="store",
-        dataset=name,
-        base=0,
-        put={"a.txt": b"one"},
-        delete=[],
-        deadline_ms=now_ms() + 30_000,
-    )
+    request = _request(name, call_id, "a.txt", b"one")
     r.set(p.writer_lock_key(name), call_id, px=10_000)
     first = _commit(r, request)
     assert first.ok and first.version == 1
@@ -276,15 +273,7 @@ def test_a_commit_a_dead_gateway_took_is_applied_by_another(cluster: Cluster):
     call_id = p.new_call_id()
     r.hset(p.grant_key(call_id), "store", name)
     r.set(p.writer_lock_key(name), call_id, px=30_000)
-    request = p.CommitRequest(
-        call_id=call_id,
-        resource="store",
-        dataset=name,
-        base=0,
-        put={"a.txt": b"claimed"},
-        delete=[],
-        deadline_ms=now_ms() + 30_000,
-    )
+    request = _request(name, call_id, "a.txt", b"claimed")
     # Park the entry with a consumer that will never answer, as a gateway killed mid-commit:
     # added and read in one transaction, so the live gateway's blocked read cannot take it.
     parking = r.pipeline(transaction=True)
