@@ -127,7 +127,12 @@ class Committer:
         except Exception as exc:  # a bug, or the disk: the call fails, the gateway goes on
             log.exception("committing call %s to %s", request.call_id, request.dataset)
             self.refused += 1
-            failure = ServiceError(f"the commit to {request.dataset} failed: {exc}")
+            # Not the exception's text: it may hold the store's paths.
+            failure = ServiceError(
+                f"the commit to {request.dataset} failed ({type(exc).__name__}; the gateway's "
+                "log says more)",
+                dataset=request.dataset,
+            )
             outcome = p.CommitOutcome(False, error=failure.to_dict())
         reply = p.commit_reply_key(request.call_id)
         pipe = self.redis.pipeline(transaction=False)
