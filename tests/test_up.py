@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 import tomllib
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import fields
 from pathlib import Path
 
@@ -134,10 +135,13 @@ def test_brass_up_serves_the_paper_example_and_stops_cleanly(tmp_path):
         # A writable resource: each report is the next version of outcomes/grasps (made empty
         # by its recipe), and the prior is learnt from them.
         learning = brass.connect(f"{url}/services/example/GraspLearning", api_key=key)
-        assert [learning.report("bracket-07", a, a > 90) for a in (100.0, 110.0, 20.0)] == [1, 2, 3]
+        angles = [100.0, 110.0, 20.0, 200.0, 105.0, 300.0]
+        with ThreadPoolExecutor(len(angles)) as pool:  # at once: none may be lost
+            counts = list(pool.map(lambda a: learning.report("bracket-07", a, a > 90), angles))
+        assert sorted(counts) == list(range(1, len(angles) + 1))
         outcomes = brass.connect_to_dataset("outcomes/grasps", url=url, api_key=key)
-        assert outcomes.info()["latest"] == 3
-        assert learning.prior("bracket-07", bins=4).trials.tolist() == [1, 2, 0, 0]
+        assert outcomes.info()["latest"] == len(angles)
+        assert learning.prior("bracket-07", bins=4).trials.tolist() == [1, 3, 1, 1]
         # Its own service, by its manifest's name; the manifest's scaling limits were set.
         assert brass.connect(f"{url}/services/lab/Stats", api_key=key).mean([1, 2, 6]) == (3.0, 3)
         # The README's Python, verbatim, as a user on this machine runs it: no URL, no key
