@@ -50,9 +50,21 @@ def load_class(start: Mapping[str, Any]) -> type[Service]:
         raise ValueError(f"cannot load a service of kind {kind!r} in this process")
     default = IMAGE_SERVICE_DIR if kind == "image" else ""
     path = str(start.get("path") or default)
-    if path and path not in sys.path:
+    name = str(start["module"])
+    if path:
+        # First on the path, and not another folder's module of the same name imported
+        # earlier in this process (every service folder has a service.py): one process may
+        # load several services (tests, run_local).
+        if path in sys.path:
+            sys.path.remove(path)
         sys.path.insert(0, path)
-    module = importlib.import_module(str(start["module"]))
+        cached = sys.modules.get(name)
+        origin = getattr(cached, "__file__", None)
+        if cached is not None and (
+            origin is None or not Path(origin).resolve().is_relative_to(Path(path).resolve())
+        ):
+            del sys.modules[name]
+    module = importlib.import_module(name)
     class_name = str(start.get("class") or "")
     if class_name:
         cls = getattr(module, class_name, None)

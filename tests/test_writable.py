@@ -20,7 +20,7 @@ import brass
 from brass import protocol as p
 from brass.core import now_ms
 from orchestrator.acl import ensure_worker_user
-from tests.conftest import LEARNING, ROOT, Cluster
+from tests.conftest import ECHO, LEARNING, ROOT, Cluster
 
 WRITER = ROOT / "tests" / "services" / "writer" / "service.py"
 
@@ -345,6 +345,8 @@ def test_in_process_a_writable_resource_is_the_local_folder(tmp_path):
     from brass.testing import run_local
 
     folder = str(LEARNING.parent)
+    # Another service's service.py imported first in this process must not stand in for it.
+    assert run_local(str(ECHO.parent), "echo", {"value": 1}) == {"value": 1}
     for angle, held in ((100.0, True), (110.0, False)):
         run_local(
             folder, "report", {"part": "p", "angle": angle, "success": held}, {"outcomes": tmp_path}
