@@ -24,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import socket
+import struct
 from collections.abc import Sequence
 from typing import Any
 
@@ -328,6 +329,7 @@ class SyncLink:
         self.timeout_s = timeout_s
         self._sock: socket.socket | None = None
         self._reader = _reader()
+        self._kernel_timeout_s = 0.0
         #: Read into, reused: a large reply comes in few reads and no new buffers.
         self._buffer = bytearray(_READ_BYTES)
 
@@ -346,7 +348,10 @@ class SyncLink:
             raise redis.exceptions.ConnectionError(
                 f"cannot connect to Valkey at {o.get('path') or o.get('host')}: {exc}"
             ) from exc
-        self._sock, self._reader = sock, _reader()
+        # Blocking, with the kernel's timeouts (SO_RCVTIMEO, SO_SNDTIMEO) instead of Python's:
+        # a socket with a Python timeout polls before every send and receive.
+        sock.settimeout(None)
+        self._sock, self._reader, self._kernel_timeout_s = sock, _reader(), 0.0
         refused = [r for r in self._roundtrip(handshake(o), 0.0) if isinstance(r, Exception)]
         if refused:
             self.close()
@@ -372,7 +377,13 @@ class SyncLink:
         if not commands:
             return replies
         try:
-            sock.settimeout(self.timeout_s + block_s)
+            wanted = self.timeout_s + block_s
+            if wanted > self._kernel_timeout_s:  # only ever raised: no call per round trip
+                whole, fraction = divmod(wanted, 1.0)
+                timeval = struct.pack("ll", int(whole), int(fraction * 1e6))
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, timeval)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, timeval)
+                self._kernel_timeout_s = wanted
             sock.sendall(b"".join(hiredis.pack_command(tuple(c)) for c in commands))
             reader = self._reader
             while True:
@@ -384,7 +395,7 @@ class SyncLink:
                 if not got:
                     raise ConnectionResetError("Valkey closed the connection")
                 reader.feed(self._buffer, 0, got)
-        except TimeoutError as exc:  # a ConnectionError: callers retry those
+        except (TimeoutError, BlockingIOError) as exc:  # a ConnectionError: callers retry those
             self.close()
             raise redis.exceptions.ConnectionError(f"Valkey did not answer: {exc}") from exc
         except (OSError, hiredis.ProtocolError) as exc:
