@@ -214,9 +214,10 @@ def dataset_key(name: str) -> str:
 COMMITS_STREAM = f"{PREFIX}:commits"
 COMMITTERS = "committers"
 COMMITS_MAXLEN = 10_000
-#: How long a worker waits for a gateway to apply its commit, past the call's deadline.
+#: The longest a worker waits for a gateway to apply its commit (never past the call's own
+#: deadline): the commit's deadline, after which no gateway applies it.
 COMMIT_WAIT_S = 30.0
-#: A commit nobody applied by its deadline is never applied (its call failed meanwhile).
+#: A commit read by a gateway that has not answered for this long (it died) is taken over.
 COMMIT_CLAIM_IDLE_MS = 5_000
 #: The writer lock's lifetime; its holder renews it every third of it.
 WRITER_LOCK_MS = 15_000

@@ -201,11 +201,13 @@ class Writes:
         self.meta = meta
         self.copies: dict[str, WorkingCopy] = {}
         self._held: list[str] = []
+        self.deadline_ms = 0
 
     def begin(self, deadline_ms: int) -> dict[str, WorkingCopy]:
         """Take every writer lock (in name order: two calls writing the same two datasets
         cannot wait on each other) and open a working copy of each dataset's newest
         version. ``DeadlineExceeded`` if a lock stays taken until the deadline."""
+        self.deadline_ms = deadline_ms
         for resource, (dataset, versions) in sorted(self.targets.items(), key=lambda t: t[1][0]):
             latest = self._lock(resource, dataset, deadline_ms)
             self.copies[resource] = WorkingCopy(resource, versions, latest, dataset)
@@ -247,7 +249,10 @@ class Writes:
     def _commit(
         self, resource: str, copy: WorkingCopy, put: dict[str, bytes], delete: builtins.list[str]
     ) -> int:
-        wait_s = p.COMMIT_WAIT_S
+        # Not past the call's deadline: its supervisor stops it then, and a commit applied
+        # after that would be the work of a call its caller was told failed.
+        deadline_ms = min(core.now_ms() + int(p.COMMIT_WAIT_S * 1000), self.deadline_ms)
+        wait_s = max(0.0, (deadline_ms - core.now_ms()) / 1000)
         request = p.CommitRequest(
             call_id=self.call_id,
             resource=resource,
@@ -255,7 +260,7 @@ class Writes:
             base=copy.base,
             put=put,
             delete=delete,
-            deadline_ms=core.now_ms() + int(wait_s * 1000),
+            deadline_ms=deadline_ms,
             worker=self.worker_id,
             meta=self.meta,
         )
@@ -275,7 +280,7 @@ class Writes:
         if popped is None:
             raise ServiceError(
                 f"{resource!r}: no gateway confirmed the commit to {copy.dataset} within "
-                f"{wait_s:g} s (is one running?); look for call {self.call_id} in the "
+                f"{wait_s:.0f} s (is one running?); look for call {self.call_id} in the "
                 "dataset's versions before calling again",
                 resource=resource,
                 dataset=copy.dataset,
