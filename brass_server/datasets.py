@@ -140,6 +140,8 @@ class DatasetStore:
         """A call's bindings (resource -> ``ns/name[@v]``) as its envelope carries them: a
         read-only resource's bound to a version (the newest where none is named), a
         writable one's to its dataset (``name@rw``), if the caller may write it."""
+        if not given:  # most calls: nothing to resolve
+            return {}
         modes = {r["name"]: r.get("mode", "r") for r in spec.data_resources}
         bound: dict[str, str] = {}
         writers: dict[str, str] = {}

@@ -129,7 +129,14 @@ class ServiceHost:
             return Outcome.failure(exc)
         except Exception as exc:  # Valkey away, a version's files unreadable
             writes.end()
-            return Outcome.failure(service_error(exc, self.debug))
+            log.exception("opening the writable resources of %s", method_name)
+            # Not the exception's text: it names the worker's paths (the log has it).
+            return Outcome.failure(
+                ServiceError(
+                    f"the writable resources could not be opened ({type(exc).__name__})",
+                    exception=type(exc).__name__,
+                )
+            )
         shared = self.instance.data_resources
         self.instance.data_resources = {**shared, **copies}
         try:
