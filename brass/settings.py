@@ -92,8 +92,9 @@ class Settings:
     #: Calls per second one key (or one anonymous address) may make; 0: unlimited. A key's own
     #: ``rate_per_s`` overrides it. Bursts of twice the rate (at least 1) pass.
     call_rate_per_s: float = 0.0
-    #: Where workers run: ``process`` (local processes; code from host paths) or ``docker``
-    #: (one hardened container per worker; services loaded as images).
+    #: Where workers run: ``process`` (local processes; code from host paths), ``docker``
+    #: (one hardened container per worker; services loaded as images) or ``swarm`` (one
+    #: Docker Swarm service per queue, its replica count set by the orchestrator).
     backend: str = "process"
     #: Valkey's Unix socket, the only way into Valkey from a container (``brass up --backend
     #: docker`` sets it); its folder is mounted into every worker container.
@@ -106,6 +107,10 @@ class Settings:
     #: ``brass load --network``), comma-separated. Workers of every other service have no
     #: network at all: only Valkey's socket.
     worker_networks: str = ""
+    #: Swarm: the network (an attachable overlay) on which workers reach Valkey at
+    #: ``BRASS_REDIS_URL``'s address, when they run on more than this node. Empty: they reach
+    #: it through ``BRASS_VALKEY_SOCKET``, which only this node has.
+    swarm_network: str = ""
     #: Limits of one worker container.
     worker_cpus: float = 1.0
     worker_memory_mb: int = 2048
@@ -165,8 +170,8 @@ class Settings:
             raise SettingsError(
                 f"BRASS_VALKEY_FSYNC={self.valkey_fsync!r}: must be always or everysec"
             )
-        if self.backend not in ("process", "docker"):
-            raise SettingsError(f"BRASS_BACKEND={self.backend!r}: must be process or docker")
+        if self.backend not in ("process", "docker", "swarm"):
+            raise SettingsError(f"BRASS_BACKEND={self.backend!r}: must be process, docker or swarm")
         if not 1 <= self.gateway_processes <= 256:
             raise SettingsError(
                 f"BRASS_GATEWAY_PROCESSES={self.gateway_processes}: must be from 1 to 256"

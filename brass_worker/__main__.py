@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import socket
 import sys
 
 from brass.names import parse_ref
@@ -22,7 +23,11 @@ def main(argv: list[str] | None = None) -> int:
         help="bind a data resource to a dataset version (mounted at PATH if given)",
     )
     parser.add_argument("--burst", action="store_true", help="exit when the queue is empty")
-    parser.add_argument("--id", help="worker id (default: host-pid-random)")
+    parser.add_argument(
+        "--id",
+        help="worker id (default: host-pid-random); {host} in it is the host name (a Swarm "
+        "task's is its task id)",
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     try:
@@ -39,8 +44,9 @@ def main(argv: list[str] | None = None) -> int:
             bindings[resource] = ref
             if path:
                 mounts[resource] = path
+        worker_id = args.id.replace("{host}", socket.gethostname()) if args.id else None
         worker = Supervisor(
-            settings, name, version, bindings, mounts, burst=args.burst, worker_id=args.id
+            settings, name, version, bindings, mounts, burst=args.burst, worker_id=worker_id
         )
         return worker.run()
     except Exception as exc:  # a worker that cannot start says why in one line

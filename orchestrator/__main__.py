@@ -67,8 +67,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     start.add_argument(
         "--backend",
-        choices=["process", "docker"],
-        help="where workers run (default process; docker builds and loads the example images)",
+        choices=["process", "docker", "swarm"],
+        help="where workers run (default process; docker and swarm build and load the "
+        "example images; swarm needs this engine to be a Swarm manager)",
     )
     start.add_argument(
         "--public-calls",
@@ -110,7 +111,12 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    Orchestrator(settings, make_backend(settings)).run(stop)
+    try:
+        backend = make_backend(settings)
+    except (RuntimeError, ValueError) as exc:  # an engine that is not there, a setting missing
+        print(f"brass: {exc}", file=sys.stderr)
+        return 2
+    Orchestrator(settings, backend).run(stop)
     return 0
 
 

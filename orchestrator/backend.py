@@ -1,18 +1,24 @@
-"""The seam between the orchestrator and the places workers run (processes today; Docker,
-Swarm and Kubernetes next): a ``Backend`` starts a worker from a ``WorkerSpec`` (everything a
-container engine needs: what to launch and which dataset versions to mount), stops, watches and
-lists them. The orchestrator never looks inside a handle's ``ref``."""
+"""The seams between the orchestrator and the places workers run.
+
+A ``Backend`` (processes, Docker) starts one worker from a ``WorkerSpec`` (everything a
+container engine needs: what to launch and which dataset versions to mount), stops the one the
+orchestrator picks, watches and lists them. A ``ReplicaBackend`` (Docker Swarm) is an engine
+that keeps a number of replicas of a queue's worker itself: the orchestrator only sets the
+number, and the engine starts, restarts and places them, and picks which replica stops (the
+worker's drain on SIGTERM is what protects its call). Both are watched the same way: workers
+are listed, and reaped once they are no longer alive. The orchestrator never looks inside a
+handle's ``ref``."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 from brass import protocol as p
 from brass.datasets import split_binding, version_dir, versions_dir
 
-__all__ = ["Backend", "Mount", "WorkerHandle", "WorkerSpec", "mounts_for"]
+__all__ = ["Backend", "Mount", "ReplicaBackend", "WorkerHandle", "WorkerSpec", "mounts_for"]
 
 
 @dataclass(frozen=True)
@@ -44,11 +50,13 @@ class WorkerSpec:
 
 @dataclass
 class WorkerHandle:
-    """A started worker. ``ref`` is the backend's own (a process, a container id)."""
+    """A started worker. ``ref`` is the backend's own (a process, a container id, a Swarm
+    task id). ``draining``: the engine is stopping it (a ``ReplicaBackend``'s choice)."""
 
     worker_id: str
     queue: str
     ref: Any
+    draining: bool = False
 
 
 class Backend(Protocol):
@@ -75,6 +83,28 @@ class Backend(Protocol):
     def list(self) -> list[WorkerHandle]:
         """This backend's workers that are running, including ones an earlier orchestrator
         started where they outlive it (the orchestrator adopts them at start)."""
+        ...
+
+
+@runtime_checkable
+class ReplicaBackend(Protocol):
+    def scale(self, queue: str, replicas: int, spec: WorkerSpec | None) -> None:
+        """Have ``replicas`` workers of ``queue`` (``spec``: how one starts, given whenever
+        ``replicas`` > 0). Returns at once; the workers appear in ``list``."""
+        ...
+
+    def stop_all(self, handles: list[WorkerHandle], grace_s: float) -> None:
+        """Stop every worker of the queues of ``handles`` and of every queue scaled to zero,
+        letting them drain; returns once all are gone (at shutdown)."""
+        ...
+
+    def alive(self, handle: WorkerHandle) -> bool: ...
+
+    def exit_code(self, handle: WorkerHandle) -> int | None: ...
+
+    def list(self) -> list[WorkerHandle]:
+        """Every worker that runs or is starting, each marked ``draining`` if the engine is
+        stopping it (read once per step: the orchestrator learns new replicas here)."""
         ...
 
 

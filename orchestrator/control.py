@@ -17,7 +17,8 @@ and the heartbeats of its workers (a worker is *starting* until its first heartb
 - workers are started or stopped to reach the policy's number. A stop never blocks the loop:
   the worker drains (it finishes its call and takes no other), it no longer counts as
   capacity, and the backend kills it only once what was left of its call's deadline has
-  passed;
+  passed. Over a ``ReplicaBackend`` (Swarm) the number is handed to the engine instead, and
+  its workers are read from the engine's listing each step (those it is stopping drain);
 - consumers of workers that are gone leave the group once nothing is pending for them.
 
 The step's view and decisions go to ``brass:orchestrator:status`` (``GET /status``,
@@ -46,7 +47,7 @@ from brass.errors import ServiceNotFound, ServiceUnavailable
 from brass.settings import Settings
 from brass_worker.queue import CallRef, QueueOps
 from orchestrator.acl import AclUsers
-from orchestrator.backend import Backend, WorkerHandle, WorkerSpec, mounts_for
+from orchestrator.backend import Backend, ReplicaBackend, WorkerHandle, WorkerSpec, mounts_for
 from orchestrator.policy import Decision, Policy, QueueView, backoff_s, decide, need
 
 __all__ = ["Orchestrator", "QueueState", "Worker"]
@@ -92,6 +93,8 @@ class QueueState:
     decision: Decision = field(default_factory=lambda: Decision(0, "new"))
     view: QueueView | None = None
     redeliveries: int = 0
+    #: The replica count last handed to a ``ReplicaBackend`` (None: not yet, this run).
+    replicas: int | None = None
 
     @property
     def ready(self) -> int:
@@ -100,7 +103,10 @@ class QueueState:
 
 class Orchestrator:
     def __init__(
-        self, settings: Settings, backend: Backend, interval_s: float = STEP_INTERVAL_S
+        self,
+        settings: Settings,
+        backend: Backend | ReplicaBackend,
+        interval_s: float = STEP_INTERVAL_S,
     ) -> None:
         self.settings = settings
         self.backend = backend
@@ -114,6 +120,8 @@ class Orchestrator:
         self.queues: dict[str, QueueState] = {}
         self._run_id = ""
         self._swept_at = 0.0
+        #: A replica backend's workers by queue, as listed this step.
+        self._listed: dict[str, list[WorkerHandle]] = {}
         self._adopt()
         self._recall_unavailable()
 
@@ -218,6 +226,16 @@ class Orchestrator:
         now = time.monotonic()
         cutoff_ms = core.now_ms() - p.QUEUE_PRUNE_AFTER_S * 1000
         scaling = self.redis.hgetall(p.SCALING_KEY)
+        if isinstance(self.backend, ReplicaBackend):
+            self._listed = {}
+            for handle in self.backend.list():
+                self._listed.setdefault(handle.queue, []).append(handle)
+            for queue in self._listed:
+                if queue not in self.queues:  # replicas of a queue this run has not seen
+                    service, version, bindings = p.parse_queue_name(queue)
+                    self.queues[queue] = QueueState(p.QueueInfo(service, version, bindings))
+            for queue, state in self.queues.items():
+                self._sync(state, self._listed.get(queue, []), now)
         self._read_beats()
         wanted = set()
         for queue, info, keeps_minimum in self._wanted_queues():
@@ -235,13 +253,17 @@ class Orchestrator:
             # An older version nobody calls any more, or a removed one.
             state = self.queues[queue]
             self._reap(queue, state, now)
-            if state.workers:
+            if isinstance(self.backend, ReplicaBackend):
+                if state.replicas != 0:
+                    log.info("scaling %s to zero: not wanted", queue)
+                self._set_replicas(queue, state, 0)
+            elif state.workers:
                 log.info("stopping %d workers of %s: not wanted", len(state.workers), queue)
                 for worker in list(state.workers):
                     self._stop(state, worker)
             if state.unavailable is not None:
                 self._set_available(queue, state, "not wanted any more")
-            if not state.draining:
+            if not state.draining and not state.workers:
                 self.queues.pop(queue)
         if now - self._swept_at >= CONSUMER_SWEEP_S:
             self._swept_at = now
@@ -315,6 +337,13 @@ class Orchestrator:
                 "%s: %d -> %d workers (%s)", queue, view.current, decision.desired, decision.reason
             )
         state.decision, state.view = decision, view
+        if isinstance(self.backend, ReplicaBackend):
+            desired = decision.desired
+            if now < state.retry_at and not state.ready:
+                # The engine replaces a failed replica at once: the back-off holds it off.
+                desired = 0
+            self._set_replicas(queue, state, desired)
+            return
         change = decision.change(view.current)
         for _ in range(change):
             if not self._start(queue, state, now):
@@ -346,14 +375,40 @@ class Orchestrator:
         )
 
     def _start(self, queue: str, state: QueueState, now: float) -> bool:
+        assert not isinstance(self.backend, ReplicaBackend)
         spec = self.worker_spec(queue, state.info)
         log.info("starting worker %s for %s", spec.worker_id, queue)
         state.workers.append(Worker(self.backend.start(spec), now))
         return True
 
+    def _set_replicas(self, queue: str, state: QueueState, replicas: int) -> None:
+        """Hand the policy's number to a replica backend (when it changes)."""
+        assert isinstance(self.backend, ReplicaBackend)
+        if state.replicas == replicas:
+            return
+        spec = self.worker_spec(queue, state.info) if replicas > 0 else None
+        self.backend.scale(queue, replicas, spec)
+        state.replicas = replicas
+
+    def _sync(self, state: QueueState, listed: list[WorkerHandle], now: float) -> None:
+        """A replica backend's workers of a queue, as it listed them: new replicas join as
+        starting; those the engine is stopping drain. Those it no longer lists are reaped."""
+        known = {w.handle.ref: w for w in (*state.workers, *state.draining)}
+        for handle in listed:
+            worker = known.get(handle.ref)
+            if worker is None:
+                worker = Worker(handle, now)
+                (state.draining if handle.draining else state.workers).append(worker)
+            elif handle.draining and worker in state.workers:
+                state.workers.remove(worker)
+                state.draining.append(worker)
+                log.info("worker %s of %s drains: the engine stops it", worker.id, handle.queue)
+            worker.handle = handle
+
     def _stop(self, state: QueueState, worker: Worker) -> None:
         """Drain ``worker``: it no longer counts as capacity; killed once its call's
         deadline (and ``STOP_MARGIN_S``) has passed."""
+        assert not isinstance(self.backend, ReplicaBackend)
         deadline_ms = int(worker.beat.get("deadline_ms") or 0)
         grace_s = max(deadline_ms - core.now_ms(), 0) / 1000 + STOP_MARGIN_S
         state.workers.remove(worker)
@@ -570,10 +625,10 @@ class Orchestrator:
     def shutdown(self) -> None:
         """Stop every worker at once (each drains its call) and wait for them."""
         workers = [w for s in self.queues.values() for w in (*s.workers, *s.draining)]
-        if workers:
-            grace = max(
-                max(int(w.beat.get("deadline_ms") or 0) - core.now_ms(), 0) / 1000 for w in workers
-            )
+        if workers or isinstance(self.backend, ReplicaBackend):
+            now_ms = core.now_ms()
+            left = [max(int(w.beat.get("deadline_ms") or 0) - now_ms, 0) / 1000 for w in workers]
+            grace = max(left, default=0.0)
             self.backend.stop_all([w.handle for w in workers], grace + STOP_MARGIN_S)
         for state in self.queues.values():
             state.workers.clear()

@@ -51,6 +51,9 @@ WORKER_SETTINGS = (
 )
 #: Lines of a failed worker's log kept after its container is removed.
 LOG_LINES_KEPT = 500
+#: The user workers run as, and the size of their ``/tmp``.
+WORKER_USER = "10001:10001"
+TMP_SIZE_MB = 256
 #: How long container states read from the engine are trusted (one listing per step).
 _STATE_TTL_S = 0.2
 
@@ -58,6 +61,79 @@ _STATE_TTL_S = 0.2
 def instance_of(settings: Settings) -> str:
     """A name for this Brass (its data folder), so two on one engine keep apart."""
     return hashlib.sha256(str(Path(settings.data_dir).resolve()).encode()).hexdigest()[:12]
+
+
+def image_of(spec: WorkerSpec) -> str:
+    """The image a worker of ``spec`` runs; a service loaded from a host path has none."""
+    image = spec.launch.get("image")
+    if spec.launch.get("kind") != "image" or not image:
+        raise ValueError(
+            f"{spec.service_ref} was loaded from a host path (launch kind "
+            f"{spec.launch.get('kind')!r}): container backends run images (brass images build)"
+        )
+    return str(image)
+
+
+def worker_command(spec: WorkerSpec, worker_id: str) -> tuple[list[str], list[tuple[str, str]]]:
+    """The worker's command line, and its dataset mounts as (host folder, path inside)."""
+    command = ["python", "-m", "brass_worker", spec.service_ref, "--id", worker_id]
+    binds = []
+    for mount in spec.mounts:
+        inside = f"{DATASETS_IN_CONTAINER}/{mount.resource}"
+        binds.append((str(mount.source), inside))
+        command += ["--bind", f"{mount.resource}={mount.dataset}={inside}"]
+    return command, binds
+
+
+def allowed_network(spec: WorkerSpec, settings: Settings) -> str | None:
+    """The network a service asks its workers to join, if the operator allows it (None: the
+    service asks for none)."""
+    wanted = spec.launch.get("network")
+    if not wanted:
+        return None
+    allowed = {n.strip() for n in settings.worker_networks.split(",") if n.strip()}
+    if wanted not in allowed:
+        raise ValueError(
+            f"{spec.service_ref} asks for the network {wanted!r}, which the operator has "
+            "not allowed (BRASS_WORKER_NETWORKS)"
+        )
+    return str(wanted)
+
+
+def worker_environment(settings: Settings, redis_url: str) -> dict[str, str]:
+    """A worker container's environment: only the settings a worker reads (an image of
+    another Brass version may not know the rest, and a worker refuses settings it does not
+    know; host paths mean nothing inside: it is told its mounts), its Valkey URL, and thread
+    pools sized to its CPUs."""
+    env = settings.to_env()
+    threads = str(max(1, int(settings.worker_cpus)))
+    return {
+        **{f"BRASS_{n.upper()}": env[f"BRASS_{n.upper()}"] for n in WORKER_SETTINGS},
+        "BRASS_REDIS_URL": redis_url,
+        "OMP_NUM_THREADS": threads,
+        "OPENBLAS_NUM_THREADS": threads,
+        "MKL_NUM_THREADS": threads,
+    }
+
+
+def socket_url(url: str, socket: Path) -> str:
+    """The credentials of ``url``, over Valkey's socket as it is seen inside a container."""
+    parts = urlsplit(url)
+    auth = ""
+    if parts.username or parts.password:
+        auth = f"{parts.username or ''}:{parts.password or ''}@"
+    return f"unix://{auth}{SOCKET_DIR_IN_CONTAINER}/{socket.name}?db=0"
+
+
+def worker_labels(spec: WorkerSpec, instance: str) -> dict[str, str]:
+    """The labels of a worker's container (or Swarm service): who it serves, for whom."""
+    return {
+        LABEL: "worker",
+        f"{LABEL}.instance": instance,
+        f"{LABEL}.service": spec.info.service,
+        f"{LABEL}.version": str(spec.info.version),
+        f"{LABEL}.queue": spec.queue,
+    }
 
 
 class DockerBackend:
@@ -77,86 +153,36 @@ class DockerBackend:
     # --- start ----------------------------------------------------------------------------
 
     def start(self, spec: WorkerSpec) -> WorkerHandle:
-        image = spec.launch.get("image")
-        if spec.launch.get("kind") != "image" or not image:
-            raise ValueError(
-                f"{spec.service_ref} was loaded from a host path (launch kind "
-                f"{spec.launch.get('kind')!r}): the Docker backend runs images (brass images build)"
-            )
-        command = ["python", "-m", "brass_worker", spec.service_ref, "--id", spec.worker_id]
+        image = image_of(spec)
+        command, binds = worker_command(spec, spec.worker_id)
         volumes = {
             str(self.socket.parent): {"bind": SOCKET_DIR_IN_CONTAINER, "mode": "ro"},
+            **{source: {"bind": inside, "mode": "ro"} for source, inside in binds},
         }
-        for mount in spec.mounts:
-            inside = f"{DATASETS_IN_CONTAINER}/{mount.resource}"
-            volumes[str(mount.source)] = {"bind": inside, "mode": "ro"}
-            command += ["--bind", f"{mount.resource}={mount.dataset}={inside}"]
-        network = self._network(spec)
         cpus = self.settings.worker_cpus
-        threads = str(max(1, int(cpus)))
         container = self.client.containers.run(
             image,
             command,
             name=spec.worker_id,
             detach=True,
             init=True,
-            user="10001:10001",
+            user=WORKER_USER,
             read_only=True,
-            tmpfs={"/tmp": "rw,size=256m"},
+            tmpfs={"/tmp": f"rw,size={TMP_SIZE_MB}m"},
             cap_drop=["ALL"],
             security_opt=["no-new-privileges"],
             mem_limit=f"{self.settings.worker_memory_mb}m",
             nano_cpus=int(cpus * 1e9),
             pids_limit=self.settings.worker_pids,
-            network_mode=network,
-            environment={
-                **self._settings_env(),
-                "BRASS_REDIS_URL": self._socket_url(spec.redis_url or self.settings.redis_url),
-                "OMP_NUM_THREADS": threads,
-                "OPENBLAS_NUM_THREADS": threads,
-                "MKL_NUM_THREADS": threads,
-            },
-            labels={
-                LABEL: "worker",
-                f"{LABEL}.instance": self.instance,
-                f"{LABEL}.service": spec.info.service,
-                f"{LABEL}.version": str(spec.info.version),
-                f"{LABEL}.queue": spec.queue,
-                f"{LABEL}.worker": spec.worker_id,
-            },
+            network_mode=allowed_network(spec, self.settings) or "none",
+            environment=worker_environment(
+                self.settings, socket_url(spec.redis_url or self.settings.redis_url, self.socket)
+            ),
+            labels={**worker_labels(spec, self.instance), f"{LABEL}.worker": spec.worker_id},
             volumes=volumes,
         )
         self._read_at = 0.0
         return WorkerHandle(spec.worker_id, spec.queue, container.id)
-
-    def _network(self, spec: WorkerSpec) -> str:
-        """``none``, unless the service asks for a network the operator allows."""
-        wanted = spec.launch.get("network")
-        if not wanted:
-            return "none"
-        allowed = {n.strip() for n in self.settings.worker_networks.split(",") if n.strip()}
-        if wanted not in allowed:
-            raise ValueError(
-                f"{spec.service_ref} asks for the network {wanted!r}, which the operator has "
-                "not allowed (BRASS_WORKER_NETWORKS)"
-            )
-        return str(wanted)
-
-    def _settings_env(self) -> dict[str, str]:
-        """Only what a worker reads (an image of another Brass version may not know the
-        rest, and a worker refuses settings it does not know). Host paths mean nothing
-        inside: the worker is told its mounts explicitly."""
-        env = self.settings.to_env()
-        return {f"BRASS_{name.upper()}": env[f"BRASS_{name.upper()}"] for name in WORKER_SETTINGS}
-
-    def _socket_url(self, url: str) -> str:
-        """The worker's credentials, over the socket as it is seen inside the container."""
-        parts = urlsplit(url)
-        auth = ""
-        if parts.username or parts.password:
-            auth = f"{parts.username or ''}:{parts.password or ''}@"
-        inside = f"{SOCKET_DIR_IN_CONTAINER}/{self.socket.name}"
-        return f"unix://{auth}{inside}?db=0"
 
     # --- watch ----------------------------------------------------------------------------
 

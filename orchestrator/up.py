@@ -31,7 +31,7 @@ from brass.lifecycle import die_with_parent
 from brass.manifest import MANIFEST, Manifest, find_manifests
 from brass.settings import Settings
 from orchestrator.admin import ensure_admin_key
-from orchestrator.backend import Backend
+from orchestrator.backend import Backend, ReplicaBackend
 from orchestrator.control import Orchestrator
 from orchestrator.embedded import EmbeddedValkey, stored_password
 from orchestrator.process import ProcessBackend, child_env
@@ -116,11 +116,15 @@ def load_services(url: str, folders: list[Path], env: dict[str, str]) -> None:
             log.error("could not load %s: %s", folder, result.stderr.strip())
 
 
-def make_backend(settings: Settings) -> Backend:
+def make_backend(settings: Settings) -> Backend | ReplicaBackend:
     if settings.backend == "docker":
         from orchestrator.docker_backend import DockerBackend
 
         return DockerBackend(settings)
+    if settings.backend == "swarm":
+        from orchestrator.swarm_backend import SwarmBackend
+
+        return SwarmBackend(settings)
     return ProcessBackend(settings)
 
 
@@ -248,7 +252,8 @@ def up(settings: Settings, examples: bool = True, service_dirs: tuple[Path, ...]
             folder = settings.data_dir / "valkey"
             password = stored_password(folder / "password")
             # The socket gets a folder of its own: that folder is what containers mount.
-            socket = folder / "socket" / "valkey.sock" if settings.backend == "docker" else None
+            containers = settings.backend in ("docker", "swarm")
+            socket = folder / "socket" / "valkey.sock" if containers else None
             valkey = EmbeddedValkey(
                 folder, password=password, unix_socket=socket, fsync=settings.valkey_fsync
             ).start()
@@ -280,7 +285,7 @@ def up(settings: Settings, examples: bool = True, service_dirs: tuple[Path, ...]
         runner = threading.Thread(target=orchestrator.run, args=(stop,), name="orchestrator")
         runner.start()
         folders = service_folders(list(service_dirs), examples)
-        if settings.backend == "docker":
+        if settings.backend in ("docker", "swarm"):
             load_service_images(url, folders, settings, admin_key)
         else:
             load_services(url, folders, loader_env)

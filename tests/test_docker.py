@@ -68,10 +68,11 @@ def built(engine: Any, tmp_path_factory: pytest.TempPathFactory) -> dict[str, An
 
 class DockerCluster:
     """A Valkey with a password and a Unix socket, a gateway, and an orchestrator over the
-    Docker backend that the test steps by hand."""
+    Docker backend (or the Swarm one) that the test steps by hand."""
 
-    def __init__(self, root: Path, **settings: Any) -> None:
+    def __init__(self, root: Path, backend: str = "docker", **settings: Any) -> None:
         from orchestrator.docker_backend import DockerBackend
+        from orchestrator.swarm_backend import SwarmBackend
 
         socket = root / "valkey" / "socket" / "valkey.sock"
         self.valkey = EmbeddedValkey(
@@ -83,7 +84,7 @@ class DockerCluster:
             redis_url=self.valkey.url,
             data_dir=root / "data",
             valkey_socket=str(socket),
-            backend="docker",
+            backend=backend,
             **{
                 "lease_ms": 1500,
                 "call_timeout_s": 60,
@@ -92,7 +93,9 @@ class DockerCluster:
                 **settings,
             },
         )
-        self.backend = DockerBackend(self.settings)
+        self.backend: Any = (
+            SwarmBackend(self.settings) if backend == "swarm" else DockerBackend(self.settings)
+        )
         self.orchestrator = Orchestrator(self.settings, self.backend)
         self.key = self.cluster.admin_key
 
