@@ -64,8 +64,10 @@ def latency(port: int, path: str, calls: int, body: bytes = ECHO_BODY) -> dict[s
     }
 
 
-def throughput(url: str, duration_s: int, body: bytes = ECHO_BODY) -> dict[str, float]:
-    """``wrk -t2 -c64`` POSTing ``body`` to ``url`` for ``duration_s``."""
+def throughput(
+    url: str, duration_s: int, body: bytes = ECHO_BODY, connections: int = 64
+) -> dict[str, float]:
+    """``wrk -t2 -c64`` (or ``connections``) POSTing ``body`` to ``url`` for ``duration_s``."""
     wrk = shutil.which("wrk")
     if wrk is None:
         raise SystemExit("wrk is not installed: apt-get install wrk")
@@ -77,8 +79,8 @@ def throughput(url: str, duration_s: int, body: bytes = ECHO_BODY) -> dict[str, 
     out = subprocess.run(
         [
             wrk,
-            "-t2",
-            "-c64",
+            f"-t{min(2, connections)}",
+            f"-c{connections}",
             f"-d{duration_s}s",
             "--latency",
             "-s",

@@ -35,6 +35,7 @@ import redis.exceptions
 from redis.connection import UnixDomainSocketConnection, parse_url
 
 __all__ = [
+    "VALKEY_AWAY",
     "Batch",
     "Link",
     "PooledLink",
@@ -46,6 +47,11 @@ __all__ = [
 ]
 
 Command = Sequence[Any]
+
+#: The redis-py errors that mean Valkey is out of reach for now, and a command may be tried
+#: again: a lost connection, or a reply that never came (``TimeoutError``, not a
+#: ``ConnectionError``: a network partition drops packets rather than refusing them).
+VALKEY_AWAY = (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError)
 
 
 class Batch:

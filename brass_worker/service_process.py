@@ -35,6 +35,7 @@ from brass.errors import (
     WorkerLost,
 )
 from brass.lifecycle import die_with_parent, reuse_freed_memory
+from brass.link import VALKEY_AWAY
 from brass.loading import load_class
 from brass.service import DataResource, Service, shutdown_hooks, spec_of, startup_hooks
 from brass.settings import Settings
@@ -69,7 +70,7 @@ def retrying(action: Any, patience_s: float | None = None, until: Any = None) ->
     while True:
         try:
             return action()
-        except redis.ConnectionError as exc:
+        except VALKEY_AWAY as exc:
             if patience_s is not None and time.monotonic() - began > patience_s:
                 raise
             if until is not None and until():
@@ -331,7 +332,7 @@ class ServiceProcess:
                     self.ops.start(call.call_id, call.attempt)
                     marked = True
                 self.ops.report_progress(call.call_id, fraction, message)
-            except redis.ConnectionError:
+            except VALKEY_AWAY:
                 pass  # progress is a courtesy: Valkey away (restarting) must not fail the call
 
         return report

@@ -46,6 +46,7 @@ from brass import core
 from brass import protocol as p
 from brass.datasets import split_binding, version_dir, versions_dir
 from brass.errors import BrassError, CallCancelled, DeadlineExceeded, ServiceError
+from brass.link import VALKEY_AWAY
 from brass.settings import Settings
 from brass_worker.queue import QueueOps, Verdict
 from brass_worker.service_process import service_process_main
@@ -218,7 +219,7 @@ class Supervisor:
                 return self._startup_failed({"type": type(exc).__name__, "message": exc.message})
             log.info("worker %s serving %s", self.id, self.queue)
             self._supervise()
-            with contextlib.suppress(redis.ConnectionError):  # else its heartbeat expires
+            with contextlib.suppress(*VALKEY_AWAY):  # else its heartbeat expires
                 self.ops.leave()
             return 0
         finally:
@@ -253,7 +254,7 @@ class Supervisor:
                     continue
                 if running is not None:
                     self._watch_call(running)
-            except redis.ConnectionError as exc:
+            except VALKEY_AWAY as exc:
                 self._store_away(exc)
                 if not alive:
                     time.sleep(TICK_S)  # join returns at once on a dead process: never spin

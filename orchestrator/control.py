@@ -44,6 +44,7 @@ import redis
 from brass import core
 from brass import protocol as p
 from brass.errors import ServiceNotFound, ServiceUnavailable
+from brass.link import VALKEY_AWAY
 from brass.settings import Settings
 from brass_worker.queue import CallRef, QueueOps
 from orchestrator.acl import AclUsers
@@ -244,7 +245,7 @@ class Orchestrator:
             state.info = info
             try:
                 self._step_queue(queue, state, now, scaling, keeps_minimum, cutoff_ms)
-            except redis.ConnectionError:
+            except VALKEY_AWAY:
                 raise
             except Exception as exc:  # a backend that failed: this queue backs off
                 log.exception("orchestrating %s", queue)
@@ -611,7 +612,7 @@ class Orchestrator:
                     if away:
                         log.info("orchestrator: Valkey is back")
                     away = False
-                except redis.ConnectionError as exc:
+                except VALKEY_AWAY as exc:
                     if not away:
                         log.warning("orchestrator: Valkey is away (%s); waiting", exc)
                     away = True
