@@ -5,10 +5,10 @@ worker (each replica standing for a worker host), against linear scaling.
 
 Makes a one-node swarm if the engine is in none (and leaves it after), builds (or reuses) the
 Kinematics image, starts a Valkey with a Unix socket, a gateway, and an orchestrator over the
-Swarm backend. For each count the queue's limits are set to min = max = N, the orchestrator
-scales the service to N, and once N replicas are ready ``wrk`` drives ``4 N`` connections for
-``--seconds``. Each replica is limited to ``--cpus`` of a core, so the replicas, not the
-gateway, Valkey or ``wrk`` (which share this machine's cores), bound the throughput; the
+Swarm backend. For each count the queue's maximum is set to N, ``wrk``'s load (``4 N``
+connections) has the orchestrator scale the service to N, and once N replicas are ready it is
+measured for ``--seconds``. Each replica is limited to ``--cpus`` of a core, so the replicas,
+not the gateway, Valkey or ``wrk`` (which share this machine's cores), bound the throughput; the
 ratio to ``N x`` the one-replica rate is the figure.
 """
 
@@ -81,7 +81,7 @@ def main() -> None:
             cluster = LocalCluster(valkey.url, root / "data")
             settings = Settings.from_env(
                 {}, redis_url=valkey.url, data_dir=root / "data", valkey_socket=str(socket),
-                backend="swarm", worker_cpus=args.cpus, min_workers=0, downscale_delay_s=1,
+                backend="swarm", worker_cpus=args.cpus, min_workers=0, downscale_delay_s=60,
             )  # fmt: skip
             orchestrator = Orchestrator(settings, SwarmBackend(settings))
             stop = threading.Event()
@@ -110,18 +110,18 @@ def main() -> None:
                 for n in counts:
                     httpx.put(
                         f"{cluster.url}/services/example/Kinematics/_scaling",
-                        json={"min": n, "max": n},
+                        json={"min": 0, "max": n},
                         headers=headers,
                     ).raise_for_status()
-                    httpx.post(url, content=FK_BODY, timeout=120).raise_for_status()
+                    # A bound queue keeps no minimum: the load itself scales it to the max.
                     began = time.monotonic()
                     while True:
+                        throughput(url, 2, FK_BODY, connections=4 * n)
                         state = orchestrator.queues.get(queue)
                         if state and state.ready == n and not state.draining:
                             break
                         if time.monotonic() - began > 180:
                             raise SystemExit(f"{n} replicas not ready after 180 s")
-                        time.sleep(0.2)
                     throughput(url, 2, FK_BODY, connections=4 * n)  # warm-up
                     run = throughput(url, args.seconds, FK_BODY, connections=4 * n)
                     if run["non_2xx"]:
