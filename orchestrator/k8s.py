@@ -156,6 +156,27 @@ def manifests(plan: Plan) -> list[dict[str, Any]]:
     return objects
 
 
+def _service(
+    plan: Plan,
+    component: str,
+    selector: dict[str, str],
+    port: int,
+    target: int,
+    port_name: str = "",
+) -> dict[str, Any]:
+    """The ``Service`` ``brass-<component>`` in front of one port of the pods ``selector``
+    picks."""
+    return {
+        "apiVersion": "v1",
+        "kind": "Service",
+        "metadata": _meta(plan, f"brass-{component}", component),
+        "spec": {
+            "selector": selector,
+            "ports": [{"name": port_name or component, "port": port, "targetPort": target}],
+        },
+    }
+
+
 def _meta(plan: Plan, name: str, component: str, **more: Any) -> dict[str, Any]:
     return {
         "name": name,
@@ -237,15 +258,7 @@ def _valkey(plan: Plan) -> list[dict[str, Any]]:
         "resources": {"requests": {"cpu": "250m", "memory": "256Mi"}},
     }
     return [
-        {
-            "apiVersion": "v1",
-            "kind": "Service",
-            "metadata": _meta(plan, "brass-valkey", "valkey"),
-            "spec": {
-                "selector": labels,
-                "ports": [{"name": "valkey", "port": VALKEY_PORT, "targetPort": VALKEY_PORT}],
-            },
-        },
+        _service(plan, "valkey", labels, VALKEY_PORT, VALKEY_PORT),
         {
             "apiVersion": "apps/v1",
             "kind": "StatefulSet",
@@ -306,15 +319,7 @@ def _gateway(plan: Plan) -> list[dict[str, Any]]:
         "resources": {"requests": {"cpu": "500m", "memory": "256Mi"}},
     }
     return [
-        {
-            "apiVersion": "v1",
-            "kind": "Service",
-            "metadata": _meta(plan, "brass-gateway", "gateway"),
-            "spec": {
-                "selector": labels,
-                "ports": [{"name": "http", "port": 80, "targetPort": GATEWAY_PORT}],
-            },
-        },
+        _service(plan, "gateway", labels, 80, GATEWAY_PORT, port_name="http"),
         {
             "apiVersion": "apps/v1",
             "kind": "Deployment",

@@ -115,23 +115,23 @@ class SwarmBackend:
     def scale(self, queue: str, replicas: int, spec: WorkerSpec | None) -> None:
         import docker.errors
 
-        service = self._service(queue)
-        if service is None:
-            if replicas > 0:
-                if spec is None:
-                    raise ValueError(f"scaling {queue} up needs its worker spec")
-                self._create(spec, replicas)
-            return
         api = self.client.api
         for attempt in range(3):
+            try:
+                current = api.inspect_service(self.service_name(queue))
+            except docker.errors.NotFound:
+                if replicas > 0:
+                    if spec is None:
+                        raise ValueError(f"scaling {queue} up needs its worker spec") from None
+                    self._create(spec, replicas)
+                return
             # The spec as it is, with only the count changed: docker-py's own update
             # rewrites the task template, and a changed template replaces every replica.
-            current = api.inspect_service(service.id)
             held = current["Spec"]
             if held.get("Mode", {}).get("Replicated", {}).get("Replicas") == replicas:
                 break
             held["Mode"] = {"Replicated": {"Replicas": replicas}}
-            url = api._url("/services/{0}/update", service.id)
+            url = api._url("/services/{0}/update", current["ID"])
             try:
                 params = {"version": current["Version"]["Index"]}
                 api._raise_for_status(api._post_json(url, data=held, params=params))
@@ -141,14 +141,6 @@ class SwarmBackend:
                 if attempt == 2 or "out of sequence" not in str(exc):
                     raise
         self._read_at = 0.0
-
-    def _service(self, queue: str) -> Any:
-        import docker.errors
-
-        try:
-            return self.client.services.get(self.service_name(queue))
-        except docker.errors.NotFound:
-            return None
 
     def _create(self, spec: WorkerSpec, replicas: int) -> None:
         import docker.errors
@@ -251,7 +243,8 @@ class SwarmBackend:
             )
             for s in services
         }
-        tasks = self.client.api.tasks() if self._services else []
+        ids = list(self._services)
+        tasks = self.client.api.tasks(filters={"service": ids}) if ids else []
         self._tasks = {t["ID"]: t for t in tasks if t.get("ServiceID") in self._services}
         self._read_at = time.monotonic()
 

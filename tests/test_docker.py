@@ -107,6 +107,21 @@ class DockerCluster:
         assert answer.status_code == 201, answer.text
         return f"{name}@{answer.json()['version']}"
 
+    def kinematics_pair(self, image: Any, host_name: str) -> tuple[str, str]:
+        """The ``robots/PR2`` dataset, ``example/Kinematics`` loaded from ``image``, and the
+        same service loaded from the host as ``host_name`` with a process worker bound to
+        the PR2 (the answer to compare with): (image ref, host ref)."""
+        subprocess.run(
+            [sys.executable, str(ROBOT_RECIPE), "--url", self.cluster.url, "--robot", "PR2"],
+            env=self.cluster.client_env,
+            check=True,
+            capture_output=True,
+        )
+        in_image = self.load("example/Kinematics", image)
+        on_host = self.cluster.load(KINEMATICS, host_name)
+        self.cluster.worker(on_host, "robot=robots/PR2@1")
+        return in_image, on_host
+
     def step_until(self, predicate: Any, what: str, timeout_s: float = 60) -> Any:
         def stepped() -> Any:
             self.orchestrator.step()
@@ -153,15 +168,7 @@ def test_kinematics_in_a_container_answers_as_the_process_worker(
     docker_cluster: DockerCluster, built: dict[str, Any]
 ):
     c = docker_cluster
-    subprocess.run(
-        [sys.executable, str(ROBOT_RECIPE), "--url", c.cluster.url, "--robot", "PR2"],
-        env=c.cluster.client_env,
-        check=True,
-        capture_output=True,
-    )
-    in_image = c.load("example/Kinematics", built["Kinematics"])
-    on_host = c.cluster.load(KINEMATICS, "tests/HostKinematics")
-    c.cluster.worker(on_host, "robot=robots/PR2@1")
+    in_image, on_host = c.kinematics_pair(built["Kinematics"], "tests/HostKinematics")
     joints = np.array([0.1, 0.2, -0.3, -0.5, 0.4, -0.2, 0.3])
     url = c.cluster.url
     host_pose = brass.connect(f"{url}/services/{on_host}", robot="robots/PR2", api_key=c.key)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -24,7 +23,7 @@ import brass
 from brass import protocol as p
 from orchestrator.control import Orchestrator
 from orchestrator.swarm_backend import SwarmBackend
-from tests.conftest import KINEMATICS, ROBOT_RECIPE, wait_for
+from tests.conftest import wait_for
 from tests.test_docker import DockerCluster, built, engine  # noqa: F401  (fixtures)
 
 pytestmark = [pytest.mark.docker, pytest.mark.slow, pytest.mark.timeout(900)]
@@ -87,15 +86,7 @@ def test_a_bound_queue_runs_as_a_hardened_isolated_swarm_service_and_is_adopted(
     built: dict[str, Any],  # noqa: F811
 ):
     c = swarm_cluster
-    subprocess.run(
-        [sys.executable, str(ROBOT_RECIPE), "--url", c.cluster.url, "--robot", "PR2"],
-        env=c.cluster.client_env,
-        check=True,
-        capture_output=True,
-    )
-    in_image = c.load("example/Kinematics", built["Kinematics"])
-    on_host = c.cluster.load(KINEMATICS, "tests/SwarmHostKinematics")
-    c.cluster.worker(on_host, "robot=robots/PR2@1")
+    in_image, on_host = c.kinematics_pair(built["Kinematics"], "tests/SwarmHostKinematics")
     joints = np.array([0.3, -0.1, 0.2, -0.6, 0.5, -0.3, 0.1])
     url = c.cluster.url
     host = brass.connect(f"{url}/services/{on_host}", robot="robots/PR2", api_key=c.key)
