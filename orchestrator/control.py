@@ -249,7 +249,7 @@ class Orchestrator:
                 raise
             except Exception as exc:  # a backend that failed: this queue backs off
                 log.exception("orchestrating %s", queue)
-                self._failed(queue, state, now, {"type": type(exc).__name__, "message": str(exc)})
+                self._failed(queue, state, now, _backend_error(exc))
         for queue in [q for q in self.queues if q not in wanted]:
             # An older version nobody calls any more, or a removed one.
             state = self.queues[queue]
@@ -634,6 +634,19 @@ class Orchestrator:
         for state in self.queues.values():
             state.workers.clear()
             state.draining.clear()
+
+
+def _backend_error(exc: Exception) -> dict[str, Any]:
+    """What callers of a queue are told when its backend could not start a worker. A
+    ``ValueError`` is a backend's own refusal, written for them (a host-path service on a
+    container backend, a network the operator has not allowed). Anything else (the engine's
+    API, the file system) may name host paths: its text stays in the orchestrator's log."""
+    if isinstance(exc, ValueError):
+        return {"type": type(exc).__name__, "message": str(exc)}
+    return {
+        "type": type(exc).__name__,
+        "message": "the orchestrator's backend could not start a worker (its log says why)",
+    }
 
 
 def _json(raw: bytes | None) -> dict[str, Any] | None:

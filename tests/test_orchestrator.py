@@ -489,6 +489,10 @@ def test_the_control_loop_over_a_fake_backend(tmp_path):
         backend.fail_starts = True
         orchestrator.step()
         assert state.failures == 2 and state.retry_at > time.monotonic()
+        # Callers hear the failure's type; the engine's own text (it may name host paths)
+        # stays in the orchestrator's log.
+        assert state.unavailable is not None and state.unavailable["exception"] == "RuntimeError"
+        assert "engine is down" not in state.unavailable["reason"]
         backend.fail_starts = False
 
         # After the back-off one worker retries, with or without calls, and is kept while it
