@@ -189,8 +189,12 @@ class DockerBackend:
     def _refresh(self) -> None:
         if time.monotonic() - self._read_at < _STATE_TTL_S:
             return
+        # ignore_removed: the SDK inspects each container it lists, and a stop thread may
+        # remove one in between.
         found = self.client.containers.list(
-            all=True, filters={"label": [f"{LABEL}.instance={self.instance}"]}
+            all=True,
+            filters={"label": [f"{LABEL}.instance={self.instance}"]},
+            ignore_removed=True,
         )
         self._states = {c.id: (c.status, c.attrs["State"].get("ExitCode")) for c in found}
         self._read_at = time.monotonic()
@@ -270,9 +274,14 @@ class DockerBackend:
         orchestrator never reaped are removed on the way."""
         mine = {"label": [f"{LABEL}.instance={self.instance}"]}
         for status in ("exited", "dead"):
-            for gone in self.client.containers.list(all=True, filters={**mine, "status": status}):
+            listed = self.client.containers.list(
+                all=True, filters={**mine, "status": status}, ignore_removed=True
+            )
+            for gone in listed:
                 self._remove(gone.id)
-        found = self.client.containers.list(filters={**mine, "status": "running"})
+        found = self.client.containers.list(
+            filters={**mine, "status": "running"}, ignore_removed=True
+        )
         return [
             WorkerHandle(c.labels[f"{LABEL}.worker"], c.labels[f"{LABEL}.queue"], c.id)
             for c in found
