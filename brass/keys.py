@@ -134,7 +134,9 @@ class KeyRecord:
 
 
 def stage_store(pipe: Any, record: KeyRecord) -> None:
-    """Add the commands that store a key to a pipeline (sync or asyncio)."""
+    """Add the commands that store a key to a pipeline (sync or asyncio). Not a
+    transaction (its two keys are on different Cluster slots): the record goes first, so a
+    key that is listed always has one."""
     pipe.hset(p.api_key_key(record.key_id), mapping=record.to_mapping())
     pipe.sadd(p.KEYS_KEY, record.key_id)
 

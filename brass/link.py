@@ -15,8 +15,8 @@ nothing waits on a silent server forever.
 
 What it does not do is on purpose: no retries (a lost connection fails the commands in flight
 with redis-py's ``ConnectionError``, which callers already answer as 503, and the next batch
-connects again), no TLS, Sentinel or Cluster (``Link.supports`` says which URLs it serves; the
-gateway keeps redis-py for the others), no RESP3.
+connects again), no TLS, Sentinel or Cluster (``Link.supports`` says which URLs it serves;
+for the others ``open_link`` gives ``PooledLink``, over ``brass.valkey``'s clients), no RESP3.
 """
 
 from __future__ import annotations
@@ -30,9 +30,11 @@ from typing import Any
 
 import hiredis
 import redis
-import redis.asyncio as aioredis
 import redis.exceptions
 from redis.connection import UnixDomainSocketConnection, parse_url
+from redis.crc import key_slot
+
+from brass import valkey
 
 __all__ = [
     "VALKEY_AWAY",
@@ -294,24 +296,88 @@ class Link(asyncio.Protocol):
 
 
 class PooledLink:
-    """``Link``'s interface over redis-py, for the URLs it does not serve (TLS, ...): raw
-    RESP2 replies, as ``Link`` gives (no response callbacks)."""
+    """``Link``'s interface over redis-py, for the URLs it does not serve (TLS, Sentinel,
+    Cluster: ``brass.valkey``): raw RESP2 replies, as ``Link`` gives (no response
+    callbacks). On a Cluster a batch is sent in runs of consecutive commands for one node,
+    one run after another: its commands still apply in order, as on one server."""
 
     def __init__(self, url: str, max_connections: int) -> None:
-        self.redis: Any = aioredis.Redis.from_url(url, max_connections=max_connections, protocol=2)
-        self.redis.response_callbacks.clear()  # its own copy: raw replies
+        self.redis: Any = valkey.connect_async(url, max_connections=max_connections, protocol=2)
+        self.redis.response_callbacks = {}  # its own: raw replies
+        self.cluster = valkey.parse(url).kind == valkey.CLUSTER
 
     async def execute(
         self, commands: Sequence[Command], raise_on_error: bool = True, block_s: float = 0.0
     ) -> list[Any]:
-        pipe = self.redis.pipeline(transaction=False)
-        for command in commands:
-            pipe.execute_command(*command)
-        replies: list[Any] = await pipe.execute(raise_on_error=raise_on_error)
-        return replies
+        replies: list[Any] = []
+        for run in _runs(self.redis, commands) if self.cluster else [commands]:
+            pipe = self.redis.pipeline(transaction=False)
+            for command in run:
+                pipe.execute_command(*command)
+            replies += await pipe.execute(raise_on_error=raise_on_error)
+        return _raw(commands, replies) if self.cluster else replies
 
     async def aclose(self) -> None:
         await self.redis.aclose()
+
+
+def _name(command: Command) -> str:
+    head = command[0]
+    return (head if isinstance(head, str) else bytes(head).decode()).upper()
+
+
+def _key_of(command: Command) -> Any:
+    """The key a command of the call path routes by on a Cluster (None: any node)."""
+    name = _name(command)
+    if name in ("EVAL", "EVALSHA"):
+        return command[3] if int(command[2]) > 0 else None
+    if name in ("XREAD", "XREADGROUP"):
+        words = [c.upper() if isinstance(c, str) else c for c in command]
+        return command[words.index("STREAMS") + 1]
+    if name in ("PING", "PUBLISH", "WAIT"):
+        return None
+    return command[1] if len(command) > 1 else None
+
+
+def _raw(commands: Sequence[Command], replies: list[Any]) -> list[Any]:
+    """Replies as RESP2 sends them. redis-py's Cluster client parses stream reads (through
+    each node's own client, whose response callbacks stay), and the call path reads no
+    other reply that parsing changes."""
+    out = []
+    for command, reply in zip(commands, replies, strict=True):
+        if _name(command) in ("XREAD", "XREADGROUP") and isinstance(reply, list):
+            reply = [
+                [stream, [[i, _flat(fields)] for i, fields in entries]] for stream, entries in reply
+            ]
+        out.append(reply)
+    return out
+
+
+def _flat(fields: Any) -> Any:
+    if isinstance(fields, dict):
+        return [item for pair in fields.items() for item in pair]
+    return fields
+
+
+def _runs(cluster: Any, commands: Sequence[Command]) -> list[list[Command]]:
+    """``commands`` cut where the node they go to changes."""
+    runs: list[list[Command]] = []
+    last: Any = None
+    for command in commands:
+        key = _key_of(command)
+        place: Any = None
+        if key is not None:
+            slot = key_slot(key.encode() if isinstance(key, str) else key)
+            try:  # the node, where the client knows the slot map already; else the slot
+                place = cluster.nodes_manager.get_node_from_slot(slot).name
+            except Exception:
+                place = slot
+        if runs and place is not None and place == last:
+            runs[-1].append(command)
+        else:
+            runs.append([command])
+        last = place
+    return runs
 
 
 def open_link(url: str, max_connections: int = 64) -> Link | PooledLink:
@@ -417,20 +483,24 @@ class SyncLink:
 
 
 class PooledSyncLink:
-    """``SyncLink``'s interface over redis-py's blocking client (raw RESP2 replies)."""
+    """``SyncLink``'s interface over redis-py's blocking client (raw RESP2 replies; on a
+    Cluster, in runs as ``PooledLink``)."""
 
     def __init__(self, url: str) -> None:
-        self.redis: Any = redis.Redis.from_url(url, protocol=2)
-        self.redis.response_callbacks.clear()  # its own copy: raw replies
+        self.redis: Any = valkey.connect(url, protocol=2)
+        self.redis.response_callbacks = {}  # its own: raw replies
+        self.cluster = valkey.parse(url).kind == valkey.CLUSTER
 
     def execute(
         self, commands: Sequence[Command], raise_on_error: bool = True, block_s: float = 0.0
     ) -> list[Any]:
-        pipe = self.redis.pipeline(transaction=False)
-        for command in commands:
-            pipe.execute_command(*command)
-        replies: list[Any] = pipe.execute(raise_on_error=raise_on_error)
-        return replies
+        replies: list[Any] = []
+        for run in _runs(self.redis, commands) if self.cluster else [commands]:
+            pipe = self.redis.pipeline(transaction=False)
+            for command in run:
+                pipe.execute_command(*command)
+            replies += pipe.execute(raise_on_error=raise_on_error)
+        return _raw(commands, replies) if self.cluster else replies
 
     def close(self) -> None:
         self.redis.close()

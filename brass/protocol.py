@@ -286,6 +286,7 @@ def worker_acl_rules(queue: str, user: str) -> list[str]:
         "-@pubsub",
         "-keys",
         "-scan",
+        *CLUSTER_MAP_COMMANDS,
         f"%RW~{_glob_literal(queue_stream(queue))}",
         f"%RW~{call_key('*')}",
         f"%RW~{result_key('*')}",
@@ -318,6 +319,9 @@ def _writer_rules(queue: str) -> list[str]:
 
 
 GATEWAY_USER = "brass-gateway"
+#: What a Cluster client asks to find the slots' nodes (harmless reads, allowed to every
+#: user; without a Cluster they fail as "not enabled").
+CLUSTER_MAP_COMMANDS = ("+cluster|slots", "+cluster|shards", "+cluster|nodes", "+cluster|info")
 
 
 def gateway_acl_rules() -> list[str]:
@@ -332,6 +336,7 @@ def gateway_acl_rules() -> list[str]:
         "+@all",
         "-@admin",
         "-@dangerous",
+        *CLUSTER_MAP_COMMANDS,
     ]
 
 

@@ -14,6 +14,8 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
+from brass import valkey
+
 __all__ = ["DEFAULT_URL", "PREFIX", "Settings", "SettingsError"]
 
 PREFIX = "BRASS_"
@@ -92,6 +94,12 @@ class Settings:
     #: Calls per second one key (or one anonymous address) may make; 0: unlimited. A key's own
     #: ``rate_per_s`` overrides it. Bursts of twice the rate (at least 1) pass.
     call_rate_per_s: float = 0.0
+    #: Replicas that must hold a call before the gateway answers for it (Valkey's ``WAIT``,
+    #: up to 1 s): a failover then loses no call a caller was told of. -1: 1 with a
+    #: Sentinel URL, else 0. Too few replicas within the second is logged and counted
+    #: (``brass_replica_wait_short_total``), and the call goes on; to refuse writes then
+    #: instead, set ``min-replicas-to-write`` on the primary.
+    replica_acks: int = -1
     #: Where workers run: ``process`` (local processes; code from host paths), ``docker``
     #: (one hardened container per worker; services loaded as images) or ``swarm`` (one
     #: Docker Swarm service per queue, its replica count set by the orchestrator).
@@ -172,10 +180,25 @@ class Settings:
             )
         if self.backend not in ("process", "docker", "swarm"):
             raise SettingsError(f"BRASS_BACKEND={self.backend!r}: must be process, docker or swarm")
+        if self.redis_url:
+            try:
+                valkey.parse(self.redis_url)
+            except ValueError as exc:
+                raise SettingsError(f"BRASS_REDIS_URL: {exc}") from None
+        if self.replica_acks > 0 and self.redis_url.startswith("redis+cluster:"):
+            raise SettingsError(
+                "BRASS_REPLICA_ACKS: waiting for replicas is not supported on a Cluster URL"
+            )
         if not 1 <= self.gateway_processes <= 256:
             raise SettingsError(
                 f"BRASS_GATEWAY_PROCESSES={self.gateway_processes}: must be from 1 to 256"
             )
+
+    def wanted_replica_acks(self) -> int:
+        """``replica_acks``, with -1 resolved for this ``redis_url``."""
+        if self.replica_acks >= 0:
+            return self.replica_acks
+        return 1 if self.redis_url.startswith("redis+sentinel:") else 0
 
     def replace(self, **changes: Any) -> Settings:
         return dataclasses.replace(self, **changes)

@@ -17,7 +17,7 @@ from typing import Any
 
 import redis
 
-from brass import core
+from brass import core, valkey
 from brass import protocol as p
 from brass.errors import DeadlineExceeded, error_from_dict
 from brass.names import parse_ref
@@ -41,8 +41,8 @@ class ClusterTransport:
         reply_prefix: str = "svc",
     ) -> None:
         # Typed Any: redis-py's reply types are unions of every possible shape.
-        self.redis: Any = redis.Redis.from_url(redis_url)
-        self.reader_redis: Any = redis.Redis.from_url(redis_url)
+        self.redis: Any = valkey.connect(redis_url)
+        self.reader_redis: Any = valkey.connect(redis_url)
         self.call_timeout_s = call_timeout_s
         self.result_ttl_s = result_ttl_s
         self.reply = p.reply_stream(f"{reply_prefix}-{os.getpid()}-{os.urandom(4).hex()}")

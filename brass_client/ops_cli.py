@@ -175,9 +175,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
     import os
     import secrets
 
-    import redis
-
-    from brass import core
+    from brass import core, valkey
     from brass import protocol as p
     from orchestrator.k8s import Plan, QueuePlan, manifests
 
@@ -191,7 +189,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
         raise ValueError(
             "give --redis-url (or set BRASS_REDIS_URL): the Valkey whose queues to deploy"
         )
-    client: Any = redis.Redis.from_url(url)
+    client: Any = valkey.connect(url)
     default = core.Limits(settings.min_workers, settings.max_workers, settings.target_per_worker)
     scaling = client.hgetall(p.SCALING_KEY)
     queues, skipped = [], []

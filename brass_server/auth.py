@@ -71,7 +71,7 @@ class KeyStore:
         token, record = new_key(
             name, scopes, namespaces, created_ms=core.now_ms(), rate_per_s=rate_per_s
         )
-        pipe = self.redis.pipeline(transaction=True)
+        pipe = self.redis.pipeline(transaction=False)
         stage_store(pipe, record)
         await pipe.execute()
         return token, record
@@ -86,7 +86,7 @@ class KeyStore:
         return found
 
     async def revoke(self, key_id: str) -> None:
-        pipe = self.redis.pipeline(transaction=True)
+        pipe = self.redis.pipeline(transaction=False)
         pipe.delete(p.api_key_key(key_id))
         pipe.srem(p.KEYS_KEY, key_id)
         deleted, _ = await pipe.execute()

@@ -38,6 +38,8 @@ _REPLY_BATCH = 1000
 _REPLY_BLOCK_MS = 1000
 #: Calls of one queue withdrawn in one round trip, at most.
 _WITHDRAW_BATCH = 500
+#: How long a submission waits for replicas to hold it (``Settings.replica_acks``).
+_REPLICA_WAIT_MS = 1000
 #: How long a cancellation waits for the gateway of a synchronous call to withdraw it.
 _WITHDRAW_POLLS = 10
 _WITHDRAW_POLL_S = 0.02
@@ -59,6 +61,10 @@ class CallBroker:
         self._expiring: dict[str, list[Any]] = {}
         self._flusher: asyncio.Task[None] | None = None
         self._cancel = redis.register_script(p.CANCEL_SCRIPT)
+        #: Replicas each submission waits for (``Settings.replica_acks``).
+        self.replica_acks = settings.wanted_replica_acks()
+        #: Submissions that fewer replicas than that held within ``_REPLICA_WAIT_MS``.
+        self.replica_wait_short = 0
         #: The synchronous calls this process waits on: their envelopes and queue entry ids
         #: (a cancellation sent to another gateway reaches them through ``withdraw_here``).
         self._entries: dict[str, tuple[p.CallEnvelope, str]] = {}
@@ -154,11 +160,22 @@ class CallBroker:
         register = self._registrations.due(envelope.queue, now / 1000)
         p.stage_grant(batch, envelope, ttl)  # before the entry: a worker may take it at once
         position = p.stage_submit(batch, envelope, ttl, now, register)
+        if self.replica_acks:  # on the same connection: it waits for the writes above
+            batch.commands.append(("WAIT", self.replica_acks, _REPLICA_WAIT_MS))
         try:
             replies = await self._link.execute(batch.commands)
         except BaseException:
             self._registrations.forget(envelope.queue)
             raise
+        if self.replica_acks and int(replies[-1]) < self.replica_acks:
+            self.replica_wait_short += 1
+            if self.replica_wait_short in (1, 10, 100) or self.replica_wait_short % 1000 == 0:
+                log.warning(
+                    "%d replica(s) held call %s within %d ms, not %d (%d times so far): a "
+                    "failover now may lose it",
+                    int(replies[-1]), envelope.id, _REPLICA_WAIT_MS, self.replica_acks,
+                    self.replica_wait_short,
+                )  # fmt: skip
         entry_id = bytes(replies[position]).decode()
         if envelope.is_async:
             await self._link.execute([("HSET", p.call_key(envelope.id), "entry", entry_id)])

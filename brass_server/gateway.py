@@ -12,6 +12,7 @@ from typing import Any
 import redis.asyncio as aioredis
 
 from brass import protocol as p
+from brass import valkey
 from brass.settings import Settings
 from brass_server.auth import Authenticate, KeyStore, RateLimit
 from brass_server.calls import CallBroker
@@ -79,10 +80,9 @@ class Gateway:
     def create(cls, settings: Settings, middleware: list[Middleware] | None = None) -> Gateway:
         # A bounded pool: a burst of calls queues for a connection instead of opening one
         # each; waiting for results needs none (one reader serves every waiting call).
-        pool = aioredis.BlockingConnectionPool.from_url(
-            settings.redis_url, max_connections=POOL_SIZE, timeout=POOL_TIMEOUT_S
+        redis = valkey.connect_async(
+            settings.redis_url, max_connections=POOL_SIZE, timeout_s=POOL_TIMEOUT_S
         )
-        redis = aioredis.Redis.from_pool(pool)  # owns the pool: closing it closes them
         return cls(
             settings=settings,
             redis=redis,

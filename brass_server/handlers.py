@@ -733,4 +733,8 @@ class MetricsHandler(BaseHandler):
         status = await _orchestrator_status(self.gateway)
         broker = self.gateway.broker
         self.set_header("Content-Type", METRICS_TYPE)
-        self.finish(self.gateway.metrics.render(status, broker.withdrawn, broker.in_flight))
+        self.finish(
+            self.gateway.metrics.render(
+                status, broker.withdrawn, broker.in_flight, broker.replica_wait_short
+            )
+        )

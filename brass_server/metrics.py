@@ -57,20 +57,33 @@ class GatewayMetrics:
         if error is not None:
             self.errors.labels(service, method, error).inc()
 
-    def render(self, status: dict[str, Any] | None, withdrawn: int, in_flight: int) -> bytes:
+    def render(
+        self,
+        status: dict[str, Any] | None,
+        withdrawn: int,
+        in_flight: int,
+        replica_wait_short: int = 0,
+    ) -> bytes:
         """Everything, as Prometheus text: this process's metrics and the queues'."""
         queues = CollectorRegistry(auto_describe=False)
-        queues.register(_Snapshot(status, withdrawn, in_flight))
+        queues.register(_Snapshot(status, withdrawn, in_flight, replica_wait_short))
         return generate_latest(self.registry) + generate_latest(queues)
 
 
 class _Snapshot:
     """The orchestrator's latest status as metric families."""
 
-    def __init__(self, status: dict[str, Any] | None, withdrawn: int, in_flight: int) -> None:
+    def __init__(
+        self,
+        status: dict[str, Any] | None,
+        withdrawn: int,
+        in_flight: int,
+        replica_wait_short: int = 0,
+    ) -> None:
         self.status = status or {}
         self.withdrawn = withdrawn
         self.in_flight = in_flight
+        self.replica_wait_short = replica_wait_short
 
     def collect(self) -> Iterator[Metric]:
         withdrawn = CounterMetricFamily(
@@ -79,6 +92,12 @@ class _Snapshot:
         )
         withdrawn.add_metric([], self.withdrawn)
         yield withdrawn
+        short = CounterMetricFamily(
+            "brass_replica_wait_short",
+            "Calls accepted before as many replicas as BRASS_REPLICA_ACKS held them",
+        )
+        short.add_metric([], self.replica_wait_short)
+        yield short
         waiting = GaugeMetricFamily(
             "brass_gateway_calls_waiting", "Synchronous calls this gateway waits on"
         )

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import redis
-from redis.exceptions import ResponseError
+from redis.exceptions import NoScriptError, ResponseError
 
 from brass import core
 from brass import protocol as p
@@ -237,9 +237,10 @@ class QueueOps:
             commands + self._ack_commands(call.entry_id, read_next), raise_on_error=False
         )
         if isinstance(replies[0], Exception):
-            # The server lost its scripts (restarted, flushed): store the result again,
-            # loading the script (it is idempotent), and surface any other error.
-            if not (
+            # The server lost its scripts (restarted, flushed, or a replica promoted): store
+            # the result again, loading the script (it is idempotent), and surface any other
+            # error. (redis-py's clients, for Sentinel and Cluster URLs, say NoScriptError.)
+            if not isinstance(replies[0], NoScriptError) and not (
                 isinstance(replies[0], ResponseError) and str(replies[0]).startswith("NOSCRIPT")
             ):
                 raise replies[0]

@@ -21,9 +21,7 @@ from collections.abc import Mapping
 from typing import Any
 from urllib.parse import unquote, urlsplit
 
-import redis
-
-from brass import codecs, core
+from brass import codecs, core, valkey
 from brass import protocol as p
 from brass.context import ClusterContext, CurrentCall, set_cluster, set_current_call
 from brass.errors import (
@@ -204,7 +202,7 @@ class ServiceProcess:
         self.host = host
         self.slot = slot
         self.burst = burst
-        self.redis: Any = redis.Redis.from_url(settings.redis_url)
+        self.redis: Any = valkey.connect(settings.redis_url)
         self.ops = QueueOps(self.redis, settings, queue, worker_id)
         self._last_reclaim = 0.0
         self._reclaim_every_s = settings.lease_ms / 1000 / p.RECLAIM_CHECKS_PER_LEASE

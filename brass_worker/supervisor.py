@@ -40,9 +40,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-import redis
-
-from brass import core
+from brass import core, valkey
 from brass import protocol as p
 from brass.datasets import split_binding, version_dir, versions_dir
 from brass.errors import BrassError, CallCancelled, DeadlineExceeded, ServiceError
@@ -112,7 +110,7 @@ class Supervisor:
         self.burst = burst
         self.id = worker_id or f"{socket.gethostname()}-{os.getpid()}-{os.urandom(2).hex()}"
         # Typed Any: redis-py's reply types are unions of every possible shape.
-        self.redis: Any = redis.Redis.from_url(settings.redis_url)
+        self.redis: Any = valkey.connect(settings.redis_url)
         self.ops = QueueOps(self.redis, settings, self.queue, self.id)
         self.mounts = self._mounts(mounts or {})
         self.stopping = False

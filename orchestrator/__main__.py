@@ -10,9 +10,8 @@ import threading
 from pathlib import Path
 from urllib.parse import unquote, urlsplit
 
-import redis
-
 from brass.settings import Settings, SettingsError
+from brass.valkey import connect as connect_valkey
 from orchestrator.admin import ensure_admin_key
 from orchestrator.control import Orchestrator
 from orchestrator.embedded import EmbeddedValkey
@@ -107,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "valkey":
         return run_valkey(settings, args.port)
     # The operator's admin key, kept in the data folder (made on first start).
-    ensure_admin_key(redis.Redis.from_url(settings.redis_url), settings.admin_key_file)
+    ensure_admin_key(connect_valkey(settings.redis_url), settings.admin_key_file)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())

@@ -17,7 +17,7 @@ __all__ = ["ensure_admin_key", "store_key"]
 
 
 def store_key(redis: Any, record: KeyRecord) -> None:
-    pipe = redis.pipeline(transaction=True)
+    pipe = redis.pipeline(transaction=False)
     stage_store(pipe, record)
     pipe.execute()
 

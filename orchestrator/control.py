@@ -41,7 +41,7 @@ from typing import Any
 
 import redis
 
-from brass import core
+from brass import core, valkey
 from brass import protocol as p
 from brass.errors import ServiceNotFound, ServiceUnavailable
 from brass.link import VALKEY_AWAY
@@ -114,12 +114,13 @@ class Orchestrator:
         self.policy = Policy.from_settings(settings)
         self.interval_s = interval_s
         # Typed Any: redis-py's reply types are unions of every possible shape.
-        self.redis: Any = redis.Redis.from_url(settings.redis_url)
+        self.redis: Any = valkey.connect(settings.redis_url)
         self.users = AclUsers(self.redis, settings.redis_url)
         self._prune = self.redis.register_script(p.PRUNE_QUEUE_SCRIPT)
         self._requeue = self.redis.register_script(p.REQUEUE_SCRIPT)
         self.queues: dict[str, QueueState] = {}
         self._run_id = ""
+        self._next_check = 0.0
         self._swept_at = 0.0
         #: A replica backend's workers by queue, as listed this step.
         self._listed: dict[str, list[WorkerHandle]] = {}
@@ -213,12 +214,18 @@ class Orchestrator:
                 worker.beat = beat
 
     def _check_server(self) -> None:
-        """A restarted Valkey lost its ACL users (they live in memory): make them again."""
-        run_id = str(self.redis.info("server").get("run_id", ""))
-        if self._run_id and run_id != self._run_id:
-            log.warning("Valkey restarted: restoring its users")
+        """A restarted Valkey lost its ACL users (they live in memory), and a replica that
+        became the primary, or a Cluster node back, may never have had them: make them again.
+        Several servers are looked at once a second, not every step."""
+        now = time.monotonic()
+        if self.users.several and now < self._next_check:
+            return
+        self._next_check = now + 1.0
+        identity = self.users.identity()
+        if self._run_id and identity != self._run_id:
+            log.warning("Valkey's servers changed (%s): restoring its users", identity)
             self.users.restore()
-        self._run_id = run_id
+        self._run_id = identity
 
     # --- one step -------------------------------------------------------------------------
 

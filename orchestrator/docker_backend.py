@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
+from brass import valkey
 from brass.settings import Settings
 from orchestrator.backend import WorkerHandle, WorkerSpec
 from orchestrator.process import LOGS_KEPT, prune_logs
@@ -125,6 +126,17 @@ def socket_url(url: str, socket: Path) -> str:
     return f"unix://{auth}{SOCKET_DIR_IN_CONTAINER}/{socket.name}?db=0"
 
 
+def refuse_several_servers(settings: Settings, backend: str) -> None:
+    """Workers that reach Valkey through its socket reach one server: a Sentinel or Cluster
+    URL names several, over TCP."""
+    if settings.redis_url and valkey.parse(settings.redis_url).kind != valkey.SERVER:
+        raise ValueError(
+            f"{backend}'s workers reach Valkey through its Unix socket, one server: with a "
+            "Sentinel or Cluster BRASS_REDIS_URL use the Swarm backend with "
+            "BRASS_SWARM_NETWORK (and no BRASS_VALKEY_SOCKET), or Kubernetes"
+        )
+
+
 def worker_labels(spec: WorkerSpec, instance: str) -> dict[str, str]:
     """The labels of a worker's container (or Swarm service): who it serves, for whom."""
     return {
@@ -142,6 +154,7 @@ class DockerBackend:
 
         if not settings.valkey_socket:
             raise ValueError("the Docker backend needs BRASS_VALKEY_SOCKET (Valkey's Unix socket)")
+        refuse_several_servers(settings, "the Docker backend")
         self.settings = settings
         self.client = client or docker.from_env()
         self.instance = instance_of(settings)

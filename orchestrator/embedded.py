@@ -10,13 +10,21 @@ import socket
 import subprocess
 import time
 from pathlib import Path
+from typing import Any
 from urllib.parse import quote
 
 import redis
 
 from brass.lifecycle import die_with_parent
 
-__all__ = ["EmbeddedValkey", "find_valkey_server", "free_port", "stored_password"]
+__all__ = [
+    "EmbeddedCluster",
+    "EmbeddedSentinels",
+    "EmbeddedValkey",
+    "find_valkey_server",
+    "free_port",
+    "stored_password",
+]
 
 
 def find_valkey_server() -> str:
@@ -66,8 +74,12 @@ class EmbeddedValkey:
         unix_socket: Path | None = None,
         bind: str = "127.0.0.1",
         fsync: str = "everysec",
+        extra_config: tuple[str, ...] = (),
     ) -> None:
         self.fsync = fsync
+        #: More configuration lines (``"cluster-enabled yes"``, ``"replicaof ..."``), sent on
+        #: standard input with the password.
+        self.extra_config = extra_config
         self.bind = bind
         self.directory = directory
         self.port = port or free_port()
@@ -115,7 +127,7 @@ class EmbeddedValkey:
             # Any local user may connect (a container's user is not ours); all need the password.
             args += ["--unixsocket", str(self.unix_socket), "--unixsocketperm", "777"]
         stdin = None
-        if self.password:
+        if self.password or self.extra_config:
             # A config file on standard input, not the command line (`ps` shows arguments to
             # anyone); it must come first.
             args.insert(1, "-")
@@ -128,7 +140,10 @@ class EmbeddedValkey:
             stdin=stdin,
         )
         if self.process.stdin is not None:
-            self.process.stdin.write(f"requirepass {self.password}\n".encode())
+            lines = [*self.extra_config]
+            if self.password:
+                lines.append(f"requirepass {self.password}")
+            self.process.stdin.write("".join(f"{line}\n" for line in lines).encode())
             self.process.stdin.close()
         client = redis.Redis.from_url(self.url)
         deadline = time.monotonic() + timeout_s
@@ -144,6 +159,13 @@ class EmbeddedValkey:
             finally:
                 client.close()
 
+    def kill(self) -> None:
+        """SIGKILL, as a crash: nothing is flushed."""
+        if self.process is not None:
+            self.process.kill()
+            self.process.wait()
+        self.process = None
+
     def stop(self) -> None:
         if self.process is not None and self.process.poll() is None:
             self.process.terminate()
@@ -153,3 +175,195 @@ class EmbeddedValkey:
                 self.process.kill()
                 self.process.wait()
         self.process = None
+
+
+def _wait_until(predicate: Any, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            if predicate():
+                return
+        except redis.RedisError:
+            pass
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.05)
+
+
+def _loopback_url(scheme: str, password: str | None, ports: list[int], path: str = "") -> str:
+    auth = f":{quote(password, safe='')}@" if password else ""
+    hosts = ",".join(f"127.0.0.1:{port}" for port in ports)
+    return f"{scheme}://{auth}{hosts}" + (f"/{path}" if path else "")
+
+
+class EmbeddedCluster:
+    """A Valkey Cluster of ``primaries`` servers on loopback ports, every slot assigned (no
+    replicas), for the tests and for trying a Cluster URL on one machine."""
+
+    def __init__(self, directory: Path, primaries: int = 3, password: str | None = None) -> None:
+        self.password = password
+        #: Each node's cluster bus port (its own: the default, port + 10000, may be taken).
+        self.bus_ports = [free_port() for _ in range(primaries)]
+        self.servers = [
+            EmbeddedValkey(
+                directory / f"node{i}",
+                persist=False,
+                password=password,
+                extra_config=(
+                    "cluster-enabled yes",
+                    f"cluster-port {self.bus_ports[i]}",
+                    "cluster-node-timeout 2000",
+                    *((f"masterauth {password}",) if password else ()),
+                ),
+            )
+            for i in range(primaries)
+        ]
+
+    @property
+    def url(self) -> str:
+        return _loopback_url("redis+cluster", self.password, [s.port for s in self.servers])
+
+    def start(self, timeout_s: float = 30.0) -> EmbeddedCluster:
+        for server in self.servers:
+            server.start()
+        clients = [redis.Redis.from_url(s.url) for s in self.servers]
+        try:
+            share = -(-16384 // len(clients))
+            for i, client in enumerate(clients):
+                client.execute_command(
+                    "CLUSTER", "ADDSLOTSRANGE", i * share, min(16383, (i + 1) * share - 1)
+                )
+            for server, bus in zip(self.servers[1:], self.bus_ports[1:], strict=True):
+                clients[0].execute_command("CLUSTER", "MEET", "127.0.0.1", server.port, bus)
+            _wait_until(
+                lambda: all(
+                    b"cluster_state:ok" in c.execute_command("CLUSTER", "INFO") for c in clients
+                ),
+                timeout_s,
+                "the cluster to form",
+            )
+        except BaseException:
+            self.stop()
+            raise
+        finally:
+            for client in clients:
+                client.close()
+        return self
+
+    def stop(self) -> None:
+        for server in self.servers:
+            server.stop()
+
+
+class EmbeddedSentinels:
+    """A primary, ``replicas`` replicas and ``sentinels`` Sentinels watching it (named
+    ``name``), all on loopback ports: Sentinel-managed failover on one machine. A primary
+    that stops answering for ``down_after_ms`` is replaced by a replica (Sentinel's own
+    defaults, 30 s and 180 s for ``failover_timeout_ms``, are for networks less calm than
+    loopback)."""
+
+    def __init__(
+        self,
+        directory: Path,
+        replicas: int = 1,
+        sentinels: int = 3,
+        password: str | None = None,
+        name: str = "brass",
+        down_after_ms: int = 1000,
+        failover_timeout_ms: int = 3000,
+    ) -> None:
+        self.directory = directory
+        #: Also how long Sentinels wait before electing again after an election that failed.
+        self.failover_timeout_ms = failover_timeout_ms
+        self.name = name
+        self.password = password
+        self.down_after_ms = down_after_ms
+        auth = (f"masterauth {password}",) if password else ()
+        self.primary = EmbeddedValkey(
+            directory / "v0", persist=False, password=password, extra_config=auth
+        )
+        self.replicas = [
+            EmbeddedValkey(
+                directory / f"v{i + 1}",
+                persist=False,
+                password=password,
+                extra_config=(*auth, f"replicaof 127.0.0.1 {self.primary.port}"),
+            )
+            for i in range(replicas)
+        ]
+        self.sentinel_ports = [free_port() for _ in range(sentinels)]
+        self.sentinels: list[subprocess.Popen[bytes]] = []
+
+    @property
+    def servers(self) -> list[EmbeddedValkey]:
+        return [self.primary, *self.replicas]
+
+    @property
+    def url(self) -> str:
+        return _loopback_url("redis+sentinel", self.password, self.sentinel_ports, self.name)
+
+    def start(self, timeout_s: float = 30.0) -> EmbeddedSentinels:
+        try:
+            for server in self.servers:
+                server.start()
+            quorum = len(self.sentinel_ports) // 2 + 1
+            for i, port in enumerate(self.sentinel_ports):
+                # A Sentinel rewrites its configuration file: one of its own, writable.
+                config = self.directory / f"sentinel{i}.conf"
+                lines = [
+                    f"port {port}",
+                    "bind 127.0.0.1",
+                    f"dir {self.directory}",
+                    f"sentinel monitor {self.name} 127.0.0.1 {self.primary.port} {quorum}",
+                    f"sentinel down-after-milliseconds {self.name} {self.down_after_ms}",
+                    f"sentinel failover-timeout {self.name} {self.failover_timeout_ms}",
+                ]
+                if self.password:
+                    lines.append(f"sentinel auth-pass {self.name} {self.password}")
+                config.write_text("".join(line + "\n" for line in lines))
+                config.chmod(0o600)
+                self.sentinels.append(
+                    subprocess.Popen(
+                        [find_valkey_server(), str(config), "--sentinel", "--loglevel", "warning"],
+                        preexec_fn=die_with_parent,
+                        start_new_session=True,
+                        stdout=subprocess.DEVNULL,
+                    )
+                )
+            probes = [redis.Redis(port=port) for port in self.sentinel_ports]
+            replicas = len(self.replicas)
+            _wait_until(
+                lambda: all(
+                    len(c.execute_command("SENTINEL", "REPLICAS", self.name)) >= replicas
+                    and int(c.execute_command("SENTINEL", "CKQUORUM", self.name) is not None)
+                    for c in probes
+                ),
+                timeout_s,
+                "the Sentinels to see the primary and its replicas",
+            )
+            for client in probes:
+                client.close()
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def primary_address(self) -> tuple[str, int]:
+        client = redis.Redis(port=self.sentinel_ports[0])
+        try:
+            host, port = client.execute_command("SENTINEL", "GET-MASTER-ADDR-BY-NAME", self.name)
+            return host.decode(), int(port)
+        finally:
+            client.close()
+
+    def server_at(self, port: int) -> EmbeddedValkey:
+        return next(s for s in self.servers if s.port == port)
+
+    def stop(self) -> None:
+        for process in self.sentinels:
+            if process.poll() is None:
+                process.terminate()
+                process.wait(10)
+        self.sentinels = []
+        for server in self.servers:
+            server.stop()

@@ -19,9 +19,9 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import redis
 
 from brass import protocol as p
+from brass import valkey
 from brass.lifecycle import die_with_parent
 from orchestrator.acl import ensure_gateway_user, ensure_worker_user
 from orchestrator.admin import ensure_admin_key
@@ -45,7 +45,7 @@ class LocalCluster:
         self.port = port or free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.redis_url = redis_url
-        self.redis: Any = redis.Redis.from_url(redis_url)
+        self.redis: Any = valkey.connect(redis_url)
         self.data_dir = Path(data_dir)
         values = {"redis_url": redis_url, "port": self.port, "data_dir": data_dir, **settings}
         clean = {k: v for k, v in os.environ.items() if not k.startswith("BRASS_")}

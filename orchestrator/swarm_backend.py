@@ -50,6 +50,7 @@ from orchestrator.docker_backend import (
     allowed_network,
     image_of,
     instance_of,
+    refuse_several_servers,
     socket_url,
     worker_command,
     worker_environment,
@@ -89,6 +90,8 @@ class SwarmBackend:
                 "this node) or BRASS_SWARM_NETWORK (a network on which workers reach "
                 "BRASS_REDIS_URL)"
             )
+        if settings.valkey_socket:
+            refuse_several_servers(settings, "the Swarm backend with BRASS_VALKEY_SOCKET")
         self.settings = settings
         self.client = client or docker.from_env()
         swarm = self.client.info().get("Swarm", {})

@@ -24,12 +24,12 @@ from types import FrameType
 from typing import Any
 
 import httpx
-import redis
 
 from brass.errors import BrassError
 from brass.lifecycle import die_with_parent
 from brass.manifest import MANIFEST, Manifest, find_manifests
 from brass.settings import Settings
+from brass.valkey import connect as connect_valkey
 from orchestrator.admin import ensure_admin_key
 from orchestrator.backend import Backend, ReplicaBackend
 from orchestrator.control import Orchestrator
@@ -262,9 +262,7 @@ def up(settings: Settings, examples: bool = True, service_dirs: tuple[Path, ...]
                 settings = settings.replace(valkey_socket=str(socket))
         url = f"http://{_url_host(settings.host)}:{settings.port}"
         settings = settings.replace(url=url, api_key="")
-        admin_key = ensure_admin_key(
-            redis.Redis.from_url(settings.redis_url), settings.admin_key_file
-        )
+        admin_key = ensure_admin_key(connect_valkey(settings.redis_url), settings.admin_key_file)
         print(
             f"Admin key: {settings.admin_key_file} (the brass command finds it there)",
             flush=True,
