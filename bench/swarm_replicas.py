@@ -62,6 +62,7 @@ def main() -> None:
     parser.add_argument("--cpus", type=float, default=0.12, help="CPU limit of one replica")
     parser.add_argument("--seconds", type=int, default=10)
     parser.add_argument("--counts", default="1,2,4")
+    parser.add_argument("--per-replica", type=int, default=4, help="wrk connections per replica")
     args = parser.parse_args()
     counts = [int(n) for n in args.counts.split(",")]
     client = images.docker_client()
@@ -116,14 +117,14 @@ def main() -> None:
                     # A bound queue keeps no minimum: the load itself scales it to the max.
                     began = time.monotonic()
                     while True:
-                        throughput(url, 2, FK_BODY, connections=4 * n)
+                        throughput(url, 2, FK_BODY, connections=args.per_replica * n)
                         state = orchestrator.queues.get(queue)
                         if state and state.ready == n and not state.draining:
                             break
                         if time.monotonic() - began > 180:
                             raise SystemExit(f"{n} replicas not ready after 180 s")
-                    throughput(url, 2, FK_BODY, connections=4 * n)  # warm-up
-                    run = throughput(url, args.seconds, FK_BODY, connections=4 * n)
+                    throughput(url, 2, FK_BODY, connections=args.per_replica * n)  # warm-up
+                    run = throughput(url, args.seconds, FK_BODY, connections=args.per_replica * n)
                     if run["non_2xx"]:
                         raise SystemExit(f"{run['non_2xx']} failed calls with {n} replicas")
                     rates[n] = run["calls_per_s"]

@@ -43,7 +43,7 @@ import redis
 
 from brass import core, valkey
 from brass import protocol as p
-from brass.errors import ServiceNotFound, ServiceUnavailable
+from brass.errors import BrassError, ServiceNotFound, ServiceUnavailable
 from brass.link import VALKEY_AWAY
 from brass.settings import Settings
 from brass_worker.queue import CallRef, QueueOps
@@ -513,23 +513,40 @@ class Orchestrator:
         log.info("%s: %s", queue, why)
 
     def _fail_waiting(self, queue: str, error: ServiceUnavailable) -> int:
-        """Answer every call no worker has taken with ``error``; returns how many."""
+        """Answer every call no worker has taken with ``error``; returns how many.
+
+        Entries are read as the orchestrator's own consumer: those an earlier run read and
+        did not answer (Valkey went away meanwhile) first, then new ones. The consumer leaves
+        the group only once nothing is pending for it; until then its entries stay (a
+        worker reclaims them after the lease if the queue is served again)."""
         ops = QueueOps(self.redis, self.settings, queue, p.ORCHESTRATOR_CONSUMER)
         ops.ensure_group()
+        stream = p.queue_stream(queue)
         failed = 0
         try:
-            while True:
-                entries = ops.read(">", count=100)
-                if not entries:
-                    return failed
-                for entry_id, fields in entries:
-                    if fields:
-                        envelope = p.CallEnvelope.unpack(fields[p.ENTRY_FIELD])
-                        ops.fail(CallRef.of(entry_id, envelope), error)
-                        failed += 1
+            for cursor in ("0", ">"):
+                while entries := ops.read(cursor, count=100):
+                    for entry_id, fields in entries:
+                        failed += self._fail_entry(ops, stream, entry_id, fields, error)
         finally:
             ops.close()
-            self.redis.xgroup_delconsumer(p.queue_stream(queue), p.GROUP, p.ORCHESTRATOR_CONSUMER)
+        self.redis.xgroup_delconsumer(stream, p.GROUP, p.ORCHESTRATOR_CONSUMER)
+        return failed
+
+    def _fail_entry(
+        self, ops: QueueOps, stream: str, entry_id: Any, fields: Any, error: ServiceUnavailable
+    ) -> int:
+        try:
+            envelope = p.CallEnvelope.unpack(fields[p.ENTRY_FIELD]) if fields else None
+        except (BrassError, KeyError, ValueError, TypeError):
+            log.warning("dropped a malformed entry %s of %s", entry_id, stream)
+            envelope = None
+        if envelope is None:  # deleted since it was read, or not a call: nothing to answer
+            self.redis.xack(stream, p.GROUP, entry_id)
+            self.redis.xdel(stream, entry_id)
+            return 0
+        ops.fail(CallRef.of(entry_id, envelope), error)
+        return 1
 
     def _sweep_consumers(self) -> None:
         """Remove from each group the consumers of workers that are gone, once nothing is

@@ -545,3 +545,39 @@ def test_the_control_loop_over_a_fake_backend(tmp_path):
         r.close()
     finally:
         valkey.stop()
+
+
+def test_failing_the_waiting_calls_of_an_unavailable_queue_loses_none_it_read(tmp_path):
+    """Calls the orchestrator read to fail and did not answer (Valkey went away meanwhile)
+    are answered the next time, and a malformed entry does not stop the rest."""
+    from brass.errors import ServiceUnavailable
+
+    valkey = EmbeddedValkey(persist=False).start()
+    try:
+        r = redis.Redis.from_url(valkey.url)
+        settings = Settings.from_env({}, redis_url=valkey.url, data_dir=tmp_path)
+        orchestrator = Orchestrator(settings, FakeBackend())
+        queue = p.queue_name("t/Broken", 1, {})
+        stream = p.queue_stream(queue)
+        r.xgroup_create(stream, p.GROUP, id="0", mkstream=True)
+
+        def waiting(call_id: str) -> None:
+            call = p.CallEnvelope(call_id, "t/Broken", 1, "m", b"", {}, "", 0)
+            r.hset(p.call_key(call_id), mapping={"status": p.QUEUED})
+            r.xadd(stream, {p.ENTRY_FIELD: call.pack()})
+
+        waiting("read-before")
+        # An earlier attempt read this one and went no further.
+        r.xreadgroup(p.GROUP, p.ORCHESTRATOR_CONSUMER, {stream: ">"}, count=1)
+        waiting("one")
+        r.xadd(stream, {p.ENTRY_FIELD: b"not a call"})
+        waiting("two")
+        error = ServiceUnavailable.of({"service": "t/Broken@1", "exception": "OSError"})
+        assert orchestrator._fail_waiting(queue, error) == 3
+        for call_id in ("read-before", "one", "two"):
+            assert r.hget(p.call_key(call_id), "status") == p.FAILED.encode()
+            assert r.exists(p.result_key(call_id))
+        assert r.xlen(stream) == 0
+        assert r.xinfo_consumers(stream, p.GROUP) == []
+    finally:
+        valkey.stop()
