@@ -563,6 +563,25 @@ redis.call('SET', KEYS[2], ARGV[2], 'EX', ARGV[3])
 return 1
 """
 
+#: KEYS: call record, result key, its queue stream. ARGV: as ``FINISH_SCRIPT``, then the
+#: group and the call's entry id. ``FINISH_SCRIPT`` and the entry's ack and removal at once:
+#: an entry goes only with its result stored (a script that fails, say under ``maxmemory``,
+#: leaves the entry pending, to be delivered again). Not on a Cluster: the stream is on
+#: another slot (there the ack follows in the same batch).
+FINISH_ACK_SCRIPT = """
+local st = redis.call('HGET', KEYS[1], 'status')
+local stored = 0
+if st ~= 'done' and st ~= 'failed' and st ~= 'cancelled' then
+  redis.call('HSET', KEYS[1], 'status', ARGV[1], 'finished_ms', ARGV[4])
+  redis.call('EXPIRE', KEYS[1], ARGV[3])
+  redis.call('SET', KEYS[2], ARGV[2], 'EX', ARGV[3])
+  stored = 1
+end
+redis.call('XACK', KEYS[3], ARGV[5], ARGV[6])
+redis.call('XDEL', KEYS[3], ARGV[6])
+return stored
+"""
+
 #: KEYS: call record, result key. ARGV: status, result bytes, ttl_s, now_ms.
 #: Gives a call that no worker has started its final result; returns 1 if it did.
 WITHDRAW_SCRIPT = """

@@ -185,7 +185,7 @@ class Settings:
                 valkey.parse(self.redis_url)
             except ValueError as exc:
                 raise SettingsError(f"BRASS_REDIS_URL: {exc}") from None
-        if self.replica_acks > 0 and self.redis_url.startswith("redis+cluster:"):
+        if self.replica_acks > 0 and valkey.is_cluster(self.redis_url):
             raise SettingsError(
                 "BRASS_REPLICA_ACKS: waiting for replicas is not supported on a Cluster URL"
             )

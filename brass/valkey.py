@@ -30,6 +30,7 @@ __all__ = [
     "connect",
     "connect_async",
     "data_nodes",
+    "is_cluster",
     "node_client",
     "parse",
     "with_user",
@@ -132,6 +133,12 @@ def parse(url: str) -> Where:
         primary=primary,
         sentinel_auth=auth,
     )
+
+
+def is_cluster(url: str) -> bool:
+    """Whether ``url`` names a Valkey Cluster (whose keys of one batch may be on several
+    nodes)."""
+    return url.partition("://")[0].lower() == "redis+cluster"
 
 
 def with_user(url: str, user: str, password: str) -> str:

@@ -20,7 +20,7 @@ from typing import Any
 import redis
 from redis.exceptions import NoScriptError, ResponseError
 
-from brass import core
+from brass import core, valkey
 from brass import protocol as p
 from brass.errors import BrassError, CallCancelled
 from brass.link import PooledSyncLink, SyncLink, open_sync_link
@@ -118,10 +118,15 @@ class QueueOps:
         self.worker_id = worker_id
         self._link: SyncLink | PooledSyncLink | None = None
         self._start = redis.register_script(p.START_SCRIPT)
-        self._finish = redis.register_script(p.FINISH_SCRIPT)
+        #: On one primary the result and the entry's ack go in one script, so an entry never
+        #: goes without its result; a Cluster has them on different slots.
+        self._acks_apart = valkey.is_cluster(settings.redis_url)
+        self._finish = redis.register_script(
+            p.FINISH_SCRIPT if self._acks_apart else p.FINISH_ACK_SCRIPT
+        )
         # Loaded now: finishing sends EVALSHA by hand inside a pipeline (a Script object in a
         # pipeline costs a SCRIPT EXISTS round trip per run).
-        self._finish.sha = redis.script_load(p.FINISH_SCRIPT)
+        self._finish.sha = redis.script_load(self._finish.script)
 
     # --- reading ------------------------------------------------------------------------
 
@@ -229,13 +234,18 @@ class QueueOps:
         s = self.settings
         ttl = core.result_ttl_s(call.is_async, s.result_ttl_s, s.sync_result_ttl_s)
         keys = [p.call_key(call.call_id), p.result_key(call.call_id)]
-        args = [outcome.final, result, ttl, core.now_ms()]
+        args: list[Any] = [outcome.final, result, ttl, core.now_ms()]
+        if not self._acks_apart:
+            keys.append(self.stream)
+            args += [p.GROUP, call.entry_id]
         commands: list[tuple[Any, ...]] = [("EVALSHA", self._finish.sha, len(keys), *keys, *args)]
         if call.reply:
             commands.append(self._reply_command(call.reply, result))
-        replies = self.link.execute(
-            commands + self._ack_commands(call.entry_id, read_next), raise_on_error=False
-        )
+        if self._acks_apart:
+            commands += self._ack_commands(call.entry_id)
+        if read_next:
+            commands.append(self._read_command(">", 1, None))
+        replies = self.link.execute(commands, raise_on_error=False)
         if isinstance(replies[0], Exception):
             # The server lost its scripts (restarted, flushed, or a replica promoted): store
             # the result again, loading the script (it is idempotent), and surface any other
@@ -260,7 +270,10 @@ class QueueOps:
         commands = (
             [self._reply_command(call.reply, stored)] if stored is not None and call.reply else []
         )
-        replies = self.link.execute(commands + self._ack_commands(call.entry_id, read_next))
+        commands += self._ack_commands(call.entry_id)
+        if read_next:
+            commands.append(self._read_command(">", 1, None))
+        replies = self.link.execute(commands)
         return _entries(replies[-1]) if read_next else []
 
     def dead_letter(self, entry: bytes, reason: str) -> None:
@@ -286,15 +299,9 @@ class QueueOps:
             result,
         )
 
-    def _ack_commands(self, entry_id: str, read_next: bool) -> list[tuple[Any, ...]]:
-        """Ack and drop an entry; with ``read_next``, take the next waiting one too."""
-        commands: list[tuple[Any, ...]] = [
-            ("XACK", self.stream, p.GROUP, entry_id),
-            ("XDEL", self.stream, entry_id),
-        ]
-        if read_next:
-            commands.append(self._read_command(">", 1, None))
-        return commands
+    def _ack_commands(self, entry_id: str) -> list[tuple[Any, ...]]:
+        """Ack and drop an entry."""
+        return [("XACK", self.stream, p.GROUP, entry_id), ("XDEL", self.stream, entry_id)]
 
     # --- presence -----------------------------------------------------------------------
 

@@ -117,3 +117,34 @@ def test_a_queue_registration_is_pruned_only_if_nobody_stamped_it_since(r: redis
     assert prune(keys=[p.QUEUES_KEY], args=["t/Gone@1", 5_000]) == 0
     assert r.hexists(p.QUEUES_KEY, "t/New@1") and not r.hexists(p.QUEUES_KEY, "t/Old@1")
     r.hdel(p.QUEUES_KEY, "t/New@1")
+
+
+def test_an_entry_goes_only_with_its_result_stored():
+    """A result Valkey refuses to store (here: out of memory) leaves its queue entry pending,
+    to be delivered again, instead of acking it and losing the call."""
+    from brass_worker.queue import CallRef, Outcome
+    from orchestrator.embedded import EmbeddedValkey
+
+    valkey = EmbeddedValkey(persist=False).start()
+    try:
+        r = redis.Redis.from_url(valkey.url)
+        ops = QueueOps(r, Settings.from_env({}, redis_url=valkey.url), "t/Oom@1", "w1")
+        ops.ensure_group()
+        call = p.CallEnvelope("c-oom", "t/Oom", 1, "m", b"", {}, "", 0)
+        r.hset(p.call_key("c-oom"), "status", p.RUNNING)
+        r.xadd(ops.stream, {p.ENTRY_FIELD: call.pack()})
+        ((entry_id, _),) = ops.read(">")
+        r.config_set("maxmemory", 1)
+        with pytest.raises(redis.ResponseError, match="OOM"):
+            ops.finish(CallRef.of(entry_id, call), Outcome(ok=True, outputs=b"\x80"))
+        r.config_set("maxmemory", 0)
+        assert r.xpending(ops.stream, p.GROUP)["pending"] == 1
+        assert r.xlen(ops.stream) == 1
+        # Stored once Valkey takes it: then the entry goes.
+        ops.finish(CallRef.of(entry_id, call), Outcome(ok=True, outputs=b"\x80"))
+        assert r.hget(p.call_key("c-oom"), "status") == p.DONE.encode()
+        assert r.xlen(ops.stream) == 0 and r.xpending(ops.stream, p.GROUP)["pending"] == 0
+        ops.close()
+        r.close()
+    finally:
+        valkey.stop()
