@@ -658,6 +658,7 @@ class Orchestrator:
         for state in self.queues.values():
             state.workers.clear()
             state.draining.clear()
+        self.users.close()
 
 
 def _backend_error(exc: Exception) -> dict[str, Any]:
