@@ -236,18 +236,29 @@ class SwarmBackend:
     # --- watch ----------------------------------------------------------------------------
 
     def _refresh(self) -> None:
+        import docker.errors
+
         if time.monotonic() - self._read_at < _STATE_TTL_S:
             return
-        services = self.client.api.services(filters={"label": f"{LABEL}.instance={self.instance}"})
-        self._services = {
-            s["ID"]: (
-                s["Spec"]["Labels"][f"{LABEL}.queue"],
-                int(s["Spec"].get("Mode", {}).get("Replicated", {}).get("Replicas", 0)),
+        tasks: list[Any] = []
+        for attempt in range(3):
+            services = self.client.api.services(
+                filters={"label": f"{LABEL}.instance={self.instance}"}
             )
-            for s in services
-        }
-        ids = list(self._services)
-        tasks = self.client.api.tasks(filters={"service": ids}) if ids else []
+            self._services = {
+                s["ID"]: (
+                    s["Spec"]["Labels"][f"{LABEL}.queue"],
+                    int(s["Spec"].get("Mode", {}).get("Replicated", {}).get("Replicas", 0)),
+                )
+                for s in services
+            }
+            ids = list(self._services)
+            try:
+                tasks = self.client.api.tasks(filters={"service": ids}) if ids else []
+                break
+            except docker.errors.NotFound:  # a service removed since (its queue went idle)
+                if attempt == 2:
+                    raise
         self._tasks = {t["ID"]: t for t in tasks if t.get("ServiceID") in self._services}
         self._read_at = time.monotonic()
 

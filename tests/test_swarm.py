@@ -161,51 +161,53 @@ def test_replicas_follow_the_load_and_a_replica_swarm_stops_drains_its_call(
         downscale_delay_s=0.5,
         idle_to_zero_s=2.0,
     )
-    stop = threading.Event()
-    loop = threading.Thread(target=c.orchestrator.run, args=(stop,))
     try:
-        service = c.load("tests/SwarmEcho", built["Echo"])
-        loop.start()
-        echo = brass.connect(f"{c.cluster.url}/services/{service}", api_key=c.key)
-        time.sleep(1)
-        assert c.backend.list() == []  # min 0: no replica before a call
-        futures = [echo.sleep.submit(1.0) for _ in range(6)]
-        peak = 0
-        while not all(f.done() for f in futures):
-            peak = max(peak, len([h for h in c.backend.list() if not h.draining]))
-            time.sleep(0.1)
-        assert all(f.result(1) >= 1.0 for f in futures)
-        assert peak == 2
-        wait_for(lambda: c.backend.list() == [], timeout_s=90, what="back to zero replicas")
-    finally:
-        stop.set()
-        loop.join(120)
+        stop = threading.Event()
+        loop = threading.Thread(target=c.orchestrator.run, args=(stop,))
+        try:
+            service = c.load("tests/SwarmEcho", built["Echo"])
+            loop.start()
+            echo = brass.connect(f"{c.cluster.url}/services/{service}", api_key=c.key)
+            time.sleep(1)
+            assert c.backend.list() == []  # min 0: no replica before a call
+            futures = [echo.sleep.submit(1.0) for _ in range(6)]
+            peak = 0
+            while not all(f.done() for f in futures):
+                peak = max(peak, len([h for h in c.backend.list() if not h.draining]))
+                time.sleep(0.1)
+            assert all(f.result(1) >= 1.0 for f in futures)
+            assert peak == 2
+            wait_for(lambda: c.backend.list() == [], timeout_s=90, what="back to zero replicas")
+        finally:
+            stop.set()
+            loop.join(120)
 
-    # Stepped by hand now (the loop's shutdown removed the service; a call makes it again):
-    # a replica with a call in flight, and Swarm told to stop it.
-    future = echo.sleep.submit(3.0)
-    c.step_until(
-        lambda: any(w.beat.get("call") for w in _ready(c, service)),
-        "the call to start on a replica",
-        timeout_s=120,
-    )
-    (worker,) = _ready(c, service)
-    c.backend.scale(service, 0, None)  # as Swarm picking this replica to stop
-    c.step_until(
-        lambda: worker in c.orchestrator.queues[service].draining,
-        "the replica to drain",
-        timeout_s=30,
-    )
-    assert future.result(60) >= 3.0
-    records = [
-        c.cluster.redis.hgetall(k)
-        for k in c.cluster.redis.scan_iter("brass:call:*")
-        if c.cluster.redis.hget(k, "method") == b"sleep"
-    ]
-    assert sorted(r[b"attempt"] for r in records) == [b"1"] * 7  # none redelivered
-    wait_for(lambda: not c.backend.alive(worker.handle), timeout_s=60, what="the drained exit")
-    assert c.backend.exit_code(worker.handle) == 0
-    c.close()
+        # Stepped by hand now (the loop's shutdown removed the service; a call makes it again):
+        # a replica with a call in flight, and Swarm told to stop it.
+        future = echo.sleep.submit(3.0)
+        c.step_until(
+            lambda: any(w.beat.get("call") for w in _ready(c, service)),
+            "the call to start on a replica",
+            timeout_s=120,
+        )
+        (worker,) = _ready(c, service)
+        c.backend.scale(service, 0, None)  # as Swarm picking this replica to stop
+        c.step_until(
+            lambda: worker in c.orchestrator.queues[service].draining,
+            "the replica to drain",
+            timeout_s=30,
+        )
+        assert future.result(60) >= 3.0
+        records = [
+            c.cluster.redis.hgetall(k)
+            for k in c.cluster.redis.scan_iter("brass:call:*")
+            if c.cluster.redis.hget(k, "method") == b"sleep"
+        ]
+        assert sorted(r[b"attempt"] for r in records) == [b"1"] * 7  # none redelivered
+        wait_for(lambda: not c.backend.alive(worker.handle), timeout_s=60, what="the drained exit")
+        assert c.backend.exit_code(worker.handle) == 0
+    finally:
+        c.close()  # a failure above must not leave its gateway and Valkey running
     _assert_nothing_left(c.backend)
 
 
