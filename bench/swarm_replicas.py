@@ -1,15 +1,17 @@
 """Swarm replicas: ``forwardKinematics`` throughput with 1, 2 and 4 replicas of a CPU-limited
 worker (each replica standing for a worker host), against linear scaling.
 
-    python bench/swarm_replicas.py [--cpus 0.12] [--seconds 10]
+    python bench/swarm_replicas.py [--cpus 0.08] [--per-replica 32] [--seconds 10]
 
 Makes a one-node swarm if the engine is in none (and leaves it after), builds (or reuses) the
 Kinematics image, starts a Valkey with a Unix socket, a gateway, and an orchestrator over the
-Swarm backend. For each count the queue's maximum is set to N, ``wrk``'s load (``4 N``
-connections) has the orchestrator scale the service to N, and once N replicas are ready it is
-measured for ``--seconds``. Each replica is limited to ``--cpus`` of a core, so the replicas,
-not the gateway, Valkey or ``wrk`` (which share this machine's cores), bound the throughput; the
-ratio to ``N x`` the one-replica rate is the figure.
+Swarm backend. For each count the queue's maximum is set to N, ``wrk``'s load (``32 N``
+connections: a throttled replica stalls for the rest of its CFS period, and fewer
+connections cannot keep it busy when it runs) has the orchestrator scale the service to N,
+and once N replicas are ready it is measured for ``--seconds``. Each replica is limited to
+``--cpus`` of a core, so the replicas, not the gateway, Valkey or ``wrk`` (which share this
+machine's cores), bound the throughput; the ratio to ``N x`` the one-replica rate is the
+figure.
 """
 
 from __future__ import annotations
@@ -59,7 +61,7 @@ def ensure_swarm(client: object) -> bool:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cpus", type=float, default=0.12, help="CPU limit of one replica")
+    parser.add_argument("--cpus", type=float, default=0.08, help="CPU limit of one replica")
     parser.add_argument("--seconds", type=int, default=10)
     parser.add_argument("--counts", default="1,2,4")
     parser.add_argument("--per-replica", type=int, default=4, help="wrk connections per replica")
