@@ -304,7 +304,7 @@ class PooledLink:
     def __init__(self, url: str, max_connections: int) -> None:
         self.redis: Any = valkey.connect_async(url, max_connections=max_connections, protocol=2)
         self.redis.response_callbacks = {}  # its own: raw replies
-        self.cluster = valkey.is_cluster(url)
+        self.cluster = valkey.kind(url) == valkey.CLUSTER
 
     async def execute(
         self, commands: Sequence[Command], raise_on_error: bool = True, block_s: float = 0.0
@@ -489,7 +489,7 @@ class PooledSyncLink:
     def __init__(self, url: str) -> None:
         self.redis: Any = valkey.connect(url, protocol=2)
         self.redis.response_callbacks = {}  # its own: raw replies
-        self.cluster = valkey.is_cluster(url)
+        self.cluster = valkey.kind(url) == valkey.CLUSTER
 
     def execute(
         self, commands: Sequence[Command], raise_on_error: bool = True, block_s: float = 0.0

@@ -185,7 +185,11 @@ class Settings:
                 valkey.parse(self.redis_url)
             except ValueError as exc:
                 raise SettingsError(f"BRASS_REDIS_URL: {exc}") from None
-        if self.replica_acks > 0 and valkey.is_cluster(self.redis_url):
+        if self.replica_acks < -1:
+            raise SettingsError(
+                f"BRASS_REPLICA_ACKS={self.replica_acks}: must be -1 (automatic), 0 or more"
+            )
+        if self.replica_acks > 0 and valkey.kind(self.redis_url) == valkey.CLUSTER:
             raise SettingsError(
                 "BRASS_REPLICA_ACKS: waiting for replicas is not supported on a Cluster URL"
             )
@@ -198,7 +202,7 @@ class Settings:
         """``replica_acks``, with -1 resolved for this ``redis_url``."""
         if self.replica_acks >= 0:
             return self.replica_acks
-        return 1 if self.redis_url.startswith("redis+sentinel:") else 0
+        return 1 if valkey.kind(self.redis_url) == valkey.SENTINEL else 0
 
     def replace(self, **changes: Any) -> Settings:
         return dataclasses.replace(self, **changes)

@@ -30,7 +30,7 @@ __all__ = [
     "connect",
     "connect_async",
     "data_nodes",
-    "is_cluster",
+    "kind",
     "node_client",
     "parse",
     "with_user",
@@ -82,13 +82,12 @@ def _hosts(netloc: str, url: str) -> tuple[tuple[str, int], ...]:
 
 
 def _safe(url: str) -> str:
-    """``url`` with its password hidden, for messages."""
+    """``url`` with its password and options (``sentinel_password``) hidden, for messages."""
     scheme, _, rest = url.partition("://")
+    rest, question, _ = rest.partition("?")
     userinfo, at, hosts = rest.rpartition("@")
-    if not at:
-        return url
     user = userinfo.partition(":")[0]
-    return f"{scheme}://{user}:***@{hosts}"
+    return f"{scheme}://" + (f"{user}:***@" if at else "") + hosts + ("?***" if question else "")
 
 
 def parse(url: str) -> Where:
@@ -135,10 +134,10 @@ def parse(url: str) -> Where:
     )
 
 
-def is_cluster(url: str) -> bool:
-    """Whether ``url`` names a Valkey Cluster (whose keys of one batch may be on several
-    nodes)."""
-    return url.partition("://")[0].lower() == "redis+cluster"
+def kind(url: str) -> str:
+    """``SERVER``, ``SENTINEL`` or ``CLUSTER``, from ``url``'s scheme alone (``SERVER`` for
+    an empty or unknown one: ``parse`` says what is wrong with those)."""
+    return _SCHEMES.get(url.partition("://")[0].lower(), SERVER)
 
 
 def with_user(url: str, user: str, password: str) -> str:

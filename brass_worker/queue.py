@@ -120,7 +120,7 @@ class QueueOps:
         self._start = redis.register_script(p.START_SCRIPT)
         #: On one primary the result and the entry's ack go in one script, so an entry never
         #: goes without its result; a Cluster has them on different slots.
-        self._acks_apart = valkey.is_cluster(settings.redis_url)
+        self._acks_apart = valkey.kind(settings.redis_url) == valkey.CLUSTER
         self._finish = redis.register_script(
             p.FINISH_SCRIPT if self._acks_apart else p.FINISH_ACK_SCRIPT
         )

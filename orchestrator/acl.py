@@ -66,7 +66,7 @@ def _ensure_user(clients: list[Any], admin_url: str, user: str, rules: list[str]
 
 def _once(redis: Any, admin_url: str, user: str, rules: list[str]) -> str:
     """``_ensure_user`` with clients of every data server, made for this once."""
-    if valkey.parse(admin_url).kind == valkey.SERVER:
+    if valkey.kind(admin_url) == valkey.SERVER:
         return _ensure_user([redis], admin_url, user, rules)
     clients = [valkey.node_client(admin_url, a) for a in valkey.data_nodes(admin_url)]
     try:
@@ -95,7 +95,7 @@ class AclUsers:
         self.redis = redis
         self.admin_url = admin_url
         #: Whether there are several data servers (Sentinel, Cluster), each a client here.
-        self.several = valkey.parse(admin_url).kind != valkey.SERVER
+        self.several = valkey.kind(admin_url) != valkey.SERVER
         self._nodes: dict[tuple[str, int], Any] = {}
         self._made: dict[str, list[str]] = {}
 

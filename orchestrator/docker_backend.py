@@ -129,7 +129,7 @@ def socket_url(url: str, socket: Path) -> str:
 def refuse_several_servers(settings: Settings, backend: str) -> None:
     """Workers that reach Valkey through its socket reach one server: a Sentinel or Cluster
     URL names several, over TCP."""
-    if settings.redis_url and valkey.parse(settings.redis_url).kind != valkey.SERVER:
+    if valkey.kind(settings.redis_url) != valkey.SERVER:
         raise ValueError(
             f"{backend}'s workers reach Valkey through its Unix socket, one server: with a "
             "Sentinel or Cluster BRASS_REDIS_URL use the Swarm backend with "

@@ -163,6 +163,12 @@ def test_a_cluster_url_that_is_wrong_is_refused_by_name():
         Settings(redis_url="redis+sentinel://127.0.0.1:26379")
     with pytest.raises(ValueError, match="waiting for replicas is not supported on a Cluster"):
         Settings(redis_url="redis+cluster://a:1", replica_acks=1)
+    with pytest.raises(ValueError, match="BRASS_REPLICA_ACKS=-2: must be -1"):
+        Settings(replica_acks=-2)
+    # Messages hide the password and the options (a Sentinel password may be one).
+    with pytest.raises(ValueError, match="name the primary") as refused:
+        Settings(redis_url="redis+sentinel://u:secret@a:1?sentinel_password=other")
+    assert "secret" not in str(refused.value) and "other" not in str(refused.value)
     assert Settings(redis_url="redis+sentinel://a:1/m").wanted_replica_acks() == 1
     assert Settings(redis_url="redis://a:1").wanted_replica_acks() == 0
     assert valkey.with_user("redis+sentinel://x:y@a:1,b:2/m", "u", "p/q") == (
