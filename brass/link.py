@@ -53,7 +53,17 @@ Command = Sequence[Any]
 #: The redis-py errors that mean Valkey is out of reach for now, and a command may be tried
 #: again: a lost connection, or a reply that never came (``TimeoutError``, not a
 #: ``ConnectionError``: a network partition drops packets rather than refusing them).
-VALKEY_AWAY = (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError)
+#: On a Cluster, a node down (until its replica takes over, or it is back) is the same:
+#: ``CLUSTERDOWN``, ``TRYAGAIN``, a slot no node serves now, or (newer redis-py) no node
+#: reached at all.
+VALKEY_AWAY: tuple[type[Exception], ...] = (
+    redis.exceptions.ConnectionError,
+    redis.exceptions.TimeoutError,
+    redis.exceptions.ClusterDownError,
+    redis.exceptions.TryAgainError,
+    redis.exceptions.SlotNotCoveredError,
+    *filter(None, [getattr(redis.exceptions, "RedisClusterUnreachableError", None)]),
+)
 
 
 class Batch:

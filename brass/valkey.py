@@ -219,7 +219,7 @@ def data_nodes(url: str) -> list[tuple[str, int]]:
         replicas = sentinel.discover_slaves(where.primary)
         for client in sentinel.sentinels:
             client.close()
-        return [primary, *replicas]
+        return [primary, *((str(host), int(port)) for host, port in replicas)]
     client = connect(url, socket_timeout=_SOCKET_TIMEOUT_S)
     try:
         return [(node.host, node.port) for node in client.get_nodes()]

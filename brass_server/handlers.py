@@ -12,7 +12,6 @@ import time
 import traceback
 from typing import Any
 
-import redis.exceptions
 import tornado.web
 
 from brass import codecs, core, ros
@@ -36,6 +35,7 @@ from brass.errors import (
     UnsupportedFormat,
 )
 from brass.keys import ANONYMOUS, Principal
+from brass.link import VALKEY_AWAY
 from brass.names import is_digits, parse_ref
 from brass.spec import MethodSpec, ServiceSpec
 from brass_server.gateway import Gateway
@@ -249,7 +249,7 @@ class BaseHandler(StreamedBody, Formats, tornado.web.RequestHandler):
     def log_exception(self, typ: Any, value: Any, tb: Any) -> None:
         if isinstance(value, BrassError):
             return  # a client's mistake, answered in the body; not a server fault
-        if isinstance(value, redis.exceptions.ConnectionError | redis.exceptions.TimeoutError):
+        if isinstance(value, VALKEY_AWAY):
             log.warning("%s %s: Valkey is away: %s", self.request.method, self.request.path, value)
             return
         super().log_exception(typ, value, tb)
@@ -262,7 +262,7 @@ def error_for(exc: BaseException | None, debug: bool) -> BrassError:
     """What a request that raised ``exc`` answers: its own error if it is a ``BrassError``."""
     if isinstance(exc, BrassError):
         return exc
-    if isinstance(exc, redis.exceptions.ConnectionError | redis.exceptions.TimeoutError):
+    if isinstance(exc, VALKEY_AWAY):
         return StoreUnavailable(
             "the gateway cannot reach Valkey (restarting?); try again in a moment",
             retry_after_s=1,

@@ -22,13 +22,13 @@ import time
 from email.utils import formatdate
 from typing import Any
 
-import redis.exceptions
 import tornado.httputil
 import tornado.iostream
 import tornado.web
 
 from brass.errors import BrassError, InputError
 from brass.keys import ANONYMOUS, Principal
+from brass.link import VALKEY_AWAY
 from brass.names import is_digits
 from brass_server.gateway import Gateway
 from brass_server.handlers import CallLogic, error_for, send_error
@@ -204,7 +204,7 @@ def _log_failure(exchange: CallExchange, exc: BaseException) -> None:
     if isinstance(exc, BrassError):
         return
     request = exchange.request
-    if isinstance(exc, redis.exceptions.ConnectionError | redis.exceptions.TimeoutError):
+    if isinstance(exc, VALKEY_AWAY):
         log.warning("%s %s: Valkey is away: %s", request.method, request.path, exc)
         return
     log.error("uncaught exception %s %s", request.method, request.uri, exc_info=exc)

@@ -30,19 +30,23 @@ log = logging.getLogger("brass.orchestrator")
 _warned = False
 
 
-def _on_every_node(clients: list[Any], *command: Any) -> None:
+def _on_every_node(clients: list[Any], *command: Any) -> set[str]:
     """Run ``command`` on each data server: ACL users are not replicated, and a replica may
     become the primary. A server that cannot be reached is skipped with a warning (its users
-    are made when it is back: ``AclUsers.identity`` changes), unless none can."""
+    are made when it is back: ``AclUsers.identity`` changes), unless none can. Returns the
+    addresses skipped."""
     failed: list[Exception] = []
+    skipped = set()
     for client in clients:
         try:
             client.execute_command(*command)
         except VALKEY_AWAY as exc:
             failed.append(exc)
+            skipped.add(_where(client))
             log.warning("Valkey at %s is out of reach; its users are made later", _where(client))
     if failed and len(failed) == len(clients):
         raise failed[0]
+    return skipped
 
 
 def _where(client: Any) -> str:
@@ -51,26 +55,29 @@ def _where(client: Any) -> str:
     return f"{kwargs.get('host', '?')}:{kwargs.get('port', '?')}"
 
 
-def _ensure_user(clients: list[Any], admin_url: str, user: str, rules: list[str]) -> str:
+def _ensure_user(
+    clients: list[Any], admin_url: str, user: str, rules: list[str]
+) -> tuple[str, set[str]]:
+    """The URL ``user`` connects with, and the servers skipped making it."""
     global _warned
     secret = unquote(urlsplit(admin_url).password or "")
     if not secret:
         if not _warned:
             log.warning("Valkey has no password: gateways and workers get full access to it")
             _warned = True
-        return admin_url
+        return admin_url, set()
     password = hmac.new(secret.encode(), user.encode(), hashlib.sha256).hexdigest()
-    _on_every_node(clients, "ACL", "SETUSER", user, *rules, f">{password}")
-    return with_user(admin_url, user, password)
+    skipped = _on_every_node(clients, "ACL", "SETUSER", user, *rules, f">{password}")
+    return with_user(admin_url, user, password), skipped
 
 
 def _once(redis: Any, admin_url: str, user: str, rules: list[str]) -> str:
     """``_ensure_user`` with clients of every data server, made for this once."""
     if valkey.kind(admin_url) == valkey.SERVER:
-        return _ensure_user([redis], admin_url, user, rules)
+        return _ensure_user([redis], admin_url, user, rules)[0]
     clients = [valkey.node_client(admin_url, a) for a in valkey.data_nodes(admin_url)]
     try:
-        return _ensure_user(clients, admin_url, user, rules)
+        return _ensure_user(clients, admin_url, user, rules)[0]
     finally:
         for client in clients:
             client.close()
@@ -98,6 +105,7 @@ class AclUsers:
         self.several = valkey.kind(admin_url) != valkey.SERVER
         self._nodes: dict[tuple[str, int], Any] = {}
         self._made: dict[str, list[str]] = {}
+        self._away: set[str] = set()  # the servers the last ``identity`` found away
 
     def _clients(self) -> list[Any]:
         if not self.several:
@@ -114,15 +122,17 @@ class AclUsers:
         if not self.several:
             return str(self.redis.info("server").get("run_id", ""))
         seen = []
+        self._away = set()
         for client in self._clients():
             try:
                 seen.append(f"{_where(client)}={client.info('server').get('run_id', '')}")
             except VALKEY_AWAY:
+                self._away.add(_where(client))
                 seen.append(f"{_where(client)}=away")
         return " ".join(sorted(seen))
 
     def _ensure(self, user: str, rules: list[str]) -> str:
-        url = _ensure_user(self._clients(), self.admin_url, user, rules)
+        url, _ = _ensure_user(self._clients(), self.admin_url, user, rules)
         self._made[user] = rules
         return url
 
@@ -135,10 +145,16 @@ class AclUsers:
         """The URL gateways connect with (their user made or refreshed)."""
         return self._ensure(p.GATEWAY_USER, p.gateway_acl_rules())
 
-    def restore(self) -> None:
+    def restore(self) -> bool:
+        """Make every user again on every server; whether that is done, but for the servers
+        the last ``identity`` found away (their return changes it again). A server skipped
+        that was there (a connection dropped: Sentinel drops the clients of a server it
+        turns into a replica) means: not done, try again."""
         clients = self._clients()
+        skipped: set[str] = set()
         for user, rules in self._made.items():
-            _ensure_user(clients, self.admin_url, user, rules)
+            skipped |= _ensure_user(clients, self.admin_url, user, rules)[1]
+        return skipped <= self._away
 
     def close(self) -> None:
         for client in self._nodes.values():

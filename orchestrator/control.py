@@ -224,7 +224,8 @@ class Orchestrator:
         identity = self.users.identity()
         if self._run_id and identity != self._run_id:
             log.warning("Valkey's servers changed (%s): restoring its users", identity)
-            self.users.restore()
+            if not self.users.restore():
+                return  # a server there was skipped: again at the next check
         self._run_id = identity
 
     # --- one step -------------------------------------------------------------------------

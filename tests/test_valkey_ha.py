@@ -20,6 +20,7 @@ from brass import protocol as p
 from brass import valkey
 from brass.link import PooledSyncLink, _runs
 from brass.settings import Settings
+from orchestrator.acl import AclUsers
 from orchestrator.control import Orchestrator
 from orchestrator.embedded import EmbeddedCluster, EmbeddedSentinels
 from orchestrator.process import ProcessBackend
@@ -176,6 +177,69 @@ def test_a_cluster_url_that_is_wrong_is_refused_by_name():
     )
 
 
+def test_a_cluster_node_down_is_503_not_500_and_gets_its_users_back(tmp_path: Path):
+    ha = EmbeddedCluster(tmp_path / "valkey", primaries=3, password=_password()).start()
+    gateway = None
+    try:
+        gateway = Cluster(ha, tmp_path / "data")
+        admin = valkey.connect(ha.url)
+        users = AclUsers(admin, ha.url)
+        users.gateway()
+        ids = [f"{i:024x}" for i in range(12)]  # call ids whose keys spread over the nodes
+
+        def answers() -> list[httpx.Response]:
+            # At once: redis-py's Cluster client retries a node that is down for seconds.
+            async def every() -> list[httpx.Response]:
+                async with httpx.AsyncClient(base_url=gateway.url, timeout=60) as client:
+                    return list(await asyncio.gather(*(client.get(f"/calls/{i}") for i in ids)))
+
+            return asyncio.run(every())
+
+        assert {a.status_code for a in answers()} == {404}
+        users.identity()
+        down = ha.servers[2]
+        down.kill()
+        # A server the last look found there, but out of reach now: restoring is not done.
+        assert not users.restore()
+        assert "=away" in users.identity()
+        assert users.restore()  # only a server known to be away skipped: done
+
+        # Calls on the node that is down, then (CLUSTERDOWN) on every node, are refused as
+        # "Valkey is away", with a retry time: never an internal error.
+        def refused() -> bool:
+            seen = answers()
+            for answer in seen:
+                assert answer.status_code in (404, 503), answer.text
+                if answer.status_code == 503:
+                    assert answer.headers["Retry-After"] == "1"
+                    assert answer.json()["error"]["type"], answer.text
+            return all(a.status_code == 503 for a in seen)
+
+        wait_for(refused, timeout_s=30, what="every call refused while the cluster is down")
+
+        # Back (its node file kept its slots), without users: made again once it is seen.
+        before = users.identity()
+        down.start()
+        wait_for(lambda: users.identity() != before, timeout_s=10, what="the node seen back")
+        assert users.restore()
+        node = redis.Redis.from_url(down.url)
+        try:
+            assert p.GATEWAY_USER.encode() in node.execute_command("ACL", "USERS")
+        finally:
+            node.close()
+        wait_for(
+            lambda: {a.status_code for a in answers()} == {404},
+            timeout_s=30,
+            what="the cluster serving again",
+        )
+        users.close()
+        admin.close()
+    finally:
+        if gateway is not None:
+            gateway.close()
+        ha.stop()
+
+
 @pytest.fixture(scope="module")
 def sentinel_system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, _System]]:
     root = tmp_path_factory.mktemp("valkey-sentinel")
@@ -277,18 +341,33 @@ def test_a_primary_killed_under_load_fails_over_and_no_accepted_call_is_lost(
     # replica, and the orchestrator makes its users again (ready for the next failover).
     back = ha.server_at(first[1]).start()
     node = redis.Redis.from_url(back.url)
+
+    def users() -> list[bytes]:
+        # Sentinel drops the normal clients of a server it makes a replica (CLIENT KILL TYPE
+        # normal after REPLICAOF), this test's connection among them: ask again.
+        try:
+            return list(node.execute_command("ACL", "USERS"))
+        except redis.ConnectionError:
+            return []
+
+    def replica_link() -> str | None:
+        try:
+            return node.info("replication").get("master_link_status")
+        except redis.ConnectionError:
+            return None
+
     try:
         wait_for(
-            lambda: node.info("replication").get("master_link_status") == "up",
+            lambda: replica_link() == "up",
             timeout_s=30,
             what="the restarted server to be a replica",
         )
         wait_for(
-            lambda: p.GATEWAY_USER.encode() in node.execute_command("ACL", "USERS"),
+            lambda: p.GATEWAY_USER.encode() in users(),
             timeout_s=10,
             what="its users made again",
         )
-        assert any(u.startswith(b"brass-w-") for u in node.execute_command("ACL", "USERS"))
+        assert any(u.startswith(b"brass-w-") for u in users())
     finally:
         node.close()
 
