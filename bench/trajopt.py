@@ -227,7 +227,11 @@ def sample(
     if raw:  # hard suite: seeds within one turn (a UR5's joints span two each way)
         lower, upper = np.maximum(lower, -np.pi), np.minimum(upper, np.pi)
     seed = rng.uniform(lower, upper)
-    solved = chain.inverse(target, seed, 1e-4, 1.0, 0.01, rng, position_only=True)
+    # Bounded by restarts, not time (the second never comes first): the same suite on any
+    # machine and under any load, since every draw after this one depends on its restarts.
+    solved = chain.inverse(
+        target, seed, 1e-4, 1.0, 1.0, rng, position_only=True, max_restarts=IK_RESTARTS
+    )
     if not solved.success:
         return None
     if not raw:
@@ -235,6 +239,10 @@ def sample(
     found = scene_.raw_distances(solved.joints)
     clear = found.obstacle_min >= CLEARANCE and found.self_min >= SELF_CLEARANCE
     return solved.joints if clear else None
+
+
+#: Restarts of a draw's IK (successes here take at most 6; a failure used 13-15 in 10 ms).
+IK_RESTARTS = 10
 
 
 def problems(per_scene: int, robots: list[str], hard: bool = False) -> list[dict[str, Any]]:

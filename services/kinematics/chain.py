@@ -169,13 +169,20 @@ class Chain:
         timeout_s: float,
         rng: np.random.Generator,
         position_only: bool = False,
+        max_restarts: int | None = None,
     ) -> IKResult:
-        """Joint values that put the tip at ``target``; the best found if time runs out."""
+        """Joint values that put the tip at ``target``; the best found if time runs out.
+        ``max_restarts`` also bounds the random restarts: with a ``timeout_s`` that does not
+        come first, the answer depends on ``rng`` alone, not on the machine's speed."""
         deadline = time.perf_counter() + timeout_s
         tolerances = (position_tolerance, orientation_tolerance)
         start = np.clip(self.middle if seed is None else seed, self.lower, self.upper)
         found, best = self._from_seed(target, start, tolerances, deadline, position_only)
+        restarts = 0
         while found is None and time.perf_counter() < deadline:
+            if max_restarts is not None and restarts >= max_restarts:
+                break
+            restarts += 1
             # Stalled: start again from a random configuration within the limits.
             restart = rng.uniform(self.sample_lower, self.sample_upper)
             found, again = self._from_seed(target, restart, tolerances, deadline, position_only)

@@ -168,6 +168,40 @@ def test_unreachable_targets_fail_promptly():
     assert chain.within_limits(result.joints)
 
 
+def test_ik_bounded_by_restarts_depends_on_its_seed_not_the_clock():
+    robot = _robot("Panda")
+    _, chain = robot.chain("arm")
+    far = np.eye(4)
+    far[:3, 3] = (3.0, 0.0, 0.5)  # never solved: every restart is used
+    calls = []
+    original = chain._from_seed
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return original(*args, **kwargs)
+
+    chain._from_seed = counted
+    try:
+        result = chain.inverse(
+            far, None, 1e-5, 1e-5, 10.0, np.random.default_rng(0), max_restarts=3
+        )
+    finally:
+        del chain._from_seed
+    assert not result.success and len(calls) == 1 + 3  # the first start and three restarts
+    rng = np.random.default_rng(5)
+    targets = [chain.forward(rng.uniform(chain.sample_lower, chain.sample_upper)) for _ in range(5)]
+    runs = [
+        [
+            chain.inverse(
+                t, None, 1e-5, 1e-5, 5.0, np.random.default_rng(i), max_restarts=10
+            ).joints
+            for i, t in enumerate(targets)
+        ]
+        for _ in range(2)
+    ]
+    assert all(np.array_equal(a, b) for a, b in zip(*runs, strict=True))
+
+
 def test_position_only_ik_ignores_orientation():
     robot = _robot("Panda")
     _, chain = robot.chain("arm")

@@ -553,6 +553,9 @@ class Planner:
             eps_rel=QP_TOLERANCE,
             polishing=False,
             max_iter=4000,
+            # A fixed interval: OSQP's default (0) sets it from a fraction of its measured
+            # setup time, so a plan would depend on the machine's load, not only its seed.
+            adaptive_rho_interval=25,
         )
         solution = solver.solve(raise_error=False)
         z = solution.x

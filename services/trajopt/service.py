@@ -46,6 +46,7 @@ Obstacle = Record(
 )
 MAX_OBSTACLES = 500
 IK_ATTEMPTS = 200  # inverse kinematics runs for a pose goal, until three are collision-free
+IK_RESTARTS = 10  # random restarts per run (a solution took at most 6 in the hard bench)
 
 
 @data_resource("robot", type="binary")
@@ -161,8 +162,17 @@ class Trajopt(Service):
                 if attempt and time.perf_counter() - started > time_limit_s / 4:
                     break
                 guess = start if attempt == 0 else None
+                # Bounded by restarts (the time only on a machine ten times slower), so
+                # the same seed gives the same goals under any load.
                 solved = chain.inverse(
-                    target, guess, 1e-5, 1e-5, 0.02, rng, position_only=position_only
+                    target,
+                    guess,
+                    1e-5,
+                    1e-5,
+                    0.2,
+                    rng,
+                    position_only=position_only,
+                    max_restarts=IK_RESTARTS,
                 )
                 if solved.success:
                     free = scene.colliding(solved.joints) is None
