@@ -70,7 +70,10 @@ class DockerCluster:
     """A Valkey with a password and a Unix socket, a gateway, and an orchestrator over the
     Docker backend (or the Swarm one) that the test steps by hand."""
 
-    def __init__(self, root: Path, backend: str = "docker", **settings: Any) -> None:
+    def __init__(
+        self, root: Path, backend: str = "docker", queue_wait_s: float = 5, **settings: Any
+    ) -> None:
+        """``queue_wait_s``: the gateway's, how long a call waits for a worker to take it."""
         from orchestrator.docker_backend import DockerBackend
         from orchestrator.swarm_backend import SwarmBackend
 
@@ -78,7 +81,7 @@ class DockerCluster:
         self.valkey = EmbeddedValkey(
             persist=False, password=secrets.token_hex(8), unix_socket=socket
         ).start()
-        self.cluster = Cluster(self.valkey, root / "data")
+        self.cluster = Cluster(self.valkey, root / "data", queue_wait_s=queue_wait_s)
         self.settings = Settings.from_env(
             {},
             redis_url=self.valkey.url,

@@ -55,7 +55,10 @@ def swarm(engine: Any) -> Iterator[None]:  # noqa: F811
 
 @pytest.fixture
 def swarm_cluster(swarm: None, built: dict[str, Any], tmp_path: Path) -> Iterator[DockerCluster]:  # noqa: F811
-    cluster = DockerCluster(tmp_path, backend="swarm")
+    # Swarm schedules a task before its container starts: a replica that fails at start
+    # fails later than a container would (seen past 5 s in CI), and the calls waiting for
+    # it must still be there to be failed with its reason.
+    cluster = DockerCluster(tmp_path, backend="swarm", queue_wait_s=20)
     yield cluster
     cluster.close()
     _assert_nothing_left(cluster.backend)
