@@ -215,6 +215,10 @@ def load(name: str) -> tuple[Robot, CollisionModel]:
     return robot, CollisionModel(robot.model, geometry, manipulator.joint_ids, disabled_pairs(srdf))
 
 
+#: Restarts of a draw's IK (successes here take at most 6; a failure used 13-15 in 10 ms).
+IK_RESTARTS = 10
+
+
 def sample(
     chain: Any, scene_: Scene, region: Region, rng: np.random.Generator, raw: bool
 ) -> np.ndarray | None:
@@ -239,10 +243,6 @@ def sample(
     found = scene_.raw_distances(solved.joints)
     clear = found.obstacle_min >= CLEARANCE and found.self_min >= SELF_CLEARANCE
     return solved.joints if clear else None
-
-
-#: Restarts of a draw's IK (successes here take at most 6; a failure used 13-15 in 10 ms).
-IK_RESTARTS = 10
 
 
 def problems(per_scene: int, robots: list[str], hard: bool = False) -> list[dict[str, Any]]:

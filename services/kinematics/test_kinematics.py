@@ -173,21 +173,14 @@ def test_ik_bounded_by_restarts_depends_on_its_seed_not_the_clock():
     _, chain = robot.chain("arm")
     far = np.eye(4)
     far[:3, 3] = (3.0, 0.0, 0.5)  # never solved: every restart is used
-    calls = []
-    original = chain._from_seed
-
-    def counted(*args, **kwargs):
-        calls.append(1)
-        return original(*args, **kwargs)
-
-    chain._from_seed = counted
-    try:
-        result = chain.inverse(
-            far, None, 1e-5, 1e-5, 10.0, np.random.default_rng(0), max_restarts=3
-        )
-    finally:
-        del chain._from_seed
-    assert not result.success and len(calls) == 1 + 3  # the first start and three restarts
+    used = np.random.default_rng(0)
+    result = chain.inverse(far, None, 1e-5, 1e-5, 10.0, used, max_restarts=3)
+    assert not result.success
+    # Three restarts drew three random starts from the generator, and no more.
+    expected = np.random.default_rng(0)
+    for _ in range(3):
+        expected.uniform(chain.sample_lower, chain.sample_upper)
+    assert used.bit_generator.state == expected.bit_generator.state
     rng = np.random.default_rng(5)
     targets = [chain.forward(rng.uniform(chain.sample_lower, chain.sample_upper)) for _ in range(5)]
     runs = [
