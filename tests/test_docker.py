@@ -133,8 +133,11 @@ class DockerCluster:
         return wait_for(stepped, timeout_s, what)
 
     def containers(self) -> list[Any]:
+        # ignore_removed, as the backend's own listing: the SDK inspects each container it
+        # lists, and the orchestrator may remove one in between.
         return self.backend.client.containers.list(
-            filters={"label": [f"io.brass.instance={self.backend.instance}"]}
+            filters={"label": [f"io.brass.instance={self.backend.instance}"]},
+            ignore_removed=True,
         )
 
     def close(self) -> None:
@@ -143,7 +146,9 @@ class DockerCluster:
         try:
             self.orchestrator.shutdown()
             for container in self.backend.client.containers.list(
-                all=True, filters={"label": [f"io.brass.instance={self.backend.instance}"]}
+                all=True,
+                filters={"label": [f"io.brass.instance={self.backend.instance}"]},
+                ignore_removed=True,
             ):
                 # The backend's own stop threads may be removing it at the same moment.
                 with contextlib.suppress(docker.errors.NotFound, docker.errors.APIError):
