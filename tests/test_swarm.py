@@ -16,6 +16,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import docker.errors
 import numpy as np
 import pytest
 
@@ -237,11 +238,15 @@ def test_a_replica_that_cannot_start_fails_its_calls_clearly_with_its_log_kept(
         # Known now: refused before it is queued.
         again = c.cluster.post(broken, "echo", {"value": 2})
         assert again.status_code == 502
-        # Swarm would restart the failed replica at once; the back-off holds it at zero.
-        service = c.backend.client.services.get(c.backend.service_name(broken))
 
+        # Swarm would restart the failed replica at once; the back-off holds it at zero.
         def replicas() -> int:
-            service.reload()
+            # Read by name each time: a service scaled to zero whose task has ended is
+            # removed (``_remove_idle``), and made again for the retry.
+            try:
+                service = c.backend.client.services.get(c.backend.service_name(broken))
+            except docker.errors.NotFound:
+                return 0
             return int(service.attrs["Spec"]["Mode"]["Replicated"]["Replicas"])
 
         wait_for(lambda: replicas() == 0, timeout_s=10, what="no replica while backing off")
