@@ -75,6 +75,9 @@ class Chain:
         self.sample_upper = np.where(self.continuous, np.pi, self.upper)
         self.middle = (self.sample_lower + self.sample_upper) / 2
         self._build_batch_chain()
+        self.revolute = np.zeros(self.size, dtype=bool)
+        for _, kind, _, column in self._steps:
+            self.revolute[column] = kind == "R"
 
     # --- configurations -----------------------------------------------------------------
 
@@ -89,6 +92,18 @@ class Chain:
             q[self.idx_q[self.continuous]] = np.cos(angles)
             q[self.idx_q[self.continuous] + 1] = np.sin(angles)
         return q
+
+    def nearest_turns(self, values: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """``values`` with each revolute joint turned by whole turns to the value nearest
+        ``reference`` within its limits: the same placement of every link. (A UR5's joints
+        span two turns each way, so an IK solution may lie turns away from where it starts.)"""
+        out = np.array(values, dtype=float)
+        for i in np.flatnonzero(self.revolute):
+            base = out[i] + 2 * math.pi * round((reference[i] - out[i]) / (2 * math.pi))
+            options = [out[i]] + [base + 2 * math.pi * turn for turn in (0, -1, 1)]
+            inside = [v for v in options if self.lower[i] - 1e-9 <= v <= self.upper[i] + 1e-9]
+            out[i] = min(inside, key=lambda v: abs(v - reference[i]))
+        return out
 
     def within_limits(self, values: np.ndarray, slack: float = 1e-9) -> bool:
         return bool(np.all(values >= self.lower - slack) and np.all(values <= self.upper + slack))

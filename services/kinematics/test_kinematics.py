@@ -195,6 +195,42 @@ def test_ik_bounded_by_restarts_depends_on_its_seed_not_the_clock():
     assert all(np.array_equal(a, b) for a, b in zip(*runs, strict=True))
 
 
+def test_whole_turns_bring_a_solution_nearest_the_reference_with_the_same_pose():
+    """A UR5's joints span two turns each way (its elbow one): a configuration a turn or two
+    away on several joints comes back within half a turn of the reference where the limits
+    allow, the elbow stays, and the tip does not move."""
+    robot = _robot("UR5")
+    _, chain = robot.chain("arm")
+    assert chain.revolute.all()
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        reference = rng.uniform(-np.pi, np.pi, chain.size)
+        values = np.clip(
+            reference
+            + rng.uniform(-0.5, 0.5, chain.size)
+            + 2 * np.pi * rng.integers(-1, 2, chain.size),
+            chain.lower,
+            chain.upper,
+        )
+        turned = chain.nearest_turns(values, reference)
+        assert chain.within_limits(turned)
+        np.testing.assert_allclose(chain.forward(turned), chain.forward(values), atol=1e-9)
+        steps = np.abs(turned - reference)
+        wide = chain.upper - chain.lower >= 4 * np.pi - 1e-9
+        assert (steps[wide] <= np.pi + 1e-9).all()
+        # Each joint moved by whole turns only, and never farther from the reference.
+        turns = (turned - values) / (2 * np.pi)
+        np.testing.assert_allclose(turns, np.round(turns), atol=1e-9)
+        assert (steps <= np.abs(values - reference) + 1e-9).all()
+    # Prismatic joints are never turned.
+    _, point = Robot(str(recipe.HERE / "planar" / "PointRobot.urdf")).chain("arm")
+    assert not point.revolute.any()
+    np.testing.assert_array_equal(
+        point.nearest_turns(np.full(point.size, 0.3), np.full(point.size, 7.0)),
+        np.full(point.size, 0.3),
+    )
+
+
 def test_position_only_ik_ignores_orientation():
     robot = _robot("Panda")
     _, chain = robot.chain("arm")

@@ -461,8 +461,8 @@ class Scene:
         along = normal @ linear
         moves_a = support[self.joint_a[near]]
         moves_b = support[self.joint_b[near]]
-        grad_a = (along + np.cross(point_a, normal) @ angular) * moves_a
-        grad_b = (along + np.cross(point_b, normal) @ angular) * moves_b
+        grad_a = (along + _cross(point_a, normal) @ angular) * moves_a
+        grad_b = (along + _cross(point_b, normal) @ angular) * moves_b
         out: np.ndarray = grad_b - grad_a
         return out
 
@@ -616,3 +616,13 @@ class Scene:
             stack.append((sm, s1, mid, qb, dm, db, depth + 1))
             stack.append((s0, sm, qa, mid, da, dm, depth + 1))
         return not contacts, smallest, sorted(set(contacts))
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise a x b of (n, 3) arrays: np.cross costs ~100 us a call in its axis handling,
+    more than the rest of a gradient here."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out

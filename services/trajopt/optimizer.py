@@ -8,7 +8,7 @@ and at points between waypoints (q_t + s (q_{t+1} - q_t)), where m is the safety
 least MIN_AIM (a path that only grazes cannot be proven; the status still measures the margin
 asked for); a pose goal enters as the l1 norm of the pose error. Both are made exact by the
 l1 penalty method: each convex subproblem linearises sd (through the witness points'
-Jacobians) and the pose error, adds a box trust region, and is solved as a sparse QP by OSQP;
+Jacobians) and the pose error, adds a box trust region, and is solved as a sparse QP by Clarabel;
 a step is accepted when the true merit improves by at least a quarter of what the model
 promised (the box then grows), else the box shrinks. When the steps stop paying, the penalty
 grows tenfold until every penalty is satisfied.
@@ -35,8 +35,8 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 
+import clarabel
 import numpy as np
-import osqp
 import pinocchio as pin
 import scipy.sparse as sp
 from collision import Scene
@@ -63,8 +63,22 @@ VIA_POINT_TRIES = 5
 VIA_POINT_CANDIDATES = 24  # random via points scored for each of the later initialisations
 SWEEP_PIECES = 4  # swept-volume terms per segment that failed a proof
 STALL_FRACTION = 0.8  # grow the penalty only while each growth cuts the violation by 20%
-QP_TOLERANCE = 1e-4  # OSQP's absolute and relative tolerances (1e-5: 1.5x slower, no better)
-_INFINITY = 1e20
+QP_TOLERANCE = 1e-7  # Clarabel's gap and feasibility tolerances (its defaults are 1e-8)
+
+
+def _qp_settings() -> clarabel.DefaultSettings:
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = QP_TOLERANCE
+    settings.max_iter = 100
+    return settings
+
+
+# Clarabel, an interior-point solver: 10-15 iterations per subproblem whatever the penalty,
+# where OSQP's first-order steps took a median of 1,100 (and up to its 4,000) at the large
+# penalties of a hard scene; 3.5x less time per subproblem there, and more accurate steps.
+_QP = _qp_settings()
+_QP_SOLVED = ("Solved", "AlmostSolved")
 
 # What a plan's status says: one word each (``PlanResult.detail`` says more).
 CONVERGED = "converged"  # at the goal, proven collision-free, the margin kept everywhere
@@ -478,8 +492,9 @@ class Planner:
         P = sp.block_diag([2 * self.smooth_free, sp.csc_matrix((m + pose_rows, m + pose_rows))])
         q = np.concatenate([gradient_smooth, np.full(m + pose_rows, penalty)])
 
+        # Constraints as rows of A z >= lower; the step's upper bounds are added at the end.
         blocks_rows, blocks_cols, blocks_vals = [], [], []
-        lower_bounds, upper_bounds = [], []
+        lower_bounds = []
         row = 0
         # Step bounds: joint limits and the trust box.
         x_free = x[1 : 1 + free].reshape(-1)
@@ -491,7 +506,6 @@ class Planner:
         blocks_cols.append(np.arange(n_step))
         blocks_vals.append(np.ones(n_step))
         lower_bounds.append(step_low)
-        upper_bounds.append(step_high)
         row += n_step
         # Slacks are non-negative.
         slack_count = m + pose_rows
@@ -499,7 +513,6 @@ class Planner:
         blocks_cols.append(n_step + np.arange(slack_count))
         blocks_vals.append(np.ones(slack_count))
         lower_bounds.append(np.zeros(slack_count))
-        upper_bounds.append(np.full(slack_count, _INFINITY))
         row += slack_count
         # Hinges: slack_c + g_c . ((1 - s) d_first + s d_second) >= margin - sd_c.
         if m:
@@ -518,7 +531,6 @@ class Planner:
             blocks_cols.append(n_step + np.arange(m))
             blocks_vals.append(np.ones(m))
             lower_bounds.append(self.aim - terms.sd)
-            upper_bounds.append(np.full(m, _INFINITY))
             row += m
         if pose_rows:
             # u >= h + dh d_T and u >= -(h + dh d_T): u - dh d_T >= h, u + dh d_T >= -h
@@ -532,34 +544,24 @@ class Planner:
                 blocks_cols.append(n_step + m + np.arange(pose_rows))
                 blocks_vals.append(np.ones(pose_rows))
                 lower_bounds.append(h if sign < 0 else -h)
-                upper_bounds.append(np.full(pose_rows, _INFINITY))
                 row += pose_rows
-        A = sp.csc_matrix(
+        # Clarabel's form: G z + s = h with s >= 0, i.e. -A z <= -lower and d <= step_high.
+        blocks_rows.append(row + np.arange(n_step))
+        blocks_cols.append(np.arange(n_step))
+        blocks_vals.append(np.full(n_step, -1.0))
+        G = sp.csc_matrix(
             (
-                np.concatenate(blocks_vals),
+                -np.concatenate(blocks_vals),
                 (np.concatenate(blocks_rows), np.concatenate(blocks_cols)),
             ),
-            shape=(row, n),
+            shape=(row + n_step, n),
         )
-        solver = osqp.OSQP()
-        solver.setup(
-            sp.triu(P).tocsc(),
-            q,
-            A,
-            np.concatenate(lower_bounds),
-            np.concatenate(upper_bounds),
-            verbose=False,
-            eps_abs=QP_TOLERANCE,
-            eps_rel=QP_TOLERANCE,
-            polishing=False,
-            max_iter=4000,
-            # A fixed interval: OSQP's default (0) sets it from a fraction of its measured
-            # setup time, so a plan would depend on the machine's load, not only its seed.
-            adaptive_rho_interval=25,
-        )
-        solution = solver.solve(raise_error=False)
-        z = solution.x
-        if z is None or not np.all(np.isfinite(z)):
+        bounds = -np.concatenate([*lower_bounds, -step_high])
+        solution = clarabel.DefaultSolver(
+            sp.triu(P).tocsc(), q, G, bounds, [clarabel.NonnegativeConeT(row + n_step)], _QP
+        ).solve()
+        z = np.asarray(solution.x)
+        if str(solution.status) not in _QP_SOLVED or not np.all(np.isfinite(z)):
             return x, self._merit(x, terms, penalty)
         step = z[:n_step]
         candidate = x.copy()

@@ -9,7 +9,8 @@ from typing import Any
 
 import decomposition
 import numpy as np
-from collision import CollisionModel, disabled_pairs, robot_geometry
+from chain import Chain
+from collision import CollisionModel, Scene, disabled_pairs, robot_geometry
 from optimizer import Goal, Planner
 
 # robot.py and chain.py (loading robot models) are the kinematics service's, shared here as
@@ -45,7 +46,9 @@ Obstacle = Record(
     faces=Optional[Array("int64", (None, 3))],
 )
 MAX_OBSTACLES = 500
-IK_ATTEMPTS = 200  # inverse kinematics runs for a pose goal, until three are collision-free
+IK_ATTEMPTS = 200  # inverse kinematics runs for a pose goal, until IK_GOALS are collision-free
+IK_GOALS = 3  # distinct IK solutions that end the initial paths of a pose goal
+SAME_SOLUTION = 1e-3  # rad (m): IK solutions closer than this are one (they meet 1e-5)
 IK_RESTARTS = 10  # random restarts per run (a solution took at most 6 in the hard bench)
 
 
@@ -157,36 +160,13 @@ class Trajopt(Service):
                 target[:3, 3] = goal_position
             position_only = goal_pose is None
             rng = np.random.default_rng(seed)
-            candidates, colliding = [], []
-            for attempt in range(IK_ATTEMPTS):
-                if attempt and time.perf_counter() - started > time_limit_s / 4:
-                    break
-                guess = start if attempt == 0 else None
-                # Bounded by restarts (the time only on a machine ten times slower), so
-                # the same seed gives the same goals under any load.
-                solved = chain.inverse(
-                    target,
-                    guess,
-                    1e-5,
-                    1e-5,
-                    0.2,
-                    rng,
-                    position_only=position_only,
-                    max_restarts=IK_RESTARTS,
-                )
-                if solved.success:
-                    free = scene.colliding(solved.joints) is None
-                    (candidates if free else colliding).append(solved.joints)
-                if len(candidates) >= 3:
-                    break
-            if not candidates and not colliding:
+            deadline = started + time_limit_s / 4
+            field = "goal_pose" if goal_pose is not None else "goal_position"
+            candidates = pose_goals(chain, scene, target, start, position_only, rng, deadline)
+            if not candidates:
                 raise InputError(
-                    "goal_pose" if goal_pose is not None else "goal_position",
-                    "no inverse kinematics solution reaches it (within the joint limits)",
+                    field, "no inverse kinematics solution reaches it (within the joint limits)"
                 )
-            # Solutions in collision still seed paths: the pose goal is a penalty, so the
-            # optimiser may move the end out of contact (the proof decides the status).
-            candidates = candidates or colliding[:3]
             goal = Goal(
                 pose=target,
                 position_only=position_only,
@@ -208,6 +188,55 @@ class Trajopt(Service):
             "status": result.status,
             "detail": result.detail,
         }
+
+
+def pose_goals(
+    chain: Chain,
+    scene: Scene,
+    target: np.ndarray,
+    start: np.ndarray,
+    position_only: bool,
+    rng: np.random.Generator,
+    deadline: float,
+) -> list[np.ndarray]:
+    """Up to IK_GOALS distinct IK solutions for ``target``, each turned by whole turns to lie
+    nearest ``start`` (the same pose), the collision-free ones if any, nearest first; [] when
+    none reaches it. Attempts stop at ``deadline`` (after the first)."""
+    candidates: list[np.ndarray] = []
+    colliding: list[np.ndarray] = []
+    for attempt in range(IK_ATTEMPTS):
+        if attempt and time.perf_counter() > deadline:
+            break
+        # From the start first (often the nearest solution), then from random seeds:
+        # another branch of the arm (elbow, wrist) each time it can.
+        guess = start if attempt == 0 else rng.uniform(chain.sample_lower, chain.sample_upper)
+        # Bounded by restarts (the time only on a machine ten times slower), so the same
+        # seed gives the same goals under any load.
+        solved = chain.inverse(
+            target,
+            guess,
+            1e-5,
+            1e-5,
+            0.2,
+            rng,
+            position_only=position_only,
+            max_restarts=IK_RESTARTS,
+        )
+        if not solved.success:
+            continue
+        # A joint turned the long way round would sweep the whole arm through the scene.
+        joints = chain.nearest_turns(solved.joints, start)
+        if any(np.abs(joints - seen).max() < SAME_SOLUTION for seen in candidates + colliding):
+            continue
+        free = scene.colliding(joints) is None
+        (candidates if free else colliding).append(joints)
+        if len(candidates) >= IK_GOALS:
+            break
+    # Solutions in collision still seed paths: the pose goal is a penalty, so the optimiser
+    # may move the end out of contact (the proof decides the status). The nearest first:
+    # the straight line to it is the shortest path to try.
+    nearest = sorted(candidates or colliding, key=lambda q: float(np.linalg.norm(q - start)))
+    return nearest[:IK_GOALS]
 
 
 def _joints(values: np.ndarray, collision: CollisionModel, name: str, field: str) -> np.ndarray:

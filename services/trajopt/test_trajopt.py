@@ -343,3 +343,33 @@ def test_gradients_of_pairs_measured_by_their_pieces_match_finite_differences():
             pieces_rows += int(np.sum(scene.refinable[found.near[apart]]))
     assert pieces_rows > 20
     assert np.median(errors) < 1e-5 and np.percentile(errors, 80) < 1e-3
+
+
+def test_a_pose_goal_starts_from_distinct_ik_solutions_nearest_the_start_first():
+    """A UR5 pose a turn away on four joints: the initial paths end at distinct solutions
+    (other branches of the arm, not one solution repeated), each at the pose, within half a
+    turn of the start on every joint that spans two turns, nearest first."""
+    import service as trajopt_service
+
+    robot, collision = _collision("UR5")
+    _, chain = robot.chain("arm")
+    scene = collision.scene([])
+    start = np.array([0.3, -1.2, 1.0, -1.4, -1.5, 0.2])
+    far = start + np.array([2 * np.pi, 0.4, 0.3, -2 * np.pi, 2 * np.pi, -2 * np.pi])
+    target = chain.forward(far)
+    goals = trajopt_service.pose_goals(
+        chain, scene, target, start, False, np.random.default_rng(0), time.perf_counter() + 5
+    )
+    assert len(goals) == trajopt_service.IK_GOALS
+    for i, q in enumerate(goals):
+        reached = chain.forward(q)
+        assert np.linalg.norm(reached[:3, 3] - target[:3, 3]) <= 1e-5
+        assert np.linalg.norm(pin.log3(reached[:3, :3].T @ target[:3, :3])) <= 1e-5
+        assert chain.within_limits(q)
+        assert (np.abs(q - start)[[0, 1, 3, 4, 5]] <= np.pi + 1e-9).all()
+        for other in goals[:i]:
+            assert np.abs(q - other).max() > 1e-2  # distinct
+    distances = [np.linalg.norm(q - start) for q in goals]
+    assert distances == sorted(distances)
+    # The nearest is the solution the pose was made from, turned back.
+    np.testing.assert_allclose(goals[0], chain.nearest_turns(far, start), atol=1e-4)
