@@ -19,8 +19,10 @@ pieces of the links and, for a segment they cannot prove, on the raw meshes. The
 goal are in collision only if their raw meshes are. A segment the proof rejects gets
 swept-volume terms (the hull of each link over quarter-segments, TrajOpt's continuous cost)
 and point terms where contact was found, and the optimisation resumes.
-Initialisations: the straight line, then paths through seeded random via-points (the later
-ones the clearest of several candidates), each tried only if the ones before it failed.
+Initialisations: the straight line, then paths through the clearest corners of the box that
+start and goal span (some joints first, the others after), then paths through seeded random
+via-points (the later ones the clearest of several candidates), each tried only if the ones
+before it failed.
 
 A plan ends with one status word (STATUSES) and a detail naming the closest pair. The time
 limit is checked between SQP iterations, between initialisations and inside the proof, which
@@ -59,6 +61,8 @@ MAX_ITERATIONS = 60  # convex subproblems per initialisation
 NEAR_BUFFER = 0.05  # m: pairs within margin + this are linearised
 MIN_AIM = 0.01  # m: the clearance the penalties aim for when the safety margin is smaller
 GOAL_TOLERANCE = 1e-3  # m and rad
+CORNER_TRIES = 2  # paths through a corner of the start-goal box, after the straight line
+CORNER_CANDIDATES = 64  # corners scored (all of them for up to 6 joints)
 VIA_POINT_TRIES = 5
 VIA_POINT_CANDIDATES = 24  # random via points scored for each of the later initialisations
 SWEEP_PIECES = 4  # swept-volume terms per segment that failed a proof
@@ -238,11 +242,15 @@ class Planner:
         return (1 - s) * self.start + s * end
 
     def _initialisations(self) -> Iterator[np.ndarray]:
-        """The straight line, then paths through seeded random via-points (as TrajOpt's
-        multiple initialisations); for a pose goal, each ends at another IK solution. The
-        later via points are the clearest of VIA_POINT_CANDIDATES random ones (their paths
-        sampled coarsely): made only if the earlier paths fail."""
+        """The straight line, then CORNER_TRIES paths through corners of the start-goal box
+        (``_corners``), then paths through seeded random via-points (as TrajOpt's multiple
+        initialisations); for a pose goal, each via-point path ends at another IK solution.
+        The later via points are the clearest of VIA_POINT_CANDIDATES random ones (their
+        paths sampled coarsely). Each is made only if the paths before it failed."""
         yield self._straight(self._goal_guess(0))
+        end = self._goal_guess(0)
+        for corner in self._corners(end)[:CORNER_TRIES]:
+            yield self._along([self.start, corner, end])
         for attempt in range(VIA_POINT_TRIES):
             end = self._goal_guess(attempt + 1)
             middle = (self.start + end) / 2
@@ -263,6 +271,41 @@ class Planner:
         s1 = np.linspace(0.0, 1.0, half + 1)[:, None]
         s2 = np.linspace(0.0, 1.0, self.steps - half)[1:, None]
         return np.vstack([(1 - s1) * self.start + s1 * via, (1 - s2) * via + s2 * end])
+
+    def _corners(self, end: np.ndarray) -> list[np.ndarray]:
+        """Corners of the joint-space box of start and ``end``: some joints move first, the
+        rest after (as one turns a UR5's base before unfolding its elbow), where the straight
+        line moves all at once. The clearest paths through them first (scored at the corner
+        and four points of each leg)."""
+        k = self.k
+        if 2**k - 2 <= CORNER_CANDIDATES:
+            masks = np.array([[(i >> j) & 1 for j in range(k)] for i in range(1, 2**k - 1)])
+        else:
+            masks = self.rng.integers(0, 2, (CORNER_CANDIDATES, k))
+            masks = masks[(masks.sum(axis=1) > 0) & (masks.sum(axis=1) < k)]  # not an end
+        corners = np.where(masks.astype(bool), end, self.start)
+        scored = []
+        picks = np.linspace(0.0, 1.0, 6)[1:-1]
+        for c in corners:
+            if time.perf_counter() > self.deadline:
+                break
+            clear = min(
+                self.scene.distances((1 - s) * a + s * b).clearance
+                for a, b, places in ((self.start, c, picks), (c, end, [0.0, *picks]))
+                for s in places
+            )
+            scored.append((clear, c))
+        scored.sort(key=lambda t: -t[0])
+        return [c for _, c in scored]
+
+    def _along(self, corners: list[np.ndarray]) -> np.ndarray:
+        """The polyline through ``corners`` resampled to the waypoints, evenly by joint-space
+        length."""
+        corners_array = np.array(corners)
+        lengths = np.linalg.norm(np.diff(corners_array, axis=0), axis=1)
+        at = np.concatenate([[0.0], np.cumsum(lengths)])
+        wanted = np.linspace(0.0, at[-1], self.steps)
+        return np.array([np.interp(wanted, at, corners_array[:, j]) for j in range(self.k)]).T
 
     def _coarse_clearance(self, via: np.ndarray, end: np.ndarray) -> float:
         """The least clearance at a few points of the path through ``via`` (-inf past the

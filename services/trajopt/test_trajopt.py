@@ -373,3 +373,21 @@ def test_a_pose_goal_starts_from_distinct_ik_solutions_nearest_the_start_first()
     assert distances == sorted(distances)
     # The nearest is the solution the pose was made from, turned back.
     np.testing.assert_allclose(goals[0], chain.nearest_turns(far, start), atol=1e-4)
+
+
+def test_corner_paths_move_some_joints_first_the_clearest_first(point: CollisionModel):
+    """A square block on the diagonal from (-1, -1) to (1, 1), a second block at the corner
+    (-1, 1): of the start-goal box's two corners, the path through (1, -1) is the clear one,
+    and it is tried first after the straight line."""
+    scene = point.scene([_box(0, 0, 0, [1.6, 1.6, 0.3]), _box(-1.2, 1.2, 0, [0.6, 0.6, 0.3])])
+    start, goal = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    planner = Planner(scene, start, Goal(joints=goal), 20, 0.025, 10, 0)
+    corners = planner._corners(goal)
+    np.testing.assert_array_equal(corners, [[1.0, -1.0], [-1.0, 1.0]])
+    path = planner._along([start, corners[0], goal])
+    assert len(path) == 20 and np.array_equal(path[0], start) and np.array_equal(path[-1], goal)
+    assert _dense_clearance(scene, path) > 0  # clear as it is
+    assert _dense_clearance(scene, np.linspace(start, goal, 20)) < 0  # the straight line is not
+    result = planner.plan()
+    assert result.collision_free and result.goal_reached, result.status
+    assert _dense_clearance(scene, result.trajectory) > 0
