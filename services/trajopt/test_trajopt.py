@@ -349,7 +349,10 @@ def test_a_pose_goal_starts_from_distinct_ik_solutions_nearest_the_start_first()
     """A UR5 pose a turn away on four joints: the initial paths end at distinct solutions
     (other branches of the arm, not one solution repeated), each at the pose, within half a
     turn of the start on every joint that spans two turns, nearest first."""
-    import service as trajopt_service
+    # By path: another service's ``service`` module may be imported already in this run.
+    spec = importlib.util.spec_from_file_location("trajopt_service", HERE / "service.py")
+    trajopt_service = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
+    spec.loader.exec_module(trajopt_service)  # type: ignore[union-attr]
 
     robot, collision = _collision("UR5")
     _, chain = robot.chain("arm")
