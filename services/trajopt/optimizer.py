@@ -78,9 +78,9 @@ def _qp_settings() -> clarabel.DefaultSettings:
     return settings
 
 
-# Clarabel, an interior-point solver: 10-15 iterations per subproblem whatever the penalty,
-# where OSQP's first-order steps took a median of 1,100 (and up to its 4,000) at the large
-# penalties of a hard scene; 3.5x less time per subproblem there, and more accurate steps.
+# Clarabel, an interior-point solver: a median of 12 iterations per subproblem on a hard UR5
+# cabinet plan, where OSQP's first-order steps took a median of 1,100 (up to its 4,000) at
+# the large penalties; 3.5x less time per subproblem there, and more accurate steps.
 _QP = _qp_settings()
 _QP_SOLVED = ("Solved", "AlmostSolved")
 
