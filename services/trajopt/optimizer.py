@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
 import clarabel
@@ -284,19 +284,13 @@ class Planner:
             masks = self.rng.integers(0, 2, (CORNER_CANDIDATES, k))
             masks = masks[(masks.sum(axis=1) > 0) & (masks.sum(axis=1) < k)]  # not an end
         corners = np.where(masks.astype(bool), end, self.start)
-        scored = []
         picks = np.linspace(0.0, 1.0, 6)[1:-1]
-        for c in corners:
-            if time.perf_counter() > self.deadline:
-                break
-            clear = min(
-                self.scene.distances((1 - s) * a + s * b).clearance
-                for a, b, places in ((self.start, c, picks), (c, end, [0.0, *picks]))
-                for s in places
-            )
-            scored.append((clear, c))
-        scored.sort(key=lambda t: -t[0])
-        return [c for _, c in scored]
+
+        def clearance(c: np.ndarray) -> float:
+            legs = ((self.start, c, picks), (c, end, [0.0, *picks]))
+            return self._least_clearance([(1 - s) * a + s * b for a, b, at in legs for s in at])
+
+        return sorted(corners, key=lambda c: -clearance(c))  # stable: ties keep their order
 
     def _along(self, corners: list[np.ndarray]) -> np.ndarray:
         """The polyline through ``corners`` resampled to the waypoints, evenly by joint-space
@@ -310,11 +304,16 @@ class Planner:
     def _coarse_clearance(self, via: np.ndarray, end: np.ndarray) -> float:
         """The least clearance at a few points of the path through ``via`` (-inf past the
         deadline, so the search stops costing time)."""
-        if time.perf_counter() > self.deadline:
-            return -math.inf
         path = self._through(via, end)
         picks = np.linspace(1, self.steps - 2, 6).round().astype(int)
-        return min(self.scene.distances(path[t]).clearance for t in picks)
+        return self._least_clearance(path[picks])
+
+    def _least_clearance(self, configurations: Iterable[np.ndarray]) -> float:
+        """The least clearance over ``configurations`` (-inf past the deadline, so scoring
+        candidates stops costing time)."""
+        if time.perf_counter() > self.deadline:
+            return -math.inf
+        return min(self.scene.distances(q).clearance for q in configurations)
 
     # --- one initialisation --------------------------------------------------------------
 
