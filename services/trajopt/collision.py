@@ -13,6 +13,10 @@ bound on the raw meshes' (hulls and pieces contain the raw surface), so proofs s
 Whether a configuration is in collision at all is decided on the raw meshes: a start or goal
 that only a piece's or hull's slack touches is free.
 
+The optimiser's calls measure only the pairs whose boxes come near (``Scene.distances`` with
+``within``); a link's swept volume is the hull of a few of its vertices at both ends, grown
+to cover the rest (``SWEEP_VERTICES``).
+
 Pinocchio's geometry models are reduced to the manipulator's joints (the rest of the robot is
 fixed geometry); the pairs checked are the manipulator's links against every obstacle and
 against every other link, less the pairs the SRDF disables and adjacent links (which touch
@@ -27,6 +31,7 @@ Jacobians of the witness points on the two bodies.
 from __future__ import annotations
 
 import math
+import operator
 import time
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
@@ -36,6 +41,7 @@ import coal
 import decomposition
 import numpy as np
 import pinocchio as pin
+from scipy.spatial import ConvexHull
 
 from brass.errors import InputError
 
@@ -51,7 +57,10 @@ __all__ = [
 
 OBSTACLE_TYPES = ("box", "sphere", "cylinder", "mesh")
 REFINE_BELOW = 0.05  # m: hulls nearer than this are measured by their pieces
+BROAD_PHASE_PAIRS = 100  # pairs in a scene from which the optimiser's calls cull by boxes
+SWEEP_VERTICES = 48  # vertices per link in swept volumes (grown by ~4 mm to cover the rest)
 _SIGNED_BY_DEFAULT = bool(coal.DistanceRequest().enable_signed_distance)
+_MIN_DISTANCE = operator.attrgetter("min_distance")
 
 
 @dataclass
@@ -107,6 +116,38 @@ def _hull(points: np.ndarray) -> coal.ConvexBase:
     vector = coal.StdVec_Vec3s()
     vector.extend(list(np.asarray(points, dtype=float)))
     return coal.Convex.convexHull(vector, False, "Qt")
+
+
+def _reduced(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """At most SWEEP_VERTICES of the vertices of a convex shape, and a radius that grows
+    their hull to contain all of them: the swept-volume cost's stand-in for the shape,
+    conservative and 5x cheaper for qhull (two poses of 48 vertices, not of 150-220). Greedy:
+    the extremes along 14 directions, then the vertex farthest outside the hull so far."""
+    if len(points) <= SWEEP_VERTICES:
+        return points, 0.0
+    keep = sorted({int(np.argmax(points @ d)) for d in _DIRECTIONS})
+    while len(keep) < SWEEP_VERTICES:
+        planes = ConvexHull(points[keep]).equations
+        outside = (points @ planes[:, :3].T + planes[:, 3]).max(axis=1)
+        farthest = int(np.argmax(outside))
+        if outside[farthest] <= 1e-9:
+            break
+        keep.append(farthest)
+    reduced = _hull(points[keep])
+    request, result = coal.DistanceRequest(), coal.DistanceResult()
+    dot, radius = coal.Sphere(1e-9), 0.0
+    for point in points:  # exact: GJK from each vertex to the reduced hull
+        result.clear()
+        gap = coal.distance(
+            reduced, coal.Transform3s(), dot, coal.Transform3s(np.eye(3), point), request, result
+        )
+        radius = max(radius, gap + 1e-9)
+    return points[keep], radius
+
+
+_DIRECTIONS = np.vstack(
+    [np.eye(3), -np.eye(3), np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T]
+)
 
 
 def disabled_pairs(srdf: str | None) -> set[frozenset[str]]:
@@ -172,7 +213,15 @@ class CollisionModel:
         # Each self pair's pairs of pieces, registered once (empty where neither is split).
         self.piece_pairs = [self.add_piece_pairs(self.pieces, a, b) for a, b in self.self_pairs]
         self.radii = self._motion_radii(objects)
-        self.hull_points = [_shape_points(o.geometry) for o in objects]
+        # The swept-volume cost's stand-in for each link: a few of its hull's vertices and
+        # how far to grow their hull to cover the rest.
+        self.sweep_points, self.sweep_radii = zip(
+            *(
+                _reduced(_shape_points(o.geometry)) if i in self.moving else (np.empty((0, 3)), 0.0)
+                for i, o in enumerate(objects)
+            ),
+            strict=True,
+        )
         # support[j, i]: whether joint i moves the body of joint j (row 0: the fixed world).
         self.support = np.zeros((self.model.njoints, self.model.nv))
         for j in range(1, self.model.njoints):
@@ -312,7 +361,7 @@ class Distances:
     """Signed distances of the checked pairs at one configuration; the gradients (in the
     joints) of the pairs nearer than the threshold asked for."""
 
-    sd: np.ndarray  # (m,) every pair
+    sd: np.ndarray  # (m,) every pair (with a broad phase, a lower bound for the far ones)
     near: np.ndarray  # per gradient row, its pair (a pair measured by pieces may have several)
     near_sd: np.ndarray  # per gradient row, its signed distance
     gradient: np.ndarray  # (len(near), k)
@@ -359,6 +408,14 @@ class Scene:
         self.geometry_data = pin.GeometryData(geometry)
         self.raw_data = pin.GeometryData(raw)
         self.pieces_data = pin.GeometryData(pieces)
+        # Live views of the hull pairs' results (each computeDistances writes them in place):
+        # listing the vector anew costs a quarter of a distances() call.
+        self._hull_results = list(self.geometry_data.distanceResults)
+        # The pieces' pairs are measured only where their hulls come near: coal measures the
+        # active pairs in one call (computeDistances skips the rest), far cheaper than one
+        # Python call per pair.
+        self._piece_results = list(self.pieces_data.distanceResults)
+        self._pieces_active = _ActivePairs(self.pieces_data, len(self._piece_results))
         if not _SIGNED_BY_DEFAULT:  # coal 3 signs by default; a loop over 3,000+ requests
             for data in (self.geometry_data, self.pieces_data):
                 for request in data.distanceRequests:
@@ -366,27 +423,95 @@ class Scene:
         joint_of = np.concatenate([collision.joint_of, np.zeros(len(obstacles), dtype=int)])
         self.joint_a = joint_of[self.pairs[:, 0]]
         self.joint_b = joint_of[self.pairs[:, 1]]
+        # Broad phase for the optimiser's calls (``distances`` with ``within``): each object's
+        # box (local AABB) in its joint's frame; only pairs whose world boxes come near are
+        # measured, on a GeometryData of their own. On the hard scenes about a tenth of the
+        # pairs; worth it where there are many (placing the boxes costs what ~60 pairs do).
+        objects = list(geometry.geometryObjects)
+        for obj in objects[first:]:
+            obj.geometry.computeLocalAABB()
+        moving = np.array([o.parentJoint != 0 for o in objects])
+        order = np.concatenate([np.flatnonzero(moving), np.flatnonzero(~moving)])
+        row = np.empty(len(objects), dtype=int)
+        row[order] = np.arange(len(objects))  # boxes: the moving objects' first
+        self._box_pairs = row[self.pairs]
+        centres, halves = [], []
+        for obj in (objects[i] for i in order):
+            box = obj.geometry.aabb_local
+            low, high = np.asarray(box.min_), np.asarray(box.max_)
+            centres.append(obj.placement.act((low + high) / 2))
+            half = (high - low) / 2
+            # Fixed objects' boxes in the world, moving ones' in their placement's axes.
+            halves.append(np.abs(obj.placement.rotation) @ half if obj.parentJoint == 0 else half)
+        self._box_count = int(moving.sum())
+        self._box_joint = np.array([objects[i].parentJoint for i in order[: self._box_count]])
+        self._box_axes = np.array([objects[i].placement.rotation for i in order[: self._box_count]])
+        self._box_centre = np.array(centres)  # joint frame (moving), world (the rest)
+        self._box_half = np.array(halves)
+        self.broad_phase = len(self.pairs) >= BROAD_PHASE_PAIRS
+        self._near_data = pin.GeometryData(geometry)
+        if not _SIGNED_BY_DEFAULT:
+            for request in self._near_data.distanceRequests:
+                request.enable_signed_distance = True
+        self._near_results = list(self._near_data.distanceResults)
+        self._near_active = _ActivePairs(self._near_data, len(self.pairs))
 
     def distances(self, values: np.ndarray, within: float | None = None) -> Distances:
         """Signed distances of every pair at ``values`` (hulls, or pieces near contact), and
-        the gradients of those below ``within`` (none when ``within`` is None)."""
+        the gradients of those below ``within`` (none when ``within`` is None). With
+        ``within`` in a scene of many pairs (``broad_phase``), pairs whose boxes stay farther
+        apart than ``within`` (and REFINE_BELOW) get the boxes' distance, a lower bound,
+        instead of a measurement: the optimiser only needs the near ones."""
         model, data = self.collision.model, self.data
         q = self.collision.q(values)
-        pin.computeDistances(model, data, self.geometry, self.geometry_data, q)
-        results = list(self.geometry_data.distanceResults)
-        sd = np.fromiter((r.min_distance for r in results), float, len(self.pairs))
+        if within is None or not self.broad_phase:
+            pin.computeDistances(model, data, self.geometry, self.geometry_data, q)
+            results = self._hull_results
+            sd = np.fromiter(map(_MIN_DISTANCE, results), float, len(results))
+        else:
+            pin.forwardKinematics(model, data, q)
+            sd = self._box_gaps()
+            measured = np.flatnonzero(sd < max(within, REFINE_BELOW))
+            self._near_active.only(measured)
+            pin.updateGeometryPlacements(model, data, self.geometry, self._near_data)
+            pin.computeDistances(self.geometry, self._near_data)
+            results = self._near_results
+            sd[measured] = [results[k].min_distance for k in measured]
         closer = np.flatnonzero(self.refinable & (sd < max(within or 0.0, REFINE_BELOW)))
         pieces: dict[int, list[Any]] = {}
         if len(closer):
+            self._pieces_active.only(np.concatenate([self.refine[k] for k in closer]))
             # computeDistances left the joints' placements in data: place the pieces.
             pin.updateGeometryPlacements(model, data, self.pieces, self.pieces_data)
+            pin.computeDistances(self.pieces, self.pieces_data)
             for k in closer:
-                found = [
-                    pin.computeDistance(self.pieces, self.pieces_data, p) for p in self.refine[k]
-                ]
+                found = [self._piece_results[p] for p in self.refine[k]]
                 pieces[int(k)] = found
-                sd[k] = min(r.min_distance for r in found)
+                sd[k] = min(map(_MIN_DISTANCE, found))
         return self._summary(q, sd, results, pieces, within)
+
+    def _box_gaps(self) -> np.ndarray:
+        """Per pair, the distance between the two objects' world boxes (a lower bound on
+        their hulls'), with the joints placed in ``self.data``."""
+        poses = self.data.oMi
+        joints = sorted(set(self._box_joint.tolist()))
+        rotation = np.zeros((len(poses), 3, 3))
+        translation = np.zeros((len(poses), 3))
+        for j in joints:
+            pose = poses[j]
+            rotation[j], translation[j] = pose.rotation, pose.translation
+        count = self._box_count
+        rotations = rotation[self._box_joint]
+        centres = self._box_centre.copy()
+        halves = self._box_half.copy()
+        centres[:count] = (rotations @ centres[:count, :, None])[:, :, 0] + translation[
+            self._box_joint
+        ]
+        axes = np.abs(rotations @ self._box_axes)
+        halves[:count] = (axes @ halves[:count, :, None])[:, :, 0]
+        a, b = self._box_pairs[:, 0], self._box_pairs[:, 1]
+        gap = np.maximum(np.abs(centres[a] - centres[b]) - halves[a] - halves[b], 0.0)
+        return np.sqrt((gap * gap).sum(axis=1))
 
     def raw_distances(self, values: np.ndarray) -> Distances:
         """Distances between the raw meshes (coal's BVH distance; 0 or less in contact) for
@@ -470,10 +595,11 @@ class Scene:
         self, qa: np.ndarray, qb: np.ndarray, at_a: Distances, at_b: Distances, within: float
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Signed distances between each link's swept volume over the straight motion
-        qa -> qb (the convex hull of the link at both ends, as TrajOpt's continuous cost)
-        and the obstacles, for the link-obstacle pairs that may come within ``within``; and
-        their gradients in the joints at qa and at qb. A crossing that the waypoints alone
-        cannot see (a thin obstacle passed between them) pushes the whole segment aside."""
+        qa -> qb (the convex hull of the link at both ends, as TrajOpt's continuous cost;
+        here of its ``sweep_points``, grown to cover the link) and the obstacles, for the
+        link-obstacle pairs that may come within ``within``; and their gradients in the
+        joints at qa and at qb. A crossing that the waypoints alone cannot see (a thin
+        obstacle passed between them) pushes the whole segment aside."""
         collision = self.collision
         bound = self.motion_bound(qb - qa)
         candidates = [
@@ -497,12 +623,14 @@ class Scene:
         for k in candidates:
             a, b = int(self.pairs[k, 0]), int(self.pairs[k, 1])
             if a not in swept_hulls:  # one per link, for every obstacle near it
-                local = collision.hull_points[a]
+                local = collision.sweep_points[a]
                 placed = [
                     p.rotation @ local.T + p.translation[:, None]
                     for p in (placements[0][a], placements[1][a])
                 ]
-                swept_hulls[a] = (placed, _hull(np.hstack(placed).T))
+                hull = _hull(np.hstack(placed).T)
+                hull.setSweptSphereRadius(collision.sweep_radii[a])
+                swept_hulls[a] = (placed, hull)
             ends, hull = swept_hulls[a]
             other = placements[0][b]
             result.clear()
@@ -616,6 +744,26 @@ class Scene:
             stack.append((sm, s1, mid, qb, dm, db, depth + 1))
             stack.append((s0, sm, qa, mid, da, dm, depth + 1))
         return not contacts, smallest, sorted(set(contacts))
+
+
+class _ActivePairs:
+    """Which pairs of a ``pin.GeometryData`` its computeDistances measures (none at first),
+    switched pair by pair where the choice changed since the last call."""
+
+    def __init__(self, data: pin.GeometryData, count: int) -> None:
+        self.data = data
+        data.deactivateAllCollisionPairs()
+        self.active = np.zeros(count, dtype=bool)
+
+    def only(self, pairs: np.ndarray) -> None:
+        wanted = np.zeros_like(self.active)
+        wanted[pairs] = True
+        for k in np.flatnonzero(wanted != self.active):
+            if wanted[k]:
+                self.data.activateCollisionPair(int(k))
+            else:
+                self.data.deactivateCollisionPair(int(k))
+        self.active = wanted
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

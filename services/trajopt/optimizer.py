@@ -19,10 +19,11 @@ pieces of the links and, for a segment they cannot prove, on the raw meshes. The
 goal are in collision only if their raw meshes are. A segment the proof rejects gets
 swept-volume terms (the hull of each link over quarter-segments, TrajOpt's continuous cost)
 and point terms where contact was found, and the optimisation resumes.
-Initialisations: the straight line, then paths through the clearest corners of the box that
+Initialisations: the straight line, then paths through the best corners of the box that
 start and goal span (some joints first, the others after), then paths through seeded random
-via-points (the later ones the clearest of several candidates), each tried only if the ones
-before it failed.
+via-points (the later ones the best of several candidates), each tried only if the ones
+before it failed; "best" is the least total penetration at a few points, then the most
+clearance (``Planner._score``).
 
 A plan ends with one status word (STATUSES) and a detail naming the closest pair. The time
 limit is checked between SQP iterations, between initialisations and inside the proof, which
@@ -41,7 +42,7 @@ import clarabel
 import numpy as np
 import pinocchio as pin
 import scipy.sparse as sp
-from collision import Scene
+from collision import Distances, Scene
 
 __all__ = ["STATUSES", "Goal", "PlanResult", "Planner"]
 
@@ -174,6 +175,7 @@ class Planner:
         self.rng = np.random.default_rng(seed)
         self.iterations = 0
         self.swept: set[int] = set()  # segments with swept-volume terms
+        self._fixed: dict[int, Distances] = {}  # distances at the start (and a joint goal)
         # Free waypoints: 1 .. T-1, or 1 .. T-2 with a joint goal.
         self.free = n_steps - 1 if goal.joints is None else n_steps - 2
         difference = sp.diags([-1.0, 1.0], [0, 1], shape=(n_steps - 1, n_steps))
@@ -245,8 +247,8 @@ class Planner:
         """The straight line, then CORNER_TRIES paths through corners of the start-goal box
         (``_corners``), then paths through seeded random via-points (as TrajOpt's multiple
         initialisations); for a pose goal, each via-point path ends at another IK solution.
-        The later via points are the clearest of VIA_POINT_CANDIDATES random ones (their
-        paths sampled coarsely). Each is made only if the paths before it failed."""
+        The later via points are the best (``_score``) of VIA_POINT_CANDIDATES random ones
+        (their paths sampled coarsely). Each is made only if the paths before it failed."""
         yield self._straight(self._goal_guess(0))
         end = self._goal_guess(0)
         for corner in self._corners(end)[:CORNER_TRIES]:
@@ -263,7 +265,7 @@ class Planner:
                 candidates = self.rng.uniform(
                     sample_lower, sample_upper, (VIA_POINT_CANDIDATES, self.k)
                 )
-                via = max(candidates, key=lambda v: self._coarse_clearance(v, end))
+                via = max(candidates, key=lambda v: self._coarse_score(v, end))
             yield self._through(via, end)
 
     def _through(self, via: np.ndarray, end: np.ndarray) -> np.ndarray:
@@ -275,7 +277,7 @@ class Planner:
     def _corners(self, end: np.ndarray) -> list[np.ndarray]:
         """Corners of the joint-space box of start and ``end``: some joints move first, the
         rest after (as one turns a UR5's base before unfolding its elbow), where the straight
-        line moves all at once. The clearest paths through them first (scored at the corner
+        line moves all at once. The best paths through them first (``_score`` at the corner
         and four points of each leg)."""
         k = self.k
         if 2**k - 2 <= CORNER_CANDIDATES:
@@ -286,11 +288,11 @@ class Planner:
         corners = np.where(masks.astype(bool), end, self.start)
         picks = np.linspace(0.0, 1.0, 6)[1:-1]
 
-        def clearance(c: np.ndarray) -> float:
+        def score(c: np.ndarray) -> tuple[float, float]:
             legs = ((self.start, c, picks), (c, end, [0.0, *picks]))
-            return self._least_clearance([(1 - s) * a + s * b for a, b, at in legs for s in at])
+            return self._score([(1 - s) * a + s * b for a, b, at in legs for s in at])
 
-        return sorted(corners, key=lambda c: -clearance(c))  # stable: ties keep their order
+        return sorted(corners, key=score, reverse=True)  # stable: ties keep their order
 
     def _along(self, corners: list[np.ndarray]) -> np.ndarray:
         """The polyline through ``corners`` resampled to the waypoints, evenly by joint-space
@@ -301,19 +303,23 @@ class Planner:
         wanted = np.linspace(0.0, at[-1], self.steps)
         return np.array([np.interp(wanted, at, corners_array[:, j]) for j in range(self.k)]).T
 
-    def _coarse_clearance(self, via: np.ndarray, end: np.ndarray) -> float:
-        """The least clearance at a few points of the path through ``via`` (-inf past the
-        deadline, so the search stops costing time)."""
+    def _coarse_score(self, via: np.ndarray, end: np.ndarray) -> tuple[float, float]:
+        """``_score`` at a few points of the path through ``via``."""
         path = self._through(via, end)
         picks = np.linspace(1, self.steps - 2, 6).round().astype(int)
-        return self._least_clearance(path[picks])
+        return self._score(path[picks])
 
-    def _least_clearance(self, configurations: Iterable[np.ndarray]) -> float:
-        """The least clearance over ``configurations`` (-inf past the deadline, so scoring
-        candidates stops costing time)."""
+    def _score(self, configurations: Iterable[np.ndarray]) -> tuple[float, float]:
+        """How good a start a path through ``configurations`` makes, larger is better: less
+        total penetration, then more clearance. (Total penetration told the initial paths
+        that came free from those that did not better than the least clearance did: over
+        4 points per segment of the hard suite's later initial paths, 7 of 7 with under
+        0.3 m in all came free, 6 of 41 with over 1 m.)
+        Past the deadline -inf, so scoring candidates stops costing time."""
         if time.perf_counter() > self.deadline:
-            return -math.inf
-        return min(self.scene.distances(q).clearance for q in configurations)
+            return -math.inf, -math.inf
+        clearances = np.array([self.scene.distances(q).clearance for q in configurations])
+        return -float(np.maximum(0.0, -clearances).sum()), float(clearances.min())
 
     # --- one initialisation --------------------------------------------------------------
 
@@ -443,7 +449,7 @@ class Planner:
 
         waypoints = []
         for t in range(self.steps):
-            found = self.scene.distances(x[t], within if t else None)
+            found = self._waypoint_distances(x, t, within)
             waypoints.append(found)
             if t:
                 add(t, t, found.near_sd, found.gradient, np.zeros_like(found.gradient))
@@ -473,6 +479,15 @@ class Planner:
             np.vstack(grads_first),
             np.vstack(grads_second),
         )
+
+    def _waypoint_distances(self, x: np.ndarray, t: int, within: float) -> Distances:
+        """Distances at waypoint t (gradients below ``within`` but at the start); the fixed
+        waypoints' measured once per plan."""
+        if 0 < t < self.steps - 1 or (t and self.goal.joints is None):
+            return self.scene.distances(x[t], within)
+        if t not in self._fixed:
+            self._fixed[t] = self.scene.distances(x[t], within if t else None)
+        return self._fixed[t]
 
     def _smoothness(self, x: np.ndarray) -> float:
         steps = np.diff(x, axis=0)

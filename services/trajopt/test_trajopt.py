@@ -394,3 +394,80 @@ def test_corner_paths_move_some_joints_first_the_clearest_first(point: Collision
     result = planner.plan()
     assert result.collision_free and result.goal_reached, result.status
     assert _dense_clearance(scene, result.trajectory) > 0
+
+
+def test_swept_volumes_use_a_few_vertices_grown_to_cover_the_link(panda):
+    """Each link's stand-in in the swept-volume cost: at most SWEEP_VERTICES of its hull's
+    vertices, grown by a radius under a centimetre that reaches every vertex."""
+    import coal
+    from collision import SWEEP_VERTICES, _hull
+
+    _, collision = panda
+    request, result = coal.DistanceRequest(), coal.DistanceResult()
+    reduced_some = False
+    for i in collision.moving:
+        shape = collision.geometry.geometryObjects[i].geometry
+        vertices = np.array(shape.points()) if hasattr(shape, "points") else None
+        points, radius = collision.sweep_points[i], collision.sweep_radii[i]
+        assert len(points) <= SWEEP_VERTICES and 0 <= radius < 0.01
+        if vertices is None or len(vertices) <= SWEEP_VERTICES:
+            continue
+        reduced_some = True
+        stand_in = _hull(points)
+        for vertex in vertices:
+            result.clear()
+            gap = coal.distance(
+                stand_in,
+                coal.Transform3s(),
+                coal.Sphere(1e-9),
+                coal.Transform3s(np.eye(3), vertex),
+                request,
+                result,
+            )
+            assert gap <= radius + 1e-6
+    assert reduced_some  # the Panda's arm links have 100-150 hull vertices
+
+
+def test_the_broad_phase_measures_the_near_pairs_and_bounds_the_rest(panda):
+    """With many pairs, the optimiser's calls measure only pairs whose boxes come near: the
+    same pairs near, the same distances and gradients, and for the rest a lower bound no
+    nearer than the threshold."""
+    _, collision = panda
+    clutter = [
+        _box(0.35 + 0.12 * (i % 4), -0.3 + 0.2 * (i // 4), 0.25, [0.06, 0.06, 0.5])
+        for i in range(12)
+    ]
+    for i, box in enumerate(clutter):  # turned about a tilted axis: their boxes grow
+        pose = np.array(box["pose"], dtype=float)
+        pose[:3, :3] = pin.exp3(np.array([0.3, 0.2, 0.5]) * i)
+        box["pose"] = pose
+    culled, every = collision.scene(clutter), collision.scene(clutter)
+    every.broad_phase = False
+    assert culled.broad_phase and len(culled.pairs) >= 100
+    rng = np.random.default_rng(3)
+    within, skipped = 0.075, []
+    for _ in range(20):
+        q = rng.uniform(collision.lower, collision.upper)
+        a, b = culled.distances(q, within), every.distances(q, within)
+        np.testing.assert_array_equal(a.near, b.near)
+        np.testing.assert_allclose(a.near_sd, b.near_sd, atol=1e-6)
+        np.testing.assert_allclose(a.gradient, b.gradient, atol=1e-5)
+        measured = b.sd < within
+        np.testing.assert_allclose(a.sd[measured], b.sd[measured], atol=1e-6)
+        assert np.all(a.sd <= b.sd + 1e-6) and np.all(a.sd[~measured] >= within - 1e-6)
+        skipped.append(np.mean(a.sd != b.sd))
+    assert np.mean(skipped) > 0.5  # most pairs were not measured
+
+
+def test_initial_paths_score_by_total_penetration_then_clearance(point: CollisionModel):
+    """One point 10 cm deep beats three points 8 cm deep each; with no penetration, the
+    clearer wins."""
+    scene = point.scene([_box(0, 0, 0, [1.0, 1.0, 0.3])])
+    planner = Planner(scene, np.array([-1.0, 0.0]), Goal(joints=np.array([1.0, 0.0])), 20, 0, 10, 0)
+    radius = 0.1 - scene.distances(np.array([0.6, 0.0])).clearance  # the disc's
+    at = lambda depth: np.array([0.5 + radius - depth, 0.0])  # noqa: E731
+    one_deep = planner._score([at(0.1), np.array([-1.0, 1.0])])
+    three_shallow = planner._score([at(0.08)] * 3)
+    assert one_deep > three_shallow
+    assert one_deep[0] == pytest.approx(-0.1, abs=1e-6)
+    assert planner._score([at(-0.2)]) > planner._score([at(-0.1)])
