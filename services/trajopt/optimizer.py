@@ -8,7 +8,8 @@ and at points between waypoints (q_t + s (q_{t+1} - q_t)), where m is the safety
 least MIN_AIM (a path that only grazes cannot be proven; the status still measures the margin
 asked for); a pose goal enters as the l1 norm of the pose error. Both are made exact by the
 l1 penalty method: each convex subproblem linearises sd (through the witness points'
-Jacobians) and the pose error, adds a box trust region, and is solved as a sparse QP by Clarabel;
+Jacobians) and the pose error, adds a box trust region, and is solved as a sparse QP by Clarabel
+(holding only the terms the box can make nonzero);
 a step is accepted when the true merit improves by at least a quarter of what the model
 promised (the box then grows), else the box shrinks. When the steps stop paying, the penalty
 grows tenfold until every penalty is satisfied.
@@ -533,6 +534,8 @@ class Planner:
         per collision term (and two per pose-error row); returns x + d and the model merit."""
         k, free = self.k, self.free
         n_step = k * free
+        every = terms  # for the model's merit
+        terms = self._reachable(terms, trust)
         m = len(terms.sd)
         pose_rows = 0
         if self.goal.joints is None:
@@ -619,26 +622,52 @@ class Planner:
         ).solve()
         z = np.asarray(solution.x)
         if str(solution.status) not in _QP_SOLVED or not np.all(np.isfinite(z)):
-            return x, self._merit(x, terms, penalty)
+            return x, self._merit(x, every, penalty)
         step = z[:n_step]
         candidate = x.copy()
         candidate[1 : 1 + free] += step.reshape(free, k)
         candidate[1 : 1 + free] = np.clip(candidate[1 : 1 + free], self.lower, self.upper)
         # The model's merit at the candidate: its smoothness plus the penalised linear terms.
         model = self._smoothness(candidate)
-        if m:
-            moved = np.zeros(m)
+        if len(every.sd):
+            moved = np.zeros(len(every.sd))
             for waypoint, gradient in (
-                (terms.first, terms.gradient_first),
-                (terms.second, terms.gradient_second),
+                (every.first, every.gradient_first),
+                (every.second, every.gradient_second),
             ):
                 delta = candidate[waypoint] - x[waypoint]
                 moved += np.einsum("ij,ij->i", gradient, delta)
-            model += penalty * np.maximum(0.0, self.aim - terms.sd - moved).sum()
+            model += penalty * np.maximum(0.0, self.aim - every.sd - moved).sum()
         if pose_rows:
             linear = h + dh @ (candidate[-1] - x[-1])
             model += penalty * np.abs(linear).sum()
         return candidate, float(model)
+
+    def _reachable(self, terms: _Terms, trust: float) -> _Terms:
+        """The terms whose linearised hinge can be nonzero somewhere in the trust box: a
+        term farther above the aim than the box can move it (``trust`` times the l1 norm of
+        its gradient in the free waypoints) is zero over the whole box, and a term of fixed
+        waypoints only is a constant. Leaving them out of the QP changes neither its
+        solution nor the model's merit; it drops about half the slacks when the trust
+        region is small."""
+        free = self.free
+        reach = np.zeros(len(terms.sd))
+        for waypoint, gradient in (
+            (terms.first, terms.gradient_first),
+            (terms.second, terms.gradient_second),
+        ):
+            usable = (waypoint >= 1) & (waypoint <= free)
+            reach += np.where(usable, np.abs(gradient).sum(axis=1), 0.0)
+        keep = (reach > 0) & (terms.sd - self.aim < trust * reach)
+        if keep.all():
+            return terms
+        return _Terms(
+            terms.first[keep],
+            terms.second[keep],
+            terms.sd[keep],
+            terms.gradient_first[keep],
+            terms.gradient_second[keep],
+        )
 
     # --- proofs -------------------------------------------------------------------------
 

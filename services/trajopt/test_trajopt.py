@@ -471,3 +471,25 @@ def test_initial_paths_score_by_total_penetration_then_clearance(point: Collisio
     assert one_deep > three_shallow
     assert one_deep[0] == pytest.approx(-0.1, abs=1e-6)
     assert planner._score([at(-0.2)]) > planner._score([at(-0.1)])
+
+
+def test_terms_the_trust_box_cannot_reach_are_left_out_of_the_qp_unchanged(panda):
+    """A Panda among posts: at a small trust region many terms cannot become active and are
+    left out; the QP's step and the model's merit are the same as with every term."""
+    _, collision = panda
+    posts = [_box(0.4, -0.3 + 0.15 * i, 0.3, [0.05, 0.05, 0.6]) for i in range(5)]
+    scene = collision.scene(posts)
+    start = np.array([-1.2, 0.4, 0.0, -1.6, 0.0, 2.0, 0.8])
+    goal = np.array([1.2, 0.4, 0.0, -1.6, 0.0, 2.0, 0.8])
+    planner = Planner(scene, start, Goal(joints=goal), 20, 0.025, 10, 0)
+    x = planner._straight(goal)
+    terms = planner._terms(x, {t: {0.5} for t in range(19)})
+    trust = 0.01
+    kept = planner._reachable(terms, trust)
+    assert 0 < len(kept.sd) < 0.8 * len(terms.sd)
+    reduced = planner._subproblem(x, terms, 10.0, trust)
+    planner._reachable = lambda terms, trust: terms  # every term in the QP
+    full = planner._subproblem(x, terms, 10.0, trust)
+    assert reduced[1] == pytest.approx(full[1], rel=1e-6)  # as good a step
+    # the same step, up to the solver's tolerance along the QP's flattest directions
+    np.testing.assert_allclose(reduced[0], full[0], atol=trust / 10)
