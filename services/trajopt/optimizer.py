@@ -183,6 +183,8 @@ class Planner:
         self.smooth = sp.kron(difference.T @ difference, sp.eye(self.k)).tocsc()
         free_columns = slice(self.k, self.k * (1 + self.free))
         self.smooth_free = self.smooth[free_columns, free_columns].tocsc()
+        # The QP's P, upper triangle, for the steps; the slacks' columns are empty.
+        self._p_steps = sp.triu(2 * self.smooth_free).tocsc()
 
     # --- the plan ----------------------------------------------------------------------
 
@@ -549,7 +551,11 @@ class Planner:
         # Objective: smoothness of x + d, plus penalty times the slacks.
         x_flat = x.reshape(-1)
         gradient_smooth = 2 * (self.smooth @ x_flat)[k : k * (1 + free)]
-        P = sp.block_diag([2 * self.smooth_free, sp.csc_matrix((m + pose_rows, m + pose_rows))])
+        steps = self._p_steps
+        P = sp.csc_matrix(
+            (steps.data, steps.indices, np.pad(steps.indptr, (0, m + pose_rows), mode="edge")),
+            shape=(n, n),
+        )
         q = np.concatenate([gradient_smooth, np.full(m + pose_rows, penalty)])
 
         # Constraints as rows of A z >= lower; the step's upper bounds are added at the end.
@@ -618,7 +624,7 @@ class Planner:
         )
         bounds = -np.concatenate([*lower_bounds, -step_high])
         solution = clarabel.DefaultSolver(
-            sp.triu(P).tocsc(), q, G, bounds, [clarabel.NonnegativeConeT(row + n_step)], _QP
+            P, q, G, bounds, [clarabel.NonnegativeConeT(row + n_step)], _QP
         ).solve()
         z = np.asarray(solution.x)
         if str(solution.status) not in _QP_SOLVED or not np.all(np.isfinite(z)):
