@@ -445,6 +445,7 @@ class Scene:
             halves.append(np.abs(obj.placement.rotation) @ half if obj.parentJoint == 0 else half)
         self._box_count = int(moving.sum())
         self._box_joint = np.array([objects[i].parentJoint for i in order[: self._box_count]])
+        self._box_joints = sorted(set(self._box_joint.tolist()))
         self._box_axes = np.array([objects[i].placement.rotation for i in order[: self._box_count]])
         self._box_centre = np.array(centres)  # joint frame (moving), world (the rest)
         self._box_half = np.array(halves)
@@ -494,10 +495,9 @@ class Scene:
         """Per pair, the distance between the two objects' world boxes (a lower bound on
         their hulls'), with the joints placed in ``self.data``."""
         poses = self.data.oMi
-        joints = sorted(set(self._box_joint.tolist()))
         rotation = np.zeros((len(poses), 3, 3))
         translation = np.zeros((len(poses), 3))
-        for j in joints:
+        for j in self._box_joints:
             pose = poses[j]
             rotation[j], translation[j] = pose.rotation, pose.translation
         count = self._box_count
