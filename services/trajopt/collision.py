@@ -416,10 +416,6 @@ class Scene:
         # Python call per pair.
         self._piece_results = list(self.pieces_data.distanceResults)
         self._pieces_active = _ActivePairs(self.pieces_data, len(self._piece_results))
-        if not _SIGNED_BY_DEFAULT:  # coal 3 signs by default; a loop over 3,000+ requests
-            for data in (self.geometry_data, self.pieces_data):
-                for request in data.distanceRequests:
-                    request.enable_signed_distance = True
         joint_of = np.concatenate([collision.joint_of, np.zeros(len(obstacles), dtype=int)])
         self.joint_a = joint_of[self.pairs[:, 0]]
         self.joint_b = joint_of[self.pairs[:, 1]]
@@ -451,9 +447,10 @@ class Scene:
         self._box_half = np.array(halves)
         self.broad_phase = len(self.pairs) >= BROAD_PHASE_PAIRS
         self._near_data = pin.GeometryData(geometry)
-        if not _SIGNED_BY_DEFAULT:
-            for request in self._near_data.distanceRequests:
-                request.enable_signed_distance = True
+        if not _SIGNED_BY_DEFAULT:  # coal 3 signs by default; a loop over 3,000+ requests
+            for data in (self.geometry_data, self.pieces_data, self._near_data):
+                for request in data.distanceRequests:
+                    request.enable_signed_distance = True
         self._near_results = list(self._near_data.distanceResults)
         self._near_active = _ActivePairs(self._near_data, len(self.pairs))
 

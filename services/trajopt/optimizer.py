@@ -486,7 +486,8 @@ class Planner:
     def _waypoint_distances(self, x: np.ndarray, t: int, within: float) -> Distances:
         """Distances at waypoint t (gradients below ``within`` but at the start); the fixed
         waypoints' measured once per plan."""
-        if 0 < t < self.steps - 1 or (t and self.goal.joints is None):
+        fixed = t == 0 or (t == self.steps - 1 and self.goal.joints is not None)
+        if not fixed:
             return self.scene.distances(x[t], within)
         if t not in self._fixed:
             self._fixed[t] = self.scene.distances(x[t], within if t else None)
