@@ -414,6 +414,8 @@ class SyncLink:
         self._kernel_timeout_s = 0.0
         #: Read into, reused: a large reply comes in few reads and no new buffers.
         self._buffer = bytearray(_READ_BYTES)
+        #: Replies of commands ``send`` sent that ``receive`` has not read yet.
+        self._owed = 0
 
     def _open(self) -> socket.socket:
         o = self.options
@@ -434,7 +436,8 @@ class SyncLink:
         # a socket with a Python timeout polls before every send and receive.
         sock.settimeout(None)
         self._sock, self._reader, self._kernel_timeout_s = sock, _reader(), 0.0
-        refused = [r for r in self._roundtrip(handshake(o), 0.0) if isinstance(r, Exception)]
+        hello = handshake(o)
+        refused = [r for r in self._roundtrip(hello, 0.0, len(hello)) if isinstance(r, Exception)]
         if refused:
             self.close()
             raise redis.exceptions.AuthenticationError(f"Valkey refused the link: {refused[0]}")
@@ -447,31 +450,52 @@ class SyncLink:
         ``block_s``: how long a blocking command among them may wait on the server."""
         if self._sock is None:
             self._open()
-        replies = self._roundtrip(commands, block_s)
+        if self._owed:
+            raise RuntimeError(f"{self._owed} replies sent for are not received yet")
+        replies = self._roundtrip(commands, block_s, len(commands))
         if raise_on_error:
             _first_error(replies)
         return replies
 
-    def _roundtrip(self, commands: Sequence[Command], block_s: float) -> list[Any]:
+    def send(self, commands: Sequence[Command], block_s: float = 0.0) -> None:
+        """Send ``commands`` and return: ``receive`` reads their replies, in order, before
+        anything else is sent. (A blocking read sent with the writes before it, whose
+        replies the caller acts on first.)"""
+        if self._sock is None:
+            self._open()
+        self._roundtrip(commands, block_s, 0)
+        self._owed += len(commands)
+
+    def receive(self, count: int) -> list[Any]:
+        """The next ``count`` replies of what ``send`` sent (error replies in their place)."""
+        if count > self._owed:
+            raise RuntimeError(f"{count} replies wanted, {self._owed} owed")
+        replies = self._roundtrip((), 0.0, count)
+        self._owed -= count
+        return replies
+
+    def _roundtrip(self, commands: Sequence[Command], block_s: float, count: int) -> list[Any]:
+        """Send ``commands`` (if any), then read ``count`` replies."""
         sock = self._sock
         assert sock is not None
         replies: list[Any] = []
-        if not commands:
-            return replies
         try:
-            wanted = self.timeout_s + block_s
-            if wanted > self._kernel_timeout_s:  # only ever raised: no call per round trip
-                whole, fraction = divmod(wanted, 1.0)
-                timeval = struct.pack("ll", int(whole), int(fraction * 1e6))
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, timeval)
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, timeval)
-                self._kernel_timeout_s = wanted
-            sock.sendall(b"".join(hiredis.pack_command(tuple(c)) for c in commands))
+            if commands:
+                wanted = self.timeout_s + block_s
+                if wanted > self._kernel_timeout_s:  # only ever raised: no call per round trip
+                    whole, fraction = divmod(wanted, 1.0)
+                    timeval = struct.pack("ll", int(whole), int(fraction * 1e6))
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, timeval)
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, timeval)
+                    self._kernel_timeout_s = wanted
+                sock.sendall(b"".join(hiredis.pack_command(tuple(c)) for c in commands))
+            if not count:
+                return replies
             reader = self._reader
             while True:
                 while (reply := reader.gets()) is not False:
                     replies.append(reply)
-                    if len(replies) == len(commands):
+                    if len(replies) == count:
                         return replies
                 got = sock.recv_into(self._buffer)
                 if not got:
@@ -490,6 +514,7 @@ class SyncLink:
         if self._sock is not None:
             self._sock.close()
             self._sock = None
+        self._owed = 0  # a new connection owes nothing
 
 
 class PooledSyncLink:

@@ -45,13 +45,49 @@ _WITHDRAW_POLLS = 10
 _WITHDRAW_POLL_S = 0.02
 
 
+class _Wait:
+    """A synchronous call's wait for its result. The reply reader ``give``s it; the call's
+    task awaits ``wake`` itself, so a reply wakes it in one turn of the event loop (``wait_for``
+    around a ``shield`` takes three, and three futures more)."""
+
+    __slots__ = ("result", "wake")
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.result: p.CallResult | None = None
+        self.wake: asyncio.Future[None] = loop.create_future()
+
+    def give(self, result: p.CallResult) -> None:
+        """The call's result; the first one given stays."""
+        if self.result is None:
+            self.result = result
+            _set(self.wake)
+
+    async def until(self, timeout_s: float) -> p.CallResult | None:
+        """The result, or None if none came within ``timeout_s`` (the wait can go on)."""
+        if self.result is None:
+            loop = asyncio.get_running_loop()
+            if self.wake.done():
+                self.wake = loop.create_future()
+            timer = loop.call_later(max(timeout_s, 0.001), _set, self.wake)
+            try:
+                await self.wake
+            finally:
+                timer.cancel()
+        return self.result
+
+
+def _set(future: asyncio.Future[None]) -> None:
+    if not future.done():
+        future.set_result(None)
+
+
 class CallBroker:
     def __init__(self, redis: aioredis.Redis, settings: Settings) -> None:
         self.redis: Any = redis  # redis-py's reply types are unions of every shape
         self.settings = settings
         self.owner = f"gw-{os.getpid()}-{os.urandom(4).hex()}"
         self.reply_stream = p.reply_stream(self.owner)
-        self._waiters: dict[str, asyncio.Future[p.CallResult]] = {}
+        self._waiters: dict[str, _Wait] = {}
         self._reader: asyncio.Task[None] | None = None
         self._registrations = core.QueueRegistrations()
         #: Synchronous calls withdrawn because no worker took them in time (``/metrics``).
@@ -145,10 +181,12 @@ class CallBroker:
                 for entry_id, flat in entries
             ):
                 waiter = self._waiters.get(result.id)
-                if waiter is not None and not waiter.done():
-                    waiter.set_result(result)
+                if waiter is not None:
+                    waiter.give(result)
             last_id = entries[-1][0]
             trim_to = core.trim_minid(last_id)
+            # The calls woken run first: their answers go out before the next read does.
+            await asyncio.sleep(0)
 
     async def submit(self, envelope: p.CallEnvelope) -> str:
         """Queue a call; returns its queue entry's id. An asynchronous call's record keeps
@@ -187,15 +225,13 @@ class CallBroker:
         """Submit a call and wait for its result. If no worker has taken it by its deadline
         (504) or within ``queue_wait_s`` (503), it is withdrawn, and never runs; once taken,
         its worker answers, by the deadline (it kills a call that runs past it)."""
-        loop = asyncio.get_running_loop()
-        waiter: asyncio.Future[p.CallResult] = loop.create_future()
-        self._waiters[envelope.id] = waiter
+        waiter = self._waiters[envelope.id] = _Wait(asyncio.get_running_loop())
         try:
             await self.submit(envelope)
             remaining_s = envelope.deadline_ms / 1000 - time.time()
-            wait_s = min(self.settings.queue_wait_s, remaining_s)
-            with contextlib.suppress(TimeoutError):
-                return await asyncio.wait_for(asyncio.shield(waiter), max(wait_s, 0.001))
+            result = await waiter.until(min(self.settings.queue_wait_s, remaining_s))
+            if result is not None:
+                return result
             unserved: BrassError
             if remaining_s <= self.settings.queue_wait_s:
                 unserved = DeadlineExceeded(
@@ -215,8 +251,9 @@ class CallBroker:
                 self.withdrawn += 1
                 return withdrawn
             remaining_s = envelope.deadline_ms / 1000 - time.time() + core.DEADLINE_GRACE_S
-            with contextlib.suppress(TimeoutError):
-                return await asyncio.wait_for(asyncio.shield(waiter), max(remaining_s, 0.001))
+            result = await waiter.until(remaining_s)
+            if result is not None:
+                return result
             return p.CallResult.failure(
                 envelope.id,
                 DeadlineExceeded(
@@ -366,7 +403,7 @@ class CallBroker:
         while self._waiters and time.monotonic() < deadline:
             await asyncio.sleep(0.05)
         for call_id, waiter in list(self._waiters.items()):
-            if waiter.done():
+            if waiter.result is not None:
                 continue
             envelope, _ = self._entries.get(call_id, (None, ""))
             stopping = GatewayStopping(
@@ -385,8 +422,7 @@ class CallBroker:
                 with contextlib.suppress(Exception):
                     if await self._withdraw_with(envelope, withdrawn, notify=False):
                         stopping = withdrawn
-            if not waiter.done():
-                waiter.set_result(p.CallResult.failure(call_id, stopping))
+            waiter.give(p.CallResult.failure(call_id, stopping))
         log.info("drained: every synchronous call answered")
 
     async def withdraw_here(self, call_id: str) -> None:

@@ -117,6 +117,8 @@ class QueueOps:
         self.stream = p.queue_stream(queue)
         self.worker_id = worker_id
         self._link: SyncLink | PooledSyncLink | None = None
+        #: Whether ``finish`` sent a read whose reply ``next_entries`` has to read.
+        self._read_owed = False
         self._start = redis.register_script(p.START_SCRIPT)
         #: On one primary the result and the entry's ack go in one script, so an entry never
         #: goes without its result; a Cluster has them on different slots.
@@ -217,9 +219,14 @@ class QueueOps:
         outcome: Outcome,
         elapsed_ms: float = 0.0,
         read_next: bool = False,
+        wait_next_ms: int | None = None,
     ) -> Entries:
         """Store a call's result, send it to its caller, ack and drop its entry: one round
-        trip, which with ``read_next`` also takes the next waiting call (returned)."""
+        trip, which with ``read_next`` also takes the next waiting call (returned).
+        ``wait_next_ms``: that read waits up to so long for a call to come, and its reply is
+        not read here but by ``next_entries`` (the link to Valkey stays busy until then), so
+        a worker that finishes a call with none waiting blocks for the next at once instead
+        of asking twice. (On redis-py's clients, Sentinel and Cluster, it does not wait.)"""
         result = p.CallResult(
             call.call_id,
             outcome.ok,
@@ -243,9 +250,39 @@ class QueueOps:
             commands.append(self._reply_command(call.reply, result))
         if self._acks_apart:
             commands += self._ack_commands(call.entry_id)
-        if read_next:
-            commands.append(self._read_command(">", 1, None))
-        replies = self.link.execute(commands, raise_on_error=False)
+        link = self.link
+        later = read_next and wait_next_ms is not None and isinstance(link, SyncLink)
+        if later:
+            assert isinstance(link, SyncLink) and wait_next_ms is not None
+            link.send([*commands, self._read_command(">", 1, wait_next_ms)], wait_next_ms / 1000)
+            replies = link.receive(len(commands))
+        else:
+            if read_next:
+                commands.append(self._read_command(">", 1, None))
+            replies = link.execute(commands, raise_on_error=False)
+        try:
+            self._check_finish(replies, keys, args)
+        except BaseException:
+            if later:  # the read's reply is owed still: nobody will collect it
+                link.close()
+            raise
+        self._read_owed = later
+        return _entries(replies[-1]) if read_next and not later else []
+
+    def next_entries(self) -> Entries:
+        """The entries of the read ``finish`` sent with ``wait_next_ms`` (none if it sent
+        none)."""
+        if not self._read_owed:
+            return []
+        self._read_owed = False
+        link = self.link
+        assert isinstance(link, SyncLink)
+        (reply,) = link.receive(1)
+        if isinstance(reply, Exception):
+            raise reply
+        return _entries(reply)
+
+    def _check_finish(self, replies: list[Any], keys: list[Any], args: list[Any]) -> None:
         if isinstance(replies[0], Exception):
             # The server lost its scripts (restarted, flushed, or a replica promoted): store
             # the result again, loading the script (it is idempotent), and surface any other
@@ -258,7 +295,6 @@ class QueueOps:
         for reply in replies[1:]:
             if isinstance(reply, Exception):
                 raise reply
-        return _entries(replies[-1]) if read_next else []
 
     def fail(self, call: CallRef, error: BrassError, read_next: bool = False) -> Entries:
         return self.finish(call, Outcome.failure(error), read_next=read_next)

@@ -300,12 +300,25 @@ class ServiceProcess:
         elapsed_ms = (time.perf_counter() - began) * 1000
         if self.slot.stopping:  # draining: take no next call with this one's result
             next_too = False
+        wait_ms = self._wait_next_ms() if next_too else None
         following = retrying(
-            lambda: self.ops.finish(call, outcome, elapsed_ms, read_next=next_too),
+            lambda: self.ops.finish(
+                call, outcome, elapsed_ms, read_next=next_too, wait_next_ms=wait_ms
+            ),
             _STORE_PATIENCE_S,
         )
         self.slot.end()
+        if wait_ms is not None:
+            following = retrying(self.ops.next_entries, until=lambda: self.slot.stopping)
         return following
+
+    def _wait_next_ms(self) -> int | None:
+        """How long the read sent with a call's result may wait for the next call: as the
+        idle read does, unless this worker stops when its queue is empty (``burst``) or is
+        due to look for calls to reclaim first."""
+        if self.burst or time.monotonic() - self._last_reclaim >= self._reclaim_every_s:
+            return None
+        return _IDLE_BLOCK_MS
 
     @staticmethod
     def _commit_meta(envelope: p.CallEnvelope) -> dict[str, Any]:

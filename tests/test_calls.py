@@ -11,6 +11,7 @@ import pytest
 
 from brass import codecs
 from brass import protocol as p
+from orchestrator.embedded import EmbeddedValkey
 from tests.conftest import ECHO, Cluster, decode, wait_for
 
 FORMATS = [codecs.JSON, codecs.BSON, codecs.MSGPACK]
@@ -291,3 +292,26 @@ def test_loading_again_makes_a_new_version_and_calls_can_pin_one(cluster: Cluste
         assert response.status_code == 200
         record = cluster.redis.hgetall(p.call_key(response.headers["X-Brass-Call-Id"]))
         assert record[b"service"] == f"{name}@{version}".encode()
+
+
+def test_a_busy_worker_asks_valkey_once_per_call(tmp_path):
+    """A call's result, its ack and the read that waits for the next call go to Valkey in
+    one round trip (not a read that finds nothing, then one that waits)."""
+    own = EmbeddedValkey(persist=False).start()
+    busy = Cluster(own, tmp_path)
+    try:
+        service = busy.load(ECHO)
+        busy.worker(service)
+        for i in range(20):
+            assert busy.post(service, "echo", {"value": i}).json() == {"value": i}
+
+        def reads() -> int:
+            return int(busy.redis.info("commandstats")["cmdstat_xreadgroup"]["calls"])
+
+        before, calls = reads(), 200
+        for i in range(calls):
+            assert busy.post(service, "echo", {"value": i}).json() == {"value": i}
+        assert (reads() - before) / calls < 1.2
+    finally:
+        busy.close()
+        own.stop()

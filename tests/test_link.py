@@ -159,6 +159,25 @@ def test_sync_link_round_trips_blocks_and_connects_again(tmp_path):
         server.stop()
 
 
+def test_sync_link_sends_now_and_receives_the_blocking_reply_later(valkey):
+    link = SyncLink(valkey.url, timeout_s=2)
+    key = f"later-{secrets.token_hex(4)}"
+    link.send([("SET", key, "v"), ("BLPOP", f"{key}:list", 0.5)], block_s=0.5)
+    assert link.receive(1) == [b"OK"]  # the write's reply, while the read still waits
+    with pytest.raises(RuntimeError, match="not received"):
+        link.execute([("PING",)])  # a reply is owed: sending more would shift them
+    began = time.monotonic()
+    assert link.receive(1) == [None]
+    assert time.monotonic() - began >= 0.3
+    with pytest.raises(RuntimeError, match="owed"):
+        link.receive(1)
+    assert link.execute([("GET", key)]) == [b"v"]
+    link.send([("BLPOP", f"{key}:list", 5)], block_s=5)
+    link.close()  # what was owed goes with the connection
+    assert link.execute([("PING",)]) == [b"PONG"]
+    link.close()
+
+
 def test_sync_link_silence_is_a_connection_error():
     import socket as socket_module
 
