@@ -224,7 +224,10 @@ class ServiceProcess:
         def draining() -> bool:
             return self.slot.stopping
 
-        while not self.slot.stopping:
+        # An entry already read runs even when a stop came meanwhile (the read that waits for
+        # the next call can return one after it): delivered to this consumer, it would wait
+        # out the lease before another worker reclaimed it.
+        while pending or not self.slot.stopping:
             if not pending:
                 if retrying(self._reclaim, until=draining):
                     continue

@@ -112,6 +112,24 @@ def test_sigterm_drains_the_current_call_then_runs_shutdown(
     assert not cluster.redis.exists(p.worker_key(worker.worker_id))  # type: ignore[attr-defined]
 
 
+def test_a_call_read_while_its_worker_drains_runs_before_the_worker_exits(
+    cluster: Cluster, tmp_path, lifecycle: str
+):
+    """Having answered a call, a worker's service process waits up to 500 ms in a read for
+    the next; a call that read returns after SIGTERM runs, it is not left on the stream for
+    another worker to reclaim once its lease runs out."""
+    service = lifecycle
+    worker = cluster.worker(service)
+    url = f"{cluster.url}/services/{service}/sleep"
+    assert httpx.post(url, json={"seconds": 0.0}, timeout=30).status_code == 200
+    worker.send_signal(signal.SIGTERM)
+    time.sleep(0.2)  # the supervisor has asked its service process to stop
+    response = httpx.post(url, json={"seconds": 0.0}, params={"timeout_s": 5}, timeout=30)
+    assert response.status_code == 200, response.text
+    assert worker.wait(15) == 0
+    assert _events(tmp_path) == ["startup", "run", "run", "shutdown"]
+
+
 def test_a_call_that_kills_every_worker_is_dead_lettered(
     cluster: Cluster, tmp_path, lifecycle: str
 ):
