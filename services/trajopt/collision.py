@@ -212,7 +212,9 @@ class CollisionModel:
                 self.self_pairs.append((a, b))
         # Each self pair's pairs of pieces, registered once (empty where neither is split).
         self.piece_pairs = [self.add_piece_pairs(self.pieces, a, b) for a, b in self.self_pairs]
-        self.radii = self._motion_radii(objects)
+        #: link_radii[i] @ |dq| bounds how far object i moves in a step dq; radii, any.
+        self.link_radii = self._motion_radii(objects)
+        self.radii = self.link_radii.max(axis=0, initial=0.0)
         # The swept-volume cost's stand-in for each link: a few of its hull's vertices and
         # how far to grow their hull to cover the rest.
         self.sweep_points, self.sweep_radii = zip(
@@ -243,12 +245,13 @@ class CollisionModel:
         return list(range(start, len(pieces.collisionPairs)))
 
     def _motion_radii(self, objects: list[pin.GeometryObject]) -> np.ndarray:
-        """For each joint, a bound on how far any point of the geometry it carries moves per
-        radian (or metre) of that joint: the distance from the joint to the geometry's far side
-        along the chain, with prismatic joints at their largest extension."""
-        radii = np.zeros(self.size)
+        """For each geometry object and joint, a bound on how far any point of the object
+        moves per radian (or metre) of that joint: the distance from the joint to the
+        object's far side along the chain, with prismatic joints at their largest extension
+        (zero for joints that do not carry it)."""
+        radii = np.zeros((len(objects), self.size))
         model = self.model
-        for obj in objects:
+        for index, obj in enumerate(objects):
             joint = obj.parentJoint
             reach = float(np.linalg.norm(obj.placement.translation)) + float(
                 obj.geometry.aabb_radius + np.linalg.norm(obj.geometry.aabb_center)
@@ -256,10 +259,10 @@ class CollisionModel:
             while joint != 0:
                 column = joint - 1
                 if self.prismatic[column]:
-                    radii[column] = max(radii[column], 1.0)
+                    radii[index, column] = 1.0
                     reach += max(abs(self.lower[column]), abs(self.upper[column]))
                 else:
-                    radii[column] = max(radii[column], reach)
+                    radii[index, column] = reach
                 reach += float(np.linalg.norm(model.jointPlacements[joint].translation))
                 joint = model.parents[joint]
         return radii
@@ -598,10 +601,12 @@ class Scene:
         joints at qa and at qb. A crossing that the waypoints alone cannot see (a thin
         obstacle passed between them) pushes the whole segment aside."""
         collision = self.collision
-        bound = self.motion_bound(qb - qa)
-        candidates = [
-            k for k in range(self.obstacle_count) if at_a.sd[k] + at_b.sd[k] < bound + 2 * within
-        ]
+        # How far each link can move: a link near the base sweeps little of what the tip does.
+        bounds = collision.link_radii @ np.abs(qb - qa)
+        reach = bounds[self.pairs[: self.obstacle_count, 0]] + 2 * within
+        candidates = np.flatnonzero(
+            at_a.sd[: self.obstacle_count] + at_b.sd[: self.obstacle_count] < reach
+        ).tolist()
         if not candidates:
             empty = np.zeros((0, collision.size))
             return np.zeros(0), empty, empty

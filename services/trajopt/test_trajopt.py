@@ -428,6 +428,34 @@ def test_swept_volumes_use_a_few_vertices_grown_to_cover_the_link(panda):
     assert reduced_some  # the Panda's arm links have 100-150 hull vertices
 
 
+def test_each_links_motion_bound_holds_and_is_tighter_near_the_base(panda):
+    """``link_radii[i] @ |dq|`` bounds how far any vertex of link i moves in a step dq (the
+    swept-volume cost asks only the pairs a link can reach); ``radii`` is their maximum."""
+    _, collision = panda
+    model, data = collision.model, collision.model.createData()
+    geometry = collision.geometry
+    placed = pin.GeometryData(geometry)
+    rng = np.random.default_rng(3)
+
+    def vertices(q: np.ndarray, i: int) -> np.ndarray:
+        pin.forwardKinematics(model, data, collision.q(q))
+        pin.updateGeometryPlacements(model, data, geometry, placed)
+        pose = placed.oMg[i]
+        return collision.sweep_points[i] @ pose.rotation.T + pose.translation
+
+    tighter = 0
+    for _ in range(20):
+        q = rng.uniform(collision.lower, collision.upper)
+        dq = rng.normal(0.0, 0.05, collision.size)
+        for i in collision.moving:
+            moved = np.linalg.norm(vertices(q + dq, i) - vertices(q, i), axis=1).max()
+            bound = collision.link_radii[i] @ np.abs(dq)
+            assert moved <= bound + 1e-9
+            tighter += bound < 0.5 * (collision.radii @ np.abs(dq))
+    assert np.array_equal(collision.radii, collision.link_radii.max(axis=0))
+    assert tighter  # the links near the base move far less than the hand
+
+
 def test_the_broad_phase_measures_the_near_pairs_and_bounds_the_rest(panda):
     """With many pairs, the optimiser's calls measure only pairs whose boxes come near: the
     same pairs near, the same distances and gradients, and for the rest a lower bound no
