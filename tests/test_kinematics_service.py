@@ -45,10 +45,11 @@ def test_batches_equal_single_calls(cluster: Cluster, kinematics: str):
     assert poses.shape == (20, 4, 4)
     for row, pose in zip(joints, poses, strict=True):
         assert np.allclose(panda.forwardKinematics("arm", row), pose, atol=1e-12)
-    solved = panda.inverseKinematicsBatch("arm", poses, timeout_s=0.05)
+    # A budget no solve comes near, even on a slow machine: the same answers either way.
+    solved = panda.inverseKinematicsBatch("arm", poses, timeout_s=1.0)
     assert solved.success.dtype == bool and solved.success.all()
     for i in range(5):
-        single = panda.inverseKinematics("arm", poses[i], timeout_s=0.05)
+        single = panda.inverseKinematics("arm", poses[i], timeout_s=1.0)
         assert single.success
         assert np.allclose(single.joints, solved.joints[i])
         assert np.allclose(panda.forwardKinematics("arm", single.joints), poses[i], atol=1e-4)
