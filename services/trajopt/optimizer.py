@@ -21,7 +21,8 @@ goal are in collision only if their raw meshes are. A segment the proof rejects 
 swept-volume terms (the hull of each link over quarter-segments, TrajOpt's continuous cost)
 and point terms where contact was found, and the optimisation resumes.
 Initialisations: the straight line, then paths through the best corners of the box that
-start and goal span (some joints first, the others after), then paths through seeded random
+start and goal span (some joints first, the others after), then one out through the clearest
+place near the start and in through the clearest near the goal, then paths through seeded random
 via-points (the later ones the best of several candidates), each tried only if the ones
 before it failed; "best" is the least total penetration at a few points, then the most
 clearance (``Planner._score``).
@@ -174,6 +175,7 @@ class Planner:
         self.started = time.perf_counter() if started is None else started
         self.deadline = self.started + time_limit_s
         self.rng = np.random.default_rng(seed)
+        self._clear_rng = np.random.default_rng([seed, 7])  # apart: the via points keep theirs
         self.iterations = 0
         self.swept: set[int] = set()  # segments with swept-volume terms
         self._fixed: dict[int, Distances] = {}  # distances at the start (and a joint goal)
@@ -248,14 +250,19 @@ class Planner:
 
     def _initialisations(self) -> Iterator[np.ndarray]:
         """The straight line, then CORNER_TRIES paths through corners of the start-goal box
-        (``_corners``), then paths through seeded random via-points (as TrajOpt's multiple
-        initialisations); for a pose goal, each via-point path ends at another IK solution.
+        (``_corners``), then a path out through the clearest place near the start and in
+        through the clearest near the goal (``_clearest_near``), then paths through seeded
+        random via-points (as TrajOpt's multiple initialisations); for a pose goal, each
+        via-point path ends at another IK solution.
         The later via points are the best (``_score``) of VIA_POINT_CANDIDATES random ones
         (their paths sampled coarsely). Each is made only if the paths before it failed."""
         yield self._straight(self._goal_guess(0))
         end = self._goal_guess(0)
         for corner in self._corners(end)[:CORNER_TRIES]:
             yield self._along([self.start, corner, end])
+        # Out of the clutter and back in: the clearest place near the start, then near the end.
+        clear = [self._clearest_near(self.start), self._clearest_near(end)]
+        yield self._along([self.start, *clear, end])
         for attempt in range(VIA_POINT_TRIES):
             end = self._goal_guess(attempt + 1)
             middle = (self.start + end) / 2
@@ -270,6 +277,19 @@ class Planner:
                 )
                 via = max(candidates, key=lambda v: self._coarse_score(v, end))
             yield self._through(via, end)
+
+    def _clearest_near(self, q: np.ndarray) -> np.ndarray:
+        """The clearest of VIA_POINT_CANDIDATES configurations drawn around ``q`` (0.5 rad
+        apart), from a generator of its own so the via points after it stay as they were.
+        Past the deadline ``q`` itself (the plan stops before trying the path)."""
+        if time.perf_counter() > self.deadline:
+            return q
+        candidates = np.clip(
+            q + self._clear_rng.normal(0.0, 0.5, (VIA_POINT_CANDIDATES, self.k)),
+            self.lower,
+            self.upper,
+        )
+        return max(candidates, key=lambda c: self.scene.distances(c).clearance)
 
     def _through(self, via: np.ndarray, end: np.ndarray) -> np.ndarray:
         half = self.steps // 2

@@ -396,6 +396,28 @@ def test_corner_paths_move_some_joints_first_the_clearest_first(point: Collision
     assert _dense_clearance(scene, result.trajectory) > 0
 
 
+def test_after_the_corners_a_path_leaves_through_clear_space_and_comes_back(
+    point: CollisionModel,
+):
+    """Start and goal each in a pocket between two blocks: the fourth initial path goes
+    through a place near the start clearer than the start, then one near the goal clearer
+    than the goal."""
+    pockets = [_box(x, y, 0, [0.3, 0.3, 0.3]) for x in (-1.0, 1.0) for y in (-0.3, 0.3)]
+    scene = point.scene(pockets)
+    start, goal = np.array([-1.0, 0.0]), np.array([1.0, 0.0])
+    planner = Planner(scene, start, Goal(joints=goal), 20, 0.025, 10, 0)
+    paths = list(itertools.islice(planner._initialisations(), 5))
+    out_and_back = paths[3]
+    assert np.array_equal(out_and_back[0], start) and np.array_equal(out_and_back[-1], goal)
+    clearance = [scene.distances(q).clearance for q in out_and_back]
+    assert max(clearance[:10]) > clearance[0] + 0.1
+    assert max(clearance[10:]) > clearance[-1] + 0.1
+    # The first random via point after it is drawn as it was before this path came in.
+    rng = np.random.default_rng(0)
+    via = np.clip((start + goal) / 2 + rng.normal(0.0, 0.6, 2), point.lower, point.upper)
+    np.testing.assert_array_equal(paths[4], planner._through(via, goal))
+
+
 def test_swept_volumes_use_a_few_vertices_grown_to_cover_the_link(panda):
     """Each link's stand-in in the swept-volume cost: at most SWEEP_VERTICES of its hull's
     vertices, grown by a radius under a centimetre that reaches every vertex."""
