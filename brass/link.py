@@ -451,7 +451,7 @@ class SyncLink:
         if self._sock is None:
             self._open()
         if self._owed:
-            raise RuntimeError(f"{self._owed} replies sent for are not received yet")
+            raise RuntimeError(f"{self._owed} replies to commands sent are not received yet")
         replies = self._roundtrip(commands, block_s, len(commands))
         if raise_on_error:
             _first_error(replies)

@@ -48,7 +48,7 @@ _WITHDRAW_POLL_S = 0.02
 class _Wait:
     """A synchronous call's wait for its result. The reply reader ``give``s it; the call's
     task awaits ``wake`` itself, so a reply wakes it in one turn of the event loop (``wait_for``
-    around a ``shield`` takes three, and three futures more)."""
+    around a ``shield`` takes three turns, and two futures more)."""
 
     __slots__ = ("result", "wake")
 
