@@ -212,7 +212,8 @@ class CollisionModel:
                 self.self_pairs.append((a, b))
         # Each self pair's pairs of pieces, registered once (empty where neither is split).
         self.piece_pairs = [self.add_piece_pairs(self.pieces, a, b) for a, b in self.self_pairs]
-        #: link_radii[i] @ |dq| bounds how far object i moves in a step dq; radii, any.
+        #: link_radii[i] @ |dq| bounds how far object i moves in a step dq; radii @ |dq|,
+        #: how far any does.
         self.link_radii = self._motion_radii(objects)
         self.radii = self.link_radii.max(axis=0, initial=0.0)
         # The swept-volume cost's stand-in for each link: a few of its hull's vertices and

@@ -279,8 +279,8 @@ class Planner:
             yield self._through(via, end)
 
     def _clearest_near(self, q: np.ndarray) -> np.ndarray:
-        """The clearest of VIA_POINT_CANDIDATES configurations drawn around ``q`` (0.5 rad
-        apart), from a generator of its own so the via points after it stay as they were.
+        """The clearest of VIA_POINT_CANDIDATES configurations drawn around ``q`` (normal, 0.5
+        rad per joint), from a generator of its own so the via points after it stay as they were.
         Past the deadline ``q`` itself (the plan stops before trying the path)."""
         if time.perf_counter() > self.deadline:
             return q
