@@ -94,7 +94,9 @@ def test_a_burst_scales_from_zero_to_the_maximum_and_back(tmp_path):
         sampler.join()
         _answered_once(responses, o.records("sleep"))
         assert peak == 6, peak  # the maximum at once, never more
-        assert took < 200 * 0.2 / 3, took  # far better than one worker, or one at a time
+        # Far better than one worker (40 s) or one at a time; not a speed figure (that is
+        # bench/autoscaling.py): on a slow VM the workers' start-up takes half of it.
+        assert took < 200 * 0.2 / 2, took
         wait_for(lambda: not o.backend.list(), timeout_s=30, what="back to zero workers")
     finally:
         o.close()
