@@ -218,8 +218,8 @@ def test_a_service_that_cannot_start_fails_its_calls_at_once(tmp_path):
         assert "calibration file /etc/arm.yaml is missing" in error["message"]
         assert error["exception"] == "RuntimeError" and error["log"].startswith("brass logs")
         # A cold start that fails, not a 30 s wait (0.4 s on a quiet machine: bench/autoscaling.py;
-        # the margin is for a loaded CI machine).
-        assert first_s < 1.5, first_s
+        # the margin is for a loaded or slow CI machine, where 1.5 s was once just missed).
+        assert first_s < 5.0, first_s
         # Known now: refused before it is queued.
         began = time.monotonic()
         again = o.call(broken, "echo", value=2)
