@@ -251,11 +251,11 @@ class QueueOps:
         if self._acks_apart:
             commands += self._ack_commands(call.entry_id)
         link = self.link
-        later = read_next and wait_next_ms is not None and isinstance(link, SyncLink)
-        if later:
-            assert isinstance(link, SyncLink) and wait_next_ms is not None
+        later = False
+        if read_next and wait_next_ms is not None and isinstance(link, SyncLink):
             link.send([*commands, self._read_command(">", 1, wait_next_ms)], wait_next_ms / 1000)
             replies = link.receive(len(commands))
+            later = True
         else:
             if read_next:
                 commands.append(self._read_command(">", 1, None))

@@ -243,10 +243,9 @@ class ServiceProcess:
 
     def _reclaim(self) -> bool:
         """Take over one call whose worker stopped extending its lease; True if one ran."""
-        now = time.monotonic()
-        if now - self._last_reclaim < self._reclaim_every_s:
+        if not self._reclaim_due():
             return False
-        self._last_reclaim = now
+        self._last_reclaim = time.monotonic()
         for entry_id, fields in self.ops.reclaim(count=1):
             attempt = self.ops.deliveries(entry_id)
             log.warning("reclaimed %s (delivery %d)", entry_id, attempt)
@@ -319,9 +318,10 @@ class ServiceProcess:
         """How long the read sent with a call's result may wait for the next call: as the
         idle read does, unless this worker stops when its queue is empty (``burst``) or is
         due to look for calls to reclaim first."""
-        if self.burst or time.monotonic() - self._last_reclaim >= self._reclaim_every_s:
-            return None
-        return _IDLE_BLOCK_MS
+        return None if self.burst or self._reclaim_due() else _IDLE_BLOCK_MS
+
+    def _reclaim_due(self) -> bool:
+        return time.monotonic() - self._last_reclaim >= self._reclaim_every_s
 
     @staticmethod
     def _commit_meta(envelope: p.CallEnvelope) -> dict[str, Any]:

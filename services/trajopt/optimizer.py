@@ -280,16 +280,14 @@ class Planner:
 
     def _clearest_near(self, q: np.ndarray) -> np.ndarray:
         """The clearest of VIA_POINT_CANDIDATES configurations drawn around ``q`` (normal, 0.5
-        rad per joint), from a generator of its own so the via points after it stay as they were.
-        Past the deadline ``q`` itself (the plan stops before trying the path)."""
-        if time.perf_counter() > self.deadline:
-            return q
+        rad per joint), from a generator of its own so the via points after it stay as they were;
+        clearest by ``_score``, which measures nothing past the deadline."""
         candidates = np.clip(
             q + self._clear_rng.normal(0.0, 0.5, (VIA_POINT_CANDIDATES, self.k)),
             self.lower,
             self.upper,
         )
-        return max(candidates, key=lambda c: self.scene.distances(c).clearance)
+        return max(candidates, key=lambda c: self._score([c]))
 
     def _through(self, via: np.ndarray, end: np.ndarray) -> np.ndarray:
         half = self.steps // 2
