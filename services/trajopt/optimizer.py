@@ -177,6 +177,9 @@ class Planner:
         self.rng = np.random.default_rng(seed)
         self._clear_rng = np.random.default_rng([seed, 7])  # apart: the via points keep theirs
         self.iterations = 0
+        # Attempts that ended short of a pose goal (a joint goal's last waypoint is fixed):
+        # each sends the initial paths after it to the next IK solution.
+        self.missed = 0
         self.swept: set[int] = set()  # segments with swept-volume terms
         self._fixed: dict[int, Distances] = {}  # distances at the start (and a joint goal)
         # Free waypoints: 1 .. T-1, or 1 .. T-2 with a joint goal.
@@ -214,6 +217,8 @@ class Planner:
             result.initialisations = tries
             if result.collision_free and result.goal_reached:
                 return result  # proven and at the goal (the margin kept or not: its status)
+            if not result.goal_reached:
+                self.missed += 1
             if best is None or _rank(result) > _rank(best):
                 best = result
         assert best is not None
@@ -253,18 +258,26 @@ class Planner:
         (``_corners``), then a path out through the clearest place near the start and in
         through the clearest near the goal (``_clearest_near``), then paths through seeded
         random via-points (as TrajOpt's multiple initialisations); for a pose goal, each
-        via-point path ends at another IK solution.
+        via-point path ends at another IK solution, and each path before them at the first
+        solution no attempt has ended short of (``missed``): an attempt that could not reach
+        one ends the later paths at the next.
         The later via points are the best (``_score``) of VIA_POINT_CANDIDATES random ones
         (their paths sampled coarsely). Each is made only if the paths before it failed."""
         yield self._straight(self._goal_guess(0))
-        end = self._goal_guess(0)
-        for corner in self._corners(end)[:CORNER_TRIES]:
-            yield self._along([self.start, corner, end])
+        corners: dict[int, list[np.ndarray]] = {}
+        for i in range(CORNER_TRIES):
+            end = self._goal_guess(self.missed)
+            if self.missed not in corners:  # ranked once per end (it may draw from the rng)
+                corners[self.missed] = self._corners(end)
+            if i < len(corners[self.missed]):
+                yield self._along([self.start, corners[self.missed][i], end])
         # Out of the clutter and back in: the clearest place near the start, then near the end.
+        used = self.missed  # the via-point paths go on from the solution after this one
+        end = self._goal_guess(used)
         clear = [self._clearest_near(self.start), self._clearest_near(end)]
         yield self._along([self.start, *clear, end])
         for attempt in range(VIA_POINT_TRIES):
-            end = self._goal_guess(attempt + 1)
+            end = self._goal_guess(used + attempt + 1)
             middle = (self.start + end) / 2
             # Within half a turn of the middle (a UR5's joints span two turns each way).
             sample_lower = np.maximum(self.lower, middle - np.pi)

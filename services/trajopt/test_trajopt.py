@@ -19,7 +19,14 @@ HERE = Path(__file__).resolve().parent
 sys.path[:0] = [str(HERE)]
 import decomposition  # noqa: E402
 from collision import CollisionModel, Scene, disabled_pairs, robot_geometry  # noqa: E402
-from optimizer import MARGIN_NOT_MET, STATUSES, TIMED_OUT, Goal, Planner  # noqa: E402
+from optimizer import (  # noqa: E402
+    MARGIN_NOT_MET,
+    STATUSES,
+    TIMED_OUT,
+    VIA_POINT_TRIES,
+    Goal,
+    Planner,
+)
 from robot import Robot  # noqa: E402
 
 _recipe_spec = importlib.util.spec_from_file_location(
@@ -416,6 +423,54 @@ def test_after_the_corners_a_path_leaves_through_clear_space_and_comes_back(
     rng = np.random.default_rng(0)
     via = np.clip((start + goal) / 2 + rng.normal(0.0, 0.6, 2), point.lower, point.upper)
     np.testing.assert_array_equal(paths[4], planner._through(via, goal))
+
+
+def _point_pose_goal(target: np.ndarray, candidates: list[np.ndarray]) -> Goal:
+    """A position goal for the point robot, whose tip is its joints (x, y) at z 0."""
+
+    def forward(q: np.ndarray) -> np.ndarray:
+        pose = np.eye(4)
+        pose[:2, 3] = q
+        return pose
+
+    jacobian = np.vstack([np.eye(2), np.zeros((4, 2))])
+    pose = np.eye(4)
+    pose[:2, 3] = target
+    return Goal(
+        pose=pose,
+        position_only=True,
+        forward=forward,
+        jacobian=lambda q: jacobian,
+        candidates=tuple(candidates),
+    )
+
+
+def test_paths_after_an_attempt_that_ends_short_of_a_pose_goal_aim_at_the_next_solution(
+    point: CollisionModel,
+):
+    """A target past the joint limits (x ≤ 2), which no attempt can reach: each attempt after
+    one that ended short of it ends at the next of the goal's solutions, where before the
+    straight line, both corner paths and the clear-out path all ended at the first."""
+    scene = point.scene([_box(0.0, 0.0, 0, [0.6, 0.6, 0.3])])
+    start = np.array([-1.0, 0.0])
+    candidates = [np.array([2.0, y]) for y in (0.0, 0.05, -0.05, 0.1)]
+    target = np.array([2.5, 0.0])
+    planner = Planner(scene, start, _point_pose_goal(target, candidates), 20, 0.025, 10, 0)
+    ends: list[np.ndarray] = []
+    optimise = planner._optimise
+
+    def recorded(x: np.ndarray, began: float):  # the end each attempt started from
+        ends.append(x[-1].copy())
+        return optimise(x, began)
+
+    planner._optimise = recorded  # type: ignore[method-assign]
+    result = planner.plan()
+    assert not result.goal_reached and planner.missed == result.initialisations
+    assert result.initialisations == 4 + VIA_POINT_TRIES  # every attempt was made
+    # The first four attempts end at solutions 0, 1, 2 and 3 (each after a miss); the
+    # via-point paths go on from there, one solution each (wrapping).
+    expected = [candidates[i % len(candidates)] for i in [0, 1, 2, 3, *range(4, 4 + 5)]]
+    np.testing.assert_array_equal(ends, expected)
 
 
 def test_swept_volumes_use_a_few_vertices_grown_to_cover_the_link(panda):
