@@ -159,7 +159,9 @@ def test_a_killed_worker_is_replaced_and_its_call_redelivered_at_once(tmp_path):
             what="a replacement",
         )
         replaced_s = time.monotonic() - killed
-        assert replaced_s < 1.0, replaced_s
+        # Seen by the orchestrator's own watch, not by a heartbeat that stopped (that takes
+        # HEARTBEAT_TTL_S); half of it leaves room for a slow CI machine.
+        assert replaced_s < p.HEARTBEAT_TTL_S / 2, replaced_s
         wait_for(
             lambda: o.cluster.redis.hget(p.call_key(call_id), "status") == b"done",
             timeout_s=10,
@@ -220,10 +222,16 @@ def test_a_service_that_cannot_start_fails_its_calls_at_once(tmp_path):
         # A cold start that fails, not a 30 s wait (0.4 s on a quiet machine: bench/autoscaling.py;
         # the margin is for a loaded or slow CI machine, where 1.5 s was once just missed).
         assert first_s < 5.0, first_s
-        # Known now: refused before it is queued.
-        began = time.monotonic()
+
+        # Known now: refused before it is queued (nothing added to its queue), and not after
+        # another cold start or the queue wait.
+        def added() -> int:
+            return int(o.cluster.redis.xinfo_stream(p.queue_stream(broken))["entries-added"])
+
+        before, began = added(), time.monotonic()
         again = o.call(broken, "echo", value=2)
-        assert again.status_code == 502 and time.monotonic() - began < 1.0
+        assert again.status_code == 502 and again.json()["error"]["type"] == "ServiceUnavailable"
+        assert added() == before and time.monotonic() - began < first_s, first_s
         # A call that reaches the queue anyway (asynchronous, queued before the gateway heard)
         # is answered by the orchestrator at once too.
         call = p.CallEnvelope(p.new_call_id(), broken.split("@")[0], 1, "echo", b"", {}, "", 0)
