@@ -371,6 +371,10 @@ class Distances:
     gradient: np.ndarray  # (len(near), k)
     obstacle_min: float  # over link-obstacle pairs (inf without obstacles)
     self_min: float  # over self pairs
+    # Where they were taken, and each pair's hulls' distance there (a lower bound where not
+    # measured), before any pieces: what a later call's ``since`` bounds from.
+    values: np.ndarray | None = None
+    hulls: np.ndarray | None = None
 
     @property
     def clearance(self) -> float:
@@ -421,6 +425,7 @@ class Scene:
         self._piece_results = list(self.pieces_data.distanceResults)
         self._pieces_active = _ActivePairs(self.pieces_data, len(self._piece_results))
         joint_of = np.concatenate([collision.joint_of, np.zeros(len(obstacles), dtype=int)])
+        self._unmoved = np.zeros(len(obstacles))  # the obstacles' motion, after the links'
         self.joint_a = joint_of[self.pairs[:, 0]]
         self.joint_b = joint_of[self.pairs[:, 1]]
         # Broad phase for the optimiser's calls (``distances`` with ``within``): each object's
@@ -458,27 +463,44 @@ class Scene:
         self._near_results = list(self._near_data.distanceResults)
         self._near_active = _ActivePairs(self._near_data, len(self.pairs))
 
-    def distances(self, values: np.ndarray, within: float | None = None) -> Distances:
+    def distances(
+        self, values: np.ndarray, within: float | None = None, since: Distances | None = None
+    ) -> Distances:
         """Signed distances of every pair at ``values`` (hulls, or pieces near contact), and
         the gradients of those below ``within`` (none when ``within`` is None). With
-        ``within`` in a scene of many pairs (``broad_phase``), pairs whose boxes stay farther
-        apart than ``within`` (and REFINE_BELOW) get the boxes' distance, a lower bound,
-        instead of a measurement: the optimiser only needs the near ones."""
+        ``within``, pairs certain to stay farther apart than ``within`` (and REFINE_BELOW)
+        get a lower bound instead of a measurement, since the optimiser only needs the near
+        ones: in a scene of many pairs (``broad_phase``) the distance of their boxes; in
+        another, given ``since`` (this scene's distances at other values), their hulls'
+        distance there less how far each link can have moved since
+        (``CollisionModel.link_radii``, the bound the proof uses). (Both at once cost more
+        than they saved on the Panda and PR2 hard scenes.)"""
         model, data = self.collision.model, self.data
         q = self.collision.q(values)
-        if within is None or not self.broad_phase:
+        lower = None
+        if within is not None and self.broad_phase:
+            pin.forwardKinematics(model, data, q)
+            lower = self._box_gaps()
+        elif within is not None and since is not None and since.hulls is not None:
+            assert since.values is not None
+            moved = self.collision.link_radii @ np.abs(np.asarray(values) - since.values)
+            moved = np.concatenate([moved, self._unmoved])
+            lower = since.hulls - moved[self.pairs[:, 0]] - moved[self.pairs[:, 1]]
+            pin.forwardKinematics(model, data, q)
+        if lower is None:
             pin.computeDistances(model, data, self.geometry, self.geometry_data, q)
             results = self._hull_results
             sd = np.fromiter(map(_MIN_DISTANCE, results), float, len(results))
         else:
-            pin.forwardKinematics(model, data, q)
-            sd = self._box_gaps()
+            assert within is not None
+            sd = lower
             measured = np.flatnonzero(sd < max(within, REFINE_BELOW))
             self._near_active.only(measured)
             pin.updateGeometryPlacements(model, data, self.geometry, self._near_data)
             pin.computeDistances(self.geometry, self._near_data)
             results = self._near_results
             sd[measured] = [results[k].min_distance for k in measured]
+        hulls = sd.copy()
         closer = np.flatnonzero(self.refinable & (sd < max(within or 0.0, REFINE_BELOW)))
         pieces: dict[int, list[Any]] = {}
         if len(closer):
@@ -490,7 +512,9 @@ class Scene:
                 found = [self._piece_results[p] for p in self.refine[k]]
                 pieces[int(k)] = found
                 sd[k] = min(map(_MIN_DISTANCE, found))
-        return self._summary(q, sd, results, pieces, within)
+        result = self._summary(q, sd, results, pieces, within)
+        result.values, result.hulls = np.array(values, dtype=float), hulls
+        return result
 
     def _box_gaps(self) -> np.ndarray:
         """Per pair, the distance between the two objects' world boxes (a lower bound on

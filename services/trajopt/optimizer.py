@@ -182,6 +182,9 @@ class Planner:
         self.missed = 0
         self.swept: set[int] = set()  # segments with swept-volume terms
         self._fixed: dict[int, Distances] = {}  # distances at the start (and a joint goal)
+        # The optimiser's last distances at each place on the path (waypoint t, fraction s
+        # to the next), which the next call there bounds the far pairs from.
+        self._last: dict[tuple[int, float], Distances] = {}
         # Free waypoints: 1 .. T-1, or 1 .. T-2 with a joint goal.
         self.free = n_steps - 1 if goal.joints is None else n_steps - 2
         difference = sp.diags([-1.0, 1.0], [0, 1], shape=(n_steps - 1, n_steps))
@@ -482,14 +485,17 @@ class Planner:
                 grads_second.append(g2)
 
         waypoints = []
+        # The swept-volume terms pick their pairs by the distances at a segment's ends:
+        # measured there, not bounded, so that no more pairs are swept than need be.
+        exact = {t for segment in self.swept for t in (segment, segment + 1)}
         for t in range(self.steps):
-            found = self._waypoint_distances(x, t, within)
+            found = self._waypoint_distances(x, t, within, t not in exact)
             waypoints.append(found)
             if t:
                 add(t, t, found.near_sd, found.gradient, np.zeros_like(found.gradient))
         for t, places in extra.items():
             for s in sorted(places):
-                found = self.scene.distances((1 - s) * x[t] + s * x[t + 1], within)
+                found = self._near((t, s), (1 - s) * x[t] + s * x[t + 1], within)
                 add(t, t + 1, found.near_sd, (1 - s) * found.gradient, s * found.gradient)
         for t in sorted(self.swept):
             # Hulls of a rotating link at two ends miss the bulge of its arc: sweep the
@@ -514,15 +520,27 @@ class Planner:
             np.vstack(grads_second),
         )
 
-    def _waypoint_distances(self, x: np.ndarray, t: int, within: float) -> Distances:
+    def _waypoint_distances(
+        self, x: np.ndarray, t: int, within: float, bounded: bool = True
+    ) -> Distances:
         """Distances at waypoint t (gradients below ``within`` but at the start); the fixed
-        waypoints' measured once per plan."""
+        waypoints' measured once per plan; the far pairs bounded (``_near``) if ``bounded``."""
         fixed = t == 0 or (t == self.steps - 1 and self.goal.joints is not None)
         if not fixed:
-            return self.scene.distances(x[t], within)
+            return self._near((t, 0.0), x[t], within, bounded)
         if t not in self._fixed:
             self._fixed[t] = self.scene.distances(x[t], within if t else None)
         return self._fixed[t]
+
+    def _near(
+        self, place: tuple[int, float], values: np.ndarray, within: float, bounded: bool = True
+    ) -> Distances:
+        """``Scene.distances`` at one place on the path, the pairs that cannot have come
+        within ``within`` since the last call there bounded instead of measured (``since``)."""
+        since = self._last.get(place) if bounded else None
+        found = self.scene.distances(values, within, since)
+        self._last[place] = found
+        return found
 
     def _smoothness(self, x: np.ndarray) -> float:
         steps = np.diff(x, axis=0)

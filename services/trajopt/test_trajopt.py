@@ -533,6 +533,18 @@ def test_each_links_motion_bound_holds_and_is_tighter_near_the_base(panda):
     assert tighter  # the links near the base move far less than the hand
 
 
+def _same_near_pairs_and_bounds_beyond(a, b, within: float) -> None:
+    """``a`` (some pairs bounded) agrees with ``b`` (every pair measured) on the pairs nearer
+    than ``within``, their distances and gradients, and bounds the rest from below, beyond
+    ``within``."""
+    np.testing.assert_array_equal(a.near, b.near)
+    np.testing.assert_allclose(a.near_sd, b.near_sd, atol=1e-6)
+    np.testing.assert_allclose(a.gradient, b.gradient, atol=1e-5)
+    measured = b.sd < within
+    np.testing.assert_allclose(a.sd[measured], b.sd[measured], atol=1e-6)
+    assert np.all(a.sd <= b.sd + 1e-6) and np.all(a.sd[~measured] >= within - 1e-6)
+
+
 def test_the_broad_phase_measures_the_near_pairs_and_bounds_the_rest(panda):
     """With many pairs, the optimiser's calls measure only pairs whose boxes come near: the
     same pairs near, the same distances and gradients, and for the rest a lower bound no
@@ -554,14 +566,34 @@ def test_the_broad_phase_measures_the_near_pairs_and_bounds_the_rest(panda):
     for _ in range(20):
         q = rng.uniform(collision.lower, collision.upper)
         a, b = culled.distances(q, within), every.distances(q, within)
-        np.testing.assert_array_equal(a.near, b.near)
-        np.testing.assert_allclose(a.near_sd, b.near_sd, atol=1e-6)
-        np.testing.assert_allclose(a.gradient, b.gradient, atol=1e-5)
-        measured = b.sd < within
-        np.testing.assert_allclose(a.sd[measured], b.sd[measured], atol=1e-6)
-        assert np.all(a.sd <= b.sd + 1e-6) and np.all(a.sd[~measured] >= within - 1e-6)
+        _same_near_pairs_and_bounds_beyond(a, b, within)
         skipped.append(np.mean(a.sd != b.sd))
     assert np.mean(skipped) > 0.5  # most pairs were not measured
+
+
+def test_pairs_that_cannot_have_come_near_since_the_last_call_are_bounded_not_measured():
+    """A UR5 (too few pairs for the box broad phase) walking among boxes in steps the size
+    of the optimiser's: each call bounded from the one before (``since``, a bound from a
+    bound after the first) finds the same near pairs, distances and gradients as one that
+    measures every pair, and for the rest a lower bound beyond the threshold."""
+    _, collision = _collision("UR5")
+    boxes = [
+        _box(0.4 * np.cos(a), 0.4 * np.sin(a), 0.2 + 0.3 * (i % 2), [0.1, 0.1, 0.3])
+        for i, a in enumerate(np.linspace(0, 2 * np.pi, 8, endpoint=False))
+    ]
+    bounded, every = collision.scene(boxes), collision.scene(boxes)
+    assert not bounded.broad_phase
+    rng = np.random.default_rng(5)
+    within, skipped = 0.075, []
+    q = np.array([0.3, -1.2, 1.0, -1.4, -1.5, 0.2])
+    last = bounded.distances(q, within)
+    for _ in range(40):
+        q = np.clip(q + rng.normal(0.0, 0.05, 6), collision.lower, collision.upper)
+        a, b = bounded.distances(q, within, since=last), every.distances(q, within)
+        _same_near_pairs_and_bounds_beyond(a, b, within)
+        skipped.append(np.mean(np.abs(a.sd - b.sd) > 1e-9))
+        last = a
+    assert np.mean(skipped) > 0.3  # many pairs were not measured
 
 
 def test_initial_paths_score_by_total_penetration_then_clearance(point: CollisionModel):
