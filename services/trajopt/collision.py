@@ -425,7 +425,6 @@ class Scene:
         self._piece_results = list(self.pieces_data.distanceResults)
         self._pieces_active = _ActivePairs(self.pieces_data, len(self._piece_results))
         joint_of = np.concatenate([collision.joint_of, np.zeros(len(obstacles), dtype=int)])
-        self._unmoved = np.zeros(len(obstacles))  # the obstacles' motion, after the links'
         self.joint_a = joint_of[self.pairs[:, 0]]
         self.joint_b = joint_of[self.pairs[:, 1]]
         # Broad phase for the optimiser's calls (``distances`` with ``within``): each object's
@@ -483,9 +482,7 @@ class Scene:
             lower = self._box_gaps()
         elif within is not None and since is not None and since.hulls is not None:
             assert since.values is not None
-            moved = self.collision.link_radii @ np.abs(np.asarray(values) - since.values)
-            moved = np.concatenate([moved, self._unmoved])
-            lower = since.hulls - moved[self.pairs[:, 0]] - moved[self.pairs[:, 1]]
+            lower = since.hulls - self.pair_motion(np.asarray(values) - since.values)
             pin.forwardKinematics(model, data, q)
         if lower is None:
             pin.computeDistances(model, data, self.geometry, self.geometry_data, q)
@@ -500,7 +497,7 @@ class Scene:
             pin.computeDistances(self.geometry, self._near_data)
             results = self._near_results
             sd[measured] = [results[k].min_distance for k in measured]
-        hulls = sd.copy()
+        hulls = sd.copy() if within is not None else None
         closer = np.flatnonzero(self.refinable & (sd < max(within or 0.0, REFINE_BELOW)))
         pieces: dict[int, list[Any]] = {}
         if len(closer):
@@ -513,8 +510,17 @@ class Scene:
                 pieces[int(k)] = found
                 sd[k] = min(map(_MIN_DISTANCE, found))
         result = self._summary(q, sd, results, pieces, within)
-        result.values, result.hulls = np.array(values, dtype=float), hulls
+        if hulls is not None:  # what the optimiser's next call at these values bounds from
+            result.values, result.hulls = np.array(values, dtype=float), hulls
         return result
+
+    def pair_motion(self, delta: np.ndarray) -> np.ndarray:
+        """Per pair, how much nearer its two objects can come over the straight step
+        ``delta``: both links' motion bounds (``CollisionModel.link_radii``; obstacles stay)."""
+        moved = np.zeros(self.geometry.ngeoms)
+        radii = self.collision.link_radii
+        moved[: len(radii)] = radii @ np.abs(delta)
+        return moved[self.pairs[:, 0]] + moved[self.pairs[:, 1]]
 
     def _box_gaps(self) -> np.ndarray:
         """Per pair, the distance between the two objects' world boxes (a lower bound on
@@ -627,8 +633,7 @@ class Scene:
         obstacle passed between them) pushes the whole segment aside."""
         collision = self.collision
         # How far each link can move: a link near the base sweeps little of what the tip does.
-        bounds = collision.link_radii @ np.abs(qb - qa)
-        reach = bounds[self.pairs[: self.obstacle_count, 0]] + 2 * within
+        reach = self.pair_motion(qb - qa)[: self.obstacle_count] + 2 * within
         candidates = np.flatnonzero(
             at_a.sd[: self.obstacle_count] + at_b.sd[: self.obstacle_count] < reach
         ).tolist()

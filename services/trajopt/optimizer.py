@@ -487,9 +487,11 @@ class Planner:
         waypoints = []
         # The swept-volume terms pick their pairs by the distances at a segment's ends:
         # measured there, not bounded, so that no more pairs are swept than need be.
-        exact = {t for segment in self.swept for t in (segment, segment + 1)}
+        for segment in self.swept:
+            self._last.pop((segment, 0.0), None)
+            self._last.pop((segment + 1, 0.0), None)
         for t in range(self.steps):
-            found = self._waypoint_distances(x, t, within, t not in exact)
+            found = self._waypoint_distances(x, t, within)
             waypoints.append(found)
             if t:
                 add(t, t, found.near_sd, found.gradient, np.zeros_like(found.gradient))
@@ -520,25 +522,20 @@ class Planner:
             np.vstack(grads_second),
         )
 
-    def _waypoint_distances(
-        self, x: np.ndarray, t: int, within: float, bounded: bool = True
-    ) -> Distances:
-        """Distances at waypoint t (gradients below ``within`` but at the start); the fixed
-        waypoints' measured once per plan; the far pairs bounded (``_near``) if ``bounded``."""
+    def _waypoint_distances(self, x: np.ndarray, t: int, within: float) -> Distances:
+        """Distances at waypoint t (gradients below ``within`` but at the start; far pairs
+        bounded, ``_near``); the fixed waypoints' measured once per plan."""
         fixed = t == 0 or (t == self.steps - 1 and self.goal.joints is not None)
         if not fixed:
-            return self._near((t, 0.0), x[t], within, bounded)
+            return self._near((t, 0.0), x[t], within)
         if t not in self._fixed:
             self._fixed[t] = self.scene.distances(x[t], within if t else None)
         return self._fixed[t]
 
-    def _near(
-        self, place: tuple[int, float], values: np.ndarray, within: float, bounded: bool = True
-    ) -> Distances:
+    def _near(self, place: tuple[int, float], values: np.ndarray, within: float) -> Distances:
         """``Scene.distances`` at one place on the path, the pairs that cannot have come
         within ``within`` since the last call there bounded instead of measured (``since``)."""
-        since = self._last.get(place) if bounded else None
-        found = self.scene.distances(values, within, since)
+        found = self.scene.distances(values, within, self._last.get(place))
         self._last[place] = found
         return found
 
