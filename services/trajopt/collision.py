@@ -423,7 +423,7 @@ class Scene:
         # active pairs in one call (computeDistances skips the rest), far cheaper than one
         # Python call per pair.
         self._piece_results = list(self.pieces_data.distanceResults)
-        self._pieces_active = _ActivePairs(self.pieces_data, len(self._piece_results))
+        self._pieces_active = _ActivePairs(self.pieces_data)
         joint_of = np.concatenate([collision.joint_of, np.zeros(len(obstacles), dtype=int)])
         self.joint_a = joint_of[self.pairs[:, 0]]
         self.joint_b = joint_of[self.pairs[:, 1]]
@@ -460,7 +460,7 @@ class Scene:
                 for request in data.distanceRequests:
                     request.enable_signed_distance = True
         self._near_results = list(self._near_data.distanceResults)
-        self._near_active = _ActivePairs(self._near_data, len(self.pairs))
+        self._near_active = _ActivePairs(self._near_data)
 
     def distances(
         self, values: np.ndarray, within: float | None = None, since: Distances | None = None
@@ -492,7 +492,7 @@ class Scene:
             assert within is not None
             sd = lower
             measured = np.flatnonzero(sd < max(within, REFINE_BELOW))
-            self._near_active.only(measured)
+            self._near_active.only(set(measured.tolist()))
             pin.updateGeometryPlacements(model, data, self.geometry, self._near_data)
             pin.computeDistances(self.geometry, self._near_data)
             results = self._near_results
@@ -501,13 +501,13 @@ class Scene:
         closer = np.flatnonzero(self.refinable & (sd < max(within or 0.0, REFINE_BELOW)))
         pieces: dict[int, list[Any]] = {}
         if len(closer):
-            self._pieces_active.only(np.concatenate([self.refine[k] for k in closer]))
+            self._pieces_active.only({p for k in closer.tolist() for p in self.refine[k]})
             # computeDistances left the joints' placements in data: place the pieces.
             pin.updateGeometryPlacements(model, data, self.pieces, self.pieces_data)
             pin.computeDistances(self.pieces, self.pieces_data)
-            for k in closer:
+            for k in closer.tolist():
                 found = [self._piece_results[p] for p in self.refine[k]]
-                pieces[int(k)] = found
+                pieces[k] = found
                 sd[k] = min(map(_MIN_DISTANCE, found))
         result = self._summary(q, sd, results, pieces, within)
         if hulls is not None:  # what the optimiser's next call at these values bounds from
@@ -592,8 +592,8 @@ class Scene:
                 sd, np.empty(0, dtype=int), np.empty(0), np.zeros((0, nv)), obstacle_min, self_min
             )
         rows, chosen = [], []
-        for k in np.flatnonzero(sd < within):
-            for result in pieces.get(int(k), (results[k],)):
+        for k in np.flatnonzero(sd < within).tolist():
+            for result in pieces.get(k, (results[k],)):
                 if result.min_distance < within:
                     rows.append(k)
                     chosen.append(result)
@@ -610,15 +610,18 @@ class Scene:
         model, data = self.collision.model, self.data
         pin.computeJointJacobians(model, data, q)
         linear, angular = data.J[:3], data.J[3:]
-        normal = np.array([r.normal for r in chosen])
-        point_a = np.array([r.getNearestPoint1() for r in chosen])
-        point_b = np.array([r.getNearestPoint2() for r in chosen])
+        n = len(chosen)
+        # found[0]: the results' normals; found[1], found[2]: their witness points on a, on b.
+        rows = [(r.normal, r.getNearestPoint1(), r.getNearestPoint2()) for r in chosen]
+        found = np.array(rows).transpose(1, 0, 2).copy()
+        normal = found[0]
+        points = found[1:].reshape(2 * n, 3)
         support = self.collision.support
         along = normal @ linear
-        moves_a = support[self.joint_a[near]]
-        moves_b = support[self.joint_b[near]]
-        grad_a = (along + _cross(point_a, normal) @ angular) * moves_a
-        grad_b = (along + _cross(point_b, normal) @ angular) * moves_b
+        crossed = _cross(points, np.concatenate([normal, normal]))
+        # One product per half: for a single row numpy's other kernel rounds differently.
+        grad_a = (along + crossed[:n] @ angular) * support[self.joint_a[near]]
+        grad_b = (along + crossed[n:] @ angular) * support[self.joint_b[near]]
         out: np.ndarray = grad_b - grad_a
         return out
 
@@ -782,19 +785,18 @@ class _ActivePairs:
     """Which pairs of a ``pin.GeometryData`` its computeDistances measures (none at first),
     switched pair by pair where the choice changed since the last call."""
 
-    def __init__(self, data: pin.GeometryData, count: int) -> None:
+    def __init__(self, data: pin.GeometryData) -> None:
         self.data = data
         data.deactivateAllCollisionPairs()
-        self.active = np.zeros(count, dtype=bool)
+        self.active: set[int] = set()
 
-    def only(self, pairs: np.ndarray) -> None:
-        wanted = np.zeros_like(self.active)
-        wanted[pairs] = True
-        for k in np.flatnonzero(wanted != self.active):
-            if wanted[k]:
-                self.data.activateCollisionPair(int(k))
-            else:
-                self.data.deactivateCollisionPair(int(k))
+    def only(self, wanted: set[int]) -> None:
+        """Measure the pairs ``wanted`` (a set: a call switches a few pairs of a few dozen,
+        where numpy's fixed costs, a mask and iterating numpy integers, were most of it)."""
+        for k in self.active - wanted:
+            self.data.deactivateCollisionPair(k)
+        for k in wanted - self.active:
+            self.data.activateCollisionPair(k)
         self.active = wanted
 
 
