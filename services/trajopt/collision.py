@@ -709,10 +709,6 @@ class Scene:
 
     # --- certified motion check ---------------------------------------------------------
 
-    def motion_bound(self, delta: np.ndarray) -> float:
-        """How far any point of the manipulator can move along a straight joint-space step."""
-        return float(self.collision.radii @ np.abs(delta))
-
     def closest_pair(self, distances: Distances) -> str:
         """The names of the pair with the least signed distance ("link / link" or "link /
         obstacle i", obstacles numbered as given); "nothing" with no pairs to check."""
@@ -725,13 +721,13 @@ class Scene:
         links = self.collision.link_of
         return str(links[index]) if index < len(links) else f"obstacle {index - len(links)}"
 
-    def provable(self, bound: float, at_a: Distances, at_b: Distances, slack: float = 0.0) -> bool:
-        """Whether a motion that moves no point farther than ``bound`` between two
-        configurations with these clearances is collision-free (with ``slack`` to spare)."""
-        return (
-            bound + slack < at_a.obstacle_min + at_b.obstacle_min
-            and 2 * bound + slack < at_a.self_min + at_b.self_min
-        )
+    def provable(self, delta: np.ndarray, at_a: Distances, at_b: Distances) -> bool:
+        """Whether the straight motion ``delta`` between two configurations with these
+        distances is collision-free: for each pair, its distances at the two ends sum to
+        more than the pair can close in over the motion (``pair_motion``: both links'
+        bounds; an obstacle stays put). The distance of a pair changes no faster than its
+        objects move, so it cannot reach zero in between."""
+        return bool(np.all(at_a.sd + at_b.sd > self.pair_motion(delta)))
 
     def check_segment(
         self,
@@ -743,9 +739,12 @@ class Scene:
         deadline: float | None = None,
         raw: bool = False,
     ) -> tuple[bool, float, list[float]]:
-        """Whether the straight motion a -> b is collision-free, proven by subdivision: with
-        clearances d_a, d_b at the ends and no point moving farther than L between them, the
-        motion is free when L < d_a + d_b (2L for self pairs, where both links move).
+        """Whether the straight motion a -> b is collision-free, proven by subdivision: a pair
+        with distances d_a, d_b at the ends whose two objects can close in by at most L
+        between them (``pair_motion``) cannot touch when L < d_a + d_b (``provable``);
+        a piece where some pair is not proven so is halved. (Pair by pair, and each link's
+        own bound: a link near the base that passes close to something is proven by its
+        own small motion, not the hand's.)
         Returns (free, smallest clearance seen, where along the segment it found contact).
         Past ``deadline`` (``time.perf_counter()``) the pieces not yet proven count as
         contact: the answer is never "free" without a proof. ``raw``: on the raw meshes
@@ -767,7 +766,7 @@ class Scene:
             if db.clearance <= 0:
                 contacts.append(s1)
                 continue
-            if self.provable(self.motion_bound(qb - qa), da, db):
+            if self.provable(qb - qa, da, db):
                 continue
             if depth >= max_depth:
                 contacts.append((s0 + s1) / 2)  # not provable at this resolution: treat as contact

@@ -113,6 +113,33 @@ def test_a_thin_obstacle_between_waypoints_is_never_called_free(point: Collision
     assert np.abs(result.trajectory[:, 1]).max() > 0.3
 
 
+def test_a_link_that_stays_put_near_an_obstacle_is_proven_by_its_own_motion(
+    panda: tuple[Robot, CollisionModel],
+):
+    """The wrist turns 1.0 and 1.5 rad while the shoulder link, 1.5 cm from a box behind
+    the base, does not move: pair by pair the proof needs a midpoint or so, where one bound
+    for the whole arm against the least clearance (the hand's reach against 1.5 cm) took 31."""
+    _, collision = panda
+    scene = collision.scene([_box(-0.12, 0, 0.1, [0.1, 0.3, 0.2])])
+    a = np.array([0.0, 0.3, 0.0, -1.8, 0.0, 2.0, 0.8])
+    b = a + np.array([0, 0, 0, 0, 0, 1.0, 1.5])
+    at_a = scene.distances(a)
+    assert 0.01 < at_a.clearance < 0.02
+    assert scene.closest_pair(at_a) == "panda_link1 / obstacle 0"
+    measured = []
+    distances = scene.distances
+
+    def counted(values, *args, **kwargs):
+        measured.append(values)
+        return distances(values, *args, **kwargs)
+
+    scene.distances = counted  # type: ignore[method-assign]
+    free, clearance, _ = scene.check_segment(a, b)
+    assert free and clearance == pytest.approx(at_a.clearance)
+    assert len(measured) <= 2 + 4  # the two ends, and a few midpoints
+    assert _dense_clearance(scene, np.array([a, b]), 200) > 0
+
+
 def test_the_segment_proof_agrees_with_dense_checks(panda: tuple[Robot, CollisionModel]):
     _, collision = panda
     scene = collision.scene(
