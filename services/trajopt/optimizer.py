@@ -25,7 +25,9 @@ start and goal span (some joints first, the others after), then one out through 
 place near the start and in through the clearest near the goal, then paths through seeded random
 via-points (the later ones the best of several candidates), each tried only if the ones
 before it failed; "best" is the least total penetration at a few points, then the most
-clearance (``Planner._score``).
+clearance (``Planner._score``). An attempt whose path is still more than HOPELESS_DEPTH short of
+the aim after its first penalty round waits until the other initial paths have been tried,
+then goes on where it stopped.
 
 A plan ends with one status word (STATUSES) and a detail naming the closest pair. The time
 limit is checked between SQP iterations, between initialisations and inside the proof, which
@@ -37,7 +39,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Generator, Iterable, Iterator
 from dataclasses import dataclass
 
 import clarabel
@@ -69,6 +71,7 @@ CORNER_CANDIDATES = 64  # corners scored (all of them for up to 6 joints)
 VIA_POINT_TRIES = 5
 VIA_POINT_CANDIDATES = 24  # random via points scored for each of the later initialisations
 SWEEP_PIECES = 4  # swept-volume terms per segment that failed a proof
+HOPELESS_DEPTH = 0.1  # m short of the aim after the first penalty round: the attempt waits
 STALL_FRACTION = 0.8  # grow the penalty only while each growth cuts the violation by 20%
 QP_TOLERANCE = 1e-7  # Clarabel's gap and feasibility tolerances (its defaults are 1e-8)
 
@@ -180,7 +183,6 @@ class Planner:
         # Attempts that ended short of a pose goal (a joint goal's last waypoint is fixed):
         # each sends the initial paths after it to the next IK solution.
         self.missed = 0
-        self.swept: set[int] = set()  # segments with swept-volume terms
         self._fixed: dict[int, Distances] = {}  # distances at the start (and a joint goal)
         # The optimiser's last distances at each place on the path (waypoint t, fraction s
         # to the next), which the next call there bounds the far pairs from.
@@ -212,16 +214,33 @@ class Planner:
                 return result
         best: PlanResult | None = None
         tries = 0
+        # Attempts still deep in collision after their first penalty round wait until every
+        # other initial path has been tried, then go on in order (``_attempt``).
+        parked: list[Generator[None, None, PlanResult]] = []
         for initial in self._initialisations():
             if tries and time.perf_counter() > self.deadline:
                 break
             tries += 1
-            result = self._optimise(initial, began)
+            attempt = self._attempt(initial, began)
+            ended = _until_paused(attempt)
+            if ended is None:
+                parked.append(attempt)
+                continue
+            result = ended
             result.initialisations = tries
             if result.collision_free and result.goal_reached:
                 return result  # proven and at the goal (the margin kept or not: its status)
             if not result.goal_reached:
                 self.missed += 1
+            if best is None or _rank(result) > _rank(best):
+                best = result
+        for attempt in parked:  # past the deadline too: each ends at once, with its result
+            ended = _until_paused(attempt)
+            assert ended is not None  # an attempt pauses once
+            result = ended
+            result.initialisations = tries
+            if result.collision_free and result.goal_reached:
+                return result
             if best is None or _rank(result) > _rank(best):
                 best = result
         assert best is not None
@@ -360,25 +379,35 @@ class Planner:
 
     # --- one initialisation --------------------------------------------------------------
 
-    def _optimise(self, x: np.ndarray, began: float) -> PlanResult:
+    def _attempt(self, x: np.ndarray, began: float) -> Generator[None, None, PlanResult]:
+        """Optimise from the initial path ``x``; the generator's return value is the result.
+        It pauses (yields) once, after the first penalty round, if the path is still more than
+        HOPELESS_DEPTH short of the aim somewhere (``_depth``; a pose error does not count):
+        the plan then tries its other initial paths first.
+        (Over the hard bench, 35 attempts that deep went on to fail, after another 25 s in
+        all; one went on to succeed, which the pause only delays.)"""
         # Collisions are sampled at the waypoints and midway at first; segments that fail
         # the proof get swept-volume terms and samples where contact was found.
         extra: dict[int, set[float]] = {t: {0.5} for t in range(self.steps - 1)}
-        self.swept = set()
+        swept: set[int] = set()  # segments with swept-volume terms
         last_violation = math.inf
         penalty = INITIAL_PENALTY
         trust = INITIAL_TRUST
         stopped = ""  # what ended the optimisation early, if anything
         growths = 0
-        terms = self._terms(x, extra)
+        rounds = 0
+        terms = self._terms(x, extra, swept)
         proof: _Proof | None = None  # of the current x
         while True:
-            x, trust, stopped = self._penalty_round(x, terms, extra, penalty, trust)
+            x, trust, stopped = self._penalty_round(x, terms, extra, swept, penalty, trust)
             proof = None
             if stopped:
                 break
-            terms = self._terms(x, extra)
+            terms = self._terms(x, extra, swept)
             violation = self._violation(x, terms)
+            rounds += 1
+            if rounds == 1 and self._depth(terms) > HOPELESS_DEPTH:
+                yield  # the other initial paths first
             if violation <= CONSTRAINT_TOLERANCE:
                 # The penalties hold at the sampled points: prove the segments between.
                 proof = self._prove(x)
@@ -387,8 +416,8 @@ class Planner:
                 # Where contact is possible, sample that place and sweep the segment.
                 for t, places in proof.contacts.items():
                     extra[t].update(min(max(s, 1e-3), 1 - 1e-3) for s in places[:8])
-                self.swept.update(proof.contacts)
-                terms = self._terms(x, extra)
+                swept.update(proof.contacts)
+                terms = self._terms(x, extra, swept)
                 last_violation = math.inf
                 trust = max(trust, INITIAL_TRUST)
                 continue
@@ -438,6 +467,7 @@ class Planner:
         x: np.ndarray,
         terms: _Terms,
         extra: dict[int, set[float]],
+        swept: set[int],
         penalty: float,
         trust: float,
     ) -> tuple[np.ndarray, float, str]:
@@ -456,7 +486,7 @@ class Planner:
                 merit
             ):
                 return x, trust, ""
-            new_terms = self._terms(candidate, extra)
+            new_terms = self._terms(candidate, extra, swept)
             new_merit = self._merit(candidate, new_terms, penalty)
             ratio = (merit - new_merit) / improvement
             if ratio > IMPROVE_RATIO:
@@ -469,9 +499,12 @@ class Planner:
 
     # --- pieces of the SQP ----------------------------------------------------------------
 
-    def _terms(self, x: np.ndarray, extra: dict[int, set[float]]) -> _Terms:
+    def _terms(
+        self, x: np.ndarray, extra: dict[int, set[float]], swept: Iterable[int] = ()
+    ) -> _Terms:
         """Linearised collision terms at every waypoint but the start, at the sampled points
-        between waypoints, and of the swept volumes of the segments that failed a proof."""
+        between waypoints, and of the swept volumes of the segments that failed a proof
+        (``swept``)."""
         within = self.aim + NEAR_BUFFER
         k = self.k
         first, second, sds, grads_first, grads_second = [], [], [], [], []
@@ -487,7 +520,7 @@ class Planner:
         waypoints = []
         # The swept-volume terms pick their pairs by the distances at a segment's ends:
         # measured there, not bounded, so that no more pairs are swept than need be.
-        for segment in self.swept:
+        for segment in swept:
             self._last.pop((segment, 0.0), None)
             self._last.pop((segment + 1, 0.0), None)
         for t in range(self.steps):
@@ -499,7 +532,7 @@ class Planner:
             for s in sorted(places):
                 found = self._near((t, s), (1 - s) * x[t] + s * x[t + 1], within)
                 add(t, t + 1, found.near_sd, (1 - s) * found.gradient, s * found.gradient)
-        for t in sorted(self.swept):
+        for t in sorted(swept):
             # Hulls of a rotating link at two ends miss the bulge of its arc: sweep the
             # segment in SWEEP_PIECES pieces, each gradient carried back to q_t and q_t+1.
             places = np.linspace(0.0, 1.0, SWEEP_PIECES + 1)
@@ -566,15 +599,20 @@ class Planner:
         return float(merit)
 
     def _violation(self, x: np.ndarray, terms: _Terms) -> float:
-        """The largest penalty violation the optimisation can change: terms at a fixed
-        waypoint alone (a joint goal nearer than the margin to something) do not count."""
-        movable = ((terms.first >= 1) & (terms.first <= self.free)) | (
-            (terms.second >= 1) & (terms.second <= self.free)
-        )
-        worst = float(np.maximum(0.0, self.aim - terms.sd[movable]).max(initial=0.0))
+        """The largest penalty violation the optimisation can change: the deepest collision
+        term (``_depth``), or the pose error."""
+        worst = self._depth(terms)
         if self.goal.joints is None:
             worst = max(worst, float(np.abs(self._pose_error(x[-1])).max()))
         return worst
+
+    def _depth(self, terms: _Terms) -> float:
+        """How far the collision terms are below the aim at worst; terms at a fixed waypoint
+        alone (a joint goal nearer than the margin to something) do not count."""
+        movable = ((terms.first >= 1) & (terms.first <= self.free)) | (
+            (terms.second >= 1) & (terms.second <= self.free)
+        )
+        return float(np.maximum(0.0, self.aim - terms.sd[movable]).max(initial=0.0))
 
     def _subproblem(
         self, x: np.ndarray, terms: _Terms, penalty: float, trust: float
@@ -764,6 +802,16 @@ class _Proof:
     @property
     def clearance(self) -> float:
         return min(self.clearances.values(), default=math.inf)
+
+
+def _until_paused(attempt: Generator[None, None, PlanResult]) -> PlanResult | None:
+    """Run ``attempt`` on until it pauses (None) or ends (its result)."""
+    try:
+        next(attempt)
+    except StopIteration as end:
+        result: PlanResult = end.value
+        return result
+    return None
 
 
 def _rank(result: PlanResult) -> tuple[bool, bool, float]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import itertools
+import math
 import sys
 import time
 from pathlib import Path
@@ -18,14 +19,17 @@ from brass.errors import InputError
 HERE = Path(__file__).resolve().parent
 sys.path[:0] = [str(HERE)]
 import decomposition  # noqa: E402
+import optimizer  # noqa: E402
 from collision import CollisionModel, Scene, disabled_pairs, robot_geometry  # noqa: E402
 from optimizer import (  # noqa: E402
+    HOPELESS_DEPTH,
     MARGIN_NOT_MET,
     STATUSES,
     TIMED_OUT,
     VIA_POINT_TRIES,
     Goal,
     Planner,
+    PlanResult,
 )
 from robot import Robot  # noqa: E402
 
@@ -472,25 +476,86 @@ def _point_pose_goal(target: np.ndarray, candidates: list[np.ndarray]) -> Goal:
     )
 
 
+def _recorded_attempts(planner: Planner) -> list[tuple[str, int]]:
+    """("start" | "pause" | "end", attempt number) as the plan runs its attempts."""
+    events: list[tuple[str, int]] = []
+    attempt = planner._attempt
+
+    def recorded(x: np.ndarray, began: float):
+        number = sum(kind == "start" for kind, _ in events)
+        events.append(("start", number))
+        run = attempt(x, began)
+        try:
+            while True:
+                next(run)
+                events.append(("pause", number))
+                yield
+        except StopIteration as end:
+            events.append(("end", number))
+            return end.value
+
+    planner._attempt = recorded  # type: ignore[method-assign]
+    return events
+
+
+def test_an_attempt_deep_in_collision_after_its_first_round_waits_for_the_others(
+    point: CollisionModel,
+):
+    """The straight line through a 0.8 m block is still deeper than HOPELESS_DEPTH after its
+    first penalty round: it waits, a path around the block is proven, and the straight
+    attempt is never finished."""
+    scene = point.scene([_box(0, 0, 0, [0.8, 0.8, 0.3])])
+    planner = Planner(
+        scene, np.array([-1.0, 0.0]), Goal(joints=np.array([1.0, 0.0])), 20, 0.025, 10, 0
+    )
+    events = _recorded_attempts(planner)
+    result = planner.plan()
+    assert result.collision_free and result.goal_reached, result.status
+    assert events[:2] == [("start", 0), ("pause", 0)]
+    assert ("end", 0) not in events and result.initialisations > 1
+
+
+def test_a_waiting_attempt_goes_on_where_it_stopped(point: CollisionModel, monkeypatch):
+    """With the straight line the only initial path, the attempt that waited is resumed and
+    ends exactly as it does without waiting."""
+
+    def plan(depth: float) -> tuple[PlanResult, list[tuple[str, int]]]:
+        monkeypatch.setattr(optimizer, "HOPELESS_DEPTH", depth)
+        scene = point.scene([_box(0, 0, 0, [0.8, 0.8, 0.3])])  # coal keeps state: a new one
+        goal = Goal(joints=np.array([1.0, 0.0]))
+        planner = Planner(scene, np.array([-1.0, 0.0]), goal, 20, 0.025, 10, 0)
+        planner._initialisations = lambda: iter([planner._straight(goal.joints)])  # type: ignore[method-assign]
+        events = _recorded_attempts(planner)
+        return planner.plan(), events
+
+    waited, events = plan(HOPELESS_DEPTH)
+    assert events == [("start", 0), ("pause", 0), ("end", 0)]
+    straight, events = plan(math.inf)
+    assert events == [("start", 0), ("end", 0)]
+    np.testing.assert_array_equal(waited.trajectory, straight.trajectory)
+    assert (waited.iterations, waited.status) == (straight.iterations, straight.status)
+
+
 def test_paths_after_an_attempt_that_ends_short_of_a_pose_goal_aim_at_the_next_solution(
     point: CollisionModel,
 ):
     """A target past the joint limits (x ≤ 2), which no attempt can reach: each attempt after
     one that ended short of it ends at the next of the goal's solutions, where before the
-    straight line, both corner paths and the clear-out path all ended at the first."""
-    scene = point.scene([_box(0.0, 0.0, 0, [0.6, 0.6, 0.3])])
+    straight line, both corner paths and the clear-out path all ended at the first. (A
+    small post beside the line: no attempt is deep enough in it to wait, ``HOPELESS_DEPTH``.)"""
+    scene = point.scene([_box(0.0, 0.3, 0, [0.1, 0.1, 0.3])])
     start = np.array([-1.0, 0.0])
     candidates = [np.array([2.0, y]) for y in (0.0, 0.05, -0.05, 0.1)]
     target = np.array([2.5, 0.0])
     planner = Planner(scene, start, _point_pose_goal(target, candidates), 20, 0.025, 10, 0)
     ends: list[np.ndarray] = []
-    optimise = planner._optimise
+    attempt = planner._attempt
 
     def recorded(x: np.ndarray, began: float):  # the end each attempt started from
         ends.append(x[-1].copy())
-        return optimise(x, began)
+        return attempt(x, began)
 
-    planner._optimise = recorded  # type: ignore[method-assign]
+    planner._attempt = recorded  # type: ignore[method-assign]
     result = planner.plan()
     assert not result.goal_reached and planner.missed == result.initialisations
     assert result.initialisations == 4 + VIA_POINT_TRIES  # every attempt was made
