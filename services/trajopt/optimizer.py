@@ -234,8 +234,10 @@ class Planner:
                 self.missed += 1
             if best is None or _rank(result) > _rank(best):
                 best = result
-        for attempt in parked:  # past the deadline too: each ends at once, with its result
-            ended = _until_paused(attempt)
+        for attempt in parked:
+            if best is not None and time.perf_counter() > self.deadline:
+                break  # what waited is deep in collision: no better than the best so far
+            ended = _until_paused(attempt)  # past the deadline it ends at once
             assert ended is not None  # an attempt pauses once
             result = ended
             result.initialisations = tries
