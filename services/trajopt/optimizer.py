@@ -183,6 +183,7 @@ class Planner:
         # Attempts that ended short of a pose goal (a joint goal's last waypoint is fixed):
         # each sends the initial paths after it to the next IK solution.
         self.missed = 0
+        self.tries = 0  # initial paths made
         self._fixed: dict[int, Distances] = {}  # distances at the start (and a joint goal)
         # The optimiser's last distances at each place on the path (waypoint t, fraction s
         # to the next), which the next call there bounds the far pairs from.
@@ -213,36 +214,10 @@ class Planner:
                 result.detail = f"{self.scene.closest_pair(contact)} in contact (raw meshes)"
                 return result
         best: PlanResult | None = None
-        tries = 0
-        # Attempts still deep in collision after their first penalty round wait until every
-        # other initial path has been tried, then go on in order (``_attempt``).
-        parked: list[Generator[None, None, PlanResult]] = []
-        for initial in self._initialisations():
-            if tries and time.perf_counter() > self.deadline:
-                break
-            tries += 1
-            attempt = self._attempt(initial, began)
-            ended = _until_paused(attempt)
-            if ended is None:
-                parked.append(attempt)
-                continue
-            result = ended
-            result.initialisations = tries
+        for result in self._results(began):
+            result.initialisations = self.tries
             if result.collision_free and result.goal_reached:
                 return result  # proven and at the goal (the margin kept or not: its status)
-            if not result.goal_reached:
-                self.missed += 1
-            if best is None or _rank(result) > _rank(best):
-                best = result
-        for attempt in parked:
-            if best is not None and time.perf_counter() > self.deadline:
-                break  # what waited is deep in collision: no better than the best so far
-            ended = _until_paused(attempt)  # past the deadline it ends at once
-            assert ended is not None  # an attempt pauses once
-            result = ended
-            result.initialisations = tries
-            if result.collision_free and result.goal_reached:
-                return result
             if best is None or _rank(result) > _rank(best):
                 best = result
         assert best is not None
@@ -251,8 +226,36 @@ class Planner:
                 best.detail = f"best attempt: {best.status}; {best.detail}"
             best.status = TIMED_OUT
         best.time_s = time.perf_counter() - began
-        best.initialisations = tries
+        best.initialisations = self.tries
         return best
+
+    def _results(self, began: float) -> Iterator[PlanResult]:
+        """Each attempt's result as it ends, until the deadline: the initial paths in order,
+        except that an attempt still deep in collision after its first penalty round waits
+        (``_attempt``) until every other path has been tried, then goes on; past the deadline
+        what still waits is dropped once some attempt has ended (it cannot be the best)."""
+        parked: list[Generator[None, None, PlanResult]] = []
+        ended_any = False
+        for initial in self._initialisations():
+            if self.tries and time.perf_counter() > self.deadline:
+                break
+            self.tries += 1
+            attempt = self._attempt(initial, began)
+            ended = _until_paused(attempt)
+            if ended is None:
+                parked.append(attempt)
+                continue
+            if not ended.goal_reached:
+                self.missed += 1  # before the next initial path is made
+            ended_any = True
+            yield ended
+        for attempt in parked:
+            if ended_any and time.perf_counter() > self.deadline:
+                break
+            ended = _until_paused(attempt)  # past the deadline it ends at once
+            assert ended is not None  # an attempt pauses once
+            ended_any = True
+            yield ended
 
     def _stopped(self, trajectory: np.ndarray, status: str, began: float) -> PlanResult:
         distances = [self.scene.distances(q).clearance for q in trajectory]
