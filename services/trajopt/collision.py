@@ -60,6 +60,8 @@ REFINE_BELOW = 0.05  # m: hulls nearer than this are measured by their pieces
 BROAD_PHASE_PAIRS = 100  # pairs in a scene from which the optimiser's calls cull by boxes
 SWEEP_VERTICES = 48  # vertices per link in swept volumes (grown by ~4 mm to cover the rest)
 _SIGNED_BY_DEFAULT = bool(coal.DistanceRequest().enable_signed_distance)
+_FRESH_GUESS = np.array(coal.DistanceRequest().cached_gjk_guess)  # a new request's warm start
+_FRESH_SUPPORT = np.array(coal.DistanceRequest().cached_support_func_guess)
 _MIN_DISTANCE = operator.attrgetter("min_distance")
 
 
@@ -461,6 +463,34 @@ class Scene:
                     request.enable_signed_distance = True
         self._near_results = list(self._near_data.distanceResults)
         self._near_active = _ActivePairs(self._near_data)
+        # Coal starts each pair's GJK from where its last one ended (the requests' cached
+        # guesses), which moves a distance by up to ~1e-6 m with what was measured before.
+        # Live views of every request, so that the planner can give each attempt its own.
+        self._requests = [
+            request
+            for data in (self.geometry_data, self.pieces_data, self._near_data, self.raw_data)
+            for request in data.distanceRequests
+        ]
+
+    def warm_starts(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Coal's warm starts for every pair, as ``restore_warm_starts`` takes them."""
+        return [
+            (request.cached_gjk_guess.copy(), request.cached_support_func_guess.copy())
+            for request in self._requests
+        ]
+
+    def restore_warm_starts(self, saved: list[tuple[np.ndarray, np.ndarray]] | None) -> None:
+        """Put back ``saved`` (``warm_starts``), or with None the fresh scene's: the
+        distances after that are the same whatever was measured before (~1 ms on the UR5's
+        800 requests, ~3 ms on the PR2's 4,600)."""
+        if saved is None:
+            for request in self._requests:
+                request.cached_gjk_guess = _FRESH_GUESS
+                request.cached_support_func_guess = _FRESH_SUPPORT
+            return
+        for request, (guess, support) in zip(self._requests, saved, strict=True):
+            request.cached_gjk_guess = guess
+            request.cached_support_func_guess = support
 
     def distances(
         self, values: np.ndarray, within: float | None = None, since: Distances | None = None

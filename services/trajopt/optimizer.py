@@ -184,9 +184,10 @@ class Planner:
         # each sends the initial paths after it to the next IK solution.
         self.missed = 0
         self.tries = 0  # initial paths made
-        self._fixed: dict[int, Distances] = {}  # distances at the start (and a joint goal)
-        # The optimiser's last distances at each place on the path (waypoint t, fraction s
-        # to the next), which the next call there bounds the far pairs from.
+        # The running attempt's distances at the start (and a joint goal), and its last
+        # distances at each place on the path (waypoint t, fraction s to the next), which
+        # the next call there bounds the far pairs from.
+        self._fixed: dict[int, Distances] = {}
         self._last: dict[tuple[int, float], Distances] = {}
         # Free waypoints: 1 .. T-1, or 1 .. T-2 with a joint goal.
         self.free = n_steps - 1 if goal.joints is None else n_steps - 2
@@ -390,7 +391,14 @@ class Planner:
         HOPELESS_DEPTH short of the aim somewhere (``_depth``; a pose error does not count):
         the plan then tries its other initial paths first.
         (Over the hard bench, 35 attempts that deep went on to fail, after another 25 s in
-        all; one went on to succeed, which the pause only delays.)"""
+        all; one went on to succeed, which the pause only delays.)
+        An attempt depends on its initial path alone: it starts from the fresh scene's coal
+        warm starts and no distances kept (``_fixed``, ``_last``); a paused one gets its own
+        back."""
+        self.scene.restore_warm_starts(None)
+        fixed: dict[int, Distances] = {}
+        last: dict[tuple[int, float], Distances] = {}
+        self._fixed, self._last = fixed, last
         # Collisions are sampled at the waypoints and midway at first; segments that fail
         # the proof get swept-volume terms and samples where contact was found.
         extra: dict[int, set[float]] = {t: {0.5} for t in range(self.steps - 1)}
@@ -412,7 +420,10 @@ class Planner:
             violation = self._violation(x, terms)
             rounds += 1
             if rounds == 1 and self._depth(terms) > HOPELESS_DEPTH:
+                warm = self.scene.warm_starts()
                 yield  # the other initial paths first
+                self.scene.restore_warm_starts(warm)
+                self._fixed, self._last = fixed, last
             if violation <= CONSTRAINT_TOLERANCE:
                 # The penalties hold at the sampled points: prove the segments between.
                 proof = self._prove(x)
@@ -562,7 +573,7 @@ class Planner:
 
     def _waypoint_distances(self, x: np.ndarray, t: int, within: float) -> Distances:
         """Distances at waypoint t (gradients below ``within`` but at the start; far pairs
-        bounded, ``_near``); the fixed waypoints' measured once per plan."""
+        bounded, ``_near``); the fixed waypoints' measured once per attempt."""
         fixed = t == 0 or (t == self.steps - 1 and self.goal.joints is not None)
         if not fixed:
             return self._near((t, 0.0), x[t], within)

@@ -536,6 +536,37 @@ def test_a_waiting_attempt_goes_on_where_it_stopped(point: CollisionModel, monke
     assert (waited.iterations, waited.status) == (straight.iterations, straight.status)
 
 
+def test_an_attempt_ends_the_same_whatever_ran_before_it():
+    """Coal starts each pair's GJK where its last one ended, and the optimiser keeps the
+    distances it measured along the path: still, a UR5's corner-path attempt run after the
+    straight line's ends bit for bit as it does alone. (Without the planner's resets the
+    two differ by ~1e-14 rad here, and on the hard bench by whole outcomes.)"""
+    _, collision = _collision("UR5")
+    obstacles = [
+        _box(0.5, 0, 0.3, [0.2, 0.05, 0.6]),
+        _box(0.4, 0, -0.05, [1, 1, 0.1]),
+        _box(0.35, 0.3, 0.3, [0.1, 0.1, 0.1]),
+    ]
+    start = np.array([-2.7, -1.9, -0.2, -0.4, 0.2, 0.2])
+    goal = Goal(joints=np.array([2.1, -1.1, -0.4, 2.0, 0.6, 0.7]))
+
+    def run(paths: list[np.ndarray]) -> tuple[PlanResult, int]:
+        planner = Planner(collision.scene(obstacles), start, goal, 20, 0.025, 10, 0)
+        for path in paths:
+            before = planner.iterations
+            attempt = planner._attempt(path, time.perf_counter())
+            while (result := optimizer._until_paused(attempt)) is None:
+                pass
+        return result, planner.iterations - before
+
+    maker = Planner(collision.scene(obstacles), start, goal, 20, 0.025, 10, 0)
+    straight, corner = itertools.islice(maker._initialisations(), 2)
+    alone, iterations = run([corner])
+    after, iterations_after = run([straight, corner])
+    assert iterations > 3 and alone.collision_free  # optimised, then proven
+    np.testing.assert_array_equal(after.trajectory, alone.trajectory)
+    assert (iterations_after, after.status) == (iterations, alone.status)
+
 def test_paths_after_an_attempt_that_ends_short_of_a_pose_goal_aim_at_the_next_solution(
     point: CollisionModel,
 ):
