@@ -62,13 +62,16 @@ INITIAL_PENALTY = 10.0
 PENALTY_GROWTH = 10.0
 MAX_PENALTY_GROWTHS = 4
 CONSTRAINT_TOLERANCE = 1e-4
-MAX_ITERATIONS = 60  # convex subproblems per initialisation
+MAX_ITERATIONS = 60  # convex subproblems per initialisation (x (1 + VIA_POINT_TRIES) a plan)
 NEAR_BUFFER = 0.05  # m: pairs within margin + this are linearised
 MIN_AIM = 0.01  # m: the clearance the penalties aim for when the safety margin is smaller
 GOAL_TOLERANCE = 1e-3  # m and rad
 CORNER_TRIES = 2  # paths through a corner of the start-goal box, after the straight line
 CORNER_CANDIDATES = 64  # corners scored (all of them for up to 6 joints)
-VIA_POINT_TRIES = 5
+# Via-point paths at most, each made only if every path before it failed: on the hard bench
+# the last of the UR5's window problems to be solved took 12 to 20 initial paths, and a plan
+# that fails meets the default 10 s limit before this many.
+VIA_POINT_TRIES = 30
 VIA_POINT_CANDIDATES = 24  # random via points scored for each of the later initialisations
 SWEEP_PIECES = 4  # swept-volume terms per segment that failed a proof
 HOPELESS_DEPTH = 0.1  # m short of the aim after the first penalty round: the attempt waits

@@ -567,6 +567,7 @@ def test_an_attempt_ends_the_same_whatever_ran_before_it():
     np.testing.assert_array_equal(after.trajectory, alone.trajectory)
     assert (iterations_after, after.status) == (iterations, alone.status)
 
+
 def test_paths_after_an_attempt_that_ends_short_of_a_pose_goal_aim_at_the_next_solution(
     point: CollisionModel,
 ):
@@ -592,7 +593,8 @@ def test_paths_after_an_attempt_that_ends_short_of_a_pose_goal_aim_at_the_next_s
     assert result.initialisations == 4 + VIA_POINT_TRIES  # every attempt was made
     # The first four attempts end at solutions 0, 1, 2 and 3 (each after a miss); the
     # via-point paths go on from there, one solution each (wrapping).
-    expected = [candidates[i % len(candidates)] for i in [0, 1, 2, 3, *range(4, 4 + 5)]]
+    tries = range(4, 4 + VIA_POINT_TRIES)
+    expected = [candidates[i % len(candidates)] for i in [0, 1, 2, 3, *tries]]
     np.testing.assert_array_equal(ends, expected)
 
 
