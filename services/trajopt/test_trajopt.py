@@ -241,9 +241,10 @@ def test_mesh_obstacles_are_their_convex_hull(point: CollisionModel):
 def test_the_time_limit_holds_inside_the_optimisation_and_the_proof(
     panda: tuple[Robot, CollisionModel],
 ):
-    """A cluttered reach at margin 0 that one initialisation cannot finish in 0.3 s: the plan
-    comes back at the limit (not after the initialisation or the proof ends), says
-    ``timed_out`` and claims no proof it did not finish."""
+    """A cluttered reach at margin 0 in 60 steps, which one initialisation cannot finish in
+    0.3 s (it takes 0.75 s at full speed): the plan comes back at the limit (not after the
+    initialisation or the proof ends), says ``timed_out`` and claims no proof it did not
+    finish."""
     _, collision = panda
     boxes = [
         _box(0.5, 0, 0.3, [0.2, 0.05, 0.6]),
@@ -254,7 +255,7 @@ def test_the_time_limit_holds_inside_the_optimisation_and_the_proof(
     scene = collision.scene(boxes)
     start, goal = [-1.0, 0.3, 0, -1.8, 0, 2.0, 0.8], [1.0, 0.3, 0, -1.8, 0, 2.0, 0.8]
     began = time.perf_counter()
-    planner = Planner(scene, np.array(start), Goal(joints=np.array(goal)), 30, 0.0, 0.3, 0, began)
+    planner = Planner(scene, np.array(start), Goal(joints=np.array(goal)), 60, 0.0, 0.3, 0, began)
     result = planner.plan()
     elapsed = time.perf_counter() - began
     assert elapsed < 0.3 + 0.5, elapsed  # bench/trajopt.py measures the 0.2 s goal
