@@ -520,9 +520,7 @@ class Planner:
 
     # --- pieces of the SQP ----------------------------------------------------------------
 
-    def _terms(
-        self, x: np.ndarray, extra: dict[int, set[float]], swept: Iterable[int] = ()
-    ) -> _Terms:
+    def _terms(self, x: np.ndarray, extra: dict[int, set[float]], swept: Iterable[int]) -> _Terms:
         """Linearised collision terms at every waypoint but the start, at the sampled points
         between waypoints, and of the swept volumes of the segments that failed a proof
         (``swept``)."""

@@ -746,7 +746,7 @@ def test_terms_the_trust_box_cannot_reach_are_left_out_of_the_qp_unchanged(panda
     goal = np.array([1.2, 0.4, 0.0, -1.6, 0.0, 2.0, 0.8])
     planner = Planner(scene, start, Goal(joints=goal), 20, 0.025, 10, 0)
     x = planner._straight(goal)
-    terms = planner._terms(x, {t: {0.5} for t in range(19)})
+    terms = planner._terms(x, {t: {0.5} for t in range(19)}, ())
     trust = 0.01
     kept = planner._reachable(terms, trust)
     assert 0 < len(kept.sd) < 0.8 * len(terms.sd)
