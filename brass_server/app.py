@@ -10,7 +10,7 @@ from typing import Any
 import tornado.web
 
 from brass.settings import Settings
-from brass_server import dataset_handlers, key_handlers, pipeline_handlers
+from brass_server import dataset_handlers, headers, key_handlers, pipeline_handlers
 from brass_server.edge import BoundedHTTPServer, raise_open_file_limit
 from brass_server.gateway import Gateway
 from brass_server.handlers import (
@@ -113,6 +113,7 @@ async def serve(
     settings: Settings, ready: asyncio.Event | None = None, stop: asyncio.Event | None = None
 ) -> None:
     """Run the gateway until ``stop`` is set (or SIGTERM/SIGINT when run standalone)."""
+    headers.install()
     gateway = Gateway.create(settings)
     await gateway.start()
     app = make_app(gateway)
