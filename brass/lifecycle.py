@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import gc
 import signal
 
-__all__ = ["die_with_parent", "reuse_freed_memory"]
+__all__ = ["collect_less", "die_with_parent", "reuse_freed_memory"]
 
 _PR_SET_PDEATHSIG = 1
 _M_TRIM_THRESHOLD = -1
@@ -15,6 +16,9 @@ _M_MMAP_THRESHOLD = -3
 MMAP_THRESHOLD_BYTES = 32 << 20
 #: Free memory at the top of the heap kept for the next large body, not given back at once.
 TRIM_THRESHOLD_BYTES = 128 << 20
+#: New objects (those the cycle collector tracks, net of those freed) between two collections
+#: of the youngest generation; CPython's default is 700, a few times per call.
+YOUNG_COLLECTION_EVERY = 20_000
 
 
 def die_with_parent(sig: int = signal.SIGTERM) -> None:
@@ -34,3 +38,17 @@ def reuse_freed_memory() -> None:
         libc = ctypes.CDLL(None)
         libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)
         libc.mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES)
+
+
+def collect_less() -> None:
+    """Tune CPython's cycle collector for a process that serves calls, once it has started:
+    what exists then (modules, settings, a service's loaded models) is collected once and
+    frozen out of every later collection, and the youngest generation is collected every
+    ``YOUNG_COLLECTION_EVERY`` new objects instead of every 700. A call makes a few hundred
+    short-lived objects, freed by reference counting, not by the collector: 3.7% of the
+    gateway's CPU per call on our VM (issue 15). Called by the gateway and a worker's
+    service process."""
+    gc.collect()
+    gc.freeze()
+    _, middle, oldest = gc.get_threshold()
+    gc.set_threshold(YOUNG_COLLECTION_EVERY, middle, oldest)

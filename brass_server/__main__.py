@@ -14,7 +14,7 @@ from typing import Any
 
 import redis
 
-from brass.lifecycle import die_with_parent, reuse_freed_memory
+from brass.lifecycle import collect_less, die_with_parent, reuse_freed_memory
 from brass.settings import Settings, SettingsError
 from brass_server.app import serve
 
@@ -48,6 +48,7 @@ def main() -> int:
 def run(settings: Settings) -> int:
     """One gateway process, until SIGTERM or SIGINT."""
     reuse_freed_memory()
+    collect_less()
     try:
         if uvloop is not None:
             uvloop.run(serve(settings))

@@ -32,7 +32,7 @@ from brass.errors import (
     ServiceError,
     WorkerLost,
 )
-from brass.lifecycle import die_with_parent, reuse_freed_memory
+from brass.lifecycle import collect_less, die_with_parent, reuse_freed_memory
 from brass.link import VALKEY_AWAY
 from brass.loading import load_class
 from brass.service import DataResource, Service, shutdown_hooks, spec_of, startup_hooks
@@ -404,6 +404,7 @@ def service_process_main(
         )
     )
     process = ServiceProcess(settings, worker_id, queue, host, slot, burst)
+    collect_less()  # the service's models and the process's modules, loaded by now
     ready.send(("ready", None))
     try:
         process.serve()
