@@ -36,6 +36,10 @@ log = logging.getLogger("brass.gateway")
 #: Entries read off the reply stream at once.
 _REPLY_BATCH = 1000
 _REPLY_BLOCK_MS = 1000
+#: Replies read are trimmed off the stream once this many bytes or entries of them are, or
+#: when a read finds none: not in every round trip (an ``XTRIM`` each is ~1% of a call).
+_TRIM_AFTER_BYTES = 256 << 10
+_TRIM_AFTER_ENTRIES = 64
 #: Calls of one queue withdrawn in one round trip, at most.
 _WITHDRAW_BATCH = 500
 #: How long a submission waits for replicas to hold it (``Settings.replica_acks``).
@@ -131,7 +135,8 @@ class CallBroker:
     async def _read_replies(self) -> None:
         stream = self.reply_stream
         last_id = b"0-0"  # the stream is this process's own: read it all
-        trim_to: str | None = None
+        untrimmed_entries = untrimmed_bytes = 0  # read, still on the stream
+        idle = False
         last_expire = float("-inf")  # monotonic time starts near 0 on a fresh host
         while True:
             commands: list[tuple[Any, ...]] = []
@@ -142,10 +147,15 @@ class CallBroker:
                     ("XADD", stream, "*", "hello", "1"),
                     ("EXPIRE", stream, p.REPLY_STREAM_TTL_S),
                 ]
-            if trim_to is not None:
-                # Entries read are dropped at once (results can be large), in the same round
-                # trip as the next read.
-                commands.append(("XTRIM", stream, "MINID", trim_to))
+            trim = untrimmed_entries > 0 and (
+                idle
+                or untrimmed_bytes >= _TRIM_AFTER_BYTES
+                or untrimmed_entries >= _TRIM_AFTER_ENTRIES
+            )
+            if trim:
+                # Entries read are dropped soon (results can be large), in the same round
+                # trip as a read.
+                commands.append(("XTRIM", stream, "MINID", core.trim_minid(last_id)))
             commands.append(
                 (
                     "XREAD",
@@ -171,9 +181,11 @@ class CallBroker:
                 continue
             if keep_alive:
                 last_expire = time.monotonic()
-            trim_to = None
+            if trim:
+                untrimmed_entries = untrimmed_bytes = 0
             got = replies[-1]  # nil, or [[stream, [[id, [field, value, ...]], ...]]]
-            if not got:
+            idle = not got
+            if idle:
                 continue
             entries = got[0][1]
             for result in core.results_from_entries(
@@ -184,7 +196,8 @@ class CallBroker:
                 if waiter is not None:
                     waiter.give(result)
             last_id = entries[-1][0]
-            trim_to = core.trim_minid(last_id)
+            untrimmed_entries += len(entries)
+            untrimmed_bytes += sum(len(value) for _, flat in entries for value in flat[1::2])
             # The calls woken run first: their answers go out before the next read does.
             await asyncio.sleep(0)
 

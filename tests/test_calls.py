@@ -315,3 +315,30 @@ def test_a_busy_worker_asks_valkey_once_per_call(tmp_path):
     finally:
         busy.close()
         own.stop()
+
+
+def test_replies_read_leave_the_reply_stream_soon_but_not_one_trim_per_call(tmp_path):
+    own = EmbeddedValkey(persist=False).start()
+    busy = Cluster(own, tmp_path)
+    try:
+        service = busy.load(ECHO)
+        busy.worker(service)
+        (stream,) = busy.redis.keys("brass:replies:*")
+
+        def trims() -> int:
+            return int(busy.redis.info("commandstats").get("cmdstat_xtrim", {}).get("calls", 0))
+
+        before, calls = trims(), 200
+        for i in range(calls):
+            assert busy.post(service, "echo", {"value": i}).json() == {"value": i}
+            assert busy.redis.xlen(stream) <= 64 + 2  # a batch of replies, and "hello"
+        assert 2 <= trims() - before <= calls / 32
+        # Idle: what was read goes in the round trip after the read that waited in vain.
+        wait_for(lambda: busy.redis.xlen(stream) <= 1, timeout_s=5)
+        big = np.zeros((200, 200))  # 320 KB: past the bytes that wait for a trim
+        for _ in range(3):
+            assert busy.post(service, "echo", {"value": big.tolist()}).status_code == 200
+        assert busy.redis.xlen(stream) <= 2
+    finally:
+        busy.close()
+        own.stop()
