@@ -196,7 +196,10 @@ class _Busy(tornado.httputil.HTTPMessageDelegate):
 
     def data_received(self, chunk: bytes) -> Any:
         assert self.inner is not None  # Tornado sends a body only after its headers
-        return self.inner.data_received(chunk)
+        work = self.inner.data_received(chunk)
+        if work is not None:  # the body is in, and the request's work runs (the call lane)
+            self.server._reading.pop(self.conn, None)
+        return work
 
     def finish(self) -> None:
         self.server._reading.pop(self.conn, None)

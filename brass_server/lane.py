@@ -77,23 +77,31 @@ class CallLane:
         if "Origin" in headers or "Expect" in headers or "Transfer-Encoding" in headers:
             return None
         self.gateway.metrics.lane.inc()
-        exchange = CallExchange(self, request_conn, start_line, headers, match.groups())
+        exchange = CallExchange(
+            self, request_conn, start_line, headers, match.groups(), int(length)
+        )
         return _Delegate(exchange)
 
 
 class _Delegate(tornado.httputil.HTTPMessageDelegate):
+    """Tornado's side of an exchange. The call runs inside the ``data_received`` of the
+    body's last chunk, which Tornado awaits, and its answer is held until ``finish``, when
+    Tornado has read the whole request (an answer written before that would close the
+    connection). So a call takes no task of its own, no turn of the event loop to start one,
+    and Tornado does not watch the connection for a close meanwhile (which costs it a fresh
+    poll handle per request on uvloop)."""
+
     def __init__(self, exchange: CallExchange) -> None:
         self.exchange = exchange
-        self.running: asyncio.Future[None] | None = None
 
     def headers_received(self, start_line: Any, headers: Any) -> Any:
         return self.exchange.begin()  # the body is read once the middleware has run
 
-    def data_received(self, chunk: bytes) -> None:
-        self.exchange.data_received(chunk)
+    def data_received(self, chunk: bytes) -> Any:
+        return self.exchange.data_received(chunk)
 
     def finish(self) -> None:
-        self.running = asyncio.ensure_future(self.exchange.run())
+        self.exchange.release()
 
     def on_connection_close(self) -> None:
         self.exchange.closed = True
@@ -112,6 +120,7 @@ class CallExchange(CallLogic):
         start_line: tornado.httputil.RequestStartLine,
         headers: tornado.httputil.HTTPHeaders,
         path_args: tuple[str, ...],
+        length: int,
     ) -> None:
         self.gateway, self.route, self.application = lane.gateway, lane.route, lane.application
         self.request = tornado.httputil.HTTPServerRequest(
@@ -125,6 +134,12 @@ class CallExchange(CallLogic):
         self._headers: dict[str, str] = {"Server": "brass", "X-Content-Type-Options": "nosniff"}
         self._finished = False
         self.closed = False
+        #: The body's declared length, and how much of it has come.
+        self._length, self._received = length, 0
+        #: While Tornado is still reading the request, an answer waits here (``release``).
+        self._held = True
+        self._answer: bytes | None = None
+        self._running: asyncio.Future[None] | None = None
 
     # --- what a handler offers ------------------------------------------------------------
 
@@ -153,6 +168,12 @@ class CallExchange(CallLogic):
         if self._finished:
             raise RuntimeError("the call was answered already")
         self._finished = True
+        if self._held:
+            self._answer = chunk
+        else:
+            self._write(chunk)
+
+    def _write(self, chunk: bytes) -> None:
         headers = tornado.httputil.HTTPHeaders(self._headers)
         headers["Content-Length"] = str(len(chunk))
         headers["Date"] = _http_date()
@@ -177,6 +198,21 @@ class CallExchange(CallLogic):
             await self.gateway.middleware.before(self)
         except Exception as exc:  # answered once the body is in, which is within the limit
             self.refused = exc if isinstance(exc, BrassError) else error_for(exc, False)
+
+    def data_received(self, chunk: bytes) -> Any:
+        """Keep a chunk of the body; with the last, the call (for Tornado to await)."""
+        super().data_received(chunk)
+        self._received += len(chunk)
+        return self.run() if self._received >= self._length else None
+
+    def release(self) -> None:
+        """Tornado has read the whole request: the answer held goes out now. A request
+        without a body had no last chunk to run its call in: it runs now, on its own."""
+        self._held = False
+        if self._answer is not None:
+            self._write(self._answer)
+        elif not self._finished:
+            self._running = asyncio.ensure_future(self.run())
 
     async def run(self) -> None:
         try:
