@@ -40,6 +40,7 @@ from brass.names import is_digits, parse_ref
 from brass.spec import MethodSpec, ServiceSpec
 from brass_server.gateway import Gateway
 from brass_server.metrics import CONTENT_TYPE as METRICS_TYPE
+from brass_server.metrics import UNKNOWN
 from brass_server.middleware import Route
 from brass_server.multipart import Parts, RosBody
 from brass_server.openapi import openapi_document
@@ -438,7 +439,10 @@ class CallLogic(StreamedBody, Formats):
             self._observe(ns, name, method, began, error)
 
     def _observe(self, ns: str, name: str, method: str, began: float, error: str | None) -> None:
-        service = f"{ns}/{name}".partition("@")[0]
+        if getattr(self, "method_spec", None) is None:  # no such service or method
+            service = method = UNKNOWN
+        else:
+            service = f"{ns}/{name}".partition("@")[0]
         self.gateway.metrics.observe(service, method, time.perf_counter() - began, error)
 
     async def _call(self, ns: str, name: str, method: str) -> p.CallResult | None:
@@ -571,6 +575,12 @@ class CallLogic(StreamedBody, Formats):
     async def _bindings(self, spec: ServiceSpec, in_body: Any) -> dict[str, str]:
         """The call's bindings (query and ``_datasets``), each resource's default where it
         has one and the call binds none, resolved to dataset versions."""
+        if (
+            not spec.data_resources
+            and in_body is None
+            and all(key in CALL_OPTIONS for key in self.request.query_arguments)
+        ):
+            return {}  # most calls: nothing to bind
         resources = spec.resource_names
         given: dict[str, str] = {}
         for key in self.request.query_arguments:

@@ -10,7 +10,8 @@ per line, built from character classes (the same grammar: a token, a colon, opti
 a field value of visible characters, spaces and tabs that neither starts nor ends with a
 blank), and memoises the name normalisation (bounded: clients choose names). A block with any
 line that expression does not accept goes to Tornado's own parser, so what is refused, and
-the error that says why, stay Tornado's. The result is Tornado's ``HTTPHeaders`` either way;
+the error that says why, stay Tornado's. The result is Tornado's ``HTTPHeaders`` either way (a
+subclass whose ``get`` is cheaper for an absent name);
 ``tests/test_headers.py`` checks both parsers agree on valid and invalid blocks.
 """
 
@@ -22,7 +23,7 @@ from typing import Any
 
 import tornado.httputil
 
-__all__ = ["install", "parse_headers"]
+__all__ = ["RequestHeaders", "install", "parse_headers"]
 
 _TOKEN = r"[!#$%&'*+\-.^_`|~0-9A-Za-z]+"
 _VISIBLE = r"\x21-\x7e\x80-\xff"  # VCHAR and obs-text: the text is latin-1 decoded bytes
@@ -34,9 +35,19 @@ _tornado_parse: Any = tornado.httputil.HTTPHeaders.parse
 _installed = False
 
 
+class RequestHeaders(tornado.httputil.HTTPHeaders):
+    """Tornado's headers, but ``get`` of a name that is absent raises no exception inside
+    (``Mapping.get`` raises and catches a ``KeyError``): most lookups of a request's headers
+    (``Origin``, ``Accept``, ``Expect``, ``Idempotency-Key`` ...) are of absent ones."""
+
+    def get(self, name: str, default: Any = None) -> Any:
+        return self[name] if name in self else default  # noqa: SIM401 (that is this)
+
+
 def parse_headers(headers: str) -> tornado.httputil.HTTPHeaders:
-    """``HTTPHeaders.parse(headers)``, as Tornado's but faster on what it accepts."""
-    found = tornado.httputil.HTTPHeaders()
+    """``HTTPHeaders.parse(headers)``, as Tornado's but faster on what it accepts (and as
+    ``RequestHeaders``)."""
+    found = RequestHeaders()
     pieces = headers.split("\n")
     last = len(pieces) - 1
     for i, line in enumerate(pieces):

@@ -19,9 +19,11 @@ from typing import Any
 from prometheus_client import CollectorRegistry, Counter, Histogram, Info, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 
-__all__ = ["CONTENT_TYPE", "GatewayMetrics"]
+__all__ = ["CONTENT_TYPE", "UNKNOWN", "GatewayMetrics"]
 
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
+#: The service and method label of a call to a service or method that does not exist.
+UNKNOWN = "-"
 #: Call latency buckets, in seconds: a queued echo is a millisecond, a plan a few seconds.
 BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 300)
 
@@ -47,13 +49,21 @@ class GatewayMetrics:
             "Call requests answered by the call lane (the others went through the handlers)",
             registry=self.registry,
         )
+        #: ``latency``'s series by (service, method), looked up once each.
+        self._latency_of: dict[tuple[str, str], Any] = {}
         # Which process answered (BRASS_GATEWAY_PROCESSES: each serves its own metrics).
         Info("brass_gateway", "This gateway process", registry=self.registry).info(
             {"pid": str(os.getpid())}
         )
 
     def observe(self, service: str, method: str, seconds: float, error: str | None) -> None:
-        self.latency.labels(service, method).observe(seconds)
+        """One call answered: ``service`` and ``method`` as the service describes them (a
+        call to a service or method that does not exist counts under ``UNKNOWN``: clients
+        choose those names, and each name would be a series of its own)."""
+        series = self._latency_of.get((service, method))
+        if series is None:
+            series = self._latency_of[service, method] = self.latency.labels(service, method)
+        series.observe(seconds)
         if error is not None:
             self.errors.labels(service, method, error).inc()
 

@@ -3,6 +3,7 @@ cancellation and deadlines."""
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 
@@ -342,3 +343,24 @@ def test_replies_read_leave_the_reply_stream_soon_but_not_one_trim_per_call(tmp_
     finally:
         busy.close()
         own.stop()
+
+
+def test_calls_to_services_or_methods_that_do_not_exist_share_one_metric_series(
+    cluster: Cluster, echo: str
+):
+    service = echo.partition("@")[0]
+
+    def count(labels: str) -> float:
+        text = cluster.http.get("/metrics").text
+        found = re.search(rf"^brass_call_seconds_count{{{re.escape(labels)}}} (\S+)$", text, re.M)
+        return float(found.group(1)) if found else 0.0
+
+    unknown, known = 'method="-",service="-"', f'method="echo",service="{service}"'
+    before = count(unknown), count(known)
+    for i in range(20):
+        assert cluster.post(f"tests/Nothing{i}", "echo", {}).status_code == 404
+        assert cluster.post(echo, f"nothing{i}", {}).status_code == 404
+    assert cluster.post(echo, "echo", {"value": 1}).status_code == 200
+    text = cluster.http.get("/metrics").text
+    assert "Nothing" not in text and 'method="nothing' not in text  # no series per made-up name
+    assert (count(unknown) - before[0], count(known) - before[1]) == (40, 1)

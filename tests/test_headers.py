@@ -54,9 +54,11 @@ def test_a_block_parses_as_tornado_parses_it(block: str) -> None:
     assert (block in REFUSED) == (isinstance(theirs, tuple))
 
 
-def test_the_headers_are_tornados_own_type_with_every_value() -> None:
+def test_the_headers_are_tornados_with_every_value() -> None:
     parsed = headers.parse_headers(BLOCKS[4])
-    assert type(parsed) is tornado.httputil.HTTPHeaders
+    assert isinstance(parsed, tornado.httputil.HTTPHeaders)
+    assert parsed.get("X-Absent") is None and parsed.get("x-absent", "") == ""
+    assert parsed.get("x-twice") == "one,two,three"
     assert parsed.get_list("x-twice") == ["one", "two", "three"]
     assert parsed["X-Twice"] == "one,two,three"
 
