@@ -181,7 +181,9 @@ class BaseHandler(StreamedBody, Formats, tornado.web.RequestHandler):
         self._size = 0
 
     def set_default_headers(self) -> None:
-        self.set_header("Server", "brass")
+        # No ``Server``: it tells a scanner what runs here, and each header line is work for
+        # every client (http.client parses one in ~3 us).
+        self.clear_header("Server")
         self.set_header("X-Content-Type-Options", "nosniff")
 
     async def options(self, *args: Any, **kwargs: Any) -> None:

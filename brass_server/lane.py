@@ -131,7 +131,7 @@ class CallExchange(CallLogic):
         self._chunks: list[bytes] = []
         self.principal: Principal = ANONYMOUS
         self._status = 200
-        self._headers: dict[str, str] = {"Server": "brass", "X-Content-Type-Options": "nosniff"}
+        self._headers: dict[str, str] = {"X-Content-Type-Options": "nosniff"}  # as BaseHandler
         self._finished = False
         self.closed = False
         #: The body's declared length, and how much of it has come.

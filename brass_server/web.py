@@ -86,6 +86,7 @@ class AssetHandler(tornado.web.StaticFileHandler):
     """Scripts, styles and Swagger UI's files, with the pages' security headers."""
 
     def set_default_headers(self) -> None:
+        self.clear_header("Server")  # as BaseHandler
         self.set_header("Content-Security-Policy", CSP)
         self.set_header("X-Content-Type-Options", "nosniff")
         self.set_header("X-Frame-Options", "DENY")

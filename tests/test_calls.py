@@ -364,3 +364,15 @@ def test_calls_to_services_or_methods_that_do_not_exist_share_one_metric_series(
     text = cluster.http.get("/metrics").text
     assert "Nothing" not in text and 'method="nothing' not in text  # no series per made-up name
     assert (count(unknown) - before[0], count(known) - before[1]) == (40, 1)
+
+
+def test_answers_do_not_say_what_serves_them(cluster: Cluster, echo: str):
+    for response in (
+        cluster.post(echo, "echo", {"value": 1}),  # the call lane
+        cluster.http.get("/healthz"),  # a handler
+        cluster.http.get(f"/services/{echo}"),
+        cluster.http.get("/web/style.css"),  # a file
+    ):
+        assert response.status_code == 200, response.url
+        assert "server" not in response.headers
+        assert response.headers["X-Content-Type-Options"] == "nosniff"
