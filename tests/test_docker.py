@@ -449,8 +449,14 @@ def test_a_service_joins_a_network_only_if_the_operator_allows_it(
 def test_a_burst_scales_containers_from_zero_to_the_maximum_and_back(
     built: dict[str, Any], tmp_path: Path
 ):
+    # A call may wait for a container to start: on a loaded VM the first starts took over 5 s.
     c = DockerCluster(
-        tmp_path, min_workers=0, max_workers=3, downscale_delay_s=0.5, idle_to_zero_s=1.0
+        tmp_path,
+        queue_wait_s=30,
+        min_workers=0,
+        max_workers=3,
+        downscale_delay_s=0.5,
+        idle_to_zero_s=1.0,
     )
     stop = threading.Event()
     loop = threading.Thread(target=c.orchestrator.run, args=(stop,))
