@@ -45,8 +45,8 @@ def collect_less() -> None:
     what exists then (modules, settings, a service's loaded models) is collected once and
     frozen out of every later collection, and the youngest generation is collected every
     ``YOUNG_COLLECTION_EVERY`` new objects instead of every 700. A call makes a few hundred
-    short-lived objects, freed by reference counting, not by the collector: 3.7% of the
-    gateway's CPU per call on our VM (issue 15). Called by the gateway and a worker's
+    short-lived objects, which reference counting frees; collecting every 700 cost 3.7% of
+    the gateway's CPU per call on our VM (issue 15). Called by the gateway and a worker's
     service process."""
     gc.collect()
     gc.freeze()

@@ -441,7 +441,7 @@ class CallLogic(StreamedBody, Formats):
             self._observe(ns, name, method, began, error)
 
     def _observe(self, ns: str, name: str, method: str, began: float, error: str | None) -> None:
-        if getattr(self, "method_spec", None) is None:  # no such service or method
+        if getattr(self, "method_spec", None) is None:  # refused before the method was known
             service = method = UNKNOWN
         else:
             service = f"{ns}/{name}".partition("@")[0]

@@ -75,8 +75,8 @@ def _parse(cls: type, headers: str, *, _chars_are_bytes: bool = True) -> Any:
 
 def install() -> None:
     """Make this process's Tornado parse request headers with ``parse_headers`` and memoise
-    header name normalisation. Idempotent; a no-op on a Tornado without the pieces it
-    replaces."""
+    header name normalisation (where Tornado has ``_normalize_header``: before 6.5 it kept a
+    memo of its own). Idempotent."""
     global _installed
     httputil: Any = tornado.httputil
     if not _installed:

@@ -22,7 +22,7 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metri
 __all__ = ["CONTENT_TYPE", "UNKNOWN", "GatewayMetrics"]
 
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
-#: The service and method label of a call to a service or method that does not exist.
+#: The service and method label of a call refused before its method was known.
 UNKNOWN = "-"
 #: Call latency buckets, in seconds: a queued echo is a millisecond, a plan a few seconds.
 BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 300)
@@ -58,8 +58,9 @@ class GatewayMetrics:
 
     def observe(self, service: str, method: str, seconds: float, error: str | None) -> None:
         """One call answered: ``service`` and ``method`` as the service describes them (a
-        call to a service or method that does not exist counts under ``UNKNOWN``: clients
-        choose those names, and each name would be a series of its own)."""
+        call refused before its method is known, say to a service or method that does not
+        exist, counts under ``UNKNOWN``: clients choose those names, and each name would be
+        a series of its own)."""
         series = self._latency_of.get((service, method))
         if series is None:
             series = self._latency_of[service, method] = self.latency.labels(service, method)
