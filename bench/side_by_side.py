@@ -1,0 +1,106 @@
+"""Two versions of Brass timed side by side: sequential echo latency, A against B.
+
+    python bench/side_by_side.py OLD_TREE NEW_TREE [--rounds 20] [--block 200] [--workers 2]
+
+Each tree is a checkout (``git worktree add /tmp/old <commit>``). Both stacks (Valkey, gateway,
+workers, each from its own tree) run at once and the client alternates blocks of sequential
+JSON ``echo`` calls between them, so both see the same machine: on our VM the speed moves by
+30% within minutes, and runs one after the other cannot tell 5% apart. Prints each one's
+p50/p99 and the per-block difference of medians (B - A), with how many blocks B won.
+"""
+
+from __future__ import annotations
+
+import argparse
+import http.client
+import os
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from orchestrator.embedded import EmbeddedValkey
+from orchestrator.local import LocalCluster
+
+_BODY, _HEADERS = b'{"value": 42}', {"Content-Type": "application/json"}
+
+
+class _Stack:
+    """One tree's Valkey, gateway and workers (started from that tree), and a connection."""
+
+    def __init__(self, tree: Path, workers: int) -> None:
+        self.tree = tree
+        self.times: list[float] = []
+        self.scratch = Path(tempfile.mkdtemp(prefix="brass-side-"))
+        here = Path.cwd()
+        os.chdir(tree)  # ``python -m brass_server`` imports from the working directory first
+        os.environ["PYTHONPATH"] = str(tree)
+        try:
+            self.valkey = EmbeddedValkey(persist=False).start()
+            self.cluster = LocalCluster(self.valkey.url, self.scratch)
+            service = self.cluster.load(tree / "services" / "echo" / "service.py", "bench/Echo")
+            for _ in range(workers):
+                self.cluster.worker(service)
+        finally:
+            os.chdir(here)
+        self.path = f"/services/{service}/echo"
+        self.connection = http.client.HTTPConnection("127.0.0.1", self.cluster.port)
+
+    def call(self) -> float:
+        began = time.perf_counter()
+        self.connection.request("POST", self.path, _BODY, _HEADERS)
+        answer = self.connection.getresponse()
+        answer.read()
+        if answer.status != 200:
+            raise SystemExit(f"{self.tree}: echo answered {answer.status}")
+        return (time.perf_counter() - began) * 1000
+
+    def close(self) -> None:
+        self.connection.close()
+        self.cluster.close()
+        self.valkey.stop()
+        shutil.rmtree(self.scratch, ignore_errors=True)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("a", type=Path)
+    parser.add_argument("b", type=Path)
+    parser.add_argument("--rounds", type=int, default=20)
+    parser.add_argument("--block", type=int, default=200)
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    stacks: list[_Stack] = []
+    try:
+        for tree in (args.a, args.b):
+            stacks.append(_Stack(tree.resolve(), args.workers))
+        for stack in stacks:
+            for _ in range(300):  # warm-up
+                stack.call()
+        for round_ in range(args.rounds):
+            for stack in stacks if round_ % 2 == 0 else stacks[::-1]:
+                stack.times += [stack.call() for _ in range(args.block)]
+    finally:
+        for stack in stacks:
+            stack.close()
+    for stack in stacks:
+        p99 = statistics.quantiles(stack.times, n=100)[98]
+        print(f"{stack.tree}: p50 {statistics.median(stack.times):.3f} ms, p99 {p99:.3f} ms")
+    a, b = (stack.times for stack in stacks)
+    block = args.block
+    diffs = [
+        statistics.median(b[i * block : (i + 1) * block])
+        - statistics.median(a[i * block : (i + 1) * block])
+        for i in range(args.rounds)
+    ]
+    won = sum(d < 0 for d in diffs)
+    print(f"B - A, per block: {statistics.median(diffs):+.3f} ms (B faster in {won}/{args.rounds})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
