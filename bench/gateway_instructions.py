@@ -6,7 +6,7 @@ Runs a gateway under ``valgrind --tool=callgrind`` (instrumentation off until th
 done), a real Valkey and one ``example/Echo`` worker, sends sequential JSON ``echo`` calls as
 ``bench/echo.py`` does, and prints the instructions the gateway process ran per call (user
 space only: the kernel's share of system calls is not counted). Timings on our VM move by 30%
-from one minute to the next; this count repeats to about 0.1%, so two versions of the gateway
+from one minute to the next; this count repeats to within 1%, so two versions of the gateway
 can be compared one after the other. Needs valgrind (``apt-get install valgrind``).
 """
 
@@ -19,33 +19,15 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import orchestrator.local as local
 from bench.echo import ECHO, latency
 from orchestrator.embedded import EmbeddedValkey
+from orchestrator.local import LocalCluster
 
 #: Starting Python under valgrind takes a while: how long the gateway may take to answer.
 STARTUP_S = 300
-
-
-class _Callgrind(subprocess.Popen):
-    """``Popen`` that starts the gateway (only) under callgrind, instrumentation off."""
-
-    out = ""
-
-    def __init__(self, args: Any, *rest: Any, **kw: Any) -> None:
-        if list(args[1:]) == ["-m", "brass_server"]:
-            args = [
-                "valgrind",
-                "--tool=callgrind",
-                "--instr-atstart=no",
-                f"--callgrind-out-file={self.out}",
-                *args,
-            ]
-        super().__init__(args, *rest, **kw)
 
 
 def _collected(out: str) -> int:
@@ -64,12 +46,16 @@ def main() -> int:
     if shutil.which("valgrind") is None or shutil.which("callgrind_control") is None:
         raise SystemExit("valgrind is not installed: apt-get install valgrind")
     scratch = Path(tempfile.mkdtemp(prefix="brass-instructions-"))
-    _Callgrind.out = str(scratch / "callgrind.out")
-    waited = local._wait
-    local.subprocess.Popen = _Callgrind  # type: ignore[misc]
-    local._wait = lambda predicate, timeout_s, what: waited(predicate, STARTUP_S, what)
+    out = str(scratch / "callgrind.out")
     valkey = EmbeddedValkey(persist=False).start()
-    cluster = local.LocalCluster(valkey.url, scratch / "data")
+    cluster = LocalCluster(
+        valkey.url,
+        scratch / "data",
+        # instrumentation off until the warm-up is done
+        gateway_wrapper=["valgrind", "--tool=callgrind", "--instr-atstart=no",
+                         f"--callgrind-out-file={out}"],
+        gateway_startup_s=STARTUP_S,
+    )  # fmt: skip
     try:
         service = cluster.load(ECHO, "bench/Echo")
         cluster.worker(service)
@@ -81,7 +67,7 @@ def main() -> int:
         subprocess.run(["callgrind_control", "-d", pid], capture_output=True, check=True)
         time.sleep(1)
         calls = max(args.calls - 200, 1) + 200
-        total = _collected(_Callgrind.out)
+        total = _collected(out)
     finally:
         cluster.close()
         valkey.stop()

@@ -13,7 +13,7 @@ import sys
 import tempfile
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -40,8 +40,18 @@ def _wait(predicate: Any, timeout_s: float, what: str) -> None:
 
 class LocalCluster:
     def __init__(
-        self, redis_url: str, data_dir: Path, port: int | None = None, **settings: Any
+        self,
+        redis_url: str,
+        data_dir: Path,
+        port: int | None = None,
+        *,
+        gateway_wrapper: Sequence[str] = (),
+        gateway_startup_s: float = 30,
+        **settings: Any,
     ) -> None:
+        """``settings`` become ``BRASS_*`` of the gateway and workers. ``gateway_wrapper``: a
+        command the gateway runs under (``valgrind --tool=callgrind``, say), which may make it
+        slower to answer than the usual ``gateway_startup_s``."""
         self.port = port or free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.redis_url = redis_url
@@ -57,9 +67,11 @@ class LocalCluster:
         self.workers: list[subprocess.Popen[bytes]] = []
         gateway_env = {**self.env, "BRASS_REDIS_URL": ensure_gateway_user(self.redis, redis_url)}
         self.gateway = subprocess.Popen(
-            [sys.executable, "-m", "brass_server"], env=gateway_env, preexec_fn=die_with_parent
+            [*gateway_wrapper, sys.executable, "-m", "brass_server"],
+            env=gateway_env,
+            preexec_fn=die_with_parent,
         )
-        _wait(self._healthy, 30, "the gateway")
+        _wait(self._healthy, gateway_startup_s, "the gateway")
 
     def _healthy(self) -> bool:
         if self.gateway.poll() is not None:
