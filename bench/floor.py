@@ -11,18 +11,29 @@ answers the consumer's reply, driven by the same sequential ``http.client`` loop
 ``bench/echo.py``. Brass's echo p50 minus that floor is what Brass does beyond Tornado's
 HTTP/1, the event loop and the queue.
 
-    python bench/floor.py [--calls 3000] [--http]
+With ``--brass``, also Brass's own JSON echo (``bench/echo.py``'s latency loop against a
+gateway and ``--workers`` Echo workers), and the goal's figure: Brass's p50 over the floor's.
+Every stack runs at once and the calls go in blocks, each stack's block in turn, so a VM whose
+speed moves within minutes moves all alike: what is printed per block is Brass's median minus
+the floor's in the same round. The machine's speed is printed before and after
+(``sum(range(10**6))``, best of five: 16 ms on the project's Intel VM at full speed, 11-13 ms
+on its AMD one; a VM in a slow phase shows 25-30 ms).
+
+    python bench/floor.py [--calls 3000] [--http] [--brass [--workers 2]] [--block 200]
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
+import http.client
 import multiprocessing
 import socket
 import statistics
 import sys
 import time
+import timeit
 from pathlib import Path
 from typing import Any
 
@@ -32,11 +43,15 @@ import tornado.httputil
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.echo import latency
+from bench.echo import ECHO, ECHO_BODY
 from brass.link import Link, SyncLink
 from orchestrator.embedded import EmbeddedValkey
+from orchestrator.local import scratch_cluster
 
-STREAM, GROUP, REPLY = "floor:queue", "workers", "floor:reply"
+#: The queue, its group, and each client's reply stream (the message names it, as a call
+#: names its gateway's: the floor's client and the HTTP floor run interleaved).
+STREAM, GROUP, REPLY, HTTP_REPLY = "floor:queue", "workers", "floor:reply", "floor:reply:http"
+_JSON = {"Content-Type": "application/json"}
 
 
 def consumer(url: str) -> None:
@@ -47,26 +62,69 @@ def consumer(url: str) -> None:
         for entry_id, fields in got[0][1]:
             link.execute(
                 [
-                    ("XADD", REPLY, "*", "r", fields[1]),
+                    ("XADD", fields[3], "*", "r", fields[1]),
                     ("XACK", STREAM, GROUP, entry_id),
                     ("XDEL", STREAM, entry_id),
                 ]
             )
 
 
-async def client(url: str, calls: int) -> list[float]:
-    link = Link(url)
-    (last,) = await link.execute([("XADD", REPLY, "*", "hello", "1")])
-    times = []
-    for i in range(calls + 200):
-        began = time.perf_counter()
-        await link.execute([("XADD", STREAM, "*", "m", b'{"value": 42}')])
-        (got,) = await link.execute([("XREAD", "COUNT", 1, "BLOCK", 0, "STREAMS", REPLY, last)])
-        last = got[0][1][0][0]
-        if i >= 200:
+class FloorClient:
+    """The floor's client: one ``Link`` on an event loop of its own, kept across blocks."""
+
+    def __init__(self, url: str) -> None:
+        try:
+            import uvloop
+
+            self.loop: asyncio.AbstractEventLoop = uvloop.new_event_loop()
+        except ImportError:
+            self.loop = asyncio.new_event_loop()
+        self.link = Link(url)
+        (self.last,) = self.loop.run_until_complete(
+            self.link.execute([("XADD", REPLY, "*", "hello", "1")])
+        )
+
+    def block(self, calls: int) -> list[float]:
+        """``calls`` sequential round trips; each one's time in ms."""
+        return self.loop.run_until_complete(self._calls(calls))
+
+    async def _calls(self, calls: int) -> list[float]:
+        link, times = self.link, []
+        for _ in range(calls):
+            began = time.perf_counter()
+            await link.execute([("XADD", STREAM, "*", "m", b'{"value": 42}', "to", REPLY)])
+            read = ("XREAD", "COUNT", 1, "BLOCK", 0, "STREAMS", REPLY, self.last)
+            (got,) = await link.execute([read])
+            self.last = got[0][1][0][0]
             times.append((time.perf_counter() - began) * 1000)
-    await link.aclose()
-    return times
+        return times
+
+    def close(self) -> None:
+        self.loop.run_until_complete(self.link.aclose())
+        self.loop.close()
+
+
+class HttpClient:
+    """``bench/echo.py``'s sequential ``http.client`` loop, one kept-alive connection."""
+
+    def __init__(self, port: int, path: str) -> None:
+        self.connection = http.client.HTTPConnection("127.0.0.1", port)
+        self.path = path
+
+    def block(self, calls: int) -> list[float]:
+        times = []
+        for _ in range(calls):
+            began = time.perf_counter()
+            self.connection.request("POST", self.path, ECHO_BODY, _JSON)
+            answer = self.connection.getresponse()
+            payload = answer.read()
+            times.append((time.perf_counter() - began) * 1000)
+            if answer.status != 200:
+                raise SystemExit(f"{self.path} answered {answer.status}: {payload!r}")
+        return times
+
+    def close(self) -> None:
+        self.connection.close()
 
 
 class _Queued(tornado.httputil.HTTPMessageDelegate):
@@ -84,8 +142,9 @@ class _Queued(tornado.httputil.HTTPMessageDelegate):
 
     async def answer(self) -> None:
         links = self.links
-        await links.submit.execute([("XADD", STREAM, "*", "m", b"".join(self.chunks))])
-        read = ("XREAD", "COUNT", 1, "BLOCK", 0, "STREAMS", REPLY, links.last)
+        body = b"".join(self.chunks)
+        await links.submit.execute([("XADD", STREAM, "*", "m", body, "to", HTTP_REPLY)])
+        read = ("XREAD", "COUNT", 1, "BLOCK", 0, "STREAMS", HTTP_REPLY, links.last)
         (got,) = await links.replies.execute([read])
         links.last, fields = got[0][1][0]
         body = bytes(fields[1])
@@ -109,7 +168,7 @@ def http_front(url: str, port: int, ready: Any) -> None:
 
     async def serve() -> None:
         links = _Links(url)
-        (links.last,) = await links.submit.execute([("XADD", REPLY, "*", "hello", "1")])
+        (links.last,) = await links.submit.execute([("XADD", HTTP_REPLY, "*", "hello", "1")])
         tornado.httpserver.HTTPServer(links).listen(port, "127.0.0.1")
         ready.set()
         await asyncio.Event().wait()
@@ -122,55 +181,98 @@ def http_front(url: str, port: int, ready: Any) -> None:
         asyncio.run(serve())
 
 
-def _report(name: str, times: list[float], calls: int) -> None:
+def machine_speed_ms() -> float:
+    """``sum(range(10**6))``, best of 5, in ms (lower is faster)."""
+    return min(timeit.repeat("sum(range(10**6))", number=10, repeat=5)) / 10 * 1000
+
+
+def _report(name: str, times: list[float]) -> None:
     q = statistics.quantiles(times, n=100)
-    print(f"{name}: p50 {statistics.median(times):.3f} ms, p99 {q[98]:.3f} ms ({calls} calls)")
+    print(f"{name}: p50 {statistics.median(times):.3f} ms, p99 {q[98]:.3f} ms ({len(times)} calls)")
+
+
+NAMES = {
+    "floor": "floor (asyncio client -> Valkey stream -> consumer -> reply stream)",
+    "http": "floor over HTTP (http.client -> bare Tornado delegate -> the same queue)",
+    "brass": "Brass (http.client -> gateway -> queue -> Echo worker, JSON echo)",
+}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--calls", type=int, default=3000)
+    parser.add_argument("--calls", type=int, default=3000, help="per stack, after warm-up")
     parser.add_argument("--http", action="store_true", help="also the floor behind bare HTTP")
+    parser.add_argument("--brass", action="store_true", help="also Brass's echo, interleaved")
+    parser.add_argument("--workers", type=int, default=2, help="Brass's Echo workers")
+    parser.add_argument("--block", type=int, default=200, help="calls per stack per turn")
     args = parser.parse_args()
+    if args.calls < 1 or args.block < 1 or args.workers < 1:
+        parser.error("--calls, --block and --workers must be at least 1")
+    speed_before = machine_speed_ms()
     valkey = EmbeddedValkey(persist=False).start()
+    context = multiprocessing.get_context("spawn")
+    children: list[Any] = []
+    clients: dict[str, Any] = {}
+    brass_stack = contextlib.ExitStack()
     try:
         r = redis.Redis.from_url(valkey.url)
         r.xgroup_create(STREAM, GROUP, id="0", mkstream=True)
-        r.xadd(REPLY, {b"hello": b"1"})
-        worker = multiprocessing.get_context("spawn").Process(
-            target=consumer, args=(valkey.url,), daemon=True
-        )
+        worker = context.Process(target=consumer, args=(valkey.url,), daemon=True)
         worker.start()
-        try:
-            import uvloop
-
-            uvloop.install()
-        except ImportError:
-            pass
-        times = asyncio.run(client(valkey.url, args.calls))
-        _report(
-            "floor (asyncio client -> Valkey stream -> consumer -> reply stream)", times, args.calls
-        )
+        children.append(worker)
+        clients["floor"] = FloorClient(valkey.url)
         if args.http:
             with socket.socket() as probe:
                 probe.bind(("127.0.0.1", 0))
                 port = probe.getsockname()[1]
-            context = multiprocessing.get_context("spawn")
             ready = context.Event()
             front = context.Process(target=http_front, args=(valkey.url, port, ready), daemon=True)
             front.start()
+            children.append(front)
             if not ready.wait(30):
                 raise SystemExit("the HTTP floor's server did not start")
-            measured = latency(port, "/floor", args.calls)
-            front.terminate()
-            print(
-                "floor over HTTP (http.client -> bare Tornado delegate -> the same queue): "
-                f"p50 {measured['p50_ms']:.3f} ms, p99 {measured['p99_ms']:.3f} ms "
-                f"({args.calls} calls)"
-            )
-        worker.terminate()
+            clients["http"] = HttpClient(port, "/floor")
+        if args.brass:
+            _, cluster = brass_stack.enter_context(scratch_cluster())
+            service = cluster.load(ECHO, "bench/Echo")
+            for _ in range(args.workers):
+                cluster.worker(service)
+            clients["brass"] = HttpClient(cluster.port, f"/services/{service}/echo")
+        for client in clients.values():
+            client.block(200)  # warm-up
+        times: dict[str, list[list[float]]] = {name: [] for name in clients}
+        order = list(clients)
+        done = 0
+        while done < args.calls:
+            n = min(args.block, args.calls - done)
+            for name in order:
+                times[name].append(clients[name].block(n))
+            order.reverse()
+            done += n
+        speed_after = machine_speed_ms()
     finally:
+        for client in clients.values():
+            client.close()
+        brass_stack.close()
+        for child in children:
+            child.terminate()
         valkey.stop()
+    for name, blocks in times.items():
+        _report(NAMES[name], [t for block in blocks for t in block])
+    if "brass" in times:
+        brass = [statistics.median(block) for block in times["brass"]]
+        for name in ("floor", "http"):
+            if name in times:
+                over = [b - statistics.median(f) for b, f in zip(brass, times[name], strict=True)]
+                print(
+                    f"Brass over the {'HTTP ' if name == 'http' else ''}floor, per block: "
+                    f"median +{statistics.median(over):.3f} ms "
+                    f"(blocks from +{min(over):.3f} to +{max(over):.3f} ms)"
+                )
+    print(
+        f"machine speed: sum(range(10**6)) {speed_before:.1f} ms before, {speed_after:.1f} ms "
+        "after (lower is faster)"
+    )
 
 
 if __name__ == "__main__":
