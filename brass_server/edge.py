@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import resource
+import socket
 import time
 from collections import OrderedDict
 from collections.abc import Callable
@@ -154,6 +155,7 @@ class BoundedHTTPServer(tornado.httpserver.HTTPServer):
                 self.refused += 1
                 stream.write(_BUSY).add_done_callback(lambda _: stream.close())
                 return
+        _nodelay_always(stream)
         super().handle_stream(stream, address)
 
     #: Set by ``serve``: given a request's connection, start line and headers, the delegate
@@ -210,6 +212,21 @@ class _Busy(tornado.httputil.HTTPMessageDelegate):
         self.server._reading.pop(self.conn, None)
         if self.inner is not None:
             self.inner.on_connection_close()
+
+
+def _nodelay_always(stream: tornado.iostream.IOStream) -> None:
+    """Nagle's algorithm off for the connection's whole life. Tornado turns it off for the last
+    write of each answer and on again after it: two ``setsockopt`` calls per request, each
+    behind a Python enum conversion of the socket's family (~1% of a call's CPU). Left off,
+    an answer goes out as Tornado sends it at its end anyway, and a streamed one's chunks
+    go out as they are written rather than coalesced (what a client waiting on them wants)."""
+    if stream.socket.family in (socket.AF_INET, socket.AF_INET6):
+        stream.set_nodelay(True)
+        stream.set_nodelay = _nodelay_kept  # type: ignore[method-assign]
+
+
+def _nodelay_kept(value: bool) -> None:
+    """A stream's ``set_nodelay`` once ``_nodelay_always`` has set it for good."""
 
 
 def raise_open_file_limit(wanted_connections: int) -> int:
