@@ -41,13 +41,15 @@ class RequestHeaders(tornado.httputil.HTTPHeaders):
     (``Origin``, ``Accept``, ``Expect``, ``Idempotency-Key`` ...) are of absent ones."""
 
     def get(self, name: str, default: Any = None) -> Any:
-        return self[name] if name in self else default  # noqa: SIM401 (that is this)
+        values = self.get_list(name)  # one lookup, where ``in`` and ``[]`` take two
+        return ",".join(values) if values else default
 
 
 def parse_headers(headers: str) -> tornado.httputil.HTTPHeaders:
     """``HTTPHeaders.parse(headers)``, as Tornado's but faster on what it accepts (and as
     ``RequestHeaders``)."""
     found = RequestHeaders()
+    seen = set()  # names in lower case: ``name in found`` normalises it in Python
     pieces = headers.split("\n")
     last = len(pieces) - 1
     for i, line in enumerate(pieces):
@@ -60,9 +62,11 @@ def parse_headers(headers: str) -> tornado.httputil.HTTPHeaders:
             # 6.6, accepts a folded line)
             return _tornado_parse(headers)
         name, value = match.groups()
-        if name in found:
+        folded = name.lower()
+        if folded in seen:
             found.add(name, value)
         else:
+            seen.add(folded)
             found[name] = value
     return found
 
