@@ -215,11 +215,11 @@ class _Busy(tornado.httputil.HTTPMessageDelegate):
 
 
 def _nodelay_always(stream: tornado.iostream.IOStream) -> None:
-    """Nagle's algorithm off for the connection's whole life. Tornado turns it off for the last
-    write of each answer and on again after it: two ``setsockopt`` calls per request, each
-    behind a Python enum conversion of the socket's family (~1% of a call's CPU). Left off,
-    an answer goes out as Tornado sends it at its end anyway, and a streamed one's chunks
-    go out as they are written rather than coalesced (what a client waiting on them wants)."""
+    """Nagle's algorithm off for the connection's whole life. Tornado turns it off before the
+    last write of each answer and on again after it: two ``setsockopt`` calls per request,
+    each behind a Python enum conversion of the socket's family (~1% of a call's CPU). A plain
+    answer goes out as before; a streamed answer's chunks go out as they are written instead
+    of waiting to be coalesced (what a client reading them as they come wants)."""
     if stream.socket.family in (socket.AF_INET, socket.AF_INET6):
         stream.set_nodelay(True)
         stream.set_nodelay = _nodelay_kept  # type: ignore[method-assign]

@@ -18,7 +18,7 @@ class _Hello(tornado.web.RequestHandler):
 
 def test_nagle_stays_off_between_requests():
     """Tornado turns Nagle's algorithm off for an answer's last write and on again after it;
-    the gateway's connections keep it off, so the next answer goes out at once too."""
+    the gateway's connections keep it off (two system calls fewer per request)."""
 
     async def run() -> list[int]:
         server = BoundedHTTPServer(tornado.web.Application([("/", _Hello)]))
