@@ -217,6 +217,7 @@ def main() -> None:
     try:
         r = redis.Redis.from_url(valkey.url)
         r.xgroup_create(STREAM, GROUP, id="0", mkstream=True)
+        r.close()
         worker = context.Process(target=consumer, args=(valkey.url,), daemon=True)
         worker.start()
         children.append(worker)
@@ -266,8 +267,8 @@ def main() -> None:
                 over = [b - statistics.median(f) for b, f in zip(brass, times[name], strict=True)]
                 print(
                     f"Brass over the {'HTTP ' if name == 'http' else ''}floor, per block: "
-                    f"median +{statistics.median(over):.3f} ms "
-                    f"(blocks from +{min(over):.3f} to +{max(over):.3f} ms)"
+                    f"median {statistics.median(over):+.3f} ms "
+                    f"(blocks from {min(over):+.3f} to {max(over):+.3f} ms)"
                 )
     print(
         f"machine speed: sum(range(10**6)) {speed_before:.1f} ms before, {speed_after:.1f} ms "
