@@ -41,21 +41,30 @@ def percentile(values: list[float], q: float) -> float:
 ECHO_BODY = b'{"value": 42}'
 
 
-def latency(port: int, path: str, calls: int, body: bytes = ECHO_BODY) -> dict[str, float]:
-    """One client in a loop (``http.client``, one kept-alive connection): POST ``body`` to
-    ``path`` ``calls`` times after 200 warm-up calls."""
-    connection = http.client.HTTPConnection("127.0.0.1", port)
+def timed_posts(
+    connection: http.client.HTTPConnection, path: str, calls: int, body: bytes = ECHO_BODY
+) -> list[float]:
+    """POST JSON ``body`` to ``path`` ``calls`` times in a row on ``connection`` (kept
+    alive); each call's time in ms. An answer other than 200 stops the bench, saying what."""
     headers = {"Content-Type": "application/json"}
     times = []
-    for i in range(calls + 200):
+    for _ in range(calls):
         began = time.perf_counter()
         connection.request("POST", path, body, headers)
         response = connection.getresponse()
         payload = response.read()
-        elapsed = time.perf_counter() - began
-        assert response.status == 200, payload
-        if i >= 200:  # warm-up excluded
-            times.append(elapsed * 1000)
+        times.append((time.perf_counter() - began) * 1000)
+        if response.status != 200:
+            raise SystemExit(f"{path} answered {response.status}: {payload!r}")
+    return times
+
+
+def latency(port: int, path: str, calls: int, body: bytes = ECHO_BODY) -> dict[str, float]:
+    """One client in a loop (``http.client``, one kept-alive connection): POST ``body`` to
+    ``path`` ``calls`` times after 200 warm-up calls."""
+    connection = http.client.HTTPConnection("127.0.0.1", port)
+    timed_posts(connection, path, 200, body)  # warm-up, not counted
+    times = timed_posts(connection, path, calls, body)
     connection.close()
     return {
         "p50_ms": percentile(times, 50),

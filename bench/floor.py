@@ -43,7 +43,7 @@ import tornado.httputil
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.echo import ECHO, ECHO_BODY
+from bench.echo import ECHO, timed_posts
 from brass.link import Link, SyncLink
 from orchestrator.embedded import EmbeddedValkey
 from orchestrator.local import scratch_cluster
@@ -51,7 +51,6 @@ from orchestrator.local import scratch_cluster
 #: The queue, its group, and each client's reply stream (the message names it, as a call
 #: names its gateway's: the floor's client and the HTTP floor run interleaved).
 STREAM, GROUP, REPLY, HTTP_REPLY = "floor:queue", "workers", "floor:reply", "floor:reply:http"
-_JSON = {"Content-Type": "application/json"}
 
 
 def consumer(url: str) -> None:
@@ -69,16 +68,20 @@ def consumer(url: str) -> None:
             )
 
 
+def _new_loop() -> asyncio.AbstractEventLoop:
+    """uvloop's event loop where it is installed (as the gateway's), else asyncio's."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.new_event_loop()
+    return uvloop.new_event_loop()
+
+
 class FloorClient:
     """The floor's client: one ``Link`` on an event loop of its own, kept across blocks."""
 
     def __init__(self, url: str) -> None:
-        try:
-            import uvloop
-
-            self.loop: asyncio.AbstractEventLoop = uvloop.new_event_loop()
-        except ImportError:
-            self.loop = asyncio.new_event_loop()
+        self.loop = _new_loop()
         self.link = Link(url)
         (self.last,) = self.loop.run_until_complete(
             self.link.execute([("XADD", REPLY, "*", "hello", "1")])
@@ -112,16 +115,7 @@ class HttpClient:
         self.path = path
 
     def block(self, calls: int) -> list[float]:
-        times = []
-        for _ in range(calls):
-            began = time.perf_counter()
-            self.connection.request("POST", self.path, ECHO_BODY, _JSON)
-            answer = self.connection.getresponse()
-            payload = answer.read()
-            times.append((time.perf_counter() - began) * 1000)
-            if answer.status != 200:
-                raise SystemExit(f"{self.path} answered {answer.status}: {payload!r}")
-        return times
+        return timed_posts(self.connection, self.path, calls)
 
     def close(self) -> None:
         self.connection.close()
@@ -173,12 +167,7 @@ def http_front(url: str, port: int, ready: Any) -> None:
         ready.set()
         await asyncio.Event().wait()
 
-    try:
-        import uvloop
-
-        uvloop.run(serve())
-    except ImportError:
-        asyncio.run(serve())
+    _new_loop().run_until_complete(serve())
 
 
 def machine_speed_ms() -> float:

@@ -18,15 +18,13 @@ import shutil
 import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from bench.echo import timed_posts
 from orchestrator.embedded import EmbeddedValkey
 from orchestrator.local import LocalCluster
-
-_BODY, _HEADERS = b'{"value": 42}', {"Content-Type": "application/json"}
 
 
 class _Stack:
@@ -50,15 +48,6 @@ class _Stack:
         self.path = f"/services/{service}/echo"
         self.connection = http.client.HTTPConnection("127.0.0.1", self.cluster.port)
 
-    def call(self) -> float:
-        began = time.perf_counter()
-        self.connection.request("POST", self.path, _BODY, _HEADERS)
-        answer = self.connection.getresponse()
-        answer.read()
-        if answer.status != 200:
-            raise SystemExit(f"{self.tree}: echo answered {answer.status}")
-        return (time.perf_counter() - began) * 1000
-
     def close(self) -> None:
         self.connection.close()
         self.cluster.close()
@@ -79,11 +68,10 @@ def main() -> int:
         for tree in (args.a, args.b):
             stacks.append(_Stack(tree.resolve(), args.workers))
         for stack in stacks:
-            for _ in range(300):  # warm-up
-                stack.call()
+            timed_posts(stack.connection, stack.path, 300)  # warm-up
         for round_ in range(args.rounds):
             for stack in stacks if round_ % 2 == 0 else stacks[::-1]:
-                stack.times += [stack.call() for _ in range(args.block)]
+                stack.times += timed_posts(stack.connection, stack.path, args.block)
     finally:
         for stack in stacks:
             stack.close()
