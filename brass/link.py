@@ -25,7 +25,7 @@ import asyncio
 import collections
 import socket
 import struct
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import hiredis
@@ -114,17 +114,39 @@ def _reader() -> Any:
     return hiredis.Reader(replyError=redis.exceptions.ResponseError)
 
 
+def _complete(batch: _Waiting) -> None:
+    """A batch's replies are all in: its ``on_replies`` first, then its future."""
+    if batch.on_replies is not None:
+        try:
+            batch.on_replies(batch.replies)
+        except Exception as exc:  # raised by execute, not into the protocol's data_received
+            batch.future.set_exception(exc)
+            return
+    batch.future.set_result(batch.replies)
+
+
 def _first_error(replies: list[Any]) -> None:
     for reply in replies:
         if isinstance(reply, Exception):
             raise reply
 
 
-class _Waiting:
-    __slots__ = ("count", "deadline", "future", "replies")
+#: Called with a batch's replies as soon as they are all in (``Link.execute``'s ``on_replies``).
+OnReplies = Callable[[list[Any]], None]
 
-    def __init__(self, future: asyncio.Future[list[Any]], count: int, deadline: float) -> None:
+
+class _Waiting:
+    __slots__ = ("count", "deadline", "future", "on_replies", "replies")
+
+    def __init__(
+        self,
+        future: asyncio.Future[list[Any]],
+        count: int,
+        deadline: float,
+        on_replies: OnReplies | None,
+    ) -> None:
         self.future, self.count, self.deadline = future, count, deadline
+        self.on_replies = on_replies
         self.replies: list[Any] = []
 
 
@@ -169,7 +191,7 @@ class Link(asyncio.Protocol):
                 if len(head.replies) == head.count:
                     waiting.popleft()
                     if not head.future.done():  # its caller may have given up
-                        head.future.set_result(head.replies)
+                        _complete(head)
         except (hiredis.ProtocolError, IndexError) as exc:  # garbage, or a reply nobody sent for
             self._drop(redis.exceptions.ConnectionError(f"Valkey sent a reply out of turn: {exc}"))
 
@@ -200,19 +222,31 @@ class Link(asyncio.Protocol):
     # --- commands ---------------------------------------------------------------------------
 
     async def execute(
-        self, commands: Sequence[Command], raise_on_error: bool = True, block_s: float = 0.0
+        self,
+        commands: Sequence[Command],
+        raise_on_error: bool = True,
+        block_s: float = 0.0,
+        on_replies: OnReplies | None = None,
     ) -> list[Any]:
         """Send ``commands`` in one round trip; their replies, in order. An error reply is
         raised (the first) with ``raise_on_error``, else returned in its place. ``block_s``:
-        how long a blocking command among them may wait on the server."""
+        how long a blocking command among them may wait on the server. ``on_replies`` is
+        called with the replies (error replies in their places) as soon as they are read, in
+        that turn of the event loop, before this coroutine resumes: what it wakes runs a turn
+        sooner (the gateway's reply reader). What it raises, ``execute`` raises."""
         if not self._ready:
             await self._connect()
-        replies = await self._send(commands, block_s)
+        replies = await self._send(commands, block_s, on_replies)
         if raise_on_error:
             _first_error(replies)
         return replies
 
-    def _send(self, commands: Sequence[Command], block_s: float = 0.0) -> asyncio.Future[list[Any]]:
+    def _send(
+        self,
+        commands: Sequence[Command],
+        block_s: float = 0.0,
+        on_replies: OnReplies | None = None,
+    ) -> asyncio.Future[list[Any]]:
         loop = asyncio.get_running_loop()
         future: asyncio.Future[list[Any]] = loop.create_future()
         if not commands:
@@ -220,7 +254,7 @@ class Link(asyncio.Protocol):
             return future
         packed = [hiredis.pack_command(tuple(command)) for command in commands]
         deadline = loop.time() + self.timeout_s + block_s
-        self._waiting.append(_Waiting(future, len(commands), deadline))
+        self._waiting.append(_Waiting(future, len(commands), deadline, on_replies))
         if self._watchdog is None:
             self._watchdog = loop.call_later(1.0, self._watch)
         if self._flush_soon:
@@ -317,7 +351,11 @@ class PooledLink:
         self.cluster = valkey.kind(url) == valkey.CLUSTER
 
     async def execute(
-        self, commands: Sequence[Command], raise_on_error: bool = True, block_s: float = 0.0
+        self,
+        commands: Sequence[Command],
+        raise_on_error: bool = True,
+        block_s: float = 0.0,
+        on_replies: OnReplies | None = None,
     ) -> list[Any]:
         replies: list[Any] = []
         for run in _runs(self.redis, commands) if self.cluster else [commands]:
@@ -325,7 +363,11 @@ class PooledLink:
             for command in run:
                 pipe.execute_command(*command)
             replies += await pipe.execute(raise_on_error=raise_on_error)
-        return _raw(commands, replies) if self.cluster else replies
+        if self.cluster:
+            replies = _raw(commands, replies)
+        if on_replies is not None:
+            on_replies(replies)
+        return replies
 
     async def aclose(self) -> None:
         await self.redis.aclose()

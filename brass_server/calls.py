@@ -1,8 +1,9 @@
 """Submitting calls to queues and waiting for their results.
 
-Each gateway process owns one reply stream. A single background task reads it and resolves
-the futures of the waiting calls by call id, so thousands of calls in flight share one Redis
-connection for their replies.
+Each gateway process owns one reply stream. A single background task reads it, so thousands
+of calls in flight share one Redis connection for their replies; each result goes to its
+waiting call (by call id) in the turn of the event loop it is read in (``Link``'s
+``on_replies``), and that call answers in the next.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from brass.errors import (
     GatewayStopping,
     NoWorkerAvailable,
 )
-from brass.link import Batch, open_link
+from brass.link import Batch, PooledLink, open_link
 from brass.settings import Settings
 
 __all__ = ["CallBroker"]
@@ -169,7 +170,9 @@ class CallBroker:
                 )
             )
             try:
-                replies = await self._reader_link.execute(commands, block_s=_REPLY_BLOCK_MS / 1000)
+                replies = await self._reader_link.execute(
+                    commands, block_s=_REPLY_BLOCK_MS / 1000, on_replies=self._give
+                )
             except asyncio.CancelledError:
                 raise
             except Exception as exc:  # Redis restarting: keep the waiting calls, retry
@@ -187,19 +190,37 @@ class CallBroker:
             idle = not got
             if idle:
                 continue
-            entries = got[0][1]
-            for result in core.results_from_entries(
-                (entry_id, dict(zip(flat[::2], flat[1::2], strict=True)))
-                for entry_id, flat in entries
-            ):
-                waiter = self._waiters.get(result.id)
-                if waiter is not None:
-                    waiter.give(result)
+            entries = got[0][1]  # given to their calls already (``_give``)
             last_id = entries[-1][0]
             untrimmed_entries += len(entries)
             untrimmed_bytes += sum(len(value) for _, flat in entries for value in flat[1::2])
-            # The calls woken run first: their answers go out before the next read does.
-            await asyncio.sleep(0)
+            if isinstance(self._reader_link, PooledLink):
+                # The calls woken run first: their answers go out before the next read does.
+                # (A ``Link`` gave them their results a turn before this one, and they have
+                # answered by now.)
+                await asyncio.sleep(0)
+
+    def _give(self, replies: list[Any]) -> None:
+        """The reply reader's ``on_replies``: each result read goes to the call waiting for
+        it, in the turn it is read, so that call answers in the next. A reply for no call
+        waiting here is dropped (its call timed out or its client went); one that cannot be
+        read is logged and skipped (the calls after it must not wait on it)."""
+        got = replies[-1]  # nil, or [[stream, [[id, [field, value, ...]], ...]]]
+        if not got or isinstance(got, Exception):
+            return
+        waiters = self._waiters
+        for entry_id, flat in got[0][1]:
+            try:
+                results = core.results_from_entries(
+                    [(entry_id, dict(zip(flat[::2], flat[1::2], strict=True)))]
+                )
+            except Exception as exc:
+                log.warning("reply reader: skipped entry %s, not a call result: %s", entry_id, exc)
+                continue
+            for result in results:  # none in a keep-alive entry
+                waiter = waiters.get(result.id)
+                if waiter is not None:
+                    waiter.give(result)
 
     async def submit(self, envelope: p.CallEnvelope) -> str:
         """Queue a call; returns its queue entry's id. An asynchronous call's record keeps

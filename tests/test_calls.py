@@ -345,6 +345,27 @@ def test_replies_read_leave_the_reply_stream_soon_but_not_one_trim_per_call(tmp_
         own.stop()
 
 
+def test_an_entry_on_the_reply_stream_that_is_no_result_holds_up_no_call(tmp_path, capfd):
+    """The reply reader gives each result to its call as it reads it; an entry it cannot
+    read (not a result, or a truncated one) is skipped and logged, and the calls read with
+    it and after it are answered."""
+    own = EmbeddedValkey(persist=False).start()
+    busy = Cluster(own, tmp_path)
+    try:
+        service = busy.load(ECHO)
+        busy.worker(service)
+        (stream,) = busy.redis.keys("brass:replies:*")
+        assert busy.post(service, "echo", {"value": 0}).json() == {"value": 0}
+        for junk in (b"not msgpack \xc1", b"\x93\x01"):
+            busy.redis.xadd(stream, {p.REPLY_FIELD: junk})
+        for i in range(1, 6):
+            assert busy.post(service, "echo", {"value": i}).json() == {"value": i}
+        assert capfd.readouterr().err.count("reply reader: skipped entry") == 2
+    finally:
+        busy.close()
+        own.stop()
+
+
 def test_calls_to_services_or_methods_that_do_not_exist_share_one_metric_series(
     cluster: Cluster, echo: str
 ):

@@ -70,6 +70,47 @@ def test_a_caller_that_gives_up_does_not_shift_the_replies_of_others(valkey):
     run(main())
 
 
+def test_on_replies_runs_in_the_turn_the_replies_are_read(valkey):
+    """``on_replies`` sees a batch's replies before its caller resumes (for ``Link``, from
+    the protocol's own ``data_received``); what it raises, ``execute`` raises, and the
+    connection stays in step. The pooled twin calls it too, before ``execute`` returns."""
+
+    async def main(link: Link | PooledLink) -> None:
+        seen: list[object] = []
+        resumed: list[bool] = []
+
+        def on_replies(replies: list[object]) -> None:
+            seen.append((replies, bool(resumed)))
+
+        async def other() -> None:  # woken by on_replies: runs before the caller resumes
+            await woken
+            resumed.append(True)
+
+        woken = asyncio.get_running_loop().create_future()
+        task = asyncio.ensure_future(other())
+
+        def wake(replies: list[object]) -> None:
+            on_replies(replies)
+            woken.set_result(None)
+
+        replies = await link.execute([("PING",), ("ECHO", "x")], on_replies=wake)
+        assert replies == [b"PONG", b"x"] and seen == [([b"PONG", b"x"], False)]
+        if isinstance(link, Link):
+            assert resumed == [True]  # the task it woke ran first
+        await task
+
+        def refuse(replies: list[object]) -> None:
+            raise ValueError("not these")
+
+        with pytest.raises(ValueError, match="not these"):
+            await link.execute([("PING",)], on_replies=refuse)
+        assert await link.execute([("ECHO", "still in step")]) == [b"still in step"]
+        await link.aclose()
+
+    run(main(Link(valkey.url)))
+    run(main(PooledLink(valkey.url, 2)))
+
+
 def test_credentials_and_a_refusal(valkey):
     async def main() -> None:
         link = Link(valkey.url)  # the session's server needs a password
