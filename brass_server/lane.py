@@ -43,6 +43,8 @@ CALL_PATH = re.compile(r"/services/([^/%]+)/([^/%]+)/([^/%_][^/%]*)")
 _MISSING = object()
 #: What Tornado's ``get_argument`` replaces with spaces (control characters but tab/newline).
 _CONTROL = re.compile(r"[\x00-\x08\x0e-\x1f]")
+#: What ``RequestHandler.set_header`` allows in a header value (RFC 9110's field values).
+_HEADER_VALUE = re.compile(r"[\x09\x20-\x7e\x80-\xff]*")
 _date: tuple[int, str] = (0, "")
 
 
@@ -150,7 +152,10 @@ class CallExchange(CallLogic):
         return self._status
 
     def set_header(self, name: str, value: Any) -> None:
-        self._headers[name] = str(value)
+        text = str(value)
+        if _HEADER_VALUE.fullmatch(text) is None:  # as ``RequestHandler``: no header injection
+            raise ValueError(f"unsafe header value {text!r}")
+        self._headers[name] = text
 
     def get_query_argument(self, name: str, default: Any = _MISSING) -> Any:
         values = self.request.query_arguments.get(name)
@@ -174,20 +179,39 @@ class CallExchange(CallLogic):
             self._write(chunk)
 
     def _write(self, chunk: bytes) -> None:
-        headers = tornado.httputil.HTTPHeaders(self._headers)
-        headers["Content-Length"] = str(len(chunk))
-        headers["Date"] = _http_date()
         if not self.closed:
             connection = self.request.connection
-            start = tornado.httputil.ResponseStartLine("", self._status, _reason(self._status))
             try:
-                written = connection.write_headers(start, headers, chunk)
+                # The header block encoded here, not by ``write_headers`` (Tornado allows a
+                # pre-encoded block through ``write``): the same bytes, without building an
+                # ``HTTPHeaders`` and checking it line by line (8% of the gateway's
+                # instructions per echo call; values are checked in ``set_header``).
+                written = connection.write(self._head(connection, len(chunk)) + chunk)
                 connection.finish()
                 written.add_done_callback(_quiet)
             except tornado.iostream.StreamClosedError:
                 pass
         self.gateway.middleware.after(self)
         access_log(self)
+
+    def _head(self, connection: Any, length: int) -> bytes:
+        """The answer's status line and headers, as ``write_headers`` writes them: the
+        headers set, then ``Content-Length`` and ``Date``, and ``Connection`` as the request
+        asked (``close`` to an HTTP/1.1 client whose connection ends after this answer,
+        ``Keep-Alive`` to an HTTP/1.0 client that asked to keep it)."""
+        headers = self._headers
+        asked = self.request.headers.get("Connection", "").lower()
+        if self.request.version == "HTTP/1.1":
+            # Tornado's own verdict where it has one (it closes after this answer then).
+            if getattr(connection, "_disconnect_on_finish", asked == "close"):
+                headers["Connection"] = "close"
+        elif asked == "keep-alive":
+            headers["Connection"] = "Keep-Alive"
+        status = self._status
+        lines = [f"HTTP/1.1 {status} {_reason(status)}"]
+        lines += [f"{name}: {value}" for name, value in headers.items()]
+        lines.append(f"Content-Length: {length}\r\nDate: {_http_date()}\r\n\r\n")
+        return "\r\n".join(lines).encode("latin1")
 
     # --- its life -------------------------------------------------------------------------
 

@@ -172,3 +172,49 @@ def test_a_client_gone_mid_call_and_http_1_0(cluster, echo, admin_key):
     assert head.startswith(b"HTTP/1.1 200") and json.loads(answer) == {"value": 5}
     for i in range(3):
         assert cluster.post(echo, "echo", {"value": i}).json() == {"value": i}
+
+
+def _exchange(sock, request: bytes) -> tuple[bytes, bytes]:
+    """Send one request on a raw socket; the answer's header block and body."""
+    sock.sendall(request)
+    received = b""
+    while b"\r\n\r\n" not in received:
+        chunk = sock.recv(4096)
+        assert chunk, "the gateway closed the connection before answering"
+        received += chunk
+    head, _, body = received.partition(b"\r\n\r\n")
+    length = int(re.search(rb"(?im)^content-length: (\d+)", head).group(1))
+    while len(body) < length:
+        body += sock.recv(4096)
+    return head, body
+
+
+def test_the_lane_says_connection_as_tornado_would(cluster, echo, admin_key):
+    """The lane writes its own header block: ``Connection: close`` to an HTTP/1.1 client
+    that asked to close (and closes), ``Keep-Alive`` to an HTTP/1.0 client that asked to
+    keep the connection (and keeps it), nothing to an HTTP/1.1 client that keeps it."""
+    import socket
+
+    def request(version: str, connection: str | None, value: int) -> bytes:
+        body = json.dumps({"value": value}).encode()
+        return (
+            f"POST /services/{echo}/echo {version}\r\nHost: 127.0.0.1\r\n"
+            f"Authorization: Bearer {admin_key}\r\nContent-Length: {len(body)}\r\n"
+            + (f"Connection: {connection}\r\n" if connection else "")
+            + "\r\n"
+        ).encode() + body
+
+    before = _lane_count(cluster)
+    with socket.create_connection(("127.0.0.1", cluster.port), timeout=10) as sock:
+        for i in range(2):  # HTTP/1.0 asking for keep-alive: kept
+            head, body = _exchange(sock, request("HTTP/1.0", "keep-alive", i))
+            assert head.startswith(b"HTTP/1.1 200 OK\r\n") and json.loads(body) == {"value": i}
+            assert b"\r\nConnection: Keep-Alive" in head
+        head, body = _exchange(sock, request("HTTP/1.1", None, 2))  # kept, unsaid
+        assert b"connection:" not in head.lower() and json.loads(body) == {"value": 2}
+        head, body = _exchange(sock, request("HTTP/1.1", "close", 3))
+        assert b"\r\nConnection: close" in head and json.loads(body) == {"value": 3}
+        assert sock.recv(4096) == b""  # closed by the gateway
+    assert _lane_count(cluster) == before + 4
+    for name in (b"Content-Length: ", b"Date: ", b"X-Brass-Call-Id: ", b"Content-Type: "):
+        assert head.count(b"\r\n" + name) == 1
