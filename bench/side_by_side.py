@@ -1,12 +1,15 @@
 """Two versions of Brass timed side by side: sequential echo latency, A against B.
 
     python bench/side_by_side.py OLD_TREE NEW_TREE [--rounds 20] [--block 200] [--workers 2]
+                                 [--wrk 0]
 
 Each tree is a checkout (``git worktree add /tmp/old <commit>``). Both stacks (Valkey, gateway,
 workers, each from its own tree) run at once and the client alternates blocks of sequential
 JSON ``echo`` calls between them, so both see the same machine: on our VM the speed moves by
 30% within minutes, and runs one after the other cannot tell 5% apart. Prints each one's
-p50/p99 and the per-block difference of medians (B - A), with how many blocks B won.
+p50/p99 and the per-block difference of medians (B - A), with how many blocks B won. With
+``--wrk N``, then N rounds of ``wrk`` at 64 connections for 3 s on each stack in turn: each
+one's median calls/s, and B's over A's per round.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.echo import timed_posts
+from bench.echo import throughput, timed_posts
 from orchestrator.embedded import EmbeddedValkey
 from orchestrator.local import LocalCluster
 
@@ -62,8 +65,10 @@ def main() -> int:
     parser.add_argument("--rounds", type=int, default=20)
     parser.add_argument("--block", type=int, default=200)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--wrk", type=int, default=0, help="rounds of wrk after the latency")
     args = parser.parse_args()
     stacks: list[_Stack] = []
+    rates: list[list[float]] = [[], []]
     try:
         for tree in (args.a, args.b):
             stacks.append(_Stack(tree.resolve(), args.workers))
@@ -72,6 +77,10 @@ def main() -> int:
         for round_ in range(args.rounds):
             for stack in stacks if round_ % 2 == 0 else stacks[::-1]:
                 stack.times += timed_posts(stack.connection, stack.path, args.block)
+        for round_ in range(args.wrk):
+            for i in (0, 1) if round_ % 2 == 0 else (1, 0):
+                url = f"http://127.0.0.1:{stacks[i].cluster.port}{stacks[i].path}"
+                rates[i].append(throughput(url, 3)["calls_per_s"])
     finally:
         for stack in stacks:
             stack.close()
@@ -87,6 +96,13 @@ def main() -> int:
     ]
     won = sum(d < 0 for d in diffs)
     print(f"B - A, per block: {statistics.median(diffs):+.3f} ms (B faster in {won}/{args.rounds})")
+    if args.wrk:
+        ratios = [b / a for a, b in zip(*rates, strict=True)]
+        print(
+            f"64 connections: A {statistics.median(rates[0]):,.0f} calls/s, B "
+            f"{statistics.median(rates[1]):,.0f} calls/s; B / A per round: median "
+            f"{statistics.median(ratios):.3f} (B ahead in {sum(r > 1 for r in ratios)}/{args.wrk})"
+        )
     return 0
 
 
