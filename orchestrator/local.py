@@ -104,10 +104,17 @@ class LocalCluster:
         return f"{name}@{out.strip().rsplit(' ', 1)[-1]}"
 
     def worker(
-        self, service: str, *binds: str, wait: bool = True, **settings: Any
+        self,
+        service: str,
+        *binds: str,
+        wait: bool = True,
+        wrapper: Sequence[str] = (),
+        startup_s: float = 60,
+        **settings: Any,
     ) -> subprocess.Popen[bytes]:
         """Start a worker for ``service`` (``name@version``); ``binds`` as ``res=ds@v``. It
-        connects as its queue's Valkey user, as under the orchestrator."""
+        connects as its queue's Valkey user, as under the orchestrator. ``wrapper``: a
+        command it runs under (``valgrind``, say), given ``startup_s`` to come up."""
         name, _, version = service.rpartition("@")
         bindings = dict(b.split("=")[:2] for b in binds)
         queue = p.queue_name(name, int(version), bindings)
@@ -118,7 +125,7 @@ class LocalCluster:
             "BRASS_REDIS_URL": url,
         }
         worker_id = f"local-{uuid.uuid4().hex[:8]}"
-        args = [sys.executable, "-m", "brass_worker", service, "--id", worker_id]
+        args = [*wrapper, sys.executable, "-m", "brass_worker", service, "--id", worker_id]
         for bind in binds:
             args += ["--bind", bind]
         process = subprocess.Popen(args, env=env, preexec_fn=die_with_parent)
@@ -127,7 +134,7 @@ class LocalCluster:
         if wait:
             _wait(
                 lambda: process.poll() is not None or self.redis.exists(p.worker_key(worker_id)),
-                60,
+                startup_s,
                 f"worker {worker_id}",
             )
             if process.poll() is not None:
