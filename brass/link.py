@@ -40,6 +40,7 @@ __all__ = [
     "VALKEY_AWAY",
     "Batch",
     "Link",
+    "Packed",
     "PooledLink",
     "PooledSyncLink",
     "SyncLink",
@@ -108,6 +109,26 @@ def handshake(options: dict[str, Any]) -> list[tuple[Any, ...]]:
     if options.get("db"):
         hello.append(("SELECT", options["db"]))
     return hello
+
+
+class Packed(tuple):
+    """A command packed once, for one sent again and again as it is (a worker's read of its
+    queue): ``Link`` and ``SyncLink`` send its ``resp`` bytes, redis-py's twins the command
+    itself. hiredis formats each argument's length with ``sprintf``: packing a worker's three
+    commands per call was a fifth of its service process's instructions."""
+
+    resp: bytes
+
+    def __new__(cls, command: Command) -> Packed:
+        packed = super().__new__(cls, command)
+        packed.resp = hiredis.pack_command(tuple(command))
+        return packed
+
+
+def _pack(command: Command) -> bytes:
+    if type(command) is Packed:
+        return command.resp
+    return hiredis.pack_command(tuple(command))
 
 
 def _reader() -> Any:
@@ -252,7 +273,7 @@ class Link(asyncio.Protocol):
         if not commands:
             future.set_result([])
             return future
-        packed = [hiredis.pack_command(tuple(command)) for command in commands]
+        packed = [_pack(command) for command in commands]
         deadline = loop.time() + self.timeout_s + block_s
         self._waiting.append(_Waiting(future, len(commands), deadline, on_replies))
         if self._watchdog is None:
@@ -530,7 +551,7 @@ class SyncLink:
                     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, timeval)
                     sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, timeval)
                     self._kernel_timeout_s = wanted
-                sock.sendall(b"".join(hiredis.pack_command(tuple(c)) for c in commands))
+                sock.sendall(b"".join([_pack(command) for command in commands]))
             if not count:
                 return replies
             reader = self._reader

@@ -23,7 +23,7 @@ from redis.exceptions import NoScriptError, ResponseError
 from brass import core, valkey
 from brass import protocol as p
 from brass.errors import BrassError, CallCancelled
-from brass.link import PooledSyncLink, SyncLink, open_sync_link
+from brass.link import Packed, PooledSyncLink, SyncLink, open_sync_link
 from brass.settings import Settings
 
 __all__ = ["CallRef", "Entries", "Outcome", "QueueOps", "Verdict"]
@@ -119,6 +119,8 @@ class QueueOps:
         self._link: SyncLink | PooledSyncLink | None = None
         #: Whether ``finish`` sent a read whose reply ``next_entries`` has to read.
         self._read_owed = False
+        #: ``_read_command``'s packed reads by (cursor, count, block_ms): a handful.
+        self._reads: dict[tuple[str, int, int | None], Packed] = {}
         self._start = redis.register_script(p.START_SCRIPT)
         #: On one primary the result and the entry's ack go in one script, so an entry never
         #: goes without its result; a Cluster has them on different slots.
@@ -159,19 +161,26 @@ class QueueOps:
         )
 
     def _read_command(self, cursor: str, count: int, block_ms: int | None) -> tuple[Any, ...]:
-        block = () if block_ms is None else ("BLOCK", block_ms)
-        return (
-            "XREADGROUP",
-            "GROUP",
-            p.GROUP,
-            self.worker_id,
-            "COUNT",
-            count,
-            *block,
-            "STREAMS",
-            self.stream,
-            cursor,
-        )
+        """This worker's ``XREADGROUP``, packed once for each of the few forms it takes."""
+        form = (cursor, count, block_ms)
+        command = self._reads.get(form)
+        if command is None:
+            block = () if block_ms is None else ("BLOCK", block_ms)
+            command = self._reads[form] = Packed(
+                (
+                    "XREADGROUP",
+                    "GROUP",
+                    p.GROUP,
+                    self.worker_id,
+                    "COUNT",
+                    count,
+                    *block,
+                    "STREAMS",
+                    self.stream,
+                    cursor,
+                )
+            )
+        return command
 
     def deliveries(self, entry_id: bytes | str) -> int:
         info = self.redis.xpending_range(self.stream, p.GROUP, entry_id, entry_id, 1)

@@ -12,6 +12,7 @@ import redis.exceptions
 from brass.link import (
     Batch,
     Link,
+    Packed,
     PooledLink,
     PooledSyncLink,
     SyncLink,
@@ -109,6 +110,32 @@ def test_on_replies_runs_in_the_turn_the_replies_are_read(valkey):
 
     run(main(Link(valkey.url)))
     run(main(PooledLink(valkey.url, 2)))
+
+
+def test_a_packed_command_is_sent_as_the_command_by_every_link(valkey):
+    """``Packed`` carries its RESP bytes, which the lean links send; the redis-py twins send
+    the command it still is. Either way, the same replies."""
+    key = f"test:link:{secrets.token_hex(4)}"
+    packed = Packed(("RPUSH", key, b"\x00bytes", "text", 7))
+    assert packed == ("RPUSH", key, b"\x00bytes", "text", 7)
+    assert packed.resp == b"*5\r\n$5\r\nRPUSH\r\n" + f"${len(key)}\r\n{key}\r\n".encode() + (
+        b"$6\r\n\x00bytes\r\n$4\r\ntext\r\n$1\r\n7\r\n"
+    )
+
+    async def lean(link: Link | PooledLink) -> list[object]:
+        replies = await link.execute([packed, ("LLEN", key)])
+        await link.aclose()
+        return replies
+
+    answers = [run(lean(Link(valkey.url))), run(lean(PooledLink(valkey.url, 2)))]
+    for sync in (SyncLink(valkey.url), PooledSyncLink(valkey.url)):
+        answers.append(sync.execute([packed, ("LLEN", key)]))
+        sync.close()
+    assert answers == [[3 * i, 3 * i] for i in range(1, 5)]
+    assert PooledSyncLink(valkey.url).execute([("LRANGE", key, 0, 2), ("DEL", key)]) == [
+        [b"\x00bytes", b"text", b"7"],
+        1,
+    ]
 
 
 def test_credentials_and_a_refusal(valkey):
