@@ -321,6 +321,14 @@ class QueueOps:
         replies = self.link.execute(commands)
         return _entries(replies[-1]) if read_next else []
 
+    def discard(self, entry_id: bytes | str, read_next: bool = False) -> Entries:
+        """Ack and drop an entry that is no call (``dead_letter`` keeps it first)."""
+        commands = self._ack_commands(entry_id)
+        if read_next:
+            commands.append(self._read_command(">", 1, None))
+        replies = self.link.execute(commands)
+        return _entries(replies[-1]) if read_next else []
+
     def dead_letter(self, entry: bytes, reason: str) -> None:
         """Keep an entry that every worker died on (the stream is capped)."""
         self.redis.xadd(
@@ -344,7 +352,7 @@ class QueueOps:
             result,
         )
 
-    def _ack_commands(self, entry_id: str) -> list[tuple[Any, ...]]:
+    def _ack_commands(self, entry_id: bytes | str) -> list[tuple[Any, ...]]:
         """Ack and drop an entry."""
         return [("XACK", self.stream, p.GROUP, entry_id), ("XDEL", self.stream, entry_id)]
 

@@ -259,7 +259,10 @@ class ServiceProcess:
         self, entry_id: bytes, fields: Mapping[bytes, bytes], attempt: int, read_next: bool = True
     ) -> Any:
         """Run one entry; returns the next entry if the finishing round trip fetched one."""
-        envelope = p.CallEnvelope.unpack(fields[p.ENTRY_FIELD])
+        try:
+            envelope = p.CallEnvelope.unpack(fields[p.ENTRY_FIELD])
+        except Exception as exc:  # no gateway queues such an entry, but any worker may add one
+            return self._unreadable(entry_id, fields, exc, read_next and not self.slot.stopping)
         prior = fields.get(p.PRIOR_FIELD)
         if prior:  # re-added for a worker that died: its earlier deliveries count
             attempt += int(prior)
@@ -357,6 +360,19 @@ class ServiceProcess:
             err = CallCancelled(f"{call.method} was cancelled")
             return retrying(lambda: self.ops.fail(call, err, read_next=read_next))
         return retrying(lambda: self.ops.skip(call, read_next=read_next))
+
+    def _unreadable(
+        self, entry_id: bytes, fields: Mapping[bytes, bytes], exc: Exception, read_next: bool
+    ) -> Any:
+        """An entry that is no call: kept in the dead-letter stream, then dropped, so the
+        calls after it are served (it has no caller to answer). Running it again would fail
+        again: before, it ended the service process, and its restarts, on every delivery."""
+        reason = f"not a call: {type(exc).__name__}: {exc}"[:500]
+        shown = entry_id.decode() if isinstance(entry_id, bytes) else entry_id
+        log.warning("dead-lettering entry %s of %s, %s", shown, self.queue, reason)
+        raw = fields.get(p.ENTRY_FIELD) or repr(dict(fields)).encode()[:4096]
+        retrying(lambda: self.ops.dead_letter(raw, reason))
+        return retrying(lambda: self.ops.discard(entry_id, read_next=read_next))
 
     def _dead_letter(self, call: CallRef, entry: bytes, read_next: bool) -> Any:
         deliveries = call.attempt - 1

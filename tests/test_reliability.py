@@ -151,6 +151,31 @@ def test_a_call_that_kills_every_worker_is_dead_lettered(
     assert _events(tmp_path).count("run") == 2
 
 
+def test_an_entry_that_is_no_call_is_dead_lettered_and_the_queue_served(
+    cluster: Cluster, tmp_path, lifecycle: str
+):
+    """Any worker may add to any queue (service-to-service calls), so an entry there may be
+    no call at all: it is kept in the dead-letter stream with the reason and dropped, and the
+    calls around it run, on the same service process."""
+    service = lifecycle
+    cluster.worker(service)
+    queue = p.queue_name(*_split(service), {})
+    stream = p.queue_stream(queue)
+    assert cluster.post(service, "sleep", {"seconds": 0}).status_code == 200
+    junk = [{p.ENTRY_FIELD: b"not msgpack \xc1"}, {p.ENTRY_FIELD: b"\x93\x01\x02\x03"}]
+    junk += [{p.ENTRY_FIELD: b"\x81\xa2id\x01"}, {b"x": b"no entry at all"}]
+    for fields in junk:
+        cluster.redis.xadd(stream, fields)
+    for _ in range(3):
+        assert cluster.post(service, "sleep", {"seconds": 0}).status_code == 200
+    dead = cluster.redis.xrange(p.dead_letter_stream(queue))
+    assert len(dead) == 4 and all(b"not a call" in d[1][b"reason"] for d in dead)
+    assert dead[0][1][p.ENTRY_FIELD] == b"not msgpack \xc1"
+    assert cluster.redis.xpending(stream, p.GROUP)["pending"] == 0
+    assert _events(tmp_path).count("startup") == 1  # one service process all along
+    assert _events(tmp_path).count("run") == 4
+
+
 def test_worker_heartbeat_names_its_queue_and_call(cluster: Cluster, tmp_path, lifecycle: str):
     service = lifecycle
     worker = cluster.worker(service)
