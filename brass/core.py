@@ -329,13 +329,23 @@ def record_ttl_s(envelope: p.CallEnvelope, async_ttl_s: int, sync_ttl_s: int, no
 
 def results_from_entries(
     entries: Iterable[tuple[Any, Mapping[bytes, bytes]]],
+    unreadable: list[tuple[Any, str]] | None = None,
 ) -> list[p.CallResult]:
-    """The results in reply-stream entries (skipping the keep-alive entries without one)."""
-    return [
-        p.CallResult.unpack(fields[p.REPLY_FIELD])
-        for _, fields in entries
-        if p.REPLY_FIELD in fields
-    ]
+    """The results in reply-stream entries (skipping the keep-alive entries without one).
+    An entry whose result cannot be read is skipped too, and added to ``unreadable`` as (entry
+    id, why): any worker may write to a reply stream, and the calls read with such an entry
+    must still get their results."""
+    results = []
+    for entry_id, fields in entries:
+        packed = fields.get(p.REPLY_FIELD)
+        if packed is None:
+            continue
+        try:
+            results.append(p.CallResult.unpack(packed))
+        except Exception as exc:
+            if unreadable is not None:
+                unreadable.append((entry_id, f"{type(exc).__name__}: {exc}"))
+    return results
 
 
 def trim_minid(last_entry_id: bytes | str) -> str:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import contextlib
+import logging
 import os
 import threading
 import time
@@ -24,6 +25,8 @@ from brass.names import parse_ref
 from brass_client.calls import RemoteCall
 
 __all__ = ["ClusterTransport"]
+
+log = logging.getLogger("brass.cluster")
 
 #: Entries read off the reply stream at once, and how long one read blocks.
 _REPLY_BATCH = 1000
@@ -155,15 +158,21 @@ class ClusterTransport:
             if not replies:
                 continue
             entries = replies[0][1]
-            for result in core.results_from_entries(entries):
+            unreadable: list[tuple[Any, str]] = []
+            for result in core.results_from_entries(entries, unreadable):
                 with self._lock:
                     future = self._waiters.pop(result.id, None)
                 if future is None:
                     continue
-                if result.ok:
-                    future.set_result(core.decode_outputs(result))
-                else:
-                    future.set_exception(error_from_dict(result.error or {}, result.status))
+                try:
+                    if result.ok:
+                        future.set_result(core.decode_outputs(result))
+                    else:
+                        future.set_exception(error_from_dict(result.error or {}, result.status))
+                except Exception as exc:  # outputs that cannot be decoded: this call's error
+                    future.set_exception(exc)
+            for entry_id, why in unreadable:
+                log.warning("skipped reply entry %s, not a call result: %s", entry_id, why)
             last_id = entries[-1][0].decode()
             with contextlib.suppress(redis.RedisError):
                 self.reader_redis.xtrim(self.reply, minid=core.trim_minid(last_id))

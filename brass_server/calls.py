@@ -208,19 +208,20 @@ class CallBroker:
         got = replies[-1]  # nil, or [[stream, [[id, [field, value, ...]], ...]]]
         if not got or isinstance(got, Exception):
             return
+        unreadable: list[tuple[Any, str]] = []
         waiters = self._waiters
-        for entry_id, flat in got[0][1]:
-            try:
-                results = core.results_from_entries(
-                    [(entry_id, dict(zip(flat[::2], flat[1::2], strict=True)))]
-                )
-            except Exception as exc:
-                log.warning("reply reader: skipped entry %s, not a call result: %s", entry_id, exc)
-                continue
-            for result in results:  # none in a keep-alive entry
-                waiter = waiters.get(result.id)
-                if waiter is not None:
-                    waiter.give(result)
+        for result in core.results_from_entries(
+            (
+                (entry_id, dict(zip(flat[::2], flat[1::2], strict=True)))
+                for entry_id, flat in got[0][1]
+            ),
+            unreadable,
+        ):
+            waiter = waiters.get(result.id)
+            if waiter is not None:
+                waiter.give(result)
+        for entry_id, why in unreadable:
+            log.warning("reply reader: skipped entry %s, not a call result: %s", entry_id, why)
 
     async def submit(self, envelope: p.CallEnvelope) -> str:
         """Queue a call; returns its queue entry's id. An asynchronous call's record keeps

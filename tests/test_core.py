@@ -128,6 +128,12 @@ def test_replies_are_read_and_trimmed_past_the_last_entry():
     ]
     results = core.results_from_entries(entries)
     assert [r.id for r in results] == ["a", "b"]
+    # Entries that are no result are skipped, and said, without losing the others.
+    unreadable: list = []
+    mixed = [(b"0-1", {p.REPLY_FIELD: b"\xc1"}), *entries, (b"3-0", {p.REPLY_FIELD: b"\x93\x01"})]
+    assert [r.id for r in core.results_from_entries(mixed, unreadable)] == ["a", "b"]
+    assert [entry_id for entry_id, _ in unreadable] == [b"0-1", b"3-0"]
+    assert "msgpack" in unreadable[0][1]
     assert core.decode_outputs(results[0]) == {"x": 1} and core.decode_outputs(results[1]) == {}
     assert core.trim_minid(b"1700000000000-7") == "1700000000000-8"
     assert core.trim_minid("5-0") == "5-1"
