@@ -115,7 +115,7 @@ class Packed(tuple):
     """A command packed once, for one sent again and again as it is (a worker's read of its
     queue): ``Link`` and ``SyncLink`` send its ``resp`` bytes, redis-py's twins the command
     itself. hiredis formats each argument's length with ``sprintf``: packing a worker's three
-    commands per call was a fifth of its service process's instructions."""
+    commands per call was nearly a quarter of its service process's instructions."""
 
     resp: bytes
 

@@ -330,7 +330,8 @@ class QueueOps:
         return _entries(replies[-1]) if read_next else []
 
     def dead_letter(self, entry: bytes, reason: str) -> None:
-        """Keep an entry that every worker died on (the stream is capped)."""
+        """Keep an entry that every worker died on, or that is no call (the stream is
+        capped)."""
         self.redis.xadd(
             p.dead_letter_stream(self.queue),
             {p.ENTRY_FIELD: entry, b"reason": reason, b"worker": self.worker_id},
