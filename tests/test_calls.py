@@ -3,9 +3,12 @@ cancellation and deadlines."""
 
 from __future__ import annotations
 
+import contextlib
 import re
 import threading
 import time
+from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -295,75 +298,85 @@ def test_loading_again_makes_a_new_version_and_calls_can_pin_one(cluster: Cluste
         assert record[b"service"] == f"{name}@{version}".encode()
 
 
-def test_a_busy_worker_asks_valkey_once_per_call(tmp_path):
+class _OwnStack:
+    """A gateway on a Valkey of its own (its command counts and streams are the test's
+    alone) and an Echo service with one worker."""
+
+    def __init__(self, tmp_path: Path) -> None:
+        self.server = EmbeddedValkey(persist=False).start()
+        try:
+            self.cluster = Cluster(self.server, tmp_path)
+        except BaseException:
+            self.server.stop()
+            raise
+        try:
+            self.service = self.cluster.load(ECHO)
+            self.cluster.worker(self.service)
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        self.cluster.close()
+        self.server.stop()
+
+
+@pytest.fixture
+def own(tmp_path: Path) -> Iterator[tuple[Cluster, str]]:
+    with contextlib.closing(_OwnStack(tmp_path)) as stack:
+        yield stack.cluster, stack.service
+
+
+def test_a_busy_worker_asks_valkey_once_per_call(own):
     """A call's result, its ack and the read that waits for the next call go to Valkey in
     one round trip (not a read that finds nothing, then one that waits)."""
-    own = EmbeddedValkey(persist=False).start()
-    busy = Cluster(own, tmp_path)
-    try:
-        service = busy.load(ECHO)
-        busy.worker(service)
-        for i in range(20):
-            assert busy.post(service, "echo", {"value": i}).json() == {"value": i}
+    busy, service = own
+    for i in range(20):
+        assert busy.post(service, "echo", {"value": i}).json() == {"value": i}
 
-        def reads() -> int:
-            return int(busy.redis.info("commandstats")["cmdstat_xreadgroup"]["calls"])
+    def reads() -> int:
+        return int(busy.redis.info("commandstats")["cmdstat_xreadgroup"]["calls"])
 
-        before, calls = reads(), 200
-        for i in range(calls):
-            assert busy.post(service, "echo", {"value": i}).json() == {"value": i}
-        assert (reads() - before) / calls < 1.2
-    finally:
-        busy.close()
-        own.stop()
+    before, calls = reads(), 200
+    for i in range(calls):
+        assert busy.post(service, "echo", {"value": i}).json() == {"value": i}
+    assert (reads() - before) / calls < 1.2
 
 
-def test_replies_read_leave_the_reply_stream_soon_but_not_one_trim_per_call(tmp_path):
-    own = EmbeddedValkey(persist=False).start()
-    busy = Cluster(own, tmp_path)
-    try:
-        service = busy.load(ECHO)
-        busy.worker(service)
-        (stream,) = busy.redis.keys("brass:replies:*")
+def test_replies_read_leave_the_reply_stream_soon_but_not_one_trim_per_call(own):
+    busy, service = own
+    (stream,) = busy.redis.keys("brass:replies:*")
 
-        def trims() -> int:
-            return int(busy.redis.info("commandstats").get("cmdstat_xtrim", {}).get("calls", 0))
+    def trims() -> int:
+        return int(busy.redis.info("commandstats").get("cmdstat_xtrim", {}).get("calls", 0))
 
-        before, calls = trims(), 200
-        for i in range(calls):
-            assert busy.post(service, "echo", {"value": i}).json() == {"value": i}
-            assert busy.redis.xlen(stream) <= 64 + 2  # a batch of replies, and "hello"
-        assert 2 <= trims() - before <= calls / 32
-        # Idle: what was read goes in the round trip after the read that waited in vain.
-        wait_for(lambda: busy.redis.xlen(stream) <= 1, timeout_s=5)
-        big = np.zeros((200, 200))  # 320 KB: past the bytes that wait for a trim
-        for _ in range(3):
-            assert busy.post(service, "echo", {"value": big.tolist()}).status_code == 200
-        assert busy.redis.xlen(stream) <= 2
-    finally:
-        busy.close()
-        own.stop()
+    before, calls = trims(), 200
+    for i in range(calls):
+        assert busy.post(service, "echo", {"value": i}).json() == {"value": i}
+        assert busy.redis.xlen(stream) <= 64 + 2  # a batch of replies, and "hello"
+    assert 2 <= trims() - before <= calls / 32
+    # Idle: what was read goes in the round trip after the read that waited in vain.
+    wait_for(lambda: busy.redis.xlen(stream) <= 1, timeout_s=5)
+    big = np.zeros((200, 200))  # 320 KB: past the bytes that wait for a trim
+    for _ in range(3):
+        assert busy.post(service, "echo", {"value": big.tolist()}).status_code == 200
+    assert busy.redis.xlen(stream) <= 2
 
 
 def test_an_entry_on_the_reply_stream_that_is_no_result_holds_up_no_call(tmp_path, capfd):
     """The reply reader gives each result to its call as it reads it; an entry it cannot
     read (not a result, or a truncated one) is skipped and logged, and the calls read with
-    it and after it are answered."""
-    own = EmbeddedValkey(persist=False).start()
-    busy = Cluster(own, tmp_path)
-    try:
-        service = busy.load(ECHO)
-        busy.worker(service)
+    it and after it are answered. (Its own stack, started once ``capfd`` holds stderr.)"""
+    with contextlib.closing(_OwnStack(tmp_path)) as stack:
+        busy, service = stack.cluster, stack.service
         (stream,) = busy.redis.keys("brass:replies:*")
         assert busy.post(service, "echo", {"value": 0}).json() == {"value": 0}
         for junk in (b"not msgpack \xc1", b"\x93\x01"):
             busy.redis.xadd(stream, {p.REPLY_FIELD: junk})
         for i in range(1, 6):
             assert busy.post(service, "echo", {"value": i}).json() == {"value": i}
-        assert capfd.readouterr().err.count("reply reader: skipped entry") == 2
-    finally:
-        busy.close()
-        own.stop()
+        err = capfd.readouterr().err
+        assert err.count("reply reader: skipped entry") == 2, err
 
 
 def test_calls_to_services_or_methods_that_do_not_exist_share_one_metric_series(
