@@ -96,7 +96,7 @@ def _brass(of: str, calls: int, scratch: Path) -> int:
         path = f"/services/{service}/echo"
         latency(cluster.port, path, 100)  # warm-up (and 200 more inside latency())
         # latency() sends 200 warm-up calls of its own before the ones it times: all counted
-        return _counted(pid, out, calls, lambda n: latency(cluster.port, path, max(n - 200, 1)))
+        return _counted(pid, out, calls, lambda n: latency(cluster.port, path, n - 200))
     finally:
         cluster.close()
         valkey.stop()
@@ -168,8 +168,8 @@ def main() -> int:
     parser.add_argument("--calls", type=int, default=300)
     parser.add_argument("--of", choices=("gateway", "service", "floor"), default="gateway")
     args = parser.parse_args()
-    if args.calls < 1:
-        parser.error("--calls must be at least 1")
+    if args.calls < 201:
+        parser.error("--calls must be at least 201 (bench.echo.latency warms up with 200 of them)")
     if shutil.which("valgrind") is None or shutil.which("callgrind_control") is None:
         raise SystemExit("valgrind is not installed: apt-get install valgrind")
     scratch = Path(tempfile.mkdtemp(prefix="brass-instructions-"))
