@@ -253,8 +253,9 @@ class Link(asyncio.Protocol):
         raised (the first) with ``raise_on_error``, else returned in its place. ``block_s``:
         how long a blocking command among them may wait on the server. ``on_replies`` is
         called with the replies (error replies in their places) as soon as they are read, in
-        that turn of the event loop, before this coroutine resumes: what it wakes runs a turn
-        sooner (the gateway's reply reader). What it raises, ``execute`` raises."""
+        that turn of the event loop, and what it wakes runs before this coroutine resumes (the
+        gateway's reply reader: woken calls answer before its next read). What it raises,
+        ``execute`` raises."""
         if not self._ready:
             await self._connect()
         replies = await self._send(commands, block_s, on_replies)
@@ -388,6 +389,7 @@ class PooledLink:
             replies = _raw(commands, replies)
         if on_replies is not None:
             on_replies(replies)
+            await asyncio.sleep(0)  # as on ``Link``: what it woke runs before the caller
         return replies
 
     async def aclose(self) -> None:

@@ -27,7 +27,7 @@ from brass.errors import (
     GatewayStopping,
     NoWorkerAvailable,
 )
-from brass.link import Batch, PooledLink, open_link
+from brass.link import Batch, open_link
 from brass.settings import Settings
 
 __all__ = ["CallBroker"]
@@ -194,11 +194,7 @@ class CallBroker:
             last_id = entries[-1][0]
             untrimmed_entries += len(entries)
             untrimmed_bytes += sum(len(value) for _, flat in entries for value in flat[1::2])
-            if isinstance(self._reader_link, PooledLink):
-                # The calls woken run first: their answers go out before the next read does.
-                # (A ``Link`` gave them their results a turn before this one, and they have
-                # answered by now.)
-                await asyncio.sleep(0)
+            # The calls ``_give`` woke have answered by now: the next read goes after them.
 
     def _give(self, replies: list[Any]) -> None:
         """The reply reader's ``on_replies``: each result read goes to the call waiting for

@@ -312,18 +312,17 @@ class QueueOps:
         """Drop an entry whose call already has its final result, re-sending that result to
         the caller (its worker may have died before replying; callers keep the first reply)."""
         stored = self.redis.get(p.result_key(call.call_id))
-        commands = (
+        resend = (
             [self._reply_command(call.reply, stored)] if stored is not None and call.reply else []
         )
-        commands += self._ack_commands(call.entry_id)
-        if read_next:
-            commands.append(self._read_command(">", 1, None))
-        replies = self.link.execute(commands)
-        return _entries(replies[-1]) if read_next else []
+        return self.discard(call.entry_id, read_next, before=resend)
 
-    def discard(self, entry_id: bytes | str, read_next: bool = False) -> Entries:
-        """Ack and drop an entry that is no call (``dead_letter`` keeps it first)."""
-        commands = self._ack_commands(entry_id)
+    def discard(
+        self, entry_id: bytes | str, read_next: bool = False, before: list[Any] | None = None
+    ) -> Entries:
+        """Ack and drop an entry (after the commands ``before``, in the same round trip): one
+        that is no call (``dead_letter`` keeps it first), or one already over (``skip``)."""
+        commands = [*(before or []), *self._ack_commands(entry_id)]
         if read_next:
             commands.append(self._read_command(">", 1, None))
         replies = self.link.execute(commands)

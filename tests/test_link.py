@@ -96,8 +96,7 @@ def test_on_replies_runs_in_the_turn_the_replies_are_read(valkey):
 
         replies = await link.execute([("PING",), ("ECHO", "x")], on_replies=wake)
         assert replies == [b"PONG", b"x"] and seen == [([b"PONG", b"x"], False)]
-        if isinstance(link, Link):
-            assert resumed == [True]  # the task it woke ran first
+        assert resumed == [True]  # the task it woke ran before the caller resumed
         await task
 
         def refuse(replies: list[object]) -> None:
@@ -132,10 +131,10 @@ def test_a_packed_command_is_sent_as_the_command_by_every_link(valkey):
         answers.append(sync.execute([packed, ("LLEN", key)]))
         sync.close()
     assert answers == [[3 * i, 3 * i] for i in range(1, 5)]
-    assert PooledSyncLink(valkey.url).execute([("LRANGE", key, 0, 2), ("DEL", key)]) == [
-        [b"\x00bytes", b"text", b"7"],
-        1,
-    ]
+    check = PooledSyncLink(valkey.url)
+    listed = check.execute([("LRANGE", key, 0, 2), ("DEL", key)])
+    assert listed == [[b"\x00bytes", b"text", b"7"], 1]
+    check.close()
 
 
 def test_credentials_and_a_refusal(valkey):
