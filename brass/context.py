@@ -31,7 +31,7 @@ class ClusterContext:
     reply_prefix: str = "svc"
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class CurrentCall:
     """The call a service process is running. ``report(fraction, message)`` records progress
     (None for a synchronous call: nobody polls it)."""

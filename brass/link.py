@@ -184,6 +184,9 @@ class Link(asyncio.Protocol):
         #: connection is dropped (its commands fail) and the next batch connects again.
         self.timeout_s = timeout_s
         self._watchdog: asyncio.TimerHandle | None = None
+        #: The event loop of the connection (``get_running_loop`` makes a system call on
+        #: CPython 3.11: ``getpid``, twice per call on the gateway's call path).
+        self._loop: asyncio.AbstractEventLoop | None = None
         #: Set while a dropped connection is going: resolved when it is gone.
         self._closing: asyncio.Future[None] | None = None
         self._transport: asyncio.Transport | None = None
@@ -269,7 +272,7 @@ class Link(asyncio.Protocol):
         block_s: float = 0.0,
         on_replies: OnReplies | None = None,
     ) -> asyncio.Future[list[Any]]:
-        loop = asyncio.get_running_loop()
+        loop = self._loop or asyncio.get_running_loop()
         future: asyncio.Future[list[Any]] = loop.create_future()
         if not commands:
             future.set_result([])
@@ -328,7 +331,7 @@ class Link(asyncio.Protocol):
         if self._closing is not None:
             await self._closing
             self._closing = None
-        loop = asyncio.get_running_loop()
+        loop = self._loop = asyncio.get_running_loop()
         o = self.options
         try:
             if o.get("connection_class") is UnixDomainSocketConnection:

@@ -281,6 +281,7 @@ def worker_acl_rules(queue: str, user: str) -> list[str]:
         "+@string",
         "+@keyspace",
         "+@scripting",
+        "+@transaction",
         "-@admin",
         "-@dangerous",
         "-@pubsub",
@@ -581,6 +582,37 @@ redis.call('XACK', KEYS[3], ARGV[5], ARGV[6])
 redis.call('XDEL', KEYS[3], ARGV[6])
 return stored
 """
+
+
+def finish_transaction(
+    call_id: str, final: str, result: bytes, ttl_s: int, now_ms: int, stream: str, entry_id: str
+) -> list[tuple[Any, ...]]:
+    """``FINISH_ACK_SCRIPT``'s work as one ``MULTI``/``EXEC`` of plain commands, for a worker
+    on one server (a script costs Valkey about three times as much per call). The result is
+    stored unless the call has one already (``NX``): the first final result stays, as with
+    the script. The record's ``status`` is written either way: where two finishes race (a
+    late worker, a kill at the deadline) it may name the second, and the stored result is
+    what counts (``final_status``). A command refused when queued (``maxmemory``) aborts the
+    whole transaction, so the entry is never acked without its result."""
+    key = call_key(call_id)
+    return [
+        ("MULTI",),
+        ("SET", result_key(call_id), result, "NX", "EX", ttl_s),
+        ("HSET", key, "status", final, "finished_ms", now_ms),
+        ("EXPIRE", key, ttl_s),
+        ("XACK", stream, GROUP, entry_id),
+        ("XDEL", stream, entry_id),
+        ("EXEC",),
+    ]
+
+
+def final_status(result: CallResult) -> str:
+    """The final status a stored result stands for (what a call record's ``status`` says,
+    but for a lost race, see ``finish_transaction``)."""
+    if result.ok:
+        return DONE
+    return CANCELLED if (result.error or {}).get("type") == "CallCancelled" else FAILED
+
 
 #: KEYS: call record, result key. ARGV: status, result bytes, ttl_s, now_ms.
 #: Gives a call that no worker has started its final result; returns 1 if it did.

@@ -70,7 +70,7 @@ class _Wait:
     async def until(self, timeout_s: float) -> p.CallResult | None:
         """The result, or None if none came within ``timeout_s`` (the wait can go on)."""
         if self.result is None:
-            loop = asyncio.get_running_loop()
+            loop = self.wake.get_loop()  # not ``get_running_loop``: a system call on 3.11
             if self.wake.done():
                 self.wake = loop.create_future()
             timer = loop.call_later(max(timeout_s, 0.001), _set, self.wake)
@@ -94,6 +94,8 @@ class CallBroker:
         self.reply_stream = p.reply_stream(self.owner)
         self._waiters: dict[str, _Wait] = {}
         self._reader: asyncio.Task[None] | None = None
+        #: The event loop it runs on (``get_running_loop`` makes a system call on 3.11).
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._registrations = core.QueueRegistrations()
         #: Synchronous calls withdrawn because no worker took them in time (``/metrics``).
         self.withdrawn = 0
@@ -111,6 +113,7 @@ class CallBroker:
         self._entries: dict[str, tuple[p.CallEnvelope, str]] = {}
 
     async def start(self) -> None:
+        self._loop = asyncio.get_running_loop()
         # The call path's own connections (``link``): one shared by every submit, and one
         # for the reader, which blocks in XREAD most of the time.
         self._link = open_link(self.settings.redis_url)
@@ -256,7 +259,7 @@ class CallBroker:
         """Submit a call and wait for its result. If no worker has taken it by its deadline
         (504) or within ``queue_wait_s`` (503), it is withdrawn, and never runs; once taken,
         its worker answers, by the deadline (it kills a call that runs past it)."""
-        waiter = self._waiters[envelope.id] = _Wait(asyncio.get_running_loop())
+        waiter = self._waiters[envelope.id] = _Wait(self._loop or asyncio.get_running_loop())
         try:
             await self.submit(envelope)
             remaining_s = envelope.deadline_ms / 1000 - time.time()
@@ -396,7 +399,9 @@ class CallBroker:
         result = None
         if record.get("status") in p.FINAL_STATUSES:
             stored = await self.redis.get(p.result_key(call_id))
-            result = p.CallResult.unpack(stored) if stored else None
+            if stored:
+                result = p.CallResult.unpack(stored)
+                record["status"] = p.final_status(result)  # the first result stays
         return record, result
 
     async def cancel(self, call_id: str, record: dict[str, str]) -> str:

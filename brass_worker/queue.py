@@ -23,7 +23,7 @@ from redis.exceptions import NoScriptError, ResponseError
 from brass import core, valkey
 from brass import protocol as p
 from brass.errors import BrassError, CallCancelled
-from brass.link import Packed, PooledSyncLink, SyncLink, open_sync_link
+from brass.link import Link, Packed, PooledSyncLink, SyncLink, open_sync_link
 from brass.settings import Settings
 
 __all__ = ["CallRef", "Entries", "Outcome", "QueueOps", "Verdict"]
@@ -57,7 +57,7 @@ class Verdict(enum.Enum):
         return cls(reply.decode() if isinstance(reply, bytes) else str(reply))
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Outcome:
     """How a call ended: msgpack-encoded outputs, or an error body and its HTTP status.
     ``final`` is the status its call record takes."""
@@ -85,7 +85,7 @@ class Outcome:
         return cls(False, error=error.to_dict(), status=error.status, final=final)
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class CallRef:
     """The parts of a delivered call that finishing it needs."""
 
@@ -122,15 +122,19 @@ class QueueOps:
         #: ``_read_command``'s packed reads by (cursor, count, block_ms): a handful.
         self._reads: dict[tuple[str, int, int | None], Packed] = {}
         self._start = redis.register_script(p.START_SCRIPT)
-        #: On one primary the result and the entry's ack go in one script, so an entry never
-        #: goes without its result; a Cluster has them on different slots.
+        #: On one server (our own lean link) a call's result and its entry's ack go in one
+        #: transaction (``p.finish_transaction``); through redis-py (Sentinel) in one script.
+        #: Either way an entry never goes without its result. A Cluster has them on different
+        #: slots: there the ack follows the script.
+        self._transaction = Link.supports(settings.redis_url)
         self._acks_apart = valkey.kind(settings.redis_url) == valkey.CLUSTER
         self._finish = redis.register_script(
             p.FINISH_SCRIPT if self._acks_apart else p.FINISH_ACK_SCRIPT
         )
-        # Loaded now: finishing sends EVALSHA by hand inside a pipeline (a Script object in a
-        # pipeline costs a SCRIPT EXISTS round trip per run).
-        self._finish.sha = redis.script_load(self._finish.script)
+        if not self._transaction:
+            # Loaded now: finishing sends EVALSHA by hand inside a pipeline (a Script object
+            # in a pipeline costs a SCRIPT EXISTS round trip per run).
+            self._finish.sha = redis.script_load(self._finish.script)
 
     # --- reading ------------------------------------------------------------------------
 
@@ -249,12 +253,21 @@ class QueueOps:
         ).pack()
         s = self.settings
         ttl = core.result_ttl_s(call.is_async, s.result_ttl_s, s.sync_result_ttl_s)
-        keys = [p.call_key(call.call_id), p.result_key(call.call_id)]
-        args: list[Any] = [outcome.final, result, ttl, core.now_ms()]
-        if not self._acks_apart:
-            keys.append(self.stream)
-            args += [p.GROUP, call.entry_id]
-        commands: list[tuple[Any, ...]] = [("EVALSHA", self._finish.sha, len(keys), *keys, *args)]
+        keys: list[Any] = []
+        args: list[Any] = []
+        commands: list[tuple[Any, ...]]
+        if self._transaction:
+            commands = p.finish_transaction(
+                call.call_id, outcome.final, result, ttl, core.now_ms(), self.stream, call.entry_id
+            )
+        else:
+            keys = [p.call_key(call.call_id), p.result_key(call.call_id)]
+            args = [outcome.final, result, ttl, core.now_ms()]
+            if not self._acks_apart:
+                keys.append(self.stream)
+                args += [p.GROUP, call.entry_id]
+            commands = [("EVALSHA", self._finish.sha, len(keys), *keys, *args)]
+        stored = len(commands)  # the replies of the storing commands, checked apart
         if call.reply:
             commands.append(self._reply_command(call.reply, result))
         if self._acks_apart:
@@ -270,7 +283,10 @@ class QueueOps:
                 commands.append(self._read_command(">", 1, None))
             replies = link.execute(commands, raise_on_error=False)
         try:
-            self._check_finish(replies, keys, args)
+            if self._transaction:
+                self._check_transaction(replies, stored)
+            else:
+                self._check_finish(replies, keys, args)
         except BaseException:
             if later:  # the read's reply is owed still: nobody will collect it
                 link.close()
@@ -290,6 +306,20 @@ class QueueOps:
         if isinstance(reply, Exception):
             raise reply
         return _entries(reply)
+
+    @staticmethod
+    def _check_transaction(replies: list[Any], stored: int) -> None:
+        """Raise the first error among a finish's replies: a command refused when queued (the
+        transaction was aborted, nothing of it ran), one that failed inside it, or one after
+        it (the reply, the ack on a Cluster)."""
+        executed = replies[stored - 1]
+        refused = [r for r in replies[:stored] if isinstance(r, Exception)]
+        if refused:
+            # ``EXECABORT`` says only that one was refused: the refused command says why.
+            raise next((r for r in refused if r is not executed), refused[0])
+        for reply in [*executed, *replies[stored:]]:
+            if isinstance(reply, Exception):
+                raise reply
 
     def _check_finish(self, replies: list[Any], keys: list[Any], args: list[Any]) -> None:
         if isinstance(replies[0], Exception):

@@ -148,3 +148,46 @@ def test_an_entry_goes_only_with_its_result_stored():
         r.close()
     finally:
         valkey.stop()
+
+
+def test_the_first_final_result_stays_when_two_finishes_race(valkey, r: redis.Redis):
+    """A worker's result and a kill's failure for one call (or a stalled worker's and its
+    redelivery's): the first result stored stays, the entry goes, and the gateway reports the
+    status of the result it keeps, whatever the record's ``status`` says last."""
+    import asyncio
+
+    import redis.asyncio as aioredis
+
+    from brass.errors import CallCancelled, DeadlineExceeded
+    from brass_server.calls import CallBroker
+    from brass_worker.queue import CallRef, Outcome
+
+    settings = Settings.from_env({}, redis_url=valkey.url)
+    ops = QueueOps(r, settings, "t/Race@1", "w1")
+    ops.ensure_group()
+    call = p.CallEnvelope("c-race", "t/Race", 1, "m", b"", {}, "", 0)
+    r.hset(p.call_key("c-race"), "status", p.RUNNING)
+    r.xadd(ops.stream, {p.ENTRY_FIELD: call.pack()})
+    ((entry_id, _),) = ops.read(">")
+    ref = CallRef.of(entry_id, call)
+    ops.finish(ref, Outcome.success(b"\x81\xa1x\x01"))
+    ops.fail(ref, DeadlineExceeded("too late"))  # the loser of the race
+    stored = p.CallResult.unpack(r.get(p.result_key("c-race")))
+    assert stored.ok and stored.outputs == b"\x81\xa1x\x01"
+    assert p.final_status(stored) == p.DONE
+    assert r.xlen(ops.stream) == 0 and r.xpending(ops.stream, p.GROUP)["pending"] == 0
+
+    async def status() -> tuple[dict[str, str], p.CallResult | None]:
+        client = aioredis.Redis.from_url(valkey.url)
+        try:
+            return await CallBroker(client, settings).status("c-race")
+        finally:
+            await client.aclose()
+
+    record, result = asyncio.run(status())
+    assert record["status"] == p.DONE and result == stored
+    failed = p.CallResult.failure("x", DeadlineExceeded("late"))
+    assert p.final_status(failed) == p.FAILED
+    cancelled = p.CallResult.failure("x", CallCancelled("cancelled"))
+    assert p.final_status(cancelled) == p.CANCELLED
+    ops.close()
