@@ -16,6 +16,7 @@ chain and ``CallLogic`` (the call handler's own code) read of a handler: ``reque
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import re
 import time
@@ -87,11 +88,12 @@ class CallLane:
 
 class _Delegate(tornado.httputil.HTTPMessageDelegate):
     """Tornado's side of an exchange. The call runs inside the ``data_received`` of the
-    body's last chunk, which Tornado awaits, and its answer is held until ``finish``, when
-    Tornado has read the whole request (an answer written before that would close the
-    connection). So a call takes no task of its own, no turn of the event loop to start one,
-    and Tornado does not watch the connection for a close meanwhile (which costs it a fresh
-    poll handle per request on uvloop)."""
+    body's last chunk, which Tornado awaits. Its answer is written at once, but the request
+    is finished (``HTTP1Connection.finish``) only in ``finish``, when Tornado has marked the
+    whole request read (finished before that, it would close the connection). So a call
+    takes no task of its own, no turn of the event loop to start one, Tornado does not watch
+    the connection for a close meanwhile (which costs it a fresh poll handle per request on
+    uvloop), and the answer does not wait for Tornado's coroutines to unwind."""
 
     def __init__(self, exchange: CallExchange) -> None:
         self.exchange = exchange
@@ -138,9 +140,10 @@ class CallExchange(CallLogic):
         self.closed = False
         #: The body's declared length, and how much of it has come.
         self._length, self._received = length, 0
-        #: While Tornado is still reading the request, an answer waits here (``release``).
+        #: While Tornado is still reading the request, an answer's ``HTTP1Connection.finish``
+        #: waits for ``release``.
         self._held = True
-        self._answer: bytes | None = None
+        self._finish_owed = False
         self._running: asyncio.Future[None] | None = None
 
     # --- what a handler offers ------------------------------------------------------------
@@ -173,10 +176,7 @@ class CallExchange(CallLogic):
         if self._finished:
             raise RuntimeError("the call was answered already")
         self._finished = True
-        if self._held:
-            self._answer = chunk
-        else:
-            self._write(chunk)
+        self._write(chunk)
 
     def _write(self, chunk: bytes) -> None:
         if not self.closed:
@@ -187,8 +187,11 @@ class CallExchange(CallLogic):
                 # ``HTTPHeaders`` and checking it line by line (8% of the gateway's
                 # instructions per echo call; values are checked in ``set_header``).
                 written = connection.write(self._head(connection, len(chunk)) + chunk)
-                connection.finish()
                 written.add_done_callback(_quiet)
+                if self._held:
+                    self._finish_owed = True
+                else:
+                    connection.finish()
             except tornado.iostream.StreamClosedError:
                 pass
         self.gateway.middleware.after(self)
@@ -230,11 +233,12 @@ class CallExchange(CallLogic):
         return self.run() if self._received >= self._length else None
 
     def release(self) -> None:
-        """Tornado has read the whole request: the answer held goes out now. A request
-        without a body had no last chunk to run its call in: it runs now, on its own."""
+        """Tornado has read the whole request: an answer written already finishes it now. A
+        request without a body had no last chunk to run its call in: it runs now, on its own."""
         self._held = False
-        if self._answer is not None:
-            self._write(self._answer)
+        if self._finish_owed:
+            with contextlib.suppress(tornado.iostream.StreamClosedError):
+                self.request.connection.finish()
         elif not self._finished:
             self._running = asyncio.ensure_future(self.run())
 
