@@ -218,3 +218,36 @@ def test_the_lane_says_connection_as_tornado_would(cluster, echo, admin_key):
     assert _lane_count(cluster) == before + 4
     for name in (b"Content-Length: ", b"Date: ", b"X-Brass-Call-Id: ", b"Content-Type: "):
         assert head.count(b"\r\n" + name) == 1
+
+
+def test_pipelined_calls_are_answered_in_order_on_one_connection(cluster, echo, admin_key):
+    """Three calls sent in one write: the lane writes each answer as soon as it is ready, and
+    Tornado reads the next request only after finishing the one before, so the answers come
+    in order and the connection stays open."""
+    import socket
+
+    def request(value: int) -> bytes:
+        body = json.dumps({"value": value}).encode()
+        return (
+            f"POST /services/{echo}/echo HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+            f"Authorization: Bearer {admin_key}\r\nContent-Length: {len(body)}\r\n\r\n"
+        ).encode() + body
+
+    before = _lane_count(cluster)
+    with socket.create_connection(("127.0.0.1", cluster.port), timeout=10) as sock:
+        sock.sendall(request(0) + request(1) + request(2))
+        received, values = b"", []
+        while len(values) < 3:
+            while b"\r\n\r\n" not in received:
+                received += sock.recv(4096)
+            head, _, rest = received.partition(b"\r\n\r\n")
+            length = int(re.search(rb"(?im)^content-length: (\d+)", head).group(1))
+            while len(rest) < length:
+                rest += sock.recv(4096)
+            assert head.startswith(b"HTTP/1.1 200 OK\r\n")
+            values.append(json.loads(rest[:length])["value"])
+            received = rest[length:]
+        assert values == [0, 1, 2] and received == b""
+        head, body = _exchange(sock, request(3))  # still open
+        assert json.loads(body) == {"value": 3}
+    assert _lane_count(cluster) == before + 4
