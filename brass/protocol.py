@@ -26,6 +26,8 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any, ClassVar, Self
 
+import msgpack
+
 from brass import codecs
 
 __all__ = [
@@ -353,6 +355,9 @@ class _Message:
     _wire_fields: ClassVar[tuple[str, ...]] = ()
     _known: ClassVar[frozenset[str]] = frozenset()
     _renamed: ClassVar[Mapping[str, str]] = {}
+    #: The message never holds an array (its maps are the protocol's own): unpacked without
+    #: ``codecs``' hook for arrays, called for every map (a third of an envelope's unpacking).
+    _plain: ClassVar[bool] = False
 
     def __init_subclass__(cls, **kw: Any) -> None:
         super().__init_subclass__(**kw)
@@ -372,15 +377,23 @@ class _Message:
 
     @classmethod
     def unpack(cls, data: bytes) -> Self:
-        decoded: dict[str, Any] = codecs.decode(data, codecs.MSGPACK)
+        decoded: dict[str, Any] = (
+            msgpack.unpackb(data) if cls._plain else codecs.decode(data, codecs.MSGPACK)
+        )
+        if type(decoded) is not dict:
+            raise ValueError(f"a {cls.__name__} is a map, not {type(decoded).__name__}")
         if not cls._wire_fields:
             cls._names()
         for old, new in cls._renamed.items():
             if old in decoded:
                 decoded[new] = decoded.pop(old)
-        if decoded.keys() <= cls._known:  # the common case: same version on both sides
+        if not decoded.keys() <= cls._known:  # a newer sender's: what this reader knows
+            decoded = {k: v for k, v in decoded.items() if k in cls._known}
+        try:
             return cls(**decoded)
-        return cls(**{k: v for k, v in decoded.items() if k in cls._known})
+        except TypeError:  # a field it must have is missing
+            missing = [f.name for f in fields(cls) if f.name not in decoded]  # type: ignore[arg-type]
+            raise ValueError(f"a {cls.__name__} without {', '.join(missing)}") from None
 
 
 @dataclass
@@ -405,6 +418,7 @@ class CallEnvelope(_Message):
     meta: dict[str, Any] = field(default_factory=dict)
 
     _renamed: ClassVar[Mapping[str, str]] = {"tracked": "is_async"}
+    _plain = True  # its inputs stay encoded; bindings and meta are the gateway's strings
 
     @property
     def queue(self) -> str:

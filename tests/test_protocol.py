@@ -8,6 +8,7 @@ import pytest
 import redis
 
 from brass import protocol as p
+from brass.errors import BrassError
 from brass.settings import Settings, SettingsError
 from brass_worker.queue import QueueOps
 
@@ -44,6 +45,10 @@ def test_envelopes_round_trip():
     assert p.CallEnvelope.unpack(envelope.pack()) == envelope
     result = p.CallResult("abc", True, outputs=b"\x80", worker="w", attempt=2)
     assert p.CallResult.unpack(result.pack()) == result
+    for garbage in (b"\x2a", b"\x93\x01\x02\x03", b"\x81\x01\x02", b"\xc1", b"\x81\xa1x"):
+        for message in (p.CallEnvelope, p.CallResult):  # a number, a list, a map keyed
+            with pytest.raises((ValueError, BrassError)):  # by a number, junk, half a map
+                message.unpack(garbage)
 
 
 def test_call_state_scripts(r: redis.Redis):
