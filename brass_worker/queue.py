@@ -4,9 +4,10 @@
 call (a typed ``Verdict``), finish it with an ``Outcome``, skip one that is final already,
 dead-letter one that keeps killing workers, extend a lease, beat the heartbeat.
 
-Finishing is result first, reply second, ack last: a worker dying in between leaves the call
-pending, and its redelivery finds the stored result instead of running it again. (A reply can
-be sent twice only in a kill race; callers keep the first.)
+Finishing stores the result and acks the entry at once (one ``MULTI``/``EXEC`` on one server,
+one script through redis-py), then replies: a worker dying before leaves the call pending, and
+a redelivery after finds the stored result instead of running it again. (A reply can be sent
+twice only in a kill race; callers keep the first, and the first result stored stays.)
 """
 
 from __future__ import annotations
