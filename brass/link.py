@@ -525,14 +525,21 @@ class SyncLink:
             _first_error(replies)
         return replies
 
-    def send(self, commands: Sequence[Command], block_s: float = 0.0) -> None:
+    def send(
+        self,
+        commands: Sequence[Command],
+        block_s: float = 0.0,
+        before: bytes = b"",
+        before_replies: int = 0,
+    ) -> None:
         """Send ``commands`` and return: ``receive`` reads their replies, in order, before
         anything else is sent. (A blocking read sent with the writes before it, whose
-        replies the caller acts on first.)"""
+        replies the caller acts on first.) ``before``: commands packed already, sent first,
+        and the number of replies they get."""
         if self._sock is None:
             self._open()
-        self._roundtrip(commands, block_s, 0)
-        self._owed += len(commands)
+        self._roundtrip(commands, block_s, 0, before)
+        self._owed += before_replies + len(commands)
 
     def receive(self, count: int) -> list[Any]:
         """The next ``count`` replies of what ``send`` sent (error replies in their place)."""
@@ -542,13 +549,15 @@ class SyncLink:
         self._owed -= count
         return replies
 
-    def _roundtrip(self, commands: Sequence[Command], block_s: float, count: int) -> list[Any]:
-        """Send ``commands`` (if any), then read ``count`` replies."""
+    def _roundtrip(
+        self, commands: Sequence[Command], block_s: float, count: int, before: bytes = b""
+    ) -> list[Any]:
+        """Send ``before`` and ``commands`` (if any), then read ``count`` replies."""
         sock = self._sock
         assert sock is not None
         replies: list[Any] = []
         try:
-            if commands:
+            if commands or before:
                 wanted = self.timeout_s + block_s
                 if wanted > self._kernel_timeout_s:  # only ever raised: no call per round trip
                     whole, fraction = divmod(wanted, 1.0)
@@ -556,7 +565,7 @@ class SyncLink:
                     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, timeval)
                     sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, timeval)
                     self._kernel_timeout_s = wanted
-                sock.sendall(b"".join([_pack(command) for command in commands]))
+                sock.sendall(b"".join([before, *[_pack(command) for command in commands]]))
             if not count:
                 return replies
             reader = self._reader

@@ -43,6 +43,7 @@ PREFIX = "brass"
 #: How a writable binding ends (``brass.datasets.writable_ref``).
 WRITABLE_SUFFIX = "@rw"
 GROUP = "workers"
+_GROUP_BYTES = GROUP.encode()
 ENTRY_FIELD = b"e"
 REPLY_FIELD = b"r"
 #: On a queue entry re-added for a worker that died: deliveries its call already had. A
@@ -618,6 +619,40 @@ def finish_transaction(
         ("XDEL", stream, entry_id),
         ("EXEC",),
     ]
+
+
+#: ``finish_transaction``'s commands in RESP, its arguments left to fill in (each ``$%d`` its
+#: length, each ``%b`` its bytes): packed in one step, a third of what hiredis takes for
+#: them argument by argument (``tests/test_protocol.py`` checks both give the same bytes).
+_BULK = b"$%d\r\n%b\r\n"
+_FINISH_RESP = (
+    b"*1\r\n$5\r\nMULTI\r\n"
+    b"*6\r\n$3\r\nSET\r\n" + _BULK + _BULK + b"$2\r\nNX\r\n$2\r\nEX\r\n" + _BULK
+    + b"*6\r\n$4\r\nHSET\r\n" + _BULK + b"$6\r\nstatus\r\n" + _BULK
+    + b"$11\r\nfinished_ms\r\n" + _BULK
+    + b"*3\r\n$6\r\nEXPIRE\r\n" + _BULK + _BULK
+    + b"*4\r\n$4\r\nXACK\r\n" + _BULK + _BULK + _BULK
+    + b"*3\r\n$4\r\nXDEL\r\n" + _BULK + _BULK
+    + b"*1\r\n$4\r\nEXEC\r\n"
+)  # fmt: skip
+#: The replies ``finish_transaction`` gets: ``OK``, five ``QUEUED``, then ``EXEC``'s.
+FINISH_TRANSACTION_REPLIES = 7
+
+
+def pack_finish_transaction(
+    call_id: str, final: str, result: bytes, ttl_s: int, now_ms: int, stream: str, entry_id: str
+) -> bytes:
+    """``finish_transaction``'s commands, packed (RESP), for a worker's own connection."""
+    record, stored = call_key(call_id).encode(), result_key(call_id).encode()
+    ttl, now, status = b"%d" % ttl_s, b"%d" % now_ms, final.encode()
+    queue, entry, group = stream.encode(), entry_id.encode(), _GROUP_BYTES
+    return _FINISH_RESP % (
+        len(stored), stored, len(result), result, len(ttl), ttl,
+        len(record), record, len(status), status, len(now), now,
+        len(record), record, len(ttl), ttl,
+        len(queue), queue, len(group), group, len(entry), entry,
+        len(queue), queue, len(entry), entry,
+    )  # fmt: skip
 
 
 def final_status(result: CallResult) -> str:

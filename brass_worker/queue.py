@@ -256,11 +256,13 @@ class QueueOps:
         ttl = core.result_ttl_s(call.is_async, s.result_ttl_s, s.sync_result_ttl_s)
         keys: list[Any] = []
         args: list[Any] = []
-        commands: list[tuple[Any, ...]]
-        if self._transaction:
-            commands = p.finish_transaction(
+        commands: list[tuple[Any, ...]] = []
+        packed, stored = b"", 1  # commands packed already; the replies that store the result
+        if self._transaction:  # ``p.finish_transaction``, packed in one step
+            packed = p.pack_finish_transaction(
                 call.call_id, outcome.final, result, ttl, core.now_ms(), self.stream, call.entry_id
             )
+            stored = p.FINISH_TRANSACTION_REPLIES
         else:
             keys = [p.call_key(call.call_id), p.result_key(call.call_id)]
             args = [outcome.final, result, ttl, core.now_ms()]
@@ -268,17 +270,20 @@ class QueueOps:
                 keys.append(self.stream)
                 args += [p.GROUP, call.entry_id]
             commands = [("EVALSHA", self._finish.sha, len(keys), *keys, *args)]
-        stored = len(commands)  # the replies of the storing commands, checked apart
         if call.reply:
             commands.append(self._reply_command(call.reply, result))
         if self._acks_apart:
             commands += self._ack_commands(call.entry_id)
         link = self.link
-        later = False
-        if read_next and wait_next_ms is not None and isinstance(link, SyncLink):
-            link.send([*commands, self._read_command(">", 1, wait_next_ms)], wait_next_ms / 1000)
-            replies = link.receive(len(commands))
-            later = True
+        later = read_next and wait_next_ms is not None and isinstance(link, SyncLink)
+        if later or packed:  # a SyncLink: the transaction is only sent on one
+            assert isinstance(link, SyncLink)
+            wanted = (stored if packed else 0) + len(commands)  # replies read here
+            if read_next:
+                commands.append(self._read_command(">", 1, wait_next_ms if later else None))
+            block_s = (wait_next_ms or 0) / 1000 if later else 0.0
+            link.send(commands, block_s, packed, stored if packed else 0)
+            replies = link.receive(wanted if later else wanted + int(read_next))
         else:
             if read_next:
                 commands.append(self._read_command(">", 1, None))

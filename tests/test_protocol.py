@@ -196,3 +196,22 @@ def test_the_first_final_result_stays_when_two_finishes_race(valkey, r: redis.Re
     cancelled = p.CallResult.failure("x", CallCancelled("cancelled"))
     assert p.final_status(cancelled) == p.CANCELLED
     ops.close()
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ("0123456789abcdef01234567", p.DONE, b"\x81\xa1x\x01", 60, 1_734_567_890_123),
+        ("c-2", p.CANCELLED, b"", 86_400, 0),
+        ("ü-3", p.FAILED, bytes(range(256)) * 40, 1, 2**63 - 1),
+    ],
+)
+def test_the_finish_transaction_packed_in_one_step_is_what_hiredis_packs(args):
+    import hiredis
+
+    stream, entry = p.queue_stream("ns/Sérvice@1?r=d/x@2"), "1734567890123-17"
+    commands = p.finish_transaction(*args, stream, entry)
+    assert p.pack_finish_transaction(*args, stream, entry) == b"".join(
+        hiredis.pack_command(command) for command in commands
+    )
+    assert len(commands) == p.FINISH_TRANSACTION_REPLIES
