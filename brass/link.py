@@ -251,6 +251,8 @@ class Link(asyncio.Protocol):
         raise_on_error: bool = True,
         block_s: float = 0.0,
         on_replies: OnReplies | None = None,
+        before: bytes = b"",
+        before_replies: int = 0,
     ) -> list[Any]:
         """Send ``commands`` in one round trip; their replies, in order. An error reply is
         raised (the first) with ``raise_on_error``, else returned in its place. ``block_s``:
@@ -258,10 +260,11 @@ class Link(asyncio.Protocol):
         called with the replies (error replies in their places) as soon as they are read, in
         that turn of the event loop, and what it wakes runs before this coroutine resumes (the
         gateway's reply reader: woken calls answer before its next read). What it raises,
-        ``execute`` raises."""
+        ``execute`` raises. ``before``: commands packed already (RESP), sent first, and the
+        number of replies they get (the first of the replies returned)."""
         if not self._ready:
             await self._connect()
-        replies = await self._send(commands, block_s, on_replies)
+        replies = await self._send(commands, block_s, on_replies, before, before_replies)
         if raise_on_error:
             _first_error(replies)
         return replies
@@ -271,15 +274,18 @@ class Link(asyncio.Protocol):
         commands: Sequence[Command],
         block_s: float = 0.0,
         on_replies: OnReplies | None = None,
+        before: bytes = b"",
+        before_replies: int = 0,
     ) -> asyncio.Future[list[Any]]:
         loop = self._loop or asyncio.get_running_loop()
         future: asyncio.Future[list[Any]] = loop.create_future()
-        if not commands:
+        count = before_replies + len(commands)
+        if not count:
             future.set_result([])
             return future
-        packed = [_pack(command) for command in commands]
+        packed = [before, *[_pack(command) for command in commands]]
         deadline = loop.time() + self.timeout_s + block_s
-        self._waiting.append(_Waiting(future, len(commands), deadline, on_replies))
+        self._waiting.append(_Waiting(future, count, deadline, on_replies))
         if self._watchdog is None:
             self._watchdog = loop.call_later(1.0, self._watch)
         if self._flush_soon:

@@ -27,7 +27,7 @@ from brass.errors import (
     GatewayStopping,
     NoWorkerAvailable,
 )
-from brass.link import Batch, open_link
+from brass.link import Batch, Link, open_link
 from brass.settings import Settings
 
 __all__ = ["CallBroker"]
@@ -231,11 +231,26 @@ class CallBroker:
         ttl = core.record_ttl_s(envelope, s.result_ttl_s, s.sync_result_ttl_s, now)
         register = self._registrations.due(envelope.queue, now / 1000)
         p.stage_grant(batch, envelope, ttl)  # before the entry: a worker may take it at once
-        position = p.stage_submit(batch, envelope, ttl, now, register)
+        packed, packed_replies = b"", 0
+        if not batch.commands and isinstance(self._link, Link):
+            # Most calls: record, TTL and entry packed in one step (``p.pack_submit``).
+            packed, packed_replies = p.pack_submit(envelope, ttl, now), p.SUBMIT_REPLIES
+            position = p.SUBMIT_ENTRY_REPLY
+            if register:
+                p.stage_registration(batch, envelope, now)
+        else:
+            position = p.stage_submit(batch, envelope, ttl, now, register)
         if self.replica_acks:  # on the same connection: it waits for the writes above
             batch.commands.append(("WAIT", self.replica_acks, _REPLICA_WAIT_MS))
+        link = self._link
         try:
-            replies = await self._link.execute(batch.commands)
+            if packed:
+                assert isinstance(link, Link)
+                replies = await link.execute(
+                    batch.commands, before=packed, before_replies=packed_replies
+                )
+            else:
+                replies = await link.execute(batch.commands)
         except BaseException:
             self._registrations.forget(envelope.queue)
             raise

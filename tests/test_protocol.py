@@ -215,3 +215,27 @@ def test_the_finish_transaction_packed_in_one_step_is_what_hiredis_packs(args):
         hiredis.pack_command(command) for command in commands
     )
     assert len(commands) == p.FINISH_TRANSACTION_REPLIES
+
+
+@pytest.mark.parametrize(
+    ("bindings", "meta", "reply"),
+    [
+        ({}, {}, "brass:replies:{gw-1-abcd}"),
+        ({"robot": "robots/PR2@3", "scene": "s/Ü@1"}, {"principal": "k-12"}, ""),
+    ],
+)
+def test_a_submission_packed_in_one_step_is_what_hiredis_packs(bindings, meta, reply):
+    import hiredis
+
+    from brass.link import Batch
+
+    envelope = p.CallEnvelope(
+        p.new_call_id(), "ns/Echo", 7, "echo", b"\x81\xa1x\x01" * 300, bindings, reply, 12345
+    )
+    envelope.meta = meta
+    batch = Batch()
+    position = p.stage_submit(batch, envelope, 90, 1_734_567_890_123, register=False)
+    assert position == p.SUBMIT_ENTRY_REPLY and len(batch) == p.SUBMIT_REPLIES
+    assert p.pack_submit(envelope, 90, 1_734_567_890_123) == b"".join(
+        hiredis.pack_command(command) for command in batch.commands
+    )
