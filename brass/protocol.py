@@ -704,6 +704,33 @@ def pack_finish_transaction(
     )  # fmt: skip
 
 
+def reply_command(reply: str, result: bytes) -> tuple[Any, ...]:
+    """A call's result, added to its caller's reply stream (only if the stream exists: a
+    gateway that is gone has none, and nobody would read it)."""
+    return (
+        "XADD",
+        reply,
+        "NOMKSTREAM",
+        "MAXLEN",
+        "~",
+        REPLY_STREAM_MAXLEN,
+        "*",
+        REPLY_FIELD,
+        result,
+    )
+
+
+_REPLY_RESP = (
+    b"*9\r\n$4\r\nXADD\r\n%b$10\r\nNOMKSTREAM\r\n$6\r\nMAXLEN\r\n$1\r\n~\r\n%b"
+    b"$1\r\n*\r\n$1\r\nr\r\n%b"
+)  # fmt: skip
+
+
+def pack_reply(reply: str, result: bytes) -> bytes:
+    """``reply_command``, packed (RESP) in one step."""
+    return _REPLY_RESP % (_bulk(reply), _bulk(REPLY_STREAM_MAXLEN), _bulk(result))
+
+
 def final_status(result: CallResult) -> str:
     """The final status a stored result stands for (what a call record's ``status`` says,
     but for a lost race, see ``finish_transaction``)."""

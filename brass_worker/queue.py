@@ -258,11 +258,15 @@ class QueueOps:
         args: list[Any] = []
         commands: list[tuple[Any, ...]] = []
         packed, stored = b"", 1  # commands packed already; the replies that store the result
-        if self._transaction:  # ``p.finish_transaction``, packed in one step
+        packed_replies = 0
+        if self._transaction:  # ``p.finish_transaction`` and the reply, packed in one step
             packed = p.pack_finish_transaction(
                 call.call_id, outcome.final, result, ttl, core.now_ms(), self.stream, call.entry_id
             )
-            stored = p.FINISH_TRANSACTION_REPLIES
+            stored = packed_replies = p.FINISH_TRANSACTION_REPLIES
+            if call.reply:
+                packed += p.pack_reply(call.reply, result)
+                packed_replies += 1
         else:
             keys = [p.call_key(call.call_id), p.result_key(call.call_id)]
             args = [outcome.final, result, ttl, core.now_ms()]
@@ -270,19 +274,19 @@ class QueueOps:
                 keys.append(self.stream)
                 args += [p.GROUP, call.entry_id]
             commands = [("EVALSHA", self._finish.sha, len(keys), *keys, *args)]
-        if call.reply:
-            commands.append(self._reply_command(call.reply, result))
+            if call.reply:
+                commands.append(p.reply_command(call.reply, result))
         if self._acks_apart:
             commands += self._ack_commands(call.entry_id)
         link = self.link
         later = read_next and wait_next_ms is not None and isinstance(link, SyncLink)
         if later or packed:  # a SyncLink: the transaction is only sent on one
             assert isinstance(link, SyncLink)
-            wanted = (stored if packed else 0) + len(commands)  # replies read here
+            wanted = packed_replies + len(commands)  # replies read here
             if read_next:
                 commands.append(self._read_command(">", 1, wait_next_ms if later else None))
             block_s = (wait_next_ms or 0) / 1000 if later else 0.0
-            link.send(commands, block_s, packed, stored if packed else 0)
+            link.send(commands, block_s, packed, packed_replies)
             replies = link.receive(wanted if later else wanted + int(read_next))
         else:
             if read_next:
@@ -348,9 +352,7 @@ class QueueOps:
         """Drop an entry whose call already has its final result, re-sending that result to
         the caller (its worker may have died before replying; callers keep the first reply)."""
         stored = self.redis.get(p.result_key(call.call_id))
-        resend = (
-            [self._reply_command(call.reply, stored)] if stored is not None and call.reply else []
-        )
+        resend = [p.reply_command(call.reply, stored)] if stored is not None and call.reply else []
         return self.discard(call.entry_id, read_next, before=resend)
 
     def discard(
@@ -372,20 +374,6 @@ class QueueOps:
             {p.ENTRY_FIELD: entry, b"reason": reason, b"worker": self.worker_id},
             maxlen=p.DEAD_LETTER_MAXLEN,
             approximate=True,
-        )
-
-    @staticmethod
-    def _reply_command(reply: str, result: bytes) -> tuple[Any, ...]:
-        return (
-            "XADD",
-            reply,
-            "NOMKSTREAM",
-            "MAXLEN",
-            "~",
-            p.REPLY_STREAM_MAXLEN,
-            "*",
-            p.REPLY_FIELD,
-            result,
         )
 
     def _ack_commands(self, entry_id: bytes | str) -> list[tuple[Any, ...]]:

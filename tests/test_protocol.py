@@ -215,6 +215,8 @@ def test_the_finish_transaction_packed_in_one_step_is_what_hiredis_packs(args):
         hiredis.pack_command(command) for command in commands
     )
     assert len(commands) == p.FINISH_TRANSACTION_REPLIES
+    reply = p.reply_stream(f"gw-{args[0]}")
+    assert p.pack_reply(reply, args[2]) == hiredis.pack_command(p.reply_command(reply, args[2]))
 
 
 @pytest.mark.parametrize(
