@@ -720,6 +720,7 @@ def reply_command(reply: str, result: bytes) -> tuple[Any, ...]:
     )
 
 
+#: ``reply_command`` in RESP, arguments left to fill in (as ``_SUBMIT_RESP``).
 _REPLY_RESP = (
     b"*9\r\n$4\r\nXADD\r\n%b$10\r\nNOMKSTREAM\r\n$6\r\nMAXLEN\r\n$1\r\n~\r\n%b"
     b"$1\r\n*\r\n$1\r\nr\r\n%b"
