@@ -120,6 +120,10 @@ class ClusterTransport:
     def _status(self, call_id: str) -> dict[str, Any]:
         raw = self.redis.hgetall(p.call_key(call_id))
         record = {k.decode(): v.decode() for k, v in raw.items()}
+        if record.get("status") in p.FINAL_STATUSES:
+            stored = self.redis.get(p.result_key(call_id))
+            if stored:  # the first result stays (``p.finish_transaction``): its status
+                record["status"] = p.final_status(p.CallResult.unpack(stored))
         return core.describe_call(call_id, record, None)
 
     def _request_cancel(self, call_id: str) -> str:
