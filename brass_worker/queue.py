@@ -257,13 +257,12 @@ class QueueOps:
         keys: list[Any] = []
         args: list[Any] = []
         commands: list[tuple[Any, ...]] = []
-        packed, stored = b"", 1  # commands packed already; the replies that store the result
-        packed_replies = 0
+        packed, packed_replies = b"", 0  # commands packed already, and their replies
         if self._transaction:  # ``p.finish_transaction`` and the reply, packed in one step
             packed = p.pack_finish_transaction(
                 call.call_id, outcome.final, result, ttl, core.now_ms(), self.stream, call.entry_id
             )
-            stored = packed_replies = p.FINISH_TRANSACTION_REPLIES
+            packed_replies = p.FINISH_TRANSACTION_REPLIES
             if call.reply:
                 packed += p.pack_reply(call.reply, result)
                 packed_replies += 1
@@ -279,8 +278,10 @@ class QueueOps:
         if self._acks_apart:
             commands += self._ack_commands(call.entry_id)
         link = self.link
-        later = read_next and wait_next_ms is not None and isinstance(link, SyncLink)
-        if later or packed:  # a SyncLink: the transaction is only sent on one
+        # The transaction goes on our own link (``_transaction``), which may wait for the next
+        # call; redis-py's (the script's) does not.
+        later = read_next and wait_next_ms is not None and bool(packed)
+        if packed:
             assert isinstance(link, SyncLink)
             wanted = packed_replies + len(commands)  # replies read here
             if read_next:
@@ -294,7 +295,7 @@ class QueueOps:
             replies = link.execute(commands, raise_on_error=False)
         try:
             if self._transaction:
-                self._check_transaction(replies, stored)
+                self._check_transaction(replies, p.FINISH_TRANSACTION_REPLIES)
             else:
                 self._check_finish(replies, keys, args)
         except BaseException:
