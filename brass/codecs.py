@@ -20,6 +20,7 @@ import json
 import math
 import re
 import sys
+import threading
 import urllib.parse
 from collections.abc import Callable
 from typing import Any
@@ -274,9 +275,41 @@ def _encode_bson(obj: Any) -> bytes:
     return bson.encode(obj, codec_options=_BSON_OPTIONS)
 
 
+class _ReusedPacker:
+    """One ``msgpack.Packer`` kept for the process: ``msgpack.packb`` builds (and frees) a
+    packer with its 256 KiB buffer for every message, a fifth of the time of packing a call's
+    small result on our VM. A thread that finds it busy (another thread's, or a ``default``
+    packing inside it) packs with a packer of its own, as before; a buffer grown past
+    ``_KEPT_BYTES`` by a large message is let go with its packer."""
+
+    _KEPT_BYTES = 1 << 20
+
+    def __init__(self) -> None:
+        self._busy = threading.Lock()
+        self._packer = self._new()
+
+    @staticmethod
+    def _new() -> msgpack.Packer:
+        return msgpack.Packer(default=_binary_default, use_bin_type=True)
+
+    def pack(self, obj: Any) -> bytes:
+        if not self._busy.acquire(blocking=False):
+            packed: bytes = self._new().pack(obj)
+            return packed
+        try:
+            packed = self._packer.pack(obj)
+            if len(packed) > self._KEPT_BYTES:
+                self._packer = self._new()
+            return packed
+        finally:
+            self._busy.release()
+
+
+_PACKER = _ReusedPacker()
+
+
 def _encode_msgpack(obj: Any) -> bytes:
-    packed: bytes = msgpack.packb(obj, default=_binary_default, use_bin_type=True)
-    return packed
+    return _PACKER.pack(obj)
 
 
 _ENCODERS: dict[str, Callable[[Any], bytes]] = {

@@ -122,6 +122,14 @@ def parse_queue_name(queue: str) -> tuple[str, int, dict[str, str]]:
 # --- keys -------------------------------------------------------------------------------
 
 
+def entry_fields(flat: list[Any]) -> dict[Any, Any]:
+    """A stream entry's ``[name, value, ...]`` as a dict. Most entries have one field (a call,
+    a result): a third of the time of reading one, taking it apart with ``zip``, on our VM."""
+    if len(flat) == 2:
+        return {flat[0]: flat[1]}
+    return dict(zip(flat[::2], flat[1::2], strict=True))
+
+
 def queue_stream(queue: str) -> str:
     return f"{PREFIX}:q:{{{queue}}}"
 
@@ -385,11 +393,11 @@ class _Message:
             raise ValueError(f"a {cls.__name__} is a map, not {type(decoded).__name__}")
         if not cls._wire_fields:
             cls._names()
-        for old, new in cls._renamed.items():
-            if old in decoded:
-                decoded[new] = decoded.pop(old)
-        if not decoded.keys() <= cls._known:  # a newer sender's: what this reader knows
-            decoded = {k: v for k, v in decoded.items() if k in cls._known}
+        if not decoded.keys() <= cls._known:  # an older sender's names, or a newer sender's
+            for old, new in cls._renamed.items():
+                if old in decoded:
+                    decoded[new] = decoded.pop(old)
+            decoded = {k: v for k, v in decoded.items() if k in cls._known}  # what it knows
         try:
             return cls(**decoded)
         except TypeError:  # a field it must have is missing
@@ -534,16 +542,17 @@ def stage_registration(pipe: Any, envelope: CallEnvelope, now_ms: int) -> None:
 
 #: One argument of a command in RESP (a "bulk string"): its length, then its bytes.
 _BULK = b"$%d\r\n%b\r\n"
-#: ``stage_submit``'s commands (without the registration) in RESP, each ``%b`` an argument to
-#: fill in (``_bulk``): a gateway's submission packed in one step (hiredis took 5.6 µs for it
-#: on our VM, this 1.5 µs; ``tests/test_protocol.py`` checks both give the same bytes).
+#: ``stage_submit``'s commands (without the registration) in RESP, each argument's length and
+#: bytes to fill in (``$%d``, ``%b``): a gateway's submission packed in one step (hiredis took
+#: 5.6 µs for it on our VM, this 1.5 µs; ``tests/test_protocol.py`` checks both give the same
+#: bytes). Lengths are filled in by hand, not by ``_bulk``, as in ``_FINISH_RESP``.
 _SUBMIT_RESP = (
-    b"*18\r\n$4\r\nHSET\r\n%b"
-    b"$6\r\nstatus\r\n$6\r\nqueued\r\n$7\r\nservice\r\n%b$6\r\nmethod\r\n%b"
-    b"$5\r\nqueue\r\n%b$5\r\nreply\r\n%b$10\r\ncreated_ms\r\n%b"
-    b"$11\r\ndeadline_ms\r\n%b$9\r\nprincipal\r\n%b"
-    b"*3\r\n$6\r\nEXPIRE\r\n%b%b"
-    b"*5\r\n$4\r\nXADD\r\n%b$1\r\n*\r\n$1\r\ne\r\n%b"
+    b"*18\r\n$4\r\nHSET\r\n" + _BULK
+    + b"$6\r\nstatus\r\n$6\r\nqueued\r\n$7\r\nservice\r\n" + _BULK + b"$6\r\nmethod\r\n" + _BULK
+    + b"$5\r\nqueue\r\n" + _BULK + b"$5\r\nreply\r\n" + _BULK + b"$10\r\ncreated_ms\r\n" + _BULK
+    + b"$11\r\ndeadline_ms\r\n" + _BULK + b"$9\r\nprincipal\r\n" + _BULK
+    + b"*3\r\n$6\r\nEXPIRE\r\n" + _BULK + _BULK
+    + b"*5\r\n$4\r\nXADD\r\n" + _BULK + b"$1\r\n*\r\n$1\r\ne\r\n" + _BULK
 )  # fmt: skip
 #: The replies of a packed submission, and where among them the entry id is.
 SUBMIT_REPLIES, SUBMIT_ENTRY_REPLY = 3, 2
@@ -560,21 +569,20 @@ def _bulk(value: str | bytes | int) -> bytes:
 def pack_submit(envelope: CallEnvelope, record_ttl_s: int, now_ms: int) -> bytes:
     """``stage_submit``'s commands (record, its TTL, the queue entry; no registration),
     packed (RESP) for a gateway's own connection."""
-    record, queue = _bulk(call_key(envelope.id)), envelope.queue
+    record = call_key(envelope.id).encode()
+    service = f"{envelope.service}@{envelope.version}".encode()
+    method, queue = envelope.method.encode(), envelope.queue
+    stream, queue_bytes = queue_stream(queue).encode(), queue.encode()
+    reply, principal = envelope.reply.encode(), envelope.meta.get("principal", "").encode()
+    created, deadline, ttl = b"%d" % now_ms, b"%d" % envelope.deadline_ms, b"%d" % record_ttl_s
+    entry = envelope.pack()
     return _SUBMIT_RESP % (
-        record,
-        _bulk(f"{envelope.service}@{envelope.version}"),
-        _bulk(envelope.method),
-        _bulk(queue),
-        _bulk(envelope.reply),
-        _bulk(now_ms),
-        _bulk(envelope.deadline_ms),
-        _bulk(envelope.meta.get("principal", "")),
-        record,
-        _bulk(record_ttl_s),
-        _bulk(queue_stream(queue)),
-        _bulk(envelope.pack()),
-    )
+        len(record), record, len(service), service, len(method), method,
+        len(queue_bytes), queue_bytes, len(reply), reply, len(created), created,
+        len(deadline), deadline, len(principal), principal,
+        len(record), record, len(ttl), ttl,
+        len(stream), stream, len(entry), entry,
+    )  # fmt: skip
 
 
 def stage_grant(pipe: Any, envelope: CallEnvelope, record_ttl_s: int) -> None:
@@ -723,14 +731,15 @@ def reply_command(reply: str, result: bytes) -> tuple[Any, ...]:
 
 #: ``reply_command`` in RESP, arguments left to fill in (as ``_SUBMIT_RESP``).
 _REPLY_RESP = (
-    b"*9\r\n$4\r\nXADD\r\n%b$10\r\nNOMKSTREAM\r\n$6\r\nMAXLEN\r\n$1\r\n~\r\n%b"
-    b"$1\r\n*\r\n$1\r\nr\r\n%b"
+    b"*9\r\n$4\r\nXADD\r\n" + _BULK + b"$10\r\nNOMKSTREAM\r\n$6\r\nMAXLEN\r\n$1\r\n~\r\n"
+    + _bulk(REPLY_STREAM_MAXLEN).replace(b"%", b"%%") + b"$1\r\n*\r\n$1\r\nr\r\n" + _BULK
 )  # fmt: skip
 
 
 def pack_reply(reply: str, result: bytes) -> bytes:
     """``reply_command``, packed (RESP) in one step."""
-    return _REPLY_RESP % (_bulk(reply), _bulk(REPLY_STREAM_MAXLEN), _bulk(result))
+    stream = reply.encode()
+    return _REPLY_RESP % (len(stream), stream, len(result), result)
 
 
 def final_status(result: CallResult) -> str:

@@ -7,7 +7,7 @@ from it, so no side needs the service's code to validate a call.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from brass.errors import InputError, MalformedBody, MethodNotFound
@@ -40,12 +40,19 @@ class MethodSpec:
     doc: str
     inputs: tuple[InputSpec, ...]
     outputs: tuple[OutputSpec, ...]
+    #: The inputs' names (derived: checked against on every call).
+    input_names: frozenset[str] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "input_names", frozenset(i.name for i in self.inputs))
 
     def validate_inputs(self, raw: Any) -> dict[str, Any]:
         """Check and coerce a decoded body of inputs by name; errors name the field."""
-        if not isinstance(raw, Mapping):
+        # ``type(...) is dict`` first: a decoded body is one, and ``isinstance`` against the
+        # ``Mapping`` ABC costs a call into ``abc`` (twice a call, in a worker on our VM).
+        if type(raw) is not dict and not isinstance(raw, Mapping):
             raise MalformedBody("the body must be an object of inputs by name")
-        known = {i.name for i in self.inputs}
+        known = self.input_names
         for key in raw:
             if key not in known:
                 names = ", ".join(i.name for i in self.inputs) or "no inputs"
@@ -86,7 +93,9 @@ class MethodSpec:
             return {}
         if len(self.outputs) == 1:
             only = self.outputs[0]
-            if isinstance(returned, Mapping) and set(returned) == {only.name}:
+            if (type(returned) is dict or isinstance(returned, Mapping)) and set(returned) == {
+                only.name
+            }:
                 returned = returned[only.name]
             return {only.name: only.type.coerce(returned, f"output {only.name}")}
         names = [o.name for o in self.outputs]

@@ -210,10 +210,7 @@ class CallBroker:
         unreadable: list[tuple[Any, str]] = []
         waiters = self._waiters
         for result in core.results_from_entries(
-            (
-                (entry_id, dict(zip(flat[::2], flat[1::2], strict=True)))
-                for entry_id, flat in got[0][1]
-            ),
+            ((entry_id, p.entry_fields(flat)) for entry_id, flat in got[0][1]),
             unreadable,
         ):
             waiter = waiters.get(result.id)

@@ -37,10 +37,7 @@ def _entries(reply: Any) -> Entries:
     """The entries of a raw ``XREADGROUP`` reply (nil, or ``[[stream, [[id, flat]]]]``)."""
     if not reply:
         return []
-    return [
-        (entry_id, dict(zip(flat[::2], flat[1::2], strict=True)) if flat else None)
-        for entry_id, flat in reply[0][1]
-    ]
+    return [(entry_id, p.entry_fields(flat) if flat else None) for entry_id, flat in reply[0][1]]
 
 
 class Verdict(enum.Enum):
