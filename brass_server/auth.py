@@ -14,6 +14,7 @@ channel and drops the key from every gateway's cache at once, the TTL bounding i
 from __future__ import annotations
 
 import time
+from collections.abc import Awaitable
 from typing import TYPE_CHECKING, Any
 
 import redis.asyncio as aioredis
@@ -97,10 +98,19 @@ class KeyStore:
 
 
 class Authenticate(Middleware):
-    async def before_request(self, handler: Exchange) -> None:
-        gateway = handler.gateway
+    def before_request(self, handler: Exchange) -> Awaitable[None] | None:
         token = _bearer(handler.request.headers.get("Authorization"))
-        principal = ANONYMOUS if token is None else await gateway.keys.principal(token)
+        if token is not None:  # a key to look up (cached, or in Valkey): a coroutine
+            return self._with_key(handler, token)
+        self._check(handler, ANONYMOUS)
+        return None
+
+    async def _with_key(self, handler: Exchange, token: str) -> None:
+        self._check(handler, await handler.gateway.keys.principal(token))
+
+    @staticmethod
+    def _check(handler: Exchange, principal: Principal) -> None:
+        gateway = handler.gateway
         handler.principal = principal
         scope = handler.route.scope(handler.request.method or "")
         if scope is None:
@@ -128,15 +138,24 @@ class RateLimit(Middleware):
     over it, 429 with ``Retry-After``. Off (no round trip) where no rate applies. A pipeline
     takes a token for itself here, and one for each of its steps' calls (``take_call_token``)."""
 
-    async def before_request(self, handler: Exchange) -> None:
+    def before_request(self, handler: Exchange) -> Awaitable[None] | None:
         if handler.route.scope(handler.request.method or "") != "call":
-            return
-        await take_call_token(handler.gateway, handler.principal, handler.request.remote_ip)
+            return None
+        if call_rate(handler.gateway, handler.principal) <= 0:
+            return None  # no rate applies: no round trip, no coroutine
+        return take_call_token(handler.gateway, handler.principal, handler.request.remote_ip)
+
+
+def call_rate(gateway: Any, principal: Principal) -> float:
+    """The calls per second ``principal`` may make (its key's rate, else the gateway's); 0:
+    unlimited."""
+    rate: float = principal.rate_per_s or gateway.settings.call_rate_per_s
+    return rate
 
 
 async def take_call_token(gateway: Any, principal: Principal, remote_ip: str | None) -> None:
     """One call's token from the caller's bucket, or ``TooManyRequests``."""
-    rate = principal.rate_per_s or gateway.settings.call_rate_per_s
+    rate = call_rate(gateway, principal)
     if rate <= 0:
         return
     who = principal.key_id or f"ip:{remote_ip}"

@@ -57,7 +57,7 @@ def _host_name(host: str) -> str:
 
 
 class HostCheck(Middleware):
-    async def before_request(self, handler: Exchange) -> None:
+    def before_request(self, handler: Exchange) -> None:
         names = handler.gateway.host_names
         if names is None:
             return
@@ -71,7 +71,7 @@ class HostCheck(Middleware):
 
 
 class OriginCheck(Middleware):
-    async def before_request(self, handler: Exchange) -> None:
+    def before_request(self, handler: Exchange) -> None:
         origin = handler.request.headers.get("Origin")
         if origin is None:
             return  # not sent by a browser page: nothing to forge with

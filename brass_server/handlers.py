@@ -214,7 +214,9 @@ class BaseHandler(StreamedBody, Formats, tornado.web.RequestHandler):
         try:
             if self.negotiated:
                 self.answer_format()  # a 406 now, before any work
-            await self.gateway.middleware.before(self)
+            pending = self.gateway.middleware.before(self)
+            if pending is not None:
+                await pending
         except BrassError as exc:
             if not self._body_affordable():
                 raise

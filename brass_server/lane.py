@@ -20,6 +20,7 @@ import contextlib
 import logging
 import re
 import time
+from collections.abc import Awaitable
 from email.utils import formatdate
 from typing import Any
 
@@ -218,13 +219,25 @@ class CallExchange(CallLogic):
 
     # --- its life -------------------------------------------------------------------------
 
-    async def begin(self) -> None:
-        """The middleware chain, before the body is read (a refusal is answered after)."""
+    def begin(self) -> Awaitable[None] | None:
+        """The middleware chain, before the body is read (a refusal is answered after): for
+        Tornado to await if a hook has to wait, else done already."""
         try:
             self.answer_format()  # a 406 now, before any work
-            await self.gateway.middleware.before(self)
+            pending = self.gateway.middleware.before(self)
         except Exception as exc:  # answered once the body is in, which is within the limit
-            self.refused = exc if isinstance(exc, BrassError) else error_for(exc, False)
+            self._refuse(exc)
+            return None
+        return None if pending is None else self._begin_rest(pending)
+
+    async def _begin_rest(self, pending: Awaitable[None]) -> None:
+        try:
+            await pending
+        except Exception as exc:
+            self._refuse(exc)
+
+    def _refuse(self, exc: Exception) -> None:
+        self.refused = exc if isinstance(exc, BrassError) else error_for(exc, False)
 
     def data_received(self, chunk: bytes) -> Any:
         """Keep a chunk of the body; with the last, the call (for Tornado to await)."""

@@ -12,7 +12,12 @@ is declared once, on its ``Route``, in ``make_app``::
     request -> [BodyLimit] -> [RequestStats] -> ... -> handler
     response <- [RequestStats] <- [BodyLimit] <- ... <-
 
-Only hooks a middleware overrides are called, so an empty hook costs nothing per request.
+Only hooks a middleware overrides are called, so an empty hook costs nothing per request. A
+``before_request`` that never waits is a plain function (it returns None); one that may wait
+returns an awaitable (an ``async def``, or a plain function returning a coroutine only when it
+has to wait, as ``Authenticate`` does for a key it has to look up). A request whose hooks all
+return None passes the chain without a coroutine (``Chain.before`` returns None): ~10 µs of
+each call on our VM.
 """
 
 from __future__ import annotations
@@ -108,8 +113,10 @@ class Exchange(Protocol):
 class Middleware:
     """No-op hooks; a middleware overrides the ones its feature needs."""
 
-    async def before_request(self, handler: Exchange) -> None:
-        """Called before the body is read; raise a ``BrassError`` to answer with it."""
+    def before_request(self, handler: Exchange) -> Awaitable[None] | None:
+        """Called before the body is read; raise a ``BrassError`` to answer with it. Returns
+        None, or an awaitable that does the rest (see the module)."""
+        return None
 
     def after_request(self, handler: Exchange) -> None:
         """Called once the response is finished (also after errors)."""
@@ -120,16 +127,29 @@ class Chain:
 
     def __init__(self, middlewares: Iterable[Middleware]) -> None:
         self.middlewares = tuple(middlewares)
-        self._before: tuple[Callable[[Exchange], Awaitable[None]], ...] = tuple(
+        self._before: tuple[Callable[[Exchange], Awaitable[None] | None], ...] = tuple(
             m.before_request for m in self.middlewares if _overrides(m, "before_request")
         )
         self._after: tuple[Callable[[Exchange], None], ...] = tuple(
             m.after_request for m in reversed(self.middlewares) if _overrides(m, "after_request")
         )
 
-    async def before(self, handler: Exchange) -> None:
-        for hook in self._before:
-            await hook(handler)
+    def before(self, handler: Exchange) -> Awaitable[None] | None:
+        """Run the ``before_request`` hooks in order: None if none had to wait, else an
+        awaitable that waits for the one that does and runs those after it."""
+        hooks = self._before
+        for i, hook in enumerate(hooks):
+            pending = hook(handler)
+            if pending is not None:
+                return self._rest(handler, pending, i + 1)
+        return None
+
+    async def _rest(self, handler: Exchange, pending: Awaitable[None], start: int) -> None:
+        await pending
+        for hook in self._before[start:]:
+            pending_next = hook(handler)
+            if pending_next is not None:
+                await pending_next
 
     def after(self, handler: Exchange) -> None:
         for hook in self._after:
@@ -151,7 +171,7 @@ class BodyLimit(Middleware):
     and dropped first (closing on a client that is still sending resets the connection, and it
     would never see the answer). Bodies without a length are counted as they stream in."""
 
-    async def before_request(self, handler: Exchange) -> None:
+    def before_request(self, handler: Exchange) -> None:
         limit = handler.body_limit_bytes
         length = handler.request.headers.get("Content-Length", "")
         declared = int(length) if is_digits(length) else 0
