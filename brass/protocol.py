@@ -355,6 +355,10 @@ def gateway_acl_rules() -> list[str]:
 # --- messages ---------------------------------------------------------------------------
 
 
+#: How an array starts in msgpack (``codecs``): a message without it has none to decode.
+_ARRAY_MARKER = codecs.ARRAY_MARKER.encode()
+
+
 class _Message:
     """``pack``/``unpack`` generated from the dataclass fields. ``unpack`` ignores fields it
     does not know, so a newer sender never breaks an older reader during an upgrade; a field
@@ -366,6 +370,7 @@ class _Message:
     _renamed: ClassVar[Mapping[str, str]] = {}
     #: The message never holds an array (its maps are the protocol's own): unpacked without
     #: ``codecs``' hook for arrays, called for every map (a third of an envelope's unpacking).
+    #: Any other message is unpacked so too when its bytes hold no array's marker.
     _plain: ClassVar[bool] = False
 
     def __init_subclass__(cls, **kw: Any) -> None:
@@ -386,9 +391,14 @@ class _Message:
 
     @classmethod
     def unpack(cls, data: bytes) -> Self:
-        decoded: dict[str, Any] = (
-            msgpack.unpackb(data) if cls._plain else codecs.decode(data, codecs.MSGPACK)
-        )
+        decoded: dict[str, Any]
+        if cls._plain or _ARRAY_MARKER not in data:
+            try:
+                decoded = msgpack.unpackb(data, strict_map_key=False)
+            except Exception as exc:  # as ``codecs.decode`` says it
+                raise ValueError(f"invalid msgpack: {type(exc).__name__} {exc}") from None
+        else:
+            decoded = codecs.decode(data, codecs.MSGPACK)
         if type(decoded) is not dict:
             raise ValueError(f"a {cls.__name__} is a map, not {type(decoded).__name__}")
         if not cls._wire_fields:

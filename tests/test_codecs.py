@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import msgpack
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -125,6 +126,38 @@ def test_binary_formats_carry_arrays_as_raw_little_endian_bytes():
         assert np.array_equal(decoded, array) and decoded.flags.writeable
     raw = codecs.encode({"a": np.array([1.0])}, codecs.MSGPACK)
     assert np.float64(1.0).tobytes() in raw  # little-endian bytes, not a list of numbers
+
+
+def test_the_kept_msgpack_packer_packs_as_a_fresh_one():
+    import threading
+
+    fresh = msgpack.Packer(default=codecs._binary_default, use_bin_type=True)
+    value = {"a": 1, "b": [1.5, "x"], "c": np.arange(3)}
+    assert codecs.encode(value, codecs.MSGPACK) == fresh.pack(value)
+    with pytest.raises(TypeError):  # a value it cannot pack leaves nothing behind
+        codecs.encode({"a": object()}, codecs.MSGPACK)
+    assert codecs.encode(value, codecs.MSGPACK) == fresh.pack(value)
+    big = {"data": b"\0" * (3 << 20)}  # past what it keeps: a new packer after it
+    kept = codecs._PACKER._packer
+    assert codecs.decode(codecs.encode(big, codecs.MSGPACK), codecs.MSGPACK) == big
+    assert codecs._PACKER._packer is not kept
+    with codecs._PACKER._busy:  # busy (another thread, or a packing inside it): one of its own
+        assert codecs.encode(value, codecs.MSGPACK) == fresh.pack(value)
+    # Threads at once: each gets its own value's bytes (the busy packer is not shared).
+    wanted = {i: fresh.pack({"i": i, "pad": "x" * i}) for i in range(64)}
+    wrong: list[int] = []
+
+    def pack(i: int) -> None:
+        for _ in range(200):
+            if codecs.encode({"i": i, "pad": "x" * i}, codecs.MSGPACK) != wanted[i]:
+                wrong.append(i)
+
+    threads = [threading.Thread(target=pack, args=(i,)) for i in range(64)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert wrong == []
 
 
 def test_bad_bodies_are_malformed_not_crashes():

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import re
 
+import numpy as np
 import pytest
 import redis
 
+from brass import codecs
 from brass import protocol as p
 from brass.errors import BrassError
 from brass.settings import Settings, SettingsError
@@ -49,6 +51,27 @@ def test_envelopes_round_trip():
         for message in (p.CallEnvelope, p.CallResult):  # a number, a list, a map keyed
             with pytest.raises((ValueError, BrassError)):  # by a number, junk, half a map
                 message.unpack(garbage)
+
+
+def test_a_result_is_unpacked_plain_unless_it_holds_an_array():
+    # Most results hold no array's marker: unpacked without the hook, to the same values.
+    plain = p.CallResult("a", True, outputs=codecs.encode({"x": np.arange(3.0)}, codecs.MSGPACK))
+    plain.meta = {"versions": {"r": "d/x@2"}, "counts": {1: 2}}  # keys as the hook allows
+    assert p.CallResult.unpack(plain.pack()) == plain
+    # An error whose details hold an array: the array comes back as one.
+    failed = p.CallResult("b", False, error={"type": "E", "seen": np.arange(4)}, status=400)
+    seen = p.CallResult.unpack(failed.pack()).error["seen"]
+    assert isinstance(seen, np.ndarray) and seen.tolist() == [0, 1, 2, 3]
+    # What is not msgpack says so.
+    with pytest.raises(ValueError, match="invalid msgpack"):
+        p.CallResult.unpack(b"\xc1")
+
+
+def test_entry_fields():
+    assert p.entry_fields([b"e", b"1"]) == {b"e": b"1"}
+    assert p.entry_fields([b"e", b"1", b"a", b"2"]) == {b"e": b"1", b"a": b"2"}
+    with pytest.raises(ValueError):
+        p.entry_fields([b"e", b"1", b"a"])
 
 
 def test_call_state_scripts(r: redis.Redis):
