@@ -196,6 +196,17 @@ def _msgpack_hook(obj: dict[Any, Any]) -> Any:
     return _map_to_array(obj) if ARRAY_MARKER in obj else obj
 
 
+_MARKER_BYTES = ARRAY_MARKER.encode()
+#: Bodies up to this size are searched for an array's marker before they are decoded.
+_SEARCHED_BYTES = 1 << 16
+
+
+def may_hold_arrays(data: bytes) -> bool:
+    """Whether msgpack ``data`` may hold an array (``codecs``' map form): False only for a
+    small message without the marker, which then needs no hook called for its every map."""
+    return len(data) > _SEARCHED_BYTES or _MARKER_BYTES in data
+
+
 #: What a BSON body may hold: JSON's types, binary, and 32/64-bit integers.
 _BSON_PLAIN = (str, bool, int, float, bytes, type(None))
 
@@ -425,7 +436,8 @@ def decode(data: bytes, fmt: str) -> Any:
         if fmt == FORM:
             return _decode_form(data)
         if fmt == MSGPACK:
-            return msgpack.unpackb(data, object_hook=_msgpack_hook, raw=False, strict_map_key=False)
+            hook = _msgpack_hook if may_hold_arrays(data) else None
+            return msgpack.unpackb(data, object_hook=hook, raw=False, strict_map_key=False)
         if fmt == BSON:
             return _bson_arrays(bson.decode(data))
     except (MalformedBody, InputError):

@@ -355,10 +355,6 @@ def gateway_acl_rules() -> list[str]:
 # --- messages ---------------------------------------------------------------------------
 
 
-#: How an array starts in msgpack (``codecs``): a message without it has none to decode.
-_ARRAY_MARKER = codecs.ARRAY_MARKER.encode()
-
-
 class _Message:
     """``pack``/``unpack`` generated from the dataclass fields. ``unpack`` ignores fields it
     does not know, so a newer sender never breaks an older reader during an upgrade; a field
@@ -370,7 +366,7 @@ class _Message:
     _renamed: ClassVar[Mapping[str, str]] = {}
     #: The message never holds an array (its maps are the protocol's own): unpacked without
     #: ``codecs``' hook for arrays, called for every map (a third of an envelope's unpacking).
-    #: Any other message is unpacked so too when its bytes hold no array's marker.
+    #: Any other message is unpacked so too when it cannot hold one (``may_hold_arrays``).
     _plain: ClassVar[bool] = False
 
     def __init_subclass__(cls, **kw: Any) -> None:
@@ -387,12 +383,15 @@ class _Message:
 
     def pack(self) -> bytes:
         names = self._wire_fields or self._names()
+        fields_set = self.__dict__  # the dataclass sets every field, in order
+        if len(fields_set) == len(names):
+            return codecs.encode(fields_set, codecs.MSGPACK)
         return codecs.encode({n: getattr(self, n) for n in names}, codecs.MSGPACK)
 
     @classmethod
     def unpack(cls, data: bytes) -> Self:
         decoded: dict[str, Any]
-        if cls._plain or _ARRAY_MARKER not in data:
+        if cls._plain or not codecs.may_hold_arrays(data):
             try:
                 decoded = msgpack.unpackb(data, strict_map_key=False)
             except Exception as exc:  # as ``codecs.decode`` says it

@@ -43,6 +43,10 @@ class CallSlot:
         self._text = ctx.RawArray("c", _SIZE)
         self._started = ctx.RawValue("d", 0.0)
         self._stopping = ctx.RawValue("b", 0)
+        #: The sequence number as this writer last set it (only the service process writes
+        #: it): each write of the shared value is one ``ctypes`` call, not a read and a write.
+        #: None until it first writes: a new service process goes on from its predecessor's.
+        self._written: int | None = None
 
     # --- written by the service process -----------------------------------------------------
 
@@ -57,15 +61,21 @@ class CallSlot:
             str(deadline_ms),
         )
         text = _SEP.join(fields).encode()[: _SIZE - 1]
-        self._seq.value += 1
+        seq, written = self._seq, self._written
+        if written is None:
+            written = seq.value
+        seq.value = written + 1  # odd: a write in progress
         self._text.value = text
         self._started.value = time.monotonic()
-        self._seq.value += 1
+        seq.value = self._written = written + 2
 
     def end(self) -> None:
-        self._seq.value += 1
+        seq, written = self._seq, self._written
+        if written is None:
+            written = seq.value
+        seq.value = written + 1
         self._text.value = b""
-        self._seq.value += 1
+        seq.value = self._written = written + 2
 
     @property
     def stopping(self) -> bool:
