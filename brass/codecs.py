@@ -18,6 +18,7 @@ from __future__ import annotations
 import base64
 import json
 import math
+import os
 import re
 import sys
 import threading
@@ -296,6 +297,10 @@ class _ReusedPacker:
     _KEPT_BYTES = 1 << 20
 
     def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        """A free lock and a new packer (in a forked child: see below)."""
         self._busy = threading.Lock()
         self._packer = self._new()
 
@@ -317,6 +322,8 @@ class _ReusedPacker:
 
 
 _PACKER = _ReusedPacker()
+# A child forked while another thread packed would inherit the lock held: it starts afresh.
+os.register_at_fork(after_in_child=_PACKER.reset)
 
 
 def _encode_msgpack(obj: Any) -> bytes:

@@ -395,7 +395,7 @@ class _Message:
             try:
                 decoded = msgpack.unpackb(data, strict_map_key=False)
             except Exception as exc:  # as ``codecs.decode`` says it
-                raise ValueError(f"invalid msgpack: {type(exc).__name__} {exc}") from None
+                raise ValueError(f"invalid msgpack: {exc or type(exc).__name__}") from None
         else:
             decoded = codecs.decode(data, codecs.MSGPACK)
         if type(decoded) is not dict:

@@ -93,9 +93,8 @@ class MethodSpec:
             return {}
         if len(self.outputs) == 1:
             only = self.outputs[0]
-            if (type(returned) is dict or isinstance(returned, Mapping)) and set(returned) == {
-                only.name
-            }:
+            is_map = type(returned) is dict or isinstance(returned, Mapping)
+            if is_map and set(returned) == {only.name}:
                 returned = returned[only.name]
             return {only.name: only.type.coerce(returned, f"output {only.name}")}
         names = [o.name for o in self.outputs]

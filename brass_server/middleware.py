@@ -16,8 +16,7 @@ Only hooks a middleware overrides are called, so an empty hook costs nothing per
 ``before_request`` that never waits is a plain function (it returns None); one that may wait
 returns an awaitable (an ``async def``, or a plain function returning a coroutine only when it
 has to wait, as ``Authenticate`` does for a key it has to look up). A request whose hooks all
-return None passes the chain without a coroutine (``Chain.before`` returns None): ~10 µs of
-each call on our VM.
+return None passes the chain without a coroutine (``Chain.before`` returns None).
 """
 
 from __future__ import annotations

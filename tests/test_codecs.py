@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import msgpack
 import numpy as np
 import pytest
@@ -143,6 +145,10 @@ def test_the_kept_msgpack_packer_packs_as_a_fresh_one():
     assert codecs._PACKER._packer is not kept
     with codecs._PACKER._busy:  # busy (another thread, or a packing inside it): one of its own
         assert codecs.encode(value, codecs.MSGPACK) == fresh.pack(value)
+        pid = os.fork()  # a child forked meanwhile has its own, free
+        if pid == 0:
+            os._exit(0 if codecs._PACKER._busy.acquire(blocking=False) else 1)
+        assert os.waitpid(pid, 0)[1] == 0
     # Threads at once: each gets its own value's bytes (the busy packer is not shared).
     wanted = {i: fresh.pack({"i": i, "pad": "x" * i}) for i in range(64)}
     wrong: list[int] = []

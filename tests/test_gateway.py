@@ -41,10 +41,18 @@ class Recorder(Middleware):
         self.events.append(("after", self.name, handler.get_status()))
 
 
-class Refuse(Middleware):
-    """Answers any request carrying ``X-Refuse`` with a 409, before the handler runs."""
+class SyncRecorder(Recorder):
+    """``Recorder`` as a hook that never waits: a plain function."""
 
-    async def before_request(self, handler: BaseHandler) -> None:
+    def before_request(self, handler: BaseHandler) -> None:
+        self.events.append(("before", self.name, handler.route.name))
+
+
+class Refuse(Middleware):
+    """Answers any request carrying ``X-Refuse`` with a 409, before the handler runs (a
+    plain function: hooks that wait and hooks that do not run in one chain, in order)."""
+
+    def before_request(self, handler: BaseHandler) -> None:
         if handler.request.headers.get("X-Refuse"):
             raise Conflict("refused by a middleware", header="X-Refuse")
 
@@ -80,7 +88,8 @@ async def _with_gateway(
 
 def test_hooks_run_forward_then_in_reverse_and_a_hook_can_answer(valkey, tmp_path):
     events: list[tuple[Any, ...]] = []
-    chain = [Recorder("outer", events), Recorder("inner", events), Refuse()]
+    # A plain hook, then one that waits, then a plain one that refuses.
+    chain = [SyncRecorder("outer", events), Recorder("inner", events), Refuse()]
 
     async def requests(client: httpx.AsyncClient) -> list[httpx.Response]:
         return [
