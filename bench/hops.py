@@ -29,7 +29,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -45,7 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.echo import ECHO
 from bench.floor import GROUP, STREAM, HttpClient, consumer, http_front
-from orchestrator.embedded import EmbeddedValkey
+from orchestrator.embedded import EmbeddedValkey, free_port
 from orchestrator.local import scratch_cluster
 
 HOPS = (
@@ -148,13 +147,6 @@ class _Record:
         self.process.wait(60)
 
 
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        port: int = probe.getsockname()[1]
-        return port
-
-
 def _check_perf() -> None:
     if shutil.which("perf") is None:
         raise SystemExit("bench/hops.py needs perf: apt-get install linux-perf")
@@ -194,7 +186,7 @@ def main() -> None:
             r.xgroup_create(STREAM, GROUP, id="0", mkstream=True)
             r.close()
             worker = context.Process(target=consumer, args=(valkey.url,), daemon=True)
-            port, ready = _free_port(), context.Event()
+            port, ready = free_port(), context.Event()
             front = context.Process(target=http_front, args=(valkey.url, port, ready), daemon=True)
             for child in (worker, front):
                 child.start()

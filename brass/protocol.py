@@ -554,7 +554,7 @@ _BULK = b"$%d\r\n%b\r\n"
 #: ``stage_submit``'s commands (without the registration) in RESP, each argument's length and
 #: bytes to fill in (``$%d``, ``%b``): a gateway's submission packed in one step (hiredis took
 #: 5.6 µs for it on our VM, this 1.5 µs; ``tests/test_protocol.py`` checks both give the same
-#: bytes). Lengths are filled in by hand, not by ``_bulk``, as in ``_FINISH_RESP``.
+#: bytes). The lengths are filled in by hand, as in ``_FINISH_RESP``.
 _SUBMIT_RESP = (
     b"*18\r\n$4\r\nHSET\r\n" + _BULK
     + b"$6\r\nstatus\r\n$6\r\nqueued\r\n$7\r\nservice\r\n" + _BULK + b"$6\r\nmethod\r\n" + _BULK
@@ -565,14 +565,6 @@ _SUBMIT_RESP = (
 )  # fmt: skip
 #: The replies of a packed submission, and where among them the entry id is.
 SUBMIT_REPLIES, SUBMIT_ENTRY_REPLY = 3, 2
-
-
-def _bulk(value: str | bytes | int) -> bytes:
-    if isinstance(value, str):
-        value = value.encode()
-    elif isinstance(value, int):
-        value = b"%d" % value
-    return _BULK % (len(value), value)
 
 
 def pack_submit(envelope: CallEnvelope, record_ttl_s: int, now_ms: int) -> bytes:
@@ -688,9 +680,9 @@ def finish_transaction(
     ]
 
 
-#: ``finish_transaction``'s commands in RESP, as ``_SUBMIT_RESP`` but with each argument's
-#: length and bytes filled in apart (``$%d``, ``%b``) rather than by ``_bulk``: twelve calls
-#: of it cost the service process 10k instructions per call, 4% of them (checked against
+#: ``finish_transaction``'s commands in RESP, as ``_SUBMIT_RESP``: each argument's length and
+#: bytes filled in apart (``$%d``, ``%b``); a helper encoding each argument, called twelve
+#: times, had cost the service process 10k instructions per call, 4% of them (checked against
 #: hiredis's bytes, as ``_SUBMIT_RESP`` is).
 _FINISH_RESP = (
     b"*1\r\n$5\r\nMULTI\r\n"
@@ -738,10 +730,11 @@ def reply_command(reply: str, result: bytes) -> tuple[Any, ...]:
     )
 
 
-#: ``reply_command`` in RESP, arguments left to fill in (as ``_SUBMIT_RESP``).
+_MAXLEN = b"%d" % REPLY_STREAM_MAXLEN
+#: ``reply_command`` in RESP, the stream and the result left to fill in (as ``_SUBMIT_RESP``).
 _REPLY_RESP = (
     b"*9\r\n$4\r\nXADD\r\n" + _BULK + b"$10\r\nNOMKSTREAM\r\n$6\r\nMAXLEN\r\n$1\r\n~\r\n"
-    + _bulk(REPLY_STREAM_MAXLEN).replace(b"%", b"%%") + b"$1\r\n*\r\n$1\r\nr\r\n" + _BULK
+    + b"$%d\r\n%b\r\n" % (len(_MAXLEN), _MAXLEN) + b"$1\r\n*\r\n$1\r\nr\r\n" + _BULK
 )  # fmt: skip
 
 

@@ -60,21 +60,19 @@ class CallSlot:
             "1" if call.is_async else "",
             str(deadline_ms),
         )
-        text = _SEP.join(fields).encode()[: _SIZE - 1]
+        self._write(_SEP.join(fields).encode()[: _SIZE - 1], time.monotonic())
+
+    def end(self) -> None:
+        self._write(b"", None)
+
+    def _write(self, text: bytes, started: float | None) -> None:
         seq, written = self._seq, self._written
         if written is None:
             written = seq.value
         seq.value = written + 1  # odd: a write in progress
         self._text.value = text
-        self._started.value = time.monotonic()
-        seq.value = self._written = written + 2
-
-    def end(self) -> None:
-        seq, written = self._seq, self._written
-        if written is None:
-            written = seq.value
-        seq.value = written + 1
-        self._text.value = b""
+        if started is not None:
+            self._started.value = started
         seq.value = self._written = written + 2
 
     @property

@@ -82,3 +82,34 @@ def test_bad_process_counts_are_refused_by_name(valkey):
         [sys.executable, "-m", "brass_server"], env=env, capture_output=True, timeout=60
     )
     assert done.returncode == 2 and b"fixed port" in done.stderr
+
+
+def test_a_call_slot_is_read_whole_and_a_new_writer_goes_on_from_the_last():
+    """The service process writes its call to shared memory, the supervisor reads it; a
+    service process started after another goes on from its sequence number (a reader that
+    saw the old number mid-write must not take a torn text for a whole one)."""
+    import multiprocessing
+
+    from brass_worker.queue import CallRef
+    from brass_worker.slot import CallSlot
+
+    ctx = multiprocessing.get_context("fork")
+    slot = CallSlot(ctx)
+    call = CallRef("1-0", "abc", "echo", "brass:r", 2, False)
+
+    def serve() -> None:  # 50 calls, then one left running
+        for _ in range(50):
+            slot.begin(call, 99)
+            slot.end()
+        slot.begin(call, 123)
+
+    for _ in range(2):  # one service process, then the next
+        process = ctx.Process(target=serve)
+        process.start()
+        process.join(30)
+        assert process.exitcode == 0
+    running = slot.read()
+    assert running is not None
+    assert (running.call_id, running.entry_id, running.deadline_ms) == ("abc", "1-0", 123)
+    assert running.attempt == 2 and not running.is_async
+    assert slot._seq.value == 2 * (50 * 4 + 2)  # each begin and each end adds 2
