@@ -1,6 +1,7 @@
 """The floor of a queued call on this machine (issue 15): a minimal asyncio client ``XADD``s a
 message to a Valkey stream, a consumer process (``XREADGROUP``, blocking) ``XADD``s the answer to
-the client's reply stream, and the client, blocked in ``XREAD``, takes it. Both use the leanest
+the client's reply stream, and the client, blocked in ``XREAD``, takes it: the message and
+the read that waits for its answer go in one write, one round trip. Both use the leanest
 clients we have (``brass.link``: hiredis packing and parsing, no pool), not redis-py's. No HTTP, no
 validation, no call record: the two process wake-ups each way every queued call pays.
 Prints p50/p99 of sequential round trips; Brass's echo p50 minus this is Brass's own cost.
@@ -43,7 +44,7 @@ import tornado.httputil
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.echo import ECHO, timed_posts
+from bench.echo import ECHO, ECHO_BODY, timed_posts
 from brass.link import Link, SyncLink
 from orchestrator.embedded import EmbeddedValkey
 from orchestrator.local import scratch_cluster
@@ -95,9 +96,8 @@ class FloorClient:
         link, times = self.link, []
         for _ in range(calls):
             began = time.perf_counter()
-            await link.execute([("XADD", STREAM, "*", "m", b'{"value": 42}', "to", REPLY)])
             read = ("XREAD", "COUNT", 1, "BLOCK", 0, "STREAMS", REPLY, self.last)
-            (got,) = await link.execute([read])
+            _, got = await link.execute([("XADD", STREAM, "*", "m", ECHO_BODY, "to", REPLY), read])
             self.last = got[0][1][0][0]
             times.append((time.perf_counter() - began) * 1000)
         return times
@@ -124,7 +124,7 @@ class HttpClient:
 class _Queued(tornado.httputil.HTTPMessageDelegate):
     """One request: its body queued as the floor's client queues it, the reply answered."""
 
-    def __init__(self, links: _Links, request: Any) -> None:
+    def __init__(self, links: _Front, request: Any) -> None:
         self.links, self.request = links, request
         self.chunks: list[bytes] = []
 
@@ -137,9 +137,9 @@ class _Queued(tornado.httputil.HTTPMessageDelegate):
     async def answer(self) -> None:
         links = self.links
         body = b"".join(self.chunks)
-        await links.submit.execute([("XADD", STREAM, "*", "m", body, "to", HTTP_REPLY)])
         read = ("XREAD", "COUNT", 1, "BLOCK", 0, "STREAMS", HTTP_REPLY, links.last)
-        (got,) = await links.replies.execute([read])
+        queued = ("XADD", STREAM, "*", "m", body, "to", HTTP_REPLY)
+        _, got = await links.link.execute([queued, read])
         links.last, fields = got[0][1][0]
         body = bytes(fields[1])
         headers = tornado.httputil.HTTPHeaders(
@@ -149,9 +149,9 @@ class _Queued(tornado.httputil.HTTPMessageDelegate):
         self.request.finish()
 
 
-class _Links(tornado.httputil.HTTPServerConnectionDelegate):
+class _Front(tornado.httputil.HTTPServerConnectionDelegate):
     def __init__(self, url: str) -> None:
-        self.submit, self.replies, self.last = Link(url), Link(url), b"0-0"
+        self.link, self.last = Link(url), b"0-0"
 
     def start_request(self, server_conn: object, request_conn: Any) -> _Queued:
         return _Queued(self, request_conn)
@@ -161,8 +161,8 @@ def http_front(url: str, port: int, ready: Any) -> None:
     """The HTTP floor's server: Tornado's HTTP/1 and nothing of Brass's."""
 
     async def serve() -> None:
-        links = _Links(url)
-        (links.last,) = await links.submit.execute([("XADD", HTTP_REPLY, "*", "hello", "1")])
+        links = _Front(url)
+        (links.last,) = await links.link.execute([("XADD", HTTP_REPLY, "*", "hello", "1")])
         tornado.httpserver.HTTPServer(links).listen(port, "127.0.0.1")
         ready.set()
         await asyncio.Event().wait()
