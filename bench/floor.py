@@ -18,7 +18,8 @@ Every stack runs at once and the calls go in blocks, each stack's block in turn,
 speed moves within minutes moves all alike: what is printed per block is Brass's median minus
 the floor's in the same round. The machine's speed is printed before and after
 (``sum(range(10**6))``, best of five: 16 ms on the project's Intel VM at full speed, 11-13 ms
-on its AMD one; a VM in a slow phase shows 25-30 ms).
+on its AMD one; a VM in a slow phase shows 25-30 ms), and on a KVM guest how long its idle
+vCPUs poll before they halt.
 
     python bench/floor.py [--calls 3000] [--http] [--brass [--workers 2]] [--block 200]
 """
@@ -175,6 +176,15 @@ def machine_speed_ms() -> float:
     return min(timeit.repeat("sum(range(10**6))", number=10, repeat=5)) / 10 * 1000
 
 
+def idle_poll_ns() -> int | None:
+    """The guest's ``haltpoll`` setting, where it has one: at 0 an idle vCPU halts at once and
+    each wake-up on it costs a VM exit, a third of a call's time on our VM (RESULTS.md)."""
+    try:
+        return int(Path("/sys/module/haltpoll/parameters/guest_halt_poll_ns").read_text())
+    except (OSError, ValueError):
+        return None
+
+
 def _report(name: str, times: list[float]) -> None:
     q = statistics.quantiles(times, n=100)
     print(f"{name}: p50 {statistics.median(times):.3f} ms, p99 {q[98]:.3f} ms ({len(times)} calls)")
@@ -263,6 +273,9 @@ def main() -> None:
         f"machine speed: sum(range(10**6)) {speed_before:.1f} ms before, {speed_after:.1f} ms "
         "after (lower is faster)"
     )
+    poll = idle_poll_ns()
+    if poll is not None:  # a KVM guest's: how long an idle vCPU polls before it halts
+        print(f"idle vCPUs poll {poll} ns before halting (haltpoll's guest_halt_poll_ns)")
 
 
 if __name__ == "__main__":
