@@ -125,8 +125,8 @@ class HttpClient:
 class _Queued(tornado.httputil.HTTPMessageDelegate):
     """One request: its body queued as the floor's client queues it, the reply answered."""
 
-    def __init__(self, links: _Front, request: Any) -> None:
-        self.links, self.request = links, request
+    def __init__(self, front: _Front, request: Any) -> None:
+        self.front, self.request = front, request
         self.chunks: list[bytes] = []
 
     def data_received(self, chunk: bytes) -> None:
@@ -136,12 +136,12 @@ class _Queued(tornado.httputil.HTTPMessageDelegate):
         self.task = asyncio.ensure_future(self.answer())
 
     async def answer(self) -> None:
-        links = self.links
+        front = self.front
         body = b"".join(self.chunks)
-        read = ("XREAD", "COUNT", 1, "BLOCK", 0, "STREAMS", HTTP_REPLY, links.last)
+        read = ("XREAD", "COUNT", 1, "BLOCK", 0, "STREAMS", HTTP_REPLY, front.last)
         queued = ("XADD", STREAM, "*", "m", body, "to", HTTP_REPLY)
-        _, got = await links.link.execute([queued, read])
-        links.last, fields = got[0][1][0]
+        _, got = await front.link.execute([queued, read])
+        front.last, fields = got[0][1][0]
         body = bytes(fields[1])
         headers = tornado.httputil.HTTPHeaders(
             {"Content-Type": "application/json", "Content-Length": str(len(body))}
@@ -162,9 +162,9 @@ def http_front(url: str, port: int, ready: Any) -> None:
     """The HTTP floor's server: Tornado's HTTP/1 and nothing of Brass's."""
 
     async def serve() -> None:
-        links = _Front(url)
-        (links.last,) = await links.link.execute([("XADD", HTTP_REPLY, "*", "hello", "1")])
-        tornado.httpserver.HTTPServer(links).listen(port, "127.0.0.1")
+        front = _Front(url)
+        (front.last,) = await front.link.execute([("XADD", HTTP_REPLY, "*", "hello", "1")])
+        tornado.httpserver.HTTPServer(front).listen(port, "127.0.0.1")
         ready.set()
         await asyncio.Event().wait()
 
