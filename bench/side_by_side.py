@@ -1,7 +1,7 @@
 """Two versions of Brass timed side by side: sequential echo latency, A against B.
 
     python bench/side_by_side.py OLD_TREE NEW_TREE [--rounds 20] [--block 200] [--workers 2]
-                                 [--wrk 0]
+                                 [--wrk 0] [--b-socket]
 
 Each tree is a checkout (``git worktree add /tmp/old <commit>``). Both stacks (Valkey, gateway,
 workers, each from its own tree) run at once and the client alternates blocks of sequential
@@ -9,7 +9,9 @@ JSON ``echo`` calls between them, so both see the same machine: on our VM the sp
 30% within minutes, and runs one after the other cannot tell 5% apart. Prints each one's
 p50/p99 and the per-block difference of medians (B - A), with how many blocks B won. With
 ``--wrk N``, then N rounds of ``wrk`` at 64 connections for 3 s on each stack in turn: each
-one's median calls/s, and B's over A's per round.
+one's median calls/s, and B's over A's per round. With ``--b-socket``, B's gateway and
+workers reach its Valkey through a Unix socket, as under ``brass up`` (A's over loopback TCP;
+give the same tree twice to compare the two alone).
 """
 
 from __future__ import annotations
@@ -33,16 +35,19 @@ from orchestrator.local import LocalCluster
 class _Stack:
     """One tree's Valkey, gateway and workers (started from that tree), and a connection."""
 
-    def __init__(self, tree: Path, workers: int) -> None:
+    def __init__(self, tree: Path, workers: int, socket: bool = False) -> None:
         self.tree = tree
+        self.name = f"{tree} (Valkey's socket)" if socket else str(tree)
         self.times: list[float] = []
         self.scratch = Path(tempfile.mkdtemp(prefix="brass-side-"))
         here = Path.cwd()
         os.chdir(tree)  # ``python -m brass_server`` imports from the working directory first
         os.environ["PYTHONPATH"] = str(tree)
         try:
-            self.valkey = EmbeddedValkey(persist=False).start()
-            self.cluster = LocalCluster(self.valkey.url, self.scratch)
+            unix_socket = self.scratch / "valkey.sock" if socket else None
+            self.valkey = EmbeddedValkey(persist=False, unix_socket=unix_socket).start()
+            url = self.valkey.socket_url if socket else self.valkey.url
+            self.cluster = LocalCluster(url, self.scratch)
             service = self.cluster.load(tree / "services" / "echo" / "service.py", "bench/Echo")
             for _ in range(workers):
                 self.cluster.worker(service)
@@ -66,12 +71,15 @@ def main() -> int:
     parser.add_argument("--block", type=int, default=200)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--wrk", type=int, default=0, help="rounds of wrk after the latency")
+    parser.add_argument(
+        "--b-socket", action="store_true", help="B reaches Valkey by its Unix socket, not TCP"
+    )
     args = parser.parse_args()
     stacks: list[_Stack] = []
     rates: list[list[float]] = [[], []]
     try:
-        for tree in (args.a, args.b):
-            stacks.append(_Stack(tree.resolve(), args.workers))
+        stacks.append(_Stack(args.a.resolve(), args.workers))
+        stacks.append(_Stack(args.b.resolve(), args.workers, socket=args.b_socket))
         for stack in stacks:
             timed_posts(stack.connection, stack.path, 300)  # warm-up
         for round_ in range(args.rounds):
@@ -86,7 +94,7 @@ def main() -> int:
             stack.close()
     for stack in stacks:
         p99 = statistics.quantiles(stack.times, n=100)[98]
-        print(f"{stack.tree}: p50 {statistics.median(stack.times):.3f} ms, p99 {p99:.3f} ms")
+        print(f"{stack.name}: p50 {statistics.median(stack.times):.3f} ms, p99 {p99:.3f} ms")
     a, b = (stack.times for stack in stacks)
     block = args.block
     diffs = [

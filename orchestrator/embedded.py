@@ -22,9 +22,14 @@ __all__ = [
     "EmbeddedSentinels",
     "EmbeddedValkey",
     "find_valkey_server",
+    "fits_unix_socket",
     "free_port",
     "stored_password",
 ]
+
+#: The longest path a Unix socket may have: ``sun_path`` holds 108 bytes with its NUL on
+#: Linux, 104 on macOS.
+UNIX_PATH_MAX = 103
 
 
 def find_valkey_server() -> str:
@@ -53,6 +58,11 @@ def stored_password(path: Path) -> str:
     with os.fdopen(fd, "w") as f:
         f.write(password + "\n")
     return password
+
+
+def fits_unix_socket(path: Path) -> bool:
+    """Whether a Unix socket can live at ``path`` (a deep folder's path can be too long)."""
+    return len(os.fsencode(path)) <= UNIX_PATH_MAX
 
 
 def free_port() -> int:
@@ -93,6 +103,15 @@ class EmbeddedValkey:
     def url(self) -> str:
         auth = f":{quote(self.password, safe='')}@" if self.password else ""
         return f"redis://{auth}127.0.0.1:{self.port}/0"
+
+    @property
+    def socket_url(self) -> str:
+        """``url`` over the Unix socket (``unix_socket``): for processes on this host, whose
+        messages through Valkey cost less over it than over loopback TCP."""
+        if self.unix_socket is None:
+            raise ValueError("this Valkey listens on no Unix socket")
+        auth = f":{quote(self.password, safe='')}@" if self.password else ""
+        return f"unix://{auth}{quote(str(self.unix_socket))}?db=0"
 
     @property
     def running(self) -> bool:

@@ -33,7 +33,12 @@ from brass.valkey import connect as connect_valkey
 from orchestrator.admin import ensure_admin_key
 from orchestrator.backend import Backend, ReplicaBackend
 from orchestrator.control import Orchestrator
-from orchestrator.embedded import EmbeddedValkey, stored_password
+from orchestrator.embedded import (
+    UNIX_PATH_MAX,
+    EmbeddedValkey,
+    fits_unix_socket,
+    stored_password,
+)
 from orchestrator.process import ProcessBackend, child_env
 
 __all__ = ["find_content_dir", "service_folders", "up"]
@@ -230,6 +235,29 @@ def _record_url(settings: Settings, url: str) -> None:
     partial.replace(settings.url_file)
 
 
+#: The backends whose workers are containers, which reach Valkey only through its socket.
+CONTAINER_BACKENDS = ("docker", "swarm")
+
+
+def valkey_socket(settings: Settings, folder: Path) -> Path | None:
+    """Where ``brass up``'s Valkey (its data in ``folder``) listens on a Unix socket: in a
+    folder of its own, which is what worker containers mount. The gateway, the orchestrator
+    and process workers use it too, as a call's messages through Valkey cost less over it
+    than over loopback TCP (``bench/RESULTS.md``). None where its path would be too long for a
+    socket (a deep data folder): they use loopback TCP then, but containers have no other
+    way in, so for those backends that is an error (``RuntimeError``)."""
+    path = (folder / "socket" / "valkey.sock").absolute()  # the same path for every process
+    if fits_unix_socket(path):
+        return path
+    if settings.backend in CONTAINER_BACKENDS:
+        raise RuntimeError(
+            f"Valkey's Unix socket, through which worker containers reach it, cannot be made "
+            f"in {settings.data_dir}: its path would be over {UNIX_PATH_MAX} bytes (choose a "
+            "shorter --data-dir)"
+        )
+    return None
+
+
 def up(settings: Settings, examples: bool = True, service_dirs: tuple[Path, ...] = ()) -> int:
     refusal = check_exposure(settings)
     if refusal is not None:
@@ -251,14 +279,14 @@ def up(settings: Settings, examples: bool = True, service_dirs: tuple[Path, ...]
         if not settings.redis_url:
             folder = settings.data_dir / "valkey"
             password = stored_password(folder / "password")
-            # The socket gets a folder of its own: that folder is what containers mount.
-            containers = settings.backend in ("docker", "swarm")
-            socket = folder / "socket" / "valkey.sock" if containers else None
+            socket = valkey_socket(settings, folder)
             valkey = EmbeddedValkey(
                 folder, password=password, unix_socket=socket, fsync=settings.valkey_fsync
             ).start()
-            settings = settings.replace(redis_url=valkey.url)
-            if socket is not None:
+            settings = settings.replace(
+                redis_url=valkey.url if socket is None else valkey.socket_url
+            )
+            if settings.backend in CONTAINER_BACKENDS:
                 settings = settings.replace(valkey_socket=str(socket))
         url = f"http://{_url_host(settings.host)}:{settings.port}"
         settings = settings.replace(url=url, api_key="")
@@ -283,7 +311,7 @@ def up(settings: Settings, examples: bool = True, service_dirs: tuple[Path, ...]
         runner = threading.Thread(target=orchestrator.run, args=(stop,), name="orchestrator")
         runner.start()
         folders = service_folders(list(service_dirs), examples)
-        if settings.backend in ("docker", "swarm"):
+        if settings.backend in CONTAINER_BACKENDS:
             load_service_images(url, folders, settings, admin_key)
         else:
             load_services(url, folders, loader_env)

@@ -16,16 +16,19 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import pytest
 import redis
 
 from brass import codecs, core
 from brass import protocol as p
+from brass.link import SyncLink
 from brass.settings import Settings
+from brass.valkey import with_user
 from orchestrator.backend import WorkerHandle, WorkerSpec
 from orchestrator.control import Orchestrator
-from orchestrator.embedded import EmbeddedValkey
+from orchestrator.embedded import EmbeddedValkey, fits_unix_socket
 from orchestrator.system import LocalSystem
-from orchestrator.up import watch_children
+from orchestrator.up import valkey_socket, watch_children
 from tests.conftest import ECHO, ROOT, Cluster, wait_for
 
 READER = ROOT / "tests" / "services" / "reader" / "service.py"
@@ -591,3 +594,36 @@ def test_failing_the_waiting_calls_of_an_unavailable_queue_loses_none_it_read(tm
         assert r.xinfo_consumers(stream, p.GROUP) == []
     finally:
         valkey.stop()
+
+
+def test_brass_up_puts_valkey_on_a_unix_socket_that_every_client_reaches(tmp_path):
+    """``brass up``'s Valkey listens on a socket in its folder; the URL over it carries the
+    password, and a user's credentials put in it, through redis-py and our own link alike.
+    A folder too deep for a socket leaves process workers on TCP, and refuses containers."""
+    folder = tmp_path / "valkey"
+    socket = valkey_socket(Settings(data_dir=tmp_path), folder)
+    assert socket == (folder / "socket" / "valkey.sock").absolute()
+    valkey = EmbeddedValkey(folder, persist=False, password="p@ss/w:rd", unix_socket=socket)
+    valkey.start()
+    try:
+        admin = valkey.socket_url
+        assert admin.startswith("unix://") and "p%40ss%2Fw%3Ard" in admin
+        client = redis.Redis.from_url(admin)
+        client.acl_setuser("someone", enabled=True, passwords=["+pw"], commands=["+@all"])
+        for url in (admin, with_user(admin, "someone", "pw")):
+            client_of_url = redis.Redis.from_url(url)
+            assert client_of_url.ping()
+            (me,) = [c for c in client_of_url.client_list() if c["cmd"] == "client|list"]
+            assert "valkey.sock" in me["addr"]  # not loopback TCP
+            client_of_url.close()
+            link = SyncLink(url)
+            assert link.execute([("ACL", "WHOAMI")]) == [b"default" if url == admin else b"someone"]
+            link.close()
+        client.close()
+    finally:
+        valkey.stop()
+    deep = tmp_path.joinpath(*["a-folder-deep-down"] * 6)
+    assert not fits_unix_socket(deep / "valkey" / "socket" / "valkey.sock")
+    assert valkey_socket(Settings(data_dir=deep), deep / "valkey") is None
+    with pytest.raises(RuntimeError, match="shorter --data-dir"):
+        valkey_socket(Settings(data_dir=deep, backend="docker"), deep / "valkey")

@@ -15,10 +15,13 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+import redis
 
 import brass
+from brass import protocol as p
 from brass.manifest import Manifest
 from brass.settings import Settings
+from orchestrator.embedded import fits_unix_socket
 from tests.conftest import ROOT, BrassUp
 
 pytestmark = pytest.mark.slow
@@ -157,6 +160,20 @@ def test_brass_up_serves_the_paper_example_and_stops_cleanly(tmp_path):
         assert readme.returncode == 0, readme.stdout + readme.stderr
         assert "[[0, 0], [2, 0]]" in readme.stdout and "Outputs:" in readme.stdout
         assert _processes_with(str(data_dir)), "expected gateway, Valkey and workers running"
+        # The gateway and the workers reach Valkey through its Unix socket (cheaper than
+        # loopback TCP), where the data folder's path leaves room for one.
+        socket = (data_dir / "valkey" / "socket" / "valkey.sock").absolute()
+        if fits_unix_socket(socket):
+            password = (data_dir / "valkey" / "password").read_text().strip()
+            valkey = redis.Redis(unix_socket_path=str(socket), password=password)
+            clients = [c for c in valkey.client_list() if c["user"] != "default"]
+            valkey.close()
+            users = {c["user"] for c in clients}
+            worker = p.worker_user(p.queue_name("lab/Stats", 1, {}))  # called a moment ago
+            assert p.GATEWAY_USER in users and worker in users, users
+            assert [c["addr"] for c in clients if "valkey.sock" not in c["addr"]] == []
+        else:
+            assert not socket.exists()
     finally:
         code = up.stop()
     assert code == 0, up.output
