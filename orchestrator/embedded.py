@@ -101,8 +101,7 @@ class EmbeddedValkey:
 
     @property
     def url(self) -> str:
-        auth = f":{quote(self.password, safe='')}@" if self.password else ""
-        return f"redis://{auth}127.0.0.1:{self.port}/0"
+        return _loopback_url("redis", self.password, [self.port], "0")
 
     @property
     def socket_url(self) -> str:
@@ -110,8 +109,7 @@ class EmbeddedValkey:
         messages through Valkey cost less over it than over loopback TCP."""
         if self.unix_socket is None:
             raise ValueError("this Valkey listens on no Unix socket")
-        auth = f":{quote(self.password, safe='')}@" if self.password else ""
-        return f"unix://{auth}{quote(str(self.unix_socket))}?db=0"
+        return f"unix://{_userinfo(self.password)}{quote(str(self.unix_socket))}?db=0"
 
     @property
     def running(self) -> bool:
@@ -209,10 +207,14 @@ def _wait_until(predicate: Any, timeout_s: float, what: str) -> None:
         time.sleep(0.05)
 
 
+def _userinfo(password: str | None) -> str:
+    """A URL's credentials for the default user with ``password`` (none without one)."""
+    return f":{quote(password, safe='')}@" if password else ""
+
+
 def _loopback_url(scheme: str, password: str | None, ports: list[int], path: str = "") -> str:
-    auth = f":{quote(password, safe='')}@" if password else ""
     hosts = ",".join(f"127.0.0.1:{port}" for port in ports)
-    return f"{scheme}://{auth}{hosts}" + (f"/{path}" if path else "")
+    return f"{scheme}://{_userinfo(password)}{hosts}" + (f"/{path}" if path else "")
 
 
 class EmbeddedCluster:
